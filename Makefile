@@ -1,0 +1,42 @@
+# minimotovla: every target creates .venv and installs the package first.
+SHELL := /bin/bash
+PYTHON ?= python3
+VENV   ?= .venv
+PY     := $(VENV)/bin/python
+STAMP  := $(VENV)/.installed
+export MUJOCO_GL ?= egl
+
+.PHONY: install test demo lab exercises bench browser clean
+
+$(STAMP): pyproject.toml
+	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet -e .
+	@touch $(STAMP)
+
+install: $(STAMP)  ## create .venv and install the package with its pinned dependencies
+
+# Headless Chromium for the viewer's screenshot test (Debian package; skipped
+# quietly where apt is not usable, and the test then says why it skipped).
+browser:
+	@command -v chromium >/dev/null 2>&1 || { [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1 && \
+	  (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null) \
+	  || echo "note: chromium not installed; the viewer screenshot test will be skipped"; }
+
+test: install browser  ## unit tests + every notebook, in the smoke preset
+	MINIMOTOVLA_SMOKE=1 $(PY) -m pytest -q tests --nbmake notebooks
+
+demo: install  ## the project's main job; prints where its outputs went
+	$(PY) -m minimotovla demo
+
+lab: install  ## JupyterLab on 127.0.0.1 (with its token)
+	$(PY) -m jupyter lab --ServerApp.ip=127.0.0.1 --notebook-dir=notebooks
+
+exercises: install  ## student copies of the notebooks (solutions replaced by stubs) in student/
+	$(PY) -m minimotovla exercises --out student
+
+bench: install  ## speed figures (JSON + table)
+	$(PY) -m minimotovla bench
+
+clean:
+	rm -rf outputs student .pytest_cache

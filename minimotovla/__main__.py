@@ -1,0 +1,56 @@
+"""The command line: ``python -m minimotovla COMMAND [options]``.
+
+Each command lives in its own module, which provides two functions:
+``add_arguments(parser)`` and ``main(args) -> int``. Modules are imported
+only when their command runs, so ``--help`` is instant.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+# command -> (module, one-line help)
+COMMANDS = {
+    "demo": ("minimotovla.demo", "run the project's main job and say where its outputs went"),
+    "generate": ("minimotovla.sim.generate", "generate the labeled robot, unlabeled robot and human datasets"),
+    "lift": ("minimotovla.lifting_cli", "turn episodes into dynamic point clouds"),
+    "view": ("minimotovla.viewer", "open an episode / lifted dataset / result folder in the 3D viewer"),
+    "train": ("minimotovla.train", "train a stage (0: VLM pretraining, 1: dynamics, 2: actions)"),
+    "bench": ("minimotovla.bench", "speed figures: parameters, sampling latency, throughput"),
+    "exercises": ("minimotovla.exercises", "write student copies of the notebooks (solutions stubbed)"),
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="python -m minimotovla", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, (module_name, help_text) in COMMANDS.items():
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        p.set_defaults(_module=module_name)
+        if name in sys.argv[1:2]:  # only import the module of the command being run
+            _load(module_name).add_arguments(p)
+    return parser
+
+
+def _load(module_name: str):
+    try:
+        return importlib.import_module(module_name)
+    except ModuleNotFoundError as exc:
+        if exc.name == module_name:
+            raise SystemExit(f"error: {module_name} is not part of this version yet") from exc
+        raise
+
+
+def main(argv: list[str] | None = None) -> int:
+    if argv is not None:
+        sys.argv = [sys.argv[0], *argv]
+    args = build_parser().parse_args()
+    if not args.command:
+        build_parser().print_help()
+        return 1
+    return int(_load(args._module).main(args) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

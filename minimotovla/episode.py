@@ -1,0 +1,207 @@
+"""Episodes on disk: one compressed ``.npz`` per episode plus a ``manifest.json``.
+
+This file is the contract between the simulator (which writes episodes), the
+lifting pipeline, the datasets and the viewer (which read them).
+
+Conventions
+-----------
+- Frames are recorded once per control step (``fps`` Hz, 5 Hz as in Bridge).
+- World frame: MuJoCo's (z up). The robot base frame is ``T_world_base``.
+- Camera frame: **OpenCV convention** (x right, y down, z forward, metres).
+  ``T_world_cam`` maps camera-frame points to world points; ``K`` is the
+  3x3 pinhole intrinsics of the rendered image (pixel centres at integer
+  coordinates: a point projects to ``u = fx x/z + cx``).
+- Quaternions are MuJoCo's ``(w, x, y, z)``.
+- ``q`` (proprioception) is ``(x, y, z, roll, pitch, yaw, gripper)``: the
+  pinch-site pose in the robot base frame and gripper closedness in [0, 1]
+  (0 open, 1 closed). ``actions[t]`` is the 7-vector executed after frame
+  ``t`` (delta xyz in metres, delta roll/pitch/yaw in radians, gripper
+  closedness), so ``len(actions) == T - 1``. Human episodes have neither.
+- ``seg_body[t, v, u]`` is the index into ``body_names`` of the body seen at
+  pixel (u, v), or -1 for none; ``mask`` is True on the embodiment (the
+  bodies named in ``embodiment_bodies``: arm + gripper, or the hand).
+- Geometry for the viewer: one row per geom, posed by its body's pose.
+
+Arrays (T frames, H x W images, B bodies, G geoms)::
+
+    rgb        (T, H, W, 3) uint8       depth     (T, H, W) float32, metres
+    mask       (T, H, W) bool           seg_body  (T, H, W) int16
+    K          (3, 3) float64           T_world_cam, T_world_base (4, 4) float64
+    body_pos   (T, B, 3) float64        body_quat (T, B, 4) float64
+    geom_body  (G,) int32               geom_type (G,) str (box, sphere, capsule, cylinder, ellipsoid, plane)
+    geom_size  (G, 3) float64           geom_pos  (G, 3), geom_quat (G, 4), geom_rgba (G, 4)
+    q          (T, 7) float64 | None    actions   (T-1, 7) float64 | None
+"""
+from __future__ import annotations
+
+import json
+import zipfile
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+
+import numpy as np
+
+from .utils import atomic_path, atomic_write_text
+
+EMBODIMENTS = ("robot", "human")
+FORMAT_VERSION = 1
+
+
+class EpisodeError(ValueError):
+    """A missing, corrupt, truncated or inconsistent episode (file)."""
+
+
+@dataclass
+class Episode:
+    """One recorded episode. See the module docstring for every field's meaning."""
+
+    rgb: np.ndarray
+    depth: np.ndarray
+    mask: np.ndarray
+    seg_body: np.ndarray
+    K: np.ndarray
+    T_world_cam: np.ndarray
+    T_world_base: np.ndarray
+    body_names: list
+    body_pos: np.ndarray
+    body_quat: np.ndarray
+    geom_body: np.ndarray
+    geom_type: list
+    geom_size: np.ndarray
+    geom_pos: np.ndarray
+    geom_quat: np.ndarray
+    geom_rgba: np.ndarray
+    instruction: str
+    task: str
+    embodiment: str
+    seed: int
+    success: bool
+    fps: float = 5.0
+    embodiment_bodies: list = field(default_factory=list)
+    q: np.ndarray | None = None
+    actions: np.ndarray | None = None
+    extra: dict = field(default_factory=dict)  # free-form JSON-able metadata (dataset, preset, ...)
+
+    @property
+    def T(self) -> int:
+        """Number of frames."""
+        return int(self.rgb.shape[0])
+
+    @property
+    def image_size(self) -> tuple[int, int]:
+        """(H, W) of the frames."""
+        return int(self.rgb.shape[1]), int(self.rgb.shape[2])
+
+    def validate(self) -> "Episode":
+        """Check every shape and value the contract promises; raise EpisodeError."""
+        _check_shapes(self)
+        _check_values(self)
+        return self
+
+
+_META_FIELDS = ("body_names", "geom_type", "instruction", "task", "embodiment", "seed",
+                "success", "fps", "embodiment_bodies", "extra")
+_OPTIONAL_ARRAYS = ("q", "actions")
+
+
+def _shape_err(name, arr, expected):
+    raise EpisodeError(f"episode field {name!r} has shape {tuple(np.shape(arr))}, expected {expected}")
+
+
+def _check_shapes(ep: Episode) -> None:
+    if ep.rgb.ndim != 4 or ep.rgb.shape[-1] != 3 or ep.rgb.dtype != np.uint8:
+        raise EpisodeError(f"rgb must be (T, H, W, 3) uint8, got {ep.rgb.shape} {ep.rgb.dtype}")
+    T, H, W = ep.rgb.shape[:3]
+    B, G = len(ep.body_names), len(ep.geom_type)
+    expected = {"depth": (T, H, W), "mask": (T, H, W), "seg_body": (T, H, W), "K": (3, 3),
+                "T_world_cam": (4, 4), "T_world_base": (4, 4), "body_pos": (T, B, 3),
+                "body_quat": (T, B, 4), "geom_body": (G,), "geom_size": (G, 3),
+                "geom_pos": (G, 3), "geom_quat": (G, 4), "geom_rgba": (G, 4)}
+    for name, shape in expected.items():
+        if np.shape(getattr(ep, name)) != shape:
+            _shape_err(name, getattr(ep, name), shape)
+    if ep.q is not None and np.shape(ep.q) != (T, 7):
+        _shape_err("q", ep.q, (T, 7))
+    if ep.actions is not None and np.shape(ep.actions) != (T - 1, 7):
+        _shape_err("actions", ep.actions, (T - 1, 7))
+
+
+def _check_values(ep: Episode) -> None:
+    if ep.embodiment not in EMBODIMENTS:
+        raise EpisodeError(f"embodiment must be one of {EMBODIMENTS}, got {ep.embodiment!r}")
+    if ep.T < 2:
+        raise EpisodeError(f"an episode needs at least 2 frames, got {ep.T}")
+    for name in ("depth", "body_pos", "body_quat", "K", "T_world_cam"):
+        if not np.all(np.isfinite(getattr(ep, name))):
+            raise EpisodeError(f"episode field {name!r} contains NaN or inf")
+    if ep.seg_body.min() < -1 or ep.seg_body.max() >= len(ep.body_names):
+        raise EpisodeError("seg_body holds indices outside body_names")
+    unknown = set(ep.embodiment_bodies) - set(ep.body_names)
+    if unknown:
+        raise EpisodeError(f"embodiment_bodies not in body_names: {sorted(unknown)}")
+
+
+def save_episode(ep: Episode, path: str | Path) -> Path:
+    """Validate and write ``ep`` to ``path`` (``.npz``) atomically."""
+    ep.validate()
+    path = Path(path)
+    meta = {name: getattr(ep, name) for name in _META_FIELDS}
+    meta["seed"], meta["success"], meta["fps"] = int(ep.seed), bool(ep.success), float(ep.fps)
+    meta["format_version"] = FORMAT_VERSION
+    arrays = {f.name: getattr(ep, f.name) for f in fields(ep)
+              if f.name not in _META_FIELDS and f.name not in _OPTIONAL_ARRAYS}
+    arrays.update({k: getattr(ep, k) for k in _OPTIONAL_ARRAYS if getattr(ep, k) is not None})
+    arrays["mask"] = np.asarray(ep.mask, dtype=bool)
+    arrays["seg_body"] = np.asarray(ep.seg_body, dtype=np.int16)
+    arrays["depth"] = np.asarray(ep.depth, dtype=np.float32)
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as fh:
+            np.savez_compressed(fh, meta_json=np.array(json.dumps(meta)), **arrays)
+    return path
+
+
+def load_episode(path: str | Path) -> Episode:
+    """Read and validate an episode file; clear EpisodeError if missing/corrupt."""
+    path = Path(path)
+    if not path.is_file():
+        raise EpisodeError(f"episode file not found: {path}")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            data = {k: z[k] for k in z.files}
+    except (zipfile.BadZipFile, OSError, ValueError, EOFError) as exc:
+        raise EpisodeError(f"episode file {path} is corrupt or truncated ({exc})") from exc
+    if "meta_json" not in data:
+        raise EpisodeError(f"episode file {path} has no metadata (not an episode?)")
+    meta = json.loads(str(data.pop("meta_json")))
+    meta.pop("format_version", None)
+    missing = [f.name for f in fields(Episode)
+               if f.name not in data and f.name not in meta and f.name not in _OPTIONAL_ARRAYS]
+    if missing:
+        raise EpisodeError(f"episode file {path} lacks fields {missing}")
+    return Episode(**data, **meta).validate()
+
+
+# ----------------------------------------------------------------- manifests
+MANIFEST = "manifest.json"
+
+
+def write_manifest(folder: str | Path, rows: list[dict]) -> Path:
+    """Write ``folder/manifest.json``: one row per episode (file, task, embodiment,
+    seed, success, T, ...), sorted by file name, atomically."""
+    folder = Path(folder)
+    rows = sorted(rows, key=lambda r: r["file"])
+    atomic_write_text(folder / MANIFEST, json.dumps({"episodes": rows}, indent=1))
+    return folder / MANIFEST
+
+
+def read_manifest(folder: str | Path) -> list[dict]:
+    """Rows of ``folder/manifest.json``; clear errors for a missing folder or file."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise EpisodeError(f"dataset directory not found: {folder} (run `python -m minimotovla generate`)")
+    if not (folder / MANIFEST).is_file():
+        raise EpisodeError(f"no {MANIFEST} in {folder}: not a dataset, or generation did not finish")
+    try:
+        return json.loads((folder / MANIFEST).read_text())["episodes"]
+    except (json.JSONDecodeError, KeyError) as exc:
+        raise EpisodeError(f"{folder / MANIFEST} is corrupt ({exc})") from exc

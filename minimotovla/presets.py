@@ -1,0 +1,49 @@
+"""Presets and the one smoke switch.
+
+Every loop in the project (training steps, dataset sizes, evaluation episodes)
+is sized by a *preset*:
+
+- ``tiny``      : unit tests, seconds.
+- ``smoke``     : CI notebooks; selected by the environment variable
+                  ``MINIMOTOVLA_SMOKE=1`` (``make test`` sets it). Every
+                  notebook runs in well under a minute.
+- ``classroom`` : the default; the real (small) result a student should see.
+
+Modules keep their own preset tables (e.g. a dict ``{"tiny": ..., "smoke":
+..., "classroom": ...}``) and ask :func:`current_preset` which one to use.
+"""
+from __future__ import annotations
+
+import os
+
+SMOKE_ENV = "MINIMOTOVLA_SMOKE"  # set to 1 to select the smoke preset everywhere
+PRESET_ENV = "MINIMOTOVLA_PRESET"  # optional explicit preset name (overrides the smoke switch)
+PRESETS = ("tiny", "smoke", "classroom")
+
+
+def is_smoke() -> bool:
+    """True when the smoke switch ``MINIMOTOVLA_SMOKE`` is on (1/true/yes)."""
+    return os.environ.get(SMOKE_ENV, "").strip().lower() in ("1", "true", "yes", "on")
+
+
+def current_preset() -> str:
+    """The preset in force: ``$MINIMOTOVLA_PRESET`` if set, else smoke/classroom."""
+    explicit = os.environ.get(PRESET_ENV, "").strip()
+    if explicit:
+        return check_preset(explicit)
+    return "smoke" if is_smoke() else "classroom"
+
+
+def check_preset(name: str) -> str:
+    """Return ``name`` if it is a known preset, else raise a clear ValueError."""
+    if name not in PRESETS:
+        raise ValueError(f"unknown preset {name!r}; expected one of {', '.join(PRESETS)}")
+    return name
+
+
+def pick(table: dict, preset: str | None = None):
+    """Look up ``table[preset]`` (default: the current preset) with a clear error."""
+    preset = check_preset(preset or current_preset())
+    if preset not in table:
+        raise ValueError(f"preset {preset!r} not defined here; available: {', '.join(table)}")
+    return table[preset]

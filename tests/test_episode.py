@@ -1,0 +1,72 @@
+"""The episode file format round-trips and rejects bad files clearly."""
+import numpy as np
+import pytest
+
+from minimotovla.episode import Episode, EpisodeError, load_episode, read_manifest, save_episode, write_manifest
+
+
+def dummy_episode(T=3, H=8, W=10, robot=True) -> Episode:
+    rng = np.random.default_rng(0)
+    names = ["world", "base_link", "cube"]
+    return Episode(
+        rgb=rng.integers(0, 255, (T, H, W, 3), dtype=np.uint8),
+        depth=rng.uniform(0.5, 1.5, (T, H, W)).astype(np.float32),
+        mask=rng.random((T, H, W)) > 0.5, seg_body=rng.integers(-1, 3, (T, H, W)).astype(np.int16),
+        K=np.array([[10.0, 0, W / 2], [0, 10.0, H / 2], [0, 0, 1]]), T_world_cam=np.eye(4), T_world_base=np.eye(4),
+        body_names=names, body_pos=rng.normal(size=(T, 3, 3)), body_quat=np.tile([1.0, 0, 0, 0], (T, 3, 1)),
+        geom_body=np.array([1, 2], dtype=np.int32), geom_type=["box", "sphere"], geom_size=np.ones((2, 3)),
+        geom_pos=np.zeros((2, 3)), geom_quat=np.tile([1.0, 0, 0, 0], (2, 1)), geom_rgba=np.ones((2, 4)),
+        instruction="put the red cube on the plate", task="red_cube_on_plate", embodiment="robot" if robot else "human",
+        seed=7, success=True, embodiment_bodies=["base_link"],
+        q=rng.normal(size=(T, 7)) if robot else None, actions=rng.normal(size=(T - 1, 7)) if robot else None,
+        extra={"dataset": "labeled"})
+
+
+@pytest.mark.parametrize("robot", [True, False])
+def test_roundtrip(tmp_path, robot):
+    ep = dummy_episode(robot=robot)
+    path = save_episode(ep, tmp_path / "ep.npz")
+    back = load_episode(path)
+    for name in ("rgb", "depth", "mask", "seg_body", "body_pos", "geom_rgba"):
+        np.testing.assert_array_equal(getattr(back, name), getattr(ep, name))
+    assert back.instruction == ep.instruction and back.seed == 7 and back.extra == {"dataset": "labeled"}
+    assert (back.q is None) == (not robot)
+    assert not list(tmp_path.glob(".*tmp*")), "temporary file left behind"
+
+
+def test_bad_shapes_rejected(tmp_path):
+    ep = dummy_episode()
+    ep.depth = ep.depth[:, :4]
+    with pytest.raises(EpisodeError, match="depth"):
+        save_episode(ep, tmp_path / "ep.npz")
+    assert not (tmp_path / "ep.npz").exists()
+
+
+def test_nan_and_unknown_embodiment_rejected():
+    ep = dummy_episode()
+    ep.depth[0, 0, 0] = np.nan
+    with pytest.raises(EpisodeError, match="NaN"):
+        ep.validate()
+    ep = dummy_episode()
+    ep.embodiment = "alien"
+    with pytest.raises(EpisodeError, match="embodiment"):
+        ep.validate()
+
+
+def test_missing_and_truncated_files(tmp_path):
+    with pytest.raises(EpisodeError, match="not found"):
+        load_episode(tmp_path / "nope.npz")
+    path = save_episode(dummy_episode(), tmp_path / "ep.npz")
+    data = path.read_bytes()
+    (tmp_path / "cut.npz").write_bytes(data[: len(data) // 2])
+    with pytest.raises(EpisodeError, match="corrupt or truncated"):
+        load_episode(tmp_path / "cut.npz")
+
+
+def test_manifest(tmp_path):
+    with pytest.raises(EpisodeError, match="not found"):
+        read_manifest(tmp_path / "missing")
+    with pytest.raises(EpisodeError, match="manifest"):
+        read_manifest(tmp_path)
+    write_manifest(tmp_path, [{"file": "b.npz"}, {"file": "a.npz"}])
+    assert [r["file"] for r in read_manifest(tmp_path)] == ["a.npz", "b.npz"]
