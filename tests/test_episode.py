@@ -70,3 +70,20 @@ def test_manifest(tmp_path):
         read_manifest(tmp_path)
     write_manifest(tmp_path, [{"file": "b.npz"}, {"file": "a.npz"}])
     assert [r["file"] for r in read_manifest(tmp_path)] == ["a.npz", "b.npz"]
+
+
+def test_pointcloud_roundtrip_and_errors(tmp_path):
+    from minimotovla.pointcloud import DynamicPointCloud, PointCloudError, load_pointcloud, save_pointcloud
+
+    rng = np.random.default_rng(1)
+    pc = DynamicPointCloud(points=rng.normal(size=(5, 4, 3)).astype(np.float32), valid=np.ones((5, 4), bool),
+                           tracks_2d=np.zeros((5, 4, 2), np.float32), query_frame=2, K=np.eye(3),
+                           T_world_cam=np.eye(4), task="t", embodiment="human")
+    back = load_pointcloud(save_pointcloud(pc, tmp_path / "pc.npz"))
+    np.testing.assert_array_equal(back.points, pc.points)
+    assert back.query_frame == 2 and back.embodiment == "human" and back.points_gt is None
+    pc.query_frame = 9
+    with pytest.raises(PointCloudError, match="query_frame"):
+        save_pointcloud(pc, tmp_path / "bad.npz")
+    with pytest.raises(PointCloudError, match="not found"):
+        load_pointcloud(tmp_path / "none.npz")

@@ -1,0 +1,107 @@
+"""Dynamic point clouds on disk: the output of lifting, the input of stage 1.
+
+A *dynamic point cloud* is the 3D trajectory of n points on the hand or
+gripper over an episode's T frames, in the **camera frame** (OpenCV axes:
+x right, y down, z forward, metres), as in the paper. It is written by
+``minimotovla.lifting`` and read by the datasets, the training stages and the
+viewer.
+
+Arrays::
+
+    points     (T, n, 3) float32   lifted 3D positions (camera frame)
+    valid      (T, n) bool         False where a point was lost (left the image,
+                                   failed the forward-backward check, bad depth)
+    tracks_2d  (T, n, 2) float32   pixel tracks (u, v) behind the lift (2D ablation)
+    points_gt  (T, n, 3) | None    simulator ground truth (scoring and viewing only,
+    tracks_gt  (T, n, 2) | None    never model input)
+    K (3, 3), T_world_cam (4, 4)   the camera of the source episode
+"""
+from __future__ import annotations
+
+import json
+import zipfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .utils import atomic_path
+
+
+class PointCloudError(ValueError):
+    """A missing, corrupt or inconsistent dynamic point cloud (file)."""
+
+
+@dataclass
+class DynamicPointCloud:
+    points: np.ndarray            # (T, n, 3) camera frame, metres
+    valid: np.ndarray             # (T, n) bool
+    tracks_2d: np.ndarray         # (T, n, 2) pixels
+    query_frame: int              # frame t where the points were sampled
+    K: np.ndarray                 # (3, 3) intrinsics
+    T_world_cam: np.ndarray       # (4, 4) camera-to-world (OpenCV camera axes)
+    episode: str = ""             # source episode file name
+    task: str = ""                # task name of the source episode
+    instruction: str = ""         # language instruction
+    embodiment: str = ""          # "robot" or "human"
+    seed: int = -1                # seed of the source episode
+    depth_source: str = "metric"  # "metric" (rendered) or "mono" (affine-ambiguous estimate, aligned)
+    mask_source: str = "render"   # "render" (segmentation) or "color" (RGB detector)
+    sampling: str = "mask"        # "mask" (inside the hand/gripper) or "grid" (whole image)
+    points_gt: np.ndarray | None = None   # (T, n, 3) ground truth, camera frame
+    tracks_gt: np.ndarray | None = None   # (T, n, 2) ground-truth pixel tracks
+    extra: dict = field(default_factory=dict)  # free-form JSON-able metadata
+
+    @property
+    def T(self) -> int:
+        return int(self.points.shape[0])
+
+    @property
+    def n(self) -> int:
+        return int(self.points.shape[1])
+
+    def validate(self) -> "DynamicPointCloud":
+        T, n = self.points.shape[:2] if self.points.ndim == 3 else (None, None)
+        if self.points.ndim != 3 or self.points.shape[2] != 3:
+            raise PointCloudError(f"points must be (T, n, 3), got {self.points.shape}")
+        checks = {"valid": (T, n), "tracks_2d": (T, n, 2), "K": (3, 3), "T_world_cam": (4, 4)}
+        for opt in ("points_gt", "tracks_gt"):
+            if getattr(self, opt) is not None:
+                checks[opt] = (T, n, 3) if opt == "points_gt" else (T, n, 2)
+        for name, shape in checks.items():
+            if np.shape(getattr(self, name)) != shape:
+                raise PointCloudError(f"{name} has shape {np.shape(getattr(self, name))}, expected {shape}")
+        if not 0 <= self.query_frame < T:
+            raise PointCloudError(f"query_frame {self.query_frame} outside 0..{T - 1}")
+        if not np.all(np.isfinite(self.points[self.valid])):
+            raise PointCloudError("valid points contain NaN or inf")
+        return self
+
+
+_ARRAYS = ("points", "valid", "tracks_2d", "K", "T_world_cam", "points_gt", "tracks_gt")
+
+
+def save_pointcloud(pc: DynamicPointCloud, path: str | Path) -> Path:
+    """Validate and write ``pc`` to ``path`` (``.npz``) atomically."""
+    pc.validate()
+    arrays = {k: getattr(pc, k) for k in _ARRAYS if getattr(pc, k) is not None}
+    meta = {k: v for k, v in pc.__dict__.items() if k not in _ARRAYS}
+    meta["query_frame"], meta["seed"] = int(pc.query_frame), int(pc.seed)
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as fh:
+            np.savez_compressed(fh, meta_json=np.array(json.dumps(meta)), **arrays)
+    return Path(path)
+
+
+def load_pointcloud(path: str | Path) -> DynamicPointCloud:
+    """Read and validate a dynamic point cloud; clear PointCloudError if bad."""
+    path = Path(path)
+    if not path.is_file():
+        raise PointCloudError(f"point-cloud file not found: {path}")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            data = {k: z[k] for k in z.files}
+        meta = json.loads(str(data.pop("meta_json")))
+    except (zipfile.BadZipFile, OSError, ValueError, EOFError, KeyError) as exc:
+        raise PointCloudError(f"point-cloud file {path} is corrupt or truncated ({exc})") from exc
+    return DynamicPointCloud(**data, **meta).validate()
