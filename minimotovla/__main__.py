@@ -1,8 +1,8 @@
 """The command line: ``python -m minimotovla COMMAND [options]``.
 
 Each command lives in its own module, which provides two functions:
-``add_arguments(parser)`` and ``main(args) -> int``. Modules are imported
-only when their command runs, so ``--help`` is instant.
+``add_arguments(parser)`` and ``main(args) -> int``. A module is imported
+only when its command runs, so ``--help`` is instant.
 """
 from __future__ import annotations
 
@@ -22,17 +22,6 @@ COMMANDS = {
 }
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="python -m minimotovla", description=__doc__.splitlines()[0])
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for name, (module_name, help_text) in COMMANDS.items():
-        p = sub.add_parser(name, help=help_text, description=help_text)
-        p.set_defaults(_module=module_name)
-        if name in sys.argv[1:2]:  # only import the module of the command being run
-            _load(module_name).add_arguments(p)
-    return parser
-
-
 def _load(module_name: str):
     try:
         return importlib.import_module(module_name)
@@ -42,12 +31,26 @@ def _load(module_name: str):
         raise
 
 
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The parser; only ``command``'s module is imported to add its options."""
+    parser = argparse.ArgumentParser(prog="python -m minimotovla",
+                                     description="minimotovla: MotoVLA, small and readable.")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, (module_name, help_text) in COMMANDS.items():
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        p.set_defaults(_module=module_name)
+        if name == command:
+            _load(module_name).add_arguments(p)
+    return parser
+
+
 def main(argv: list[str] | None = None) -> int:
-    if argv is not None:
-        sys.argv = [sys.argv[0], *argv]
-    args = build_parser().parse_args()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    command = argv[0] if argv and argv[0] in COMMANDS else None
+    parser = build_parser(command)
+    args = parser.parse_args(argv)
     if not args.command:
-        build_parser().print_help()
+        parser.print_help()
         return 1
     return int(_load(args._module).main(args) or 0)
 
