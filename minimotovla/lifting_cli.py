@@ -1,0 +1,188 @@
+"""``python -m minimotovla lift``: a dataset of episodes -> dynamic point clouds.
+
+    python -m minimotovla lift                         # every dataset of the current preset
+    python -m minimotovla lift --dataset human --depth-source mono --align table
+    python -m minimotovla lift --src my_episodes/ --out my_clouds/ --n-points 32
+
+Output (cached: an episode already lifted with the same settings is skipped
+unless ``--force``; every file is written atomically)::
+
+    outputs_root()/lifted/<preset>/<dataset>/<variant>/
+        ep_XXXXX.npz     one DynamicPointCloud per kept episode (minimotovla.pointcloud)
+        manifest.json    one row per kept episode
+        report.json      settings, kept/dropped counts with reasons, metrics against
+                         the simulator's ground truth, throughput
+
+From Python: :func:`lift_dataset` (folder -> folder) and :func:`ensure_lifted`
+(preset + dataset name -> folder, generating the episodes if needed).
+"""
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .episode import load_episode, read_manifest, write_manifest
+from .lifting import ALIGNMENTS, DEPTH_SOURCES, MASK_SOURCES, SAMPLINGS, LiftConfig, LiftingError, lift_episode
+from .lifting_metrics import summarize
+from .pointcloud import PointCloudError, load_pointcloud, save_pointcloud
+from .presets import current_preset
+from .utils import atomic_write_text, git_revision, outputs_root
+
+DATASETS = ("labeled", "unlabeled", "human")
+REPORT = "report.json"
+
+
+def _cached(path: Path, cfg: LiftConfig):
+    """The cloud at ``path`` if it exists, is readable and was lifted with ``cfg``; else None."""
+    if not path.is_file():
+        return None
+    try:
+        pc = load_pointcloud(path)
+    except PointCloudError:
+        return None
+    return pc if pc.extra.get("config") == cfg.to_dict() else None
+
+
+def _old_drops(out_dir: Path, cfg: LiftConfig) -> dict:
+    """Episodes a previous run with the same settings dropped (file -> reason)."""
+    try:
+        old = json.loads((out_dir / REPORT).read_text())
+    except (OSError, json.JSONDecodeError):
+        return {}
+    return {d["file"]: d["reason"] for d in old.get("dropped", [])} if old.get("config") == cfg.to_dict() else {}
+
+
+def _lift_one(src_dir: Path, row: dict, cfg: LiftConfig):
+    """(cloud, None, T) for a kept episode, (None, reason, T) for a dropped one."""
+    ep = load_episode(src_dir / row["file"])
+    try:
+        pc = lift_episode(ep, cfg, name=row["file"])
+    except LiftingError as exc:
+        return None, str(exc), ep.T
+    if pc.extra["valid_fraction"] < cfg.min_valid_fraction:
+        return None, (f"valid fraction {pc.extra['valid_fraction']:.3f} below "
+                      f"min_valid_fraction {cfg.min_valid_fraction}"), ep.T
+    return pc, None, ep.T
+
+
+def lift_dataset(src_dir, out_dir, cfg: LiftConfig | None = None, force: bool = False,
+                 progress: bool = True) -> dict:
+    """Lift every episode of ``src_dir`` into ``out_dir``; return (and write) the report."""
+    from tqdm.auto import tqdm
+
+    cfg = (cfg or LiftConfig()).validate()
+    src_dir, out_dir = Path(src_dir), Path(out_dir)
+    rows = read_manifest(src_dir)
+    drops = {} if force else _old_drops(out_dir, cfg)
+    kept, dropped, clouds, frames, seconds = [], [], [], 0, 0.0
+    for row in tqdm(rows, desc=f"lift {src_dir.name}", disable=not progress, leave=False):
+        out = out_dir / row["file"]
+        pc = None if force else _cached(out, cfg)
+        reason = drops.get(row["file"]) if pc is None else None
+        if pc is None and reason is None:
+            start = time.perf_counter()
+            pc, reason, T = _lift_one(src_dir, row, cfg)
+            seconds, frames = seconds + time.perf_counter() - start, frames + T
+            if pc is not None:
+                save_pointcloud(pc, out)
+        if pc is None:
+            out.unlink(missing_ok=True)  # a stale cloud from other settings must not look kept
+            dropped.append({"file": row["file"], "reason": reason})
+            continue
+        clouds.append(pc)
+        kept.append({"file": row["file"], "task": pc.task, "embodiment": pc.embodiment, "seed": pc.seed,
+                     "T": pc.T, "n": pc.n, "query_frame": pc.query_frame,
+                     "valid_fraction": round(pc.extra["valid_fraction"], 4)})
+    write_manifest(out_dir, kept)
+    report = _report(src_dir, cfg, clouds, dropped, len(rows), frames, seconds)
+    atomic_write_text(out_dir / REPORT, json.dumps(report, indent=1))
+    return report
+
+
+def _report(src_dir, cfg, clouds, dropped, total, frames, seconds) -> dict:
+    ious = [pc.extra["mask_iou_mean"] for pc in clouds]
+    return {"source": str(src_dir), "variant": cfg.variant(), "config": cfg.to_dict(), "git": git_revision(),
+            "episodes": total, "kept": len(clouds), "dropped_count": len(dropped), "dropped": dropped,
+            "mask_iou_color_vs_render": float(np.mean(ious)) if ious else None,
+            "valid_but_hidden": float(np.mean([pc.extra["valid_but_hidden"] for pc in clouds])) if clouds else None,
+            "metrics": summarize(clouds),
+            "throughput": {"lifted_episodes_seconds": round(seconds, 3), "lifted_frames": frames,
+                           "frames_per_second": round(frames / seconds, 2) if seconds > 0 else None}}
+
+
+def lifted_dir(preset: str, dataset: str, cfg: LiftConfig, root=None) -> Path:
+    """``<root>/lifted/<preset>/<dataset>/<variant>`` (root: outputs_root())."""
+    return Path(root or outputs_root()) / "lifted" / preset / dataset / cfg.variant()
+
+
+def ensure_lifted(preset: str | None = None, dataset: str = "human", cfg: LiftConfig | None = None,
+                  root=None, force: bool = False, progress: bool = False) -> Path:
+    """Generate the episodes if needed, lift them (cached) and return the lifted folder."""
+    from .sim.generate import ensure_datasets
+
+    if dataset not in DATASETS:
+        raise LiftingError(f"dataset must be one of {DATASETS}, got {dataset!r}")
+    preset, cfg = preset or current_preset(), (cfg or LiftConfig()).validate()
+    src = Path(ensure_datasets(preset=preset, root=root)) / dataset
+    out = lifted_dir(preset, dataset, cfg, root)
+    lift_dataset(src, out, cfg, force=force, progress=progress)
+    return out
+
+
+# ---------------------------------------------------------------- the CLI
+def add_arguments(parser) -> None:
+    d = LiftConfig()
+    parser.add_argument("--preset", default=None, help="dataset preset (default: the current one)")
+    parser.add_argument("--dataset", default="all", choices=(*DATASETS, "all"), help="which dataset to lift")
+    parser.add_argument("--src", default=None, help="lift this episode folder instead (needs --out)")
+    parser.add_argument("--out", default=None, help="output folder for --src")
+    parser.add_argument("--n-points", type=int, default=d.n_points, help="points per cloud (paper: 200)")
+    parser.add_argument("--sampling", default=d.sampling, choices=SAMPLINGS)
+    parser.add_argument("--mask-source", default=d.mask_source, choices=MASK_SOURCES)
+    parser.add_argument("--depth-source", default=d.depth_source, choices=DEPTH_SOURCES)
+    parser.add_argument("--align", default=d.align, choices=ALIGNMENTS, help="mono depth alignment")
+    parser.add_argument("--fb-threshold", type=float, default=d.fb_threshold, help="forward-backward check (px)")
+    parser.add_argument("--seed", type=int, default=d.seed)
+    parser.add_argument("--force", action="store_true", help="lift again even if cached")
+    parser.add_argument("--no-progress", action="store_true")
+
+
+def _config(args) -> LiftConfig:
+    return LiftConfig(n_points=args.n_points, sampling=args.sampling, mask_source=args.mask_source,
+                      depth_source=args.depth_source, align=args.align, fb_threshold=args.fb_threshold,
+                      seed=args.seed).validate()
+
+
+def format_report(name: str, r: dict) -> str:
+    """One line of the closing table."""
+    m, f = r["metrics"], lambda x, p=1: "-" if x is None else f"{x:.{p}f}"
+    e2, e3 = m.get("err_2d_px", {}), m.get("err_3d_mm", {})
+    return (f"{name:<10} {r['kept']:>4}/{r['episodes']:<4} {f(r['mask_iou_color_vs_render'], 3):>6} "
+            f"{f(m.get('valid_fraction'), 3):>6} {f(e2.get('median'), 2):>6} {f(e2.get('p90'), 2):>6} "
+            f"{f(e3.get('median')):>7} {f(e3.get('p90')):>7} {f(r['throughput']['frames_per_second']):>8}")
+
+
+def main(args) -> int:
+    cfg = _config(args)
+    if args.src:
+        if not args.out:
+            raise SystemExit("error: --src needs --out")
+        jobs = [(Path(args.src).name, Path(args.src), Path(args.out))]
+    else:
+        from .sim.generate import ensure_datasets
+
+        preset = args.preset or current_preset()
+        root = Path(ensure_datasets(preset=preset))
+        names = DATASETS if args.dataset == "all" else (args.dataset,)
+        jobs = [(n, root / n, lifted_dir(preset, n, cfg)) for n in names]
+    print(f"lift: variant {cfg.variant()}, seed {cfg.seed}")
+    print(f"{'dataset':<10} {'kept':>9} {'IoU':>6} {'valid':>6} {'2D med':>6} {'2D p90':>6} "
+          f"{'3D med':>7} {'3D p90':>7} {'frames/s':>8}   (px, mm; IoU: colour detector vs render)")
+    for name, src, out in jobs:
+        report = lift_dataset(src, out, cfg, force=args.force, progress=not args.no_progress)
+        print(format_report(name, report))
+        print(f"{'':<10} -> {out} ({report['dropped_count']} dropped)")
+    return 0

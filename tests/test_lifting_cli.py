@@ -1,0 +1,60 @@
+"""The dataset loop and the `lift` command: caching, drops, report, atomic files."""
+import json
+
+import numpy as np
+from test_lifting import synthetic_episode
+
+from minimotovla.episode import save_episode, write_manifest
+from minimotovla.lifting import LiftConfig
+from minimotovla.lifting_cli import lift_dataset
+from minimotovla.pointcloud import load_pointcloud
+
+
+def _dataset(folder):
+    rows = []
+    for i, step in enumerate([(1.0, 0.5), (-0.8, 0.7), (0.5, 0.5)]):
+        ep = synthetic_episode(T=8, step=step, seed=i)
+        if i == 2:
+            ep.mask[:] = False  # nothing detected: this episode must be dropped, with its reason
+        save_episode(ep, folder / f"ep_{i:05d}.npz")
+        rows.append({"file": f"ep_{i:05d}.npz", "T": ep.T})
+    write_manifest(folder, rows)
+    return folder
+
+
+def test_lift_dataset_keeps_drops_and_caches(tmp_path):
+    src, out = _dataset(tmp_path / "src"), tmp_path / "out"
+    cfg = LiftConfig(n_points=40)
+    report = lift_dataset(src, out, cfg, progress=False)
+    assert report["kept"] == 2 and report["dropped_count"] == 1
+    assert "mask is empty" in report["dropped"][0]["reason"]
+    assert report["metrics"]["err_3d_mm"]["median"] < 1.0 and report["throughput"]["lifted_frames"] == 24
+    pc = load_pointcloud(out / "ep_00000.npz")
+    assert pc.points.shape == (8, 40, 3) and pc.points_gt.shape == (8, 40, 3) and pc.episode == "ep_00000.npz"
+    rows = json.loads((out / "manifest.json").read_text())["episodes"]
+    assert [r["file"] for r in rows] == ["ep_00000.npz", "ep_00001.npz"]
+    assert json.loads((out / "report.json").read_text())["kept"] == 2
+    assert not list(out.glob(".*tmp*"))
+    again = lift_dataset(src, out, cfg, progress=False)          # cached: nothing is lifted again
+    assert again["throughput"]["lifted_frames"] == 0 and again["metrics"] == report["metrics"]
+    other = lift_dataset(src, out, LiftConfig(n_points=20), progress=False)  # other settings: lifted again
+    assert other["throughput"]["lifted_frames"] == 24 and load_pointcloud(out / "ep_00000.npz").n == 20
+
+
+def test_min_valid_fraction_drops_episodes(tmp_path):
+    src = _dataset(tmp_path / "src")
+    report = lift_dataset(src, tmp_path / "out", LiftConfig(n_points=40, min_valid_fraction=1.01), progress=False)
+    assert report["kept"] == 0 and report["dropped_count"] == 3
+    assert not (tmp_path / "out" / "ep_00000.npz").exists()
+
+
+def test_cli_lifts_a_folder(tmp_path, capsys):
+    from minimotovla.__main__ import main
+
+    src = _dataset(tmp_path / "src")
+    assert main(["lift", "--src", str(src), "--out", str(tmp_path / "o"), "--n-points", "16",
+                 "--depth-source", "mono", "--no-progress"]) == 0
+    text = capsys.readouterr().out
+    assert "3D med" in text and "mask-render-mono_points-n16" in text and "1 dropped" in text
+    pc = load_pointcloud(tmp_path / "o" / "ep_00001.npz")
+    assert pc.depth_source == "mono" and pc.n == 16 and np.isfinite(pc.extra["mono_scale"])
