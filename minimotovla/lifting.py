@@ -125,26 +125,44 @@ def sample_query_frame(T: int, rng: np.random.Generator, std: float = 0.4) -> in
 # -------------------------------------------------------- 2. segmentation
 # HSV ranges (OpenCV: H in 0..179, S and V in 0..255) of the embodiment's
 # materials in the toy world, read off the simulator's material colours
-# (see minimotovla/sim), never fitted to the scores below.
+# (minimotovla/sim: arm.py "arm_dark"/"arm_light", hand.py SKIN_TONES) and
+# one rendered frame, never fitted to the scores this module reports.
+# "always": pixels of this colour are the embodiment wherever they are (the
+# dark arm links: nothing else in the scene is near-black). "moving": only
+# where the frame differs from the static background (light-grey fingers look
+# like the wall; skin looks like the wooden table).
 COLOR_RANGES = {
-    "robot": [((0, 0, 0), (179, 90, 90))],          # dark grey/black arm and gripper links
-    "human": [((0, 40, 90), (25, 200, 255))],       # skin: orange-ish hue, medium saturation
+    "robot": {"always": [((0, 0, 0), (179, 100, 80))], "moving": [((0, 0, 81), (179, 60, 255))]},
+    "human": {"always": [], "moving": [((0, 35, 60), (20, 170, 255))]},
 }
+FOREGROUND_THRESHOLD = 25  # grey levels: a pixel moves if it differs this much from the median background
 
 
-def color_mask(rgb: np.ndarray, embodiment: str, min_area: int = 20) -> np.ndarray:
-    """Detect the hand or gripper from RGB alone: HSV thresholds, a morphological
-    opening, and the connected components of at least ``min_area`` pixels."""
+def background(rgb: np.ndarray) -> np.ndarray:
+    """(H, W, 3) static background of a fixed-camera video (T, H, W, 3): the per-pixel median."""
+    return np.median(rgb, axis=0).astype(np.uint8)
+
+
+def color_mask(rgb: np.ndarray, embodiment: str, bg: np.ndarray | None = None, min_area: int = 20) -> np.ndarray:
+    """Detect the hand or gripper in one frame (H, W, 3) from RGB alone.
+
+    Colour thresholds (COLOR_RANGES), restricted for "moving" colours to the
+    pixels that differ from the background ``bg`` (None: no restriction), then
+    a morphological closing and opening, and the connected components of at
+    least ``min_area`` pixels."""
     if embodiment not in COLOR_RANGES:
         raise LiftingError(f"embodiment must be one of {tuple(COLOR_RANGES)}, got {embodiment!r}")
     rgb = np.asarray(rgb)
     if rgb.ndim != 3 or rgb.shape[-1] != 3 or rgb.dtype != np.uint8:
         raise LiftingError(f"color_mask expects one (H, W, 3) uint8 frame, got {rgb.shape} {rgb.dtype}")
     hsv = cv2.cvtColor(rgb, cv2.COLOR_RGB2HSV)
-    mask = np.zeros(rgb.shape[:2], np.uint8)
-    for lo, hi in COLOR_RANGES[embodiment]:
-        mask |= cv2.inRange(hsv, np.array(lo, np.uint8), np.array(hi, np.uint8))
-    mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
+    inrange = lambda kind: np.any([cv2.inRange(hsv, np.array(lo, np.uint8), np.array(hi, np.uint8)) > 0
+                                   for lo, hi in COLOR_RANGES[embodiment][kind]] or [np.zeros(rgb.shape[:2], bool)], 0)
+    moving = np.ones(rgb.shape[:2], bool) if bg is None else (
+        np.abs(rgb.astype(np.int16) - bg.astype(np.int16)).max(-1) > FOREGROUND_THRESHOLD)
+    mask = (inrange("always") | (inrange("moving") & moving)).astype(np.uint8)
+    kernel = np.ones((3, 3), np.uint8)
+    mask = cv2.morphologyEx(cv2.morphologyEx(mask, cv2.MORPH_CLOSE, kernel), cv2.MORPH_OPEN, kernel)
     count, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
     keep = np.flatnonzero(stats[:, cv2.CC_STAT_AREA] >= min_area)
     return np.isin(labels, keep[keep > 0])
@@ -155,7 +173,8 @@ def detect_masks(ep, source: str) -> np.ndarray:
     if source == "render":
         return np.asarray(ep.mask, dtype=bool)
     if source == "color":
-        return np.stack([color_mask(frame, ep.embodiment) for frame in ep.rgb])
+        bg = background(ep.rgb)
+        return np.stack([color_mask(frame, ep.embodiment, bg) for frame in ep.rgb])
     raise LiftingError(f"mask source must be one of {MASK_SOURCES}, got {source!r}")
 
 
@@ -399,9 +418,29 @@ def episode_depth(ep, cfg: LiftConfig, t: int, rng: np.random.Generator):
     return a * m + c, info
 
 
-def table_reference(ep, t: int):
-    """Pixels of the table top at frame t and its plane (normal, offset) in the camera frame."""
-    raise LiftingError("table-plane alignment needs the table in the episode (not available yet)")
+def table_reference(ep, t: int, margin: float = 0.02):
+    """Pixels of the table top at frame t, and the table plane  normal . X = offset  in the camera frame.
+
+    The known reference is the scene's table: its top is the world plane z = 0
+    with half sizes ``sim.scene.TABLE_HALF``. A pixel is a table pixel if its
+    ray meets that rectangle (``margin`` metres inside the edges) and the
+    segmentation shows the static world there (not an object, arm or hand)."""
+    from .sim.scene import TABLE_HALF
+
+    if "world" not in ep.body_names:
+        raise LiftingError("table alignment needs the static 'world' body in the episode's body_names")
+    H, W = ep.depth.shape[1:]
+    u, v = np.meshgrid(np.arange(W), np.arange(H))
+    uv = np.stack([u.ravel(), v.ravel()], 1)                          # (H W, 2)
+    R, o = ep.T_world_cam[:3, :3], ep.T_world_cam[:3, 3]
+    d = unproject(uv.astype(np.float64), np.ones(len(uv)), ep.K) @ R.T  # (H W, 3) ray directions, world
+    with np.errstate(divide="ignore", invalid="ignore"):
+        hit = o + (-o[2] / d[:, 2])[:, None] * d                       # (H W, 3) on the plane z = 0
+    on_table = (d[:, 2] < 0) & (np.abs(hit[:, 0]) < TABLE_HALF[0] - margin) & (np.abs(hit[:, 1]) < TABLE_HALF[1] - margin)
+    on_table &= ep.seg_body[t].ravel() == ep.body_names.index("world")
+    if on_table.sum() < 2:
+        raise LiftingError(f"table alignment found {on_table.sum()} table pixels at frame {t}")
+    return uv[on_table], R.T @ np.array([0.0, 0.0, 1.0]), float(-o[2])
 
 
 # ---------------------------------------------------- 6. one episode, packaged

@@ -245,3 +245,24 @@ def test_grid_sampling_covers_the_image():
     q = pc.tracks_2d[pc.query_frame]
     assert q[:, 0].min() < W / 4 and q[:, 0].max() > 3 * W / 4 and q[:, 1].min() < H / 4
     assert pc.sampling == "grid" and summarize([pc])["err_2d_px"]["median"] < 0.3
+
+
+def test_color_detector_finds_a_moving_hand_not_the_static_table():
+    rng = np.random.default_rng(0)
+    wood, skin = np.array([158, 128, 92]), np.array([224, 173, 140])  # table (0.62, 0.5, 0.36), a skin tone
+    video, truth = [], []
+    for k in range(7):
+        img = np.clip(wood + rng.normal(0, 4, (H, W, 3)), 0, 255)
+        hand = np.zeros((H, W), bool)
+        hand[30:50, 10 + 12 * k:30 + 12 * k] = True                     # the hand moves right
+        img[hand] = np.clip(skin + rng.normal(0, 4, (hand.sum(), 3)), 0, 255)
+        video.append(img.astype(np.uint8))
+        truth.append(hand)
+    from minimotovla.lifting import background, color_mask, mask_iou
+
+    bg = background(np.stack(video))
+    ious = [mask_iou(color_mask(f, "human", bg), m) for f, m in zip(video, truth)]
+    assert min(ious) > 0.9
+    assert color_mask(video[0], "human", bg)[:, W - 20:].sum() == 0  # the table is never the hand
+    with pytest.raises(LiftingError, match="embodiment"):
+        color_mask(video[0], "alien")
