@@ -223,6 +223,10 @@ def set_press_contact(model: mujoco.MjModel, name: str, on: bool) -> None:
     if gid < 0:
         raise KeyError(f"model has no hand named {name!r} (geom {name}_press_pad not found)")
     model.geom_contype[gid] = model.geom_conaffinity[gid] = 1 if on else 0
+    body = model.geom_bodyid[gid]  # the collision broadphase reads the body-level OR of its geoms
+    geoms = model.geom_bodyid == body
+    model.body_contype[body] = np.bitwise_or.reduce(model.geom_contype[geoms])
+    model.body_conaffinity[body] = np.bitwise_or.reduce(model.geom_conaffinity[geoms])
 
 
 def mocap_index(model: mujoco.MjModel, name: str) -> int:

@@ -316,8 +316,8 @@ def _plan_pick_place(world, task, build, rng, cfg, hand, shoulder, roll) -> None
     back = _rotate(q_grasp, [-1.0, 0, 0]) * 0.04  # come in from above and a little behind
     build.move(p_grasp + back + [0, 0, cfg.hover], q_grasp, OPEN)
     build.move(p_grasp, q_grasp, OPEN, slow=1.3)
-    build.still(cfg.finger_time, grip)
-    build.still(cfg.hold_time, event="grasp")  # fires at the start of this stillness: the hand is still
+    build.still(cfg.finger_time, grip, event="grasp")
+    build.still(cfg.hold_time)  # >= one control step: the grasp fires while the hand is still
     lift = cfg.carry_height - (p_obj[2] - below)
     build.move(p_grasp + [0, 0, lift], q_grasp)
     c = world.body_pose(task.target)[0][:2] + rng.normal(0, cfg.place_noise, 2)
@@ -325,8 +325,8 @@ def _plan_pick_place(world, task, build, rng, cfg, hand, shoulder, roll) -> None
     q_place = quat_ypr(_heading(shoulder, c, rng), pitch, roll)
     p_place = np.array([*c, z]) - _rotate(q_place, centre)
     build.move(p_place + [0, 0, cfg.carry_height - (z - below)], q_place)
-    build.move(p_place, q_place, slow=1.3)
-    build.still(cfg.finger_time, OPEN, event="release")
+    build.move(p_place, q_place, slow=1.3, event="release")
+    build.still(cfg.finger_time, OPEN)  # >= one control step: the release fires while the hand is still
     build.move(p_place + back + [0, 0, cfg.hover], q_place)
 
 
