@@ -1,0 +1,222 @@
+"""The VLM + Predictor: cache equivalence, attention mask, io sets, freezing, errors."""
+import pytest
+import torch
+
+from minimotovla.model import (IO_KINDS, ModelConfig, MotoVLA, PredictorConfig, attention_mask,
+                               io_shapes, model_config, parameter_table, predictor_ar)
+
+torch.set_num_threads(1)  # tiny models: threads only add contention on a shared CPU
+VOCAB = 40
+TOL = 1e-5  # cached vs uncached: float32 rounding of the same computation
+
+
+def _model(io=IO_KINDS, seed=0):
+    torch.manual_seed(seed)
+    return MotoVLA(model_config("tiny", VOCAB), io=io).eval()
+
+
+def _inputs(m, kind="points", B=3, seed=1):
+    g = torch.Generator().manual_seed(seed)
+    T = 6
+    tokens = torch.randint(5, VOCAB, (B, T), generator=g)
+    valid = torch.ones(B, T, dtype=torch.bool)
+    valid[B // 2, 4:] = B == 1 or False                    # (B > 1) a shorter, right-padded prompt
+    image = torch.rand(B, 3, 40, 48, generator=g)          # resized inside to the ViT's input
+    s_shape, e_shape = io_shapes(kind, m.cfg.predictor)
+    state = torch.randn(B, *s_shape, generator=g)
+    x_tau = torch.randn(B, m.cfg.predictor.chunk, *e_shape, generator=g)
+    tau = torch.rand(B, generator=g)
+    return image, tokens, valid, state, x_tau, tau
+
+
+@pytest.mark.parametrize("kind", IO_KINDS)
+def test_cached_and_uncached_velocity_and_chunk_agree(kind):
+    m = _model()
+    image, tokens, valid, state, x_tau, tau = _inputs(m, kind)
+    with torch.no_grad():
+        v_joint = m.velocity_joint(image, tokens, valid, state, x_tau, tau, io=kind)
+        v_cached = m.velocity(m.encode_prefix(image, tokens, valid), state, x_tau, tau, io=kind)
+    assert v_joint.shape == x_tau.shape
+    torch.testing.assert_close(v_cached, v_joint, atol=TOL, rtol=TOL)
+    noise = torch.randn_like(x_tau)
+    a = m.sample(image, tokens, valid, state, io=kind, noise=noise, use_cache=True)
+    b = m.sample(image, tokens, valid, state, io=kind, noise=noise, use_cache=False)
+    torch.testing.assert_close(a, b, atol=TOL, rtol=TOL)
+    assert not torch.allclose(a, noise)                    # the sampler moved
+
+
+def test_state_token_does_not_see_the_noise():
+    m = _model()
+    image, tokens, valid, state, x_tau, tau = _inputs(m)
+    with torch.no_grad():
+        _, h1, _ = m.hidden_joint(image, tokens, valid, state, x_tau, tau, io="points")
+        _, h2, _ = m.hidden_joint(image, tokens, valid, state, x_tau + 3.0, tau * 0.5, io="points")
+        c1, _ = m.hidden_cached(m.encode_prefix(image, tokens, valid), state, x_tau + 3.0, tau, io="points")
+    torch.testing.assert_close(h2[:, 0], h1[:, 0], atol=1e-6, rtol=0)      # state token unchanged
+    torch.testing.assert_close(c1[:, 0], h1[:, 0], atol=TOL, rtol=TOL)
+    assert (h2[:, 1:] - h1[:, 1:]).abs().max() > 1e-3     # ... while the noise tokens did change
+
+
+def test_vlm_does_not_see_the_predictor():
+    m = _model()
+    image, tokens, valid, state, x_tau, tau = _inputs(m)
+    with torch.no_grad():
+        v1, p1, _ = m.hidden_joint(image, tokens, valid, state, x_tau, tau, io="points")
+        v2, p2, _ = m.hidden_joint(image, tokens, valid, state * 5, torch.randn_like(x_tau), tau, io="points")
+    torch.testing.assert_close(v2, v1, atol=1e-6, rtol=0)
+    assert (p2 - p1).abs().max() > 1e-3
+
+
+def test_noise_tokens_see_the_state_and_the_prefix():
+    m = _model()
+    image, tokens, valid, state, x_tau, tau = _inputs(m)
+    with torch.no_grad():
+        _, p1, _ = m.hidden_joint(image, tokens, valid, state, x_tau, tau, io="points")
+        _, p2, _ = m.hidden_joint(image, tokens, valid, state + 1, x_tau, tau, io="points")
+        _, p3, _ = m.hidden_joint(image.flip(-1), tokens, valid, state, x_tau, tau, io="points")
+    assert (p2[:, 1:] - p1[:, 1:]).abs().max() > 1e-3
+    assert (p3[:, 1:] - p1[:, 1:]).abs().max() > 1e-3
+
+
+def test_mask_matches_the_design_page():
+    # 2 image, 2 prompt tokens (second one padding), then state and c = 2 noise tokens
+    ar = torch.tensor([[0, 0, 0, 1]])
+    ar = torch.cat([ar, predictor_ar(2, 1)], 1)
+    valid = torch.tensor([[1, 1, 1, 0, 1, 1, 1]], dtype=torch.bool)
+    V, P, S, N = 1, 0, 1, 1          # V: VLM key, P: padding key, S: state key, N: noise key
+    expected = torch.tensor([
+        # keys: img img txt pad state n1 n2
+        [1, 1, 1, 0, 0, 0, 0],      # image
+        [1, 1, 1, 0, 0, 0, 0],      # image
+        [1, 1, 1, 0, 0, 0, 0],      # prompt
+        [1, 1, 1, 1, 0, 0, 0],      # padding query (sees the prefix and itself; never read)
+        [1, 1, 1, 0, 1, 0, 0],      # state: not the noise
+        [1, 1, 1, 0, 1, 1, 1],      # noise: everything valid
+        [1, 1, 1, 0, 1, 1, 1],
+    ], dtype=torch.bool)
+    assert (V, P, S, N) == (1, 0, 1, 1)
+    assert torch.equal(attention_mask(ar, valid)[0], expected)
+
+
+def test_padding_does_not_change_the_prediction():
+    m = _model()
+    image, tokens, valid, state, x_tau, tau = _inputs(m, B=1)
+    padded = torch.cat([tokens, torch.zeros(1, 3, dtype=torch.long)], 1)
+    pvalid = torch.cat([valid, torch.zeros(1, 3, dtype=torch.bool)], 1)
+    with torch.no_grad():
+        a = m.velocity_joint(image, tokens, valid, state, x_tau, tau, io="points")
+        b = m.velocity_joint(image, padded, pvalid, state, x_tau, tau, io="points")
+    torch.testing.assert_close(a, b, atol=TOL, rtol=TOL)
+
+
+def test_prefix_lm_stage0_answer_is_causal_prompt_bidirectional():
+    m = _model()
+    image, tokens, valid, *_ = _inputs(m, B=1)
+    ar = torch.tensor([[0, 0, 0, 1, 1, 1]])
+    with torch.no_grad():
+        base = m.vlm(image, tokens, ar)
+        later = tokens.clone(); later[0, 5] = (later[0, 5] + 1) % VOCAB       # last answer token
+        prompt = tokens.clone(); prompt[0, 2] = (prompt[0, 2] + 1) % VOCAB    # last prompt token
+        l1, l2 = m.vlm(image, later, ar), m.vlm(image, prompt, ar)
+    torch.testing.assert_close(l1[0, :5], base[0, :5], atol=1e-6, rtol=0)    # the past ignores the future
+    assert (l2[0, 0] - base[0, 0]).abs().max() > 1e-4     # the first prompt token sees the last one
+
+
+def test_swapping_io_sets_keeps_the_transformer_bit_identical():
+    m = _model(io=("points",))
+    before = {k: v.clone() for k, v in m.state_dict().items() if not k.startswith("predictor.io.")}
+    old_io = {k: v.clone() for k, v in m.predictor.io["points"].state_dict().items()}
+    m.predictor.remove_io("points")
+    fresh = m.predictor.add_io("actions")
+    after = {k: v for k, v in m.state_dict().items() if not k.startswith("predictor.io.")}
+    assert before.keys() == after.keys()
+    assert all(torch.equal(before[k], after[k]) for k in before)
+    assert list(m.predictor.io) == ["actions"] and fresh.kind == "actions"
+    m.predictor.add_io("points")                           # fresh, not the old weights
+    assert not torch.equal(m.predictor.io["points"].state_in.weight, old_io["state_in.weight"])
+    image, tokens, valid, state, x_tau, tau = _inputs(m, "actions")
+    assert m.velocity_joint(image, tokens, valid, state, x_tau, tau, io="actions").shape == x_tau.shape
+
+
+def test_freeze_vision_keeps_its_weights_while_the_rest_move():
+    m = _model(io=("points",)).train()
+    m.vlm.freeze_vision(True)
+    before = {k: v.clone() for k, v in m.named_parameters()}
+    opt = torch.optim.AdamW([p for p in m.parameters() if p.requires_grad], lr=1e-2)
+    image, tokens, valid, state, x_tau, tau = _inputs(m)
+    # the velocity reaches the VLM only through its keys/values; the LM term reaches the rest of it
+    loss = m.velocity_joint(image, tokens, valid, state, x_tau, tau).pow(2).mean() \
+        + m.vlm(image, tokens, valid=valid).pow(2).mean()
+    loss.backward()
+    opt.step()
+    moved = {k: not torch.equal(before[k], p) for k, p in m.named_parameters()}
+    assert not any(v for k, v in moved.items() if k.startswith("vlm.vision.")), "vision encoder moved"
+    rest = [k for k in moved if not k.startswith("vlm.vision.")]
+    assert all(moved[k] for k in rest), [k for k in rest if not moved[k]]
+    m.vlm.freeze_vision(False)
+    assert all(p.requires_grad for p in m.vlm.vision.parameters())
+
+
+@pytest.mark.parametrize("kind, state_shape, elem_shape", [
+    ("points", (16, 3), (16, 3)), ("actions", (7,), (7,)), ("tracks2d", (16, 2), (16, 2))])
+def test_shapes_of_each_io_set(kind, state_shape, elem_shape):
+    m = _model()
+    assert io_shapes(kind, m.cfg.predictor) == (state_shape, elem_shape)
+    image, tokens, valid, state, x_tau, tau = _inputs(m, kind, B=2)
+    assert m.velocity_joint(image, tokens, valid, state, x_tau, tau, io=kind).shape == (2, 4, *elem_shape)
+    assert m.sample(image, tokens, valid, state, io=kind).shape == (2, 4, *elem_shape)
+
+
+def test_state_of_the_wrong_width_is_a_clear_error():
+    m = _model()
+    image, tokens, valid, state, x_tau, tau = _inputs(m, "points")
+    with pytest.raises(ValueError, match="state for io set 'points' must be"):
+        m.velocity_joint(image, tokens, valid, state[:, :10], x_tau, tau, io="points")
+    a_img, a_tok, a_val, a_state, a_x, a_tau = _inputs(m, "actions")
+    with pytest.raises(ValueError, match="state for io set 'actions'"):
+        m.velocity(m.encode_prefix(a_img, a_tok, a_val), a_state[:, :6], a_x, a_tau, io="actions")
+
+
+def test_chunk_length_differing_from_the_config_is_a_clear_error():
+    m = _model()
+    image, tokens, valid, state, x_tau, tau = _inputs(m, "actions")
+    with pytest.raises(ValueError, match="c=4"):
+        m.velocity_joint(image, tokens, valid, state, x_tau[:, :3], tau, io="actions")
+    with pytest.raises(ValueError, match="c=4"):
+        m.sample(image, tokens, valid, state, io="actions", noise=torch.randn(3, 5, 7))
+
+
+def test_mismatched_towers_fail_at_construction():
+    cfg = model_config("tiny", VOCAB)
+    for field, value in (("depth", 3), ("n_heads", 4), ("head_dim", 8), ("n_kv_heads", 2)):
+        bad = ModelConfig(cfg.vlm, PredictorConfig(**{**cfg.predictor.__dict__, field: value}))
+        with pytest.raises(ValueError, match=f"share {field}"):
+            MotoVLA(bad)
+
+
+def test_unknown_io_and_bad_image_are_clear_errors():
+    m = _model()
+    image, tokens, valid, state, x_tau, tau = _inputs(m)
+    with pytest.raises(ValueError, match="several io sets"):
+        m.velocity_joint(image, tokens, valid, state, x_tau, tau)
+    with pytest.raises(ValueError, match="unknown io kind"):
+        m.predictor.add_io("joints")
+    with pytest.raises(ValueError, match=r"\[0, 1\]"):
+        m.encode_prefix(image * 255, tokens, valid)
+    with pytest.raises(ValueError, match=r"\(B, 3, H, W\)"):
+        m.encode_prefix(image[:, :1], tokens, valid)
+
+
+def test_config_round_trip_through_plain_dicts():
+    cfg = model_config("classroom", 97)
+    d = cfg.to_dict()
+    assert ModelConfig.from_dict(d) == cfg
+    assert all(isinstance(v, (int, float)) for v in d["predictor"].values())
+
+
+def test_paper_preset_counts_parameters_on_the_meta_device():
+    t = parameter_table(model_config("paper"))
+    assert 280e6 < t["predictor_transformer"] < 330e6            # the paper's ~300M predictor
+    assert 2.8e9 < t["vlm_total"] < 3.0e9                        # PaliGemma 3B (SigLIP So400m + Gemma 2B)
+    assert 380e6 < t["vision_encoder"] < 430e6
+    assert model_config("paper").predictor.width == 1024 and model_config("paper").vlm.width == 2048
