@@ -76,7 +76,7 @@ def test_hand_compiles_with_textured_visual_bodies():
     spec = _small_scene()
     bodies = hand_lib.add_hand(spec, "hand")
     model = spec.compile()
-    expected = ["hand"] + [f"hand_{f}_{k}" for f in hand_lib.FINGERS for k in (1, 2)]
+    expected = ["hand", "hand_forearm"] + [f"hand_{f}_{k}" for f in hand_lib.FINGERS for k in (1, 2)]
     assert bodies == expected
     assert all(mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, b) >= 0 for b in bodies)
     assert model.body_mocapid[model.body("hand").id] >= 0

@@ -8,16 +8,18 @@ program writes directly; physics never moves it)::
     <name>                  mocap body, frame at the palm centre:
                             x towards the fingertips, y towards the thumb,
                             z out of the back of the hand (the palm faces -z)
-      palm  (ellipsoid), wrist + forearm (capsules going back along -x, so
-      the arm enters the picture from off the table)
+      palm  (ellipsoid) and wrist (capsule)
+      <name>_forearm        capsule going back along -x (the arm enters the picture
+                            from off the table), hinge <name>_wrist about y
       <name>_<finger>_1     proximal phalanx, hinge <name>_<finger>_1 at the knuckle
         <name>_<finger>_2   distal phalanx, hinge <name>_<finger>_2
     fingers: index, middle, ring, little (curl about +y) and thumb (curls
     across the palm).
 
-Fingers curl through their hinge joints. They carry no actuator: the
-demonstrator writes their ``qpos`` directly (:func:`set_fingers`) once per
-control step, and because every hand body is gravity-compensated and, with one
+Fingers curl through their hinge joints and the forearm bends at the wrist
+(so a finger can point down while the arm still slopes up towards the
+shoulder). No joint has an actuator: the demonstrator writes their ``qpos``
+directly (:func:`set_fingers`, :func:`set_wrist`) once per control step, and because every hand body is gravity-compensated and, with one
 exception, touches nothing, the fingers hold that pose while physics runs.
 
 Contacts. The hand is *visual*: its geoms have ``contype = conaffinity = 0``,
@@ -106,8 +108,7 @@ def add_hand(spec: mujoco.MjSpec, name: str = "hand", seed: int = 0,
         raise TypeError(f"spec must be a mujoco.MjSpec, got {type(spec).__name__}")
     material = _add_skin_material(spec, name, np.random.default_rng(seed))
     root = spec.worldbody.add_body(name=name, mocap=True, pos=[0, 0, 1.0])
-    _add_palm_and_arm(root, name, material, cfg)
-    bodies = [name]
+    bodies = [name, _add_palm_and_arm(root, name, material, cfg)]
     for i, finger in enumerate(FINGERS[:4]):
         bodies += _add_finger(root, name, finger, material, cfg,
                               base=(cfg.knuckle_x, cfg.finger_y[i], 0.0), quat=[1, 0, 0, 0],
@@ -133,15 +134,19 @@ def _visual(body, material: str, **kw):
     return body.add_geom(material=material, contype=0, conaffinity=0, density=300.0, **kw)
 
 
-def _add_palm_and_arm(root, name: str, material: str, cfg: HandConfig) -> None:
+def _add_palm_and_arm(root, name: str, material: str, cfg: HandConfig) -> str:
+    """Palm and wrist on the mocap body; the forearm on its own body, hinged at the wrist."""
     root.gravcomp = 1.0
     _visual(root, material, name=f"{name}_palm", type=mujoco.mjtGeom.mjGEOM_ELLIPSOID, size=list(cfg.palm_half))
     x0 = -0.6 * cfg.palm_half[0]
     _visual(root, material, name=f"{name}_wrist", type=mujoco.mjtGeom.mjGEOM_CAPSULE,
-            fromto=[x0, 0, 0.002, x0 - 0.04, 0, 0.004], size=[0.024, 0, 0])
-    _visual(root, material, name=f"{name}_forearm", type=mujoco.mjtGeom.mjGEOM_CAPSULE,
-            fromto=[x0 - 0.04, 0, 0.004, x0 - 0.04 - cfg.forearm_len, 0, 0.012],
-            size=[cfg.forearm_radius, 0, 0])
+            fromto=[x0, 0, 0.002, x0 - 0.03, 0, 0.003], size=[0.024, 0, 0])
+    forearm = root.add_body(name=f"{name}_forearm", pos=[x0 - 0.03, 0, 0.003], gravcomp=1.0)
+    forearm.add_joint(name=f"{name}_wrist", type=mujoco.mjtJoint.mjJNT_HINGE, axis=[0, 1, 0],
+                      range=[-1.6, 0.9], damping=0.05)
+    _visual(forearm, material, name=f"{name}_forearm", type=mujoco.mjtGeom.mjGEOM_CAPSULE,
+            fromto=[0, 0, 0, -cfg.forearm_len, 0, 0.008], size=[cfg.forearm_radius, 0, 0])
+    return forearm.name
 
 
 def thumb_frame(cfg: HandConfig = HandConfig()) -> tuple[list, float]:
@@ -215,6 +220,26 @@ def set_fingers(model: mujoco.MjModel, data: mujoco.MjData, name: str, curl) -> 
             raise KeyError(f"model has no hand named {name!r} (joint {name}_{joint} not found)")
         data.qpos[model.jnt_qposadr[jid]] = angle
         data.qvel[model.jnt_dofadr[jid]] = 0.0
+
+
+def set_wrist(model: mujoco.MjModel, data: mujoco.MjData, name: str, hand_quat, elevation: float) -> float:
+    """Bend the wrist so the forearm rises towards the shoulder at ``elevation`` rad.
+
+    With the palm pitched down by theta (fingertips below the wrist), a wrist
+    angle w tilts the forearm to an elevation of theta + w above the
+    horizontal, so w = elevation - theta (clipped to the joint range).
+    Returns w.
+    """
+    R = np.zeros(9)
+    mujoco.mju_quat2Mat(R, np.asarray(hand_quat, float))
+    theta = float(np.arcsin(np.clip(-R[6], -1, 1)))  # -(z component of the hand's x axis)
+    jid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, f"{name}_wrist")
+    if jid < 0:
+        raise KeyError(f"model has no hand named {name!r} (joint {name}_wrist not found)")
+    w = float(np.clip(elevation - theta, *model.jnt_range[jid]))
+    data.qpos[model.jnt_qposadr[jid]] = w
+    data.qvel[model.jnt_dofadr[jid]] = 0.0
+    return w
 
 
 def set_press_contact(model: mujoco.MjModel, name: str, on: bool) -> None:

@@ -65,6 +65,7 @@ class HumanConfig:
     grasp_pitch: tuple = (0.45, 0.75)   # fingers tilted down while grasping
     press_pitch: tuple = (0.9, 1.15)    # index tilted down while pressing
     roll_range: float = 0.12            # +- wrist roll
+    arm_elevation: tuple = (0.25, 0.45)  # slope of the forearm up towards the shoulder
     grasp_curl: float = 0.38            # finger closure whose thumb-to-fingers gap holds a 4 cm cube
     place_noise: float = 0.004          # how far from the target centre things are put (m, per axis)
     clearance: float = 0.004            # gap under the object when it is released
@@ -385,6 +386,7 @@ class HumanDemonstrator:
         self._mocap = hand_lib.mocap_index(world.model, hand)
         hand_lib.set_press_contact(world.model, hand, self.task.kind == "push_button")
         self.path = plan_path(world, self.task, rng, cfg, hand)
+        self.elevation = rng.uniform(*cfg.arm_elevation)
         self._pending = self.path.events()  # (time, event) not fired yet, in time order
         self._carry = None  # (body id, qpos address, dof address, position, quat in the hand frame)
         self._pose_hand(world, 0.0)
@@ -411,6 +413,7 @@ class HumanDemonstrator:
         pos, quat, curl = self.path.pose(time)
         world.data.mocap_pos[self._mocap], world.data.mocap_quat[self._mocap] = pos, quat
         hand_lib.set_fingers(world.model, world.data, self.hand, curl)
+        hand_lib.set_wrist(world.model, world.data, self.hand, quat, self.elevation)
         return pos, quat
 
     def _attach(self, world, pos, quat) -> None:
