@@ -7,7 +7,7 @@ function per step:
 ====  ==========================================  =====================================
 step  paper                                       here
 ====  ==========================================  =====================================
-1     query frame t ~ N(T/2, 0.4 T)               :func:`sample_query_frame`
+1     query frame t ~ N(T/2, 0.4 T)               :func:`sample_query_frame`, :func:`choose_query_frame`
 2     Grounding DINO box -> SAM 2 mask            :func:`detect_masks` ("render": the
                                                   simulator's segmentation; "color": an
                                                   RGB-only colour detector)
@@ -63,7 +63,8 @@ class LiftConfig:
     lk_window: int = 9               # Lucas-Kanade window side in pixels (DESIGN.md measurement: 9x9)
     lk_levels: int = 2               # pyramid levels above full resolution (DESIGN.md: 2)
     fb_threshold: float = 0.5        # px; a step whose forward-backward error exceeds this ends the track (inf disables the check)
-    min_valid_fraction: float = 0.2  # drop an episode whose mean valid fraction (frames other than t) is below this
+    min_valid_fraction: float = 0.1  # drop an episode whose mean valid fraction (frames other than t) is below this
+    query_draws: int = 10            # draws of t until the mask at t holds >= n_points pixels; else the episode is dropped
     mono_scale: tuple = (0.5, 2.0)   # range of the unknown per-video scale s in  d_mono = s d + b + noise
     mono_shift: tuple = (-0.3, 0.3)  # range of the unknown per-video shift b (metres)
     mono_noise: float = 0.01         # std of the per-pixel noise of d_mono, as a fraction of the true depth
@@ -76,9 +77,9 @@ class LiftConfig:
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
                 raise LiftingError(f"LiftConfig.{name} must be one of {allowed}, got {getattr(self, name)!r}")
-        if self.n_points < 1 or self.n_align_points < 2:
-            raise LiftingError(f"LiftConfig needs n_points >= 1 and n_align_points >= 2, got "
-                               f"{self.n_points}, {self.n_align_points}")
+        if self.n_points < 1 or self.n_align_points < 2 or self.query_draws < 1:
+            raise LiftingError(f"LiftConfig needs n_points >= 1, n_align_points >= 2 and query_draws >= 1, got "
+                               f"{self.n_points}, {self.n_align_points}, {self.query_draws}")
         if self.lk_window < 3 or self.lk_levels < 0 or not self.fb_threshold > 0:
             raise LiftingError("LiftConfig needs lk_window >= 3, lk_levels >= 0 and fb_threshold > 0")
         return self
@@ -120,6 +121,20 @@ def sample_query_frame(T: int, rng: np.random.Generator, std: float = 0.4) -> in
     if T < 1:
         raise LiftingError(f"an episode needs at least one frame, got T={T}")
     return int(np.clip(np.rint(rng.normal(T / 2, std * T)), 0, T - 1))
+
+
+def choose_query_frame(masks: np.ndarray, n: int, rng: np.random.Generator, std: float = 0.4,
+                       draws: int = 10) -> int:
+    """Draw t (:func:`sample_query_frame`) until the mask at t has at least n pixels.
+
+    A hand often enters the picture late, so a frame without it is drawn again
+    rather than the whole video lost; after ``draws`` misses: LiftingError."""
+    for _ in range(draws):
+        t = sample_query_frame(len(masks), rng, std)
+        if masks[t].sum() >= n:
+            return t
+    raise LiftingError(f"the mask is empty or smaller than {n} pixels at {draws} drawn query frames "
+                       f"(largest mask in the video: {int(masks.sum((1, 2)).max())} pixels)")
 
 
 # -------------------------------------------------------- 2. segmentation
@@ -457,11 +472,12 @@ def lift_episode(ep, cfg: LiftConfig | None = None, name: str = "") -> DynamicPo
         raise LiftingError("the episode has no instruction")
     rng = np.random.default_rng([cfg.seed, int(ep.seed) % 2**32])
     T, H, W = ep.depth.shape
-    t = sample_query_frame(T, rng, cfg.query_std)
     masks = detect_masks(ep, cfg.mask_source)                              # (T, H, W)
     if cfg.sampling == "mask":
+        t = choose_query_frame(masks, cfg.n_points, rng, cfg.query_std, cfg.query_draws)
         uv = sample_pixels(masks[t], cfg.n_points, rng)                    # (n, 2)
     else:
+        t = sample_query_frame(T, rng, cfg.query_std)
         uv = grid_pixels(H, W, cfg.n_points)
     tracks, alive, fb = track_points(ep.rgb, uv, t, cfg.lk_window, cfg.lk_levels, cfg.fb_threshold)
     valid = alive & in_masks(masks, tracks) if cfg.sampling == "mask" else alive

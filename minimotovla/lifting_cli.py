@@ -62,6 +62,7 @@ def _lift_one(src_dir: Path, row: dict, cfg: LiftConfig):
         pc = lift_episode(ep, cfg, name=row["file"])
     except LiftingError as exc:
         return None, str(exc), ep.T
+    pc.extra["episode_path"] = str((src_dir / row["file"]).resolve())  # for the viewer
     if pc.extra["valid_fraction"] < cfg.min_valid_fraction:
         return None, (f"valid fraction {pc.extra['valid_fraction']:.3f} below "
                       f"min_valid_fraction {cfg.min_valid_fraction}"), ep.T

@@ -266,3 +266,27 @@ def test_color_detector_finds_a_moving_hand_not_the_static_table():
     assert color_mask(video[0], "human", bg)[:, W - 20:].sum() == 0  # the table is never the hand
     with pytest.raises(LiftingError, match="embodiment"):
         color_mask(video[0], "alien")
+
+
+def test_points_outside_the_mask_are_flagged_but_keep_tracking():
+    ep = synthetic_episode()
+    cfg = LiftConfig(n_points=60)
+    t = lift_episode(ep, cfg).query_frame
+    k = (t + 2) % ep.T
+    ep.mask[k] = False                                 # the detector misses the plate in frame k
+    pc = lift_episode(ep, cfg)
+    assert pc.query_frame == t and not pc.valid[k].any()
+    assert pc.extra["alive_fraction"] > 0.9 and pc.valid[(k + 1) % ep.T].mean() > 0.9  # tracking went on
+    np.testing.assert_array_equal(pc.valid, pc.valid & np.isfinite(pc.points).all(-1))
+
+
+def test_query_frame_is_drawn_again_where_the_hand_is_missing():
+    from minimotovla.lifting import choose_query_frame
+
+    masks = np.zeros((20, 8, 8), bool)
+    masks[14:, :4] = True                                 # the hand enters at frame 14, 32 pixels
+    rng = np.random.default_rng(0)
+    ts = [choose_query_frame(masks, 30, rng, draws=50) for _ in range(20)]
+    assert min(ts) >= 14
+    with pytest.raises(LiftingError, match="largest mask in the video: 32 pixels"):
+        choose_query_frame(masks, 40, rng)
