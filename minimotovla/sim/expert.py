@@ -1,0 +1,165 @@
+"""The scripted robot expert: waypoints, followed closed-loop with delta-EE actions.
+
+Agent protocol (shared with ``human.HumanDemonstrator``): ``act(world, t)``
+is called once per control step, ``done(world, t)`` says when to stop. The
+robot expert's ``act`` returns the 7-vector action (dx, dy, dz, droll,
+dpitch, dyaw, gripper) that the recorder executes with ``world.step``.
+
+Waypoints (pinch pose in the base frame, gripper closedness), per task kind:
+
+- pick_place / stack: above the object -> descend -> close -> lift ->
+  carry above the target -> lower -> open -> retreat up;
+- knock_over: gripper closed, to the side of the can -> lower to push height
+  -> sweep through the can sideways -> lift;
+- push_button: gripper closed, above the cap -> press down -> back up.
+
+At each step the action moves towards the current waypoint by at most the
+episode's speed (drawn per episode: about 3-4.5 cm per step, slower near
+contact), levels the gripper (roll = pitch = 0), turns the yaw, and adds
+small Gaussian noise; a waypoint is passed once the pinch is within its
+tolerance and, for grasp/release waypoints, the gripper has had its steps.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .ik import MAX_DELTA_ROT, wrap_angle
+from .scene import CAN_HALF_HEIGHT, CUBE_HALF, OBJECTS
+
+CARRY_Z = 0.14  # pinch height while carrying (m above the table): clears every object
+HOVER = 0.08  # pre-grasp height above the grasp pose (m)
+FINGERTIP = 0.018  # fingertips reach this far below the pinch site (m)
+
+
+@dataclass
+class Waypoint:
+    """A pinch target in the base frame."""
+
+    pos: np.ndarray  # (3,) m
+    yaw: float  # rad
+    gripper: float  # closedness in [0, 1]
+    tol: float = 0.01  # position tolerance to pass it (m)
+    hold: int = 0  # extra control steps to stay once reached (grasp / release)
+    slow: bool = False  # move at reduced speed (near contact)
+
+
+@dataclass
+class ExpertConfig:
+    """Randomisation of the scripted expert."""
+
+    speed: tuple = (0.03, 0.045)  # per-episode max translation per step (m)
+    slow_factor: float = 0.6  # speed multiplier on slow (contact) segments
+    noise: float = 0.0015  # std of Gaussian noise on the translation (m)
+    waypoint_noise: float = 0.002  # std of noise on grasp/place waypoint positions (m)
+
+
+class RobotExpert:
+    """Scripted WidowX expert for one task in one world."""
+
+    def __init__(self, world, task, rng: np.random.Generator, cfg: ExpertConfig = ExpertConfig()):
+        if not world.is_robot:
+            raise ValueError("RobotExpert needs a robot world (embodiment='robot')")
+        self.task, self.rng, self.cfg = task, rng, cfg
+        self.speed = rng.uniform(*cfg.speed)
+        self.waypoints = self._plan(world)
+        self.i, self.held = 0, 0
+
+    # ------------------------------------------------------------ planning
+    def _base(self, world, body: str) -> np.ndarray:
+        return world.body_pose(body)[0] - world.T_world_base[:3, 3]
+
+    def _noisy(self, p) -> np.ndarray:
+        return np.asarray(p, float) + self.rng.normal(0, self.cfg.waypoint_noise, 3) * [1, 1, 0.3]
+
+    def _plan(self, world) -> list[Waypoint]:
+        kind = self.task.kind
+        if kind in ("pick_place", "stack"):
+            return self._plan_pick_place(world)
+        if kind == "knock_over":
+            return self._plan_knock_over(world)
+        if kind == "push_button":
+            return self._plan_push_button(world)
+        raise ValueError(f"RobotExpert: no plan for task kind {kind!r}")
+
+    def _grasp_yaw(self, world, body: str) -> float:
+        """Cube yaw folded into [-pi/4, pi/4) (a cube looks the same every 90 degrees)."""
+        w, x, y, z = world.body_pose(body)[1]
+        yaw = np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+        return float((yaw + np.pi / 4) % (np.pi / 2) - np.pi / 4)
+
+    def _plan_pick_place(self, world) -> list[Waypoint]:
+        obj, tgt = self._base(world, self.task.obj), self._base(world, self.task.target)
+        yaw = self._grasp_yaw(world, self.task.obj)
+        if self.task.kind == "stack":
+            place_z = tgt[2] + 2 * CUBE_HALF + 0.006
+        else:
+            place_z = OBJECTS[self.task.target].height + CUBE_HALF + 0.012
+        grasp = self._noisy([obj[0], obj[1], obj[2] + 0.002])
+        place = self._noisy([tgt[0], tgt[1], place_z])
+        return [
+            Waypoint(np.array([*grasp[:2], grasp[2] + HOVER]), yaw, 0.0, tol=0.012),
+            Waypoint(grasp, yaw, 0.0, tol=0.005, slow=True),
+            Waypoint(grasp, yaw, 1.0, tol=0.01, hold=2),
+            Waypoint(np.array([*grasp[:2], CARRY_Z]), yaw, 1.0, tol=0.015),
+            Waypoint(np.array([*place[:2], CARRY_Z]), yaw, 1.0, tol=0.012),
+            Waypoint(place, yaw, 1.0, tol=0.006, slow=True),
+            Waypoint(place, yaw, 0.0, tol=0.01, hold=2),
+            Waypoint(np.array([*place[:2], place[2] + 0.06]), yaw, 0.0, tol=0.015),
+        ]
+
+    def _plan_knock_over(self, world) -> list[Waypoint]:
+        can = self._base(world, "can")
+        radial = can[:2] / np.linalg.norm(can[:2])
+        side = np.array([-radial[1], radial[0]]) * (1 if can[1] < 0 else -1)  # sweep towards y = 0
+        z = 1.5 * CAN_HALF_HEIGHT + FINGERTIP  # fingertips at 3/4 of the can's height
+        start, end = can[:2] - 0.075 * side, can[:2] + 0.07 * side
+        yaw = float(np.arctan2(side[1], side[0]))  # fingers' broad side faces the sweep
+        yaw = float(wrap_angle(yaw + np.pi / 2))
+        yaw = float((yaw + np.pi / 2) % np.pi - np.pi / 2)
+        return [
+            Waypoint(np.array([*start, CARRY_Z]), yaw, 1.0, tol=0.015),
+            Waypoint(np.array([*start, z]), yaw, 1.0, tol=0.008, slow=True),
+            Waypoint(np.array([*end, z]), yaw, 1.0, tol=0.012),
+            Waypoint(np.array([*end, CARRY_Z]), yaw, 1.0, tol=0.015),
+        ]
+
+    def _plan_push_button(self, world) -> list[Waypoint]:
+        cap = self._base(world, "button")
+        top = OBJECTS["button"].height
+        press = np.array([cap[0], cap[1], top - 0.009 + FINGERTIP])
+        yaw = self._grasp_yaw(world, "button")
+        return [
+            Waypoint(press + [0, 0, HOVER], yaw, 1.0, tol=0.012),
+            Waypoint(press, yaw, 1.0, tol=0.004, slow=True, hold=1),
+            Waypoint(press + [0, 0, HOVER], yaw, 1.0, tol=0.015),
+        ]
+
+    # ------------------------------------------------------------ acting
+    def act(self, world, t: int) -> np.ndarray:
+        """The next action (7,) towards the current waypoint."""
+        q = world.ee_pose()
+        wp = self._current(q)
+        step = self.speed * (self.cfg.slow_factor if wp.slow else 1.0)
+        d = wp.pos - q[:3]
+        d = d * min(1.0, step / (np.linalg.norm(d) + 1e-9)) + self.rng.normal(0, self.cfg.noise, 3)
+        rot = np.clip([-q[3], -q[4], wrap_angle(wp.yaw - q[5])], -MAX_DELTA_ROT, MAX_DELTA_ROT)
+        return np.concatenate([d, rot, [wp.gripper]])
+
+    def _current(self, q) -> Waypoint:
+        """Advance past reached waypoints (after their hold steps); return the active one."""
+        while self.i < len(self.waypoints) - 1:
+            wp = self.waypoints[self.i]
+            if np.linalg.norm(wp.pos - q[:3]) > wp.tol:
+                break
+            if self.held < wp.hold:
+                self.held += 1
+                break
+            self.i, self.held = self.i + 1, 0
+        return self.waypoints[self.i]
+
+    def done(self, world, t: int) -> bool:
+        """True once the last waypoint is reached."""
+        last = self.waypoints[-1]
+        return self.i == len(self.waypoints) - 1 and np.linalg.norm(last.pos - world.ee_pose()[:3]) < last.tol

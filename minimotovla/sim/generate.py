@@ -1,0 +1,254 @@
+"""Generate the three datasets: ``python -m minimotovla generate [--preset P]``.
+
+    outputs_root()/datasets/<preset>/
+        labeled/     robot expert on the in-domain tasks, with q and actions (BridgeData stand-in)
+        unlabeled/   robot expert videos, in-domain tasks + knock_over_can; q and actions
+                     discarded (set to None): video only (RT-1 stand-in)
+        human/       the hand on the in-domain tasks + push_button, video only (RH20T stand-in)
+    each with ep_<seed>.npz files and manifest.json
+
+``manifest.json`` = ``{"episodes": [...], "failed": [...], "config": {...}}``:
+``episodes`` lists the successful runs (the training set, read by
+``episode.read_manifest``), ``failed`` the runs whose success check said no
+(their files are kept for inspection, never trained on), ``config`` what made
+them. For every task the generator tries seeds until ``n`` runs succeeded or
+``2 n + 2`` were tried.
+
+Seeds: dataset episode seeds are ``SEED_BASE[dataset] + 1000 * task_index + k``,
+all below ``sim.EVAL_SEED_START`` (evaluation uses seeds from there up).
+
+Caching: an episode whose file and manifest row exist is skipped, so a second
+run is quick; files and the manifest are written atomically (an interrupted
+run leaves no half episode, and the next run continues). A changed image size
+or step limit regenerates the dataset; ``--force`` always does.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field
+from multiprocessing import get_context
+from pathlib import Path
+
+import numpy as np
+
+from ..episode import MANIFEST, save_episode
+from ..presets import check_preset, current_preset, pick
+from ..utils import atomic_write_text, outputs_root
+from .tasks import DATASETS, TASKS, get_task, tasks_for
+
+SEED_BASE = {"labeled": 0, "unlabeled": 100_000, "human": 200_000}  # + 1000 * task index + attempt
+
+
+@dataclass(frozen=True)
+class GenConfig:
+    """How much data a preset generates."""
+
+    image_size: tuple = (160, 160)  # (H, W) of the rendered frames
+    max_steps: int = 60  # control steps before an episode is cut (5 Hz)
+    per_task: dict = field(default_factory=dict)  # dataset -> successful episodes wanted per task
+    tasks: dict = field(default_factory=dict)  # dataset -> task names (default: tasks_for(dataset))
+
+
+PRESETS = {
+    # unit tests: one short, small episode per dataset task (a few of them)
+    "tiny": GenConfig(image_size=(96, 96), per_task={"labeled": 1, "unlabeled": 1, "human": 1},
+                      tasks={"unlabeled": ["knock_over_can", "red_cube_on_plate"],
+                             "human": ["push_button", "red_cube_on_plate"]}),
+    # CI notebooks (~30 s)
+    "smoke": GenConfig(image_size=(128, 128), per_task={"labeled": 2, "unlabeled": 1, "human": 1}),
+    # the default: what a student trains on (< 5 min on a 2-core CPU)
+    "classroom": GenConfig(image_size=(160, 160), per_task={"labeled": 12, "unlabeled": 5, "human": 6}),
+}
+
+
+def dataset_dir(preset: str | None = None, root: str | Path | None = None) -> Path:
+    """``root/datasets/<preset>`` (root defaults to ``outputs_root()``)."""
+    return Path(root or outputs_root()) / "datasets" / check_preset(preset or current_preset())
+
+
+def config_for(preset: str) -> GenConfig:
+    return pick(PRESETS, preset)
+
+
+def task_list(cfg: GenConfig, dataset: str) -> list[str]:
+    """Tasks demonstrated in ``dataset`` under ``cfg``."""
+    return list(cfg.tasks.get(dataset, tasks_for(dataset)))
+
+
+def seed_for(dataset: str, task: str, attempt: int) -> int:
+    """Seed of the ``attempt``-th episode of ``task`` in ``dataset``."""
+    if not 0 <= attempt < 1000:
+        raise ValueError(f"attempt must be in [0, 1000), got {attempt}")
+    return SEED_BASE[dataset] + 1000 * list(TASKS).index(task) + attempt
+
+
+# ------------------------------------------------------------------ one episode
+def run_episode(dataset: str, task: str, seed: int, image_size, max_steps: int):
+    """Build the world for (dataset, task, seed), run its demonstrator, return the Episode."""
+    from .expert import RobotExpert
+    from .record import record_episode
+    from .world import build_world
+
+    embodiment = "human" if dataset == "human" else "robot"
+    world = build_world(seed, task, embodiment=embodiment, image_size=image_size)
+    rng = np.random.default_rng(seed + 7)
+    if embodiment == "human":
+        from .human import HumanDemonstrator
+        agent = HumanDemonstrator(world, task, rng)
+    else:
+        agent = RobotExpert(world, get_task(task), rng)
+    ep = record_episode(world, agent, max_steps, extra={"dataset": dataset})
+    world.close()
+    if dataset == "unlabeled":
+        ep.q, ep.actions = None, None  # video only: the actions are discarded
+    return ep
+
+
+def _job(args) -> dict:
+    """Worker: record one episode, save it atomically, return its manifest row."""
+    folder, dataset, task, seed, image_size, max_steps = args
+    t0 = time.perf_counter()
+    ep = run_episode(dataset, task, seed, tuple(image_size), max_steps)
+    path = save_episode(ep, Path(folder) / f"ep_{seed:06d}.npz")
+    return _row(ep, path.name, time.perf_counter() - t0, path.stat().st_size)
+
+
+def _row(ep, file: str, seconds: float, nbytes: int) -> dict:
+    return {"file": file, "task": ep.task, "instruction": ep.instruction, "embodiment": ep.embodiment,
+            "seed": int(ep.seed), "success": bool(ep.success), "T": ep.T, "image_size": list(ep.image_size),
+            "seconds": round(seconds, 3), "bytes": int(nbytes)}
+
+
+# ------------------------------------------------------------------ one dataset
+def _load_state(folder: Path, cfg_json: dict, force: bool) -> list[dict]:
+    """Rows already done (both kept and failed), or [] when (re)starting."""
+    path = folder / MANIFEST
+    if force or not path.is_file():
+        return []
+    try:
+        data = json.loads(path.read_text())
+        old = data.get("config", {})
+    except json.JSONDecodeError:
+        return []
+    if any(old.get(k) != cfg_json[k] for k in ("image_size", "max_steps", "embodiment")):
+        return []
+    rows = data.get("episodes", []) + data.get("failed", [])
+    return [r for r in rows if (folder / r["file"]).is_file()]
+
+
+def _write_manifest(folder: Path, rows: list[dict], cfg_json: dict) -> None:
+    rows = sorted(rows, key=lambda r: r["file"])
+    data = {"episodes": [r for r in rows if r["success"]], "failed": [r for r in rows if not r["success"]],
+            "config": cfg_json}
+    atomic_write_text(folder / MANIFEST, json.dumps(data, indent=1))
+
+
+def generate_dataset(dataset: str, cfg: GenConfig, folder: Path, force: bool = False, pool=None,
+                     progress=None) -> list[dict]:
+    """Fill ``folder`` with ``cfg.per_task[dataset]`` successful episodes per task; return all rows."""
+    if dataset not in DATASETS:
+        raise ValueError(f"dataset must be one of {DATASETS}, got {dataset!r}")
+    folder.mkdir(parents=True, exist_ok=True)
+    cfg_json = {"dataset": dataset, "embodiment": "human" if dataset == "human" else "robot",
+                "image_size": list(cfg.image_size), "max_steps": cfg.max_steps, "per_task": cfg.per_task[dataset],
+                "tasks": task_list(cfg, dataset)}
+    rows = _load_state(folder, cfg_json, force)
+    if force or not rows:
+        for old in folder.glob("ep_*.npz"):
+            old.unlink()
+    n = cfg.per_task[dataset]
+    while True:
+        jobs = _pending_jobs(folder, dataset, cfg, rows, n)
+        if not jobs:
+            break
+        for row in (pool.map(_job, jobs) if pool else map(_job, jobs)):
+            rows.append(row)
+            if progress is not None:
+                progress.update(1)
+        _write_manifest(folder, rows, cfg_json)
+    _write_manifest(folder, rows, cfg_json)
+    return rows
+
+
+def _pending_jobs(folder, dataset, cfg, rows, n) -> list[tuple]:
+    """Next seeds to try: per task, as many as successes are still missing (within 2n+2 tries)."""
+    jobs = []
+    for task in task_list(cfg, dataset):
+        mine = [r for r in rows if r["task"] == task]
+        missing = n - sum(r["success"] for r in mine)
+        tried = {r["seed"] for r in mine}
+        free = [k for k in range(2 * n + 2) if seed_for(dataset, task, k) not in tried]
+        for k in free[:max(missing, 0)]:
+            jobs.append((str(folder), dataset, task, seed_for(dataset, task, k), list(cfg.image_size), cfg.max_steps))
+    return jobs
+
+
+def ensure_datasets(preset: str | None = None, root: str | Path | None = None,
+                    datasets=DATASETS, force: bool = False, workers: int = 1, show_progress: bool = False) -> Path:
+    """Generate whatever is missing of ``datasets`` for ``preset``; return ``root/datasets/<preset>``."""
+    preset = check_preset(preset or current_preset())
+    cfg, out = config_for(preset), dataset_dir(preset, root)
+    unknown = set(datasets) - set(DATASETS)
+    if unknown:
+        raise ValueError(f"unknown datasets {sorted(unknown)}; expected some of {DATASETS}")
+    progress = None
+    if show_progress:
+        from tqdm import tqdm
+        progress = tqdm(desc=f"generate {preset}", unit="ep")
+    pool = ProcessPoolExecutor(workers, mp_context=get_context("spawn")) if workers > 1 else None
+    try:
+        for name in datasets:
+            generate_dataset(name, cfg, out / name, force=force, pool=pool, progress=progress)
+    finally:
+        if pool:
+            pool.shutdown()
+        if progress is not None:
+            progress.close()
+    return out
+
+
+# ------------------------------------------------------------------ CLI
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--preset", default=None, help="tiny | smoke | classroom (default: current preset)")
+    parser.add_argument("--out", default=None, help="outputs root (default: outputs_root()); data goes to OUT/datasets/PRESET")
+    parser.add_argument("--datasets", default=",".join(DATASETS), help="comma-separated subset of labeled,unlabeled,human")
+    parser.add_argument("--force", action="store_true", help="regenerate even if episodes exist")
+    parser.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1), help="parallel processes")
+
+
+def summary(folder: Path, datasets) -> str:
+    """Kept / failed counts per dataset and task, success rates, frames and sizes."""
+    lines = []
+    for name in datasets:
+        data = json.loads((folder / name / MANIFEST).read_text())
+        lines.append(f"{name}:")
+        for task in data["config"]["tasks"]:
+            kept = [r for r in data["episodes"] if r["task"] == task]
+            failed = [r for r in data["failed"] if r["task"] == task]
+            rate = len(kept) / max(1, len(kept) + len(failed))
+            lines.append(f"  {task:22s} kept {len(kept):3d}  failed {len(failed):2d}  success {100 * rate:5.1f}%")
+    return "\n".join(lines)
+
+
+def main(args) -> int:
+    datasets = [d.strip() for d in args.datasets.split(",") if d.strip()]
+    t0 = time.perf_counter()
+    out = ensure_datasets(args.preset, args.out, datasets, force=args.force, workers=args.workers, show_progress=True)
+    seconds = time.perf_counter() - t0
+    print(summary(out, datasets))
+    print(f"wrote {out} in {seconds:.1f} s ({args.workers} worker(s))")
+    return 0
+
+
+def episode_paths(folder: str | Path) -> list[Path]:
+    """Paths of the kept (successful) episodes of one dataset folder, in manifest order."""
+    from ..episode import read_manifest
+    return [Path(folder) / r["file"] for r in read_manifest(folder)]
+
+
+__all__ = ["GenConfig", "PRESETS", "ensure_datasets", "generate_dataset", "run_episode", "seed_for",
+           "dataset_dir", "episode_paths"]

@@ -1,0 +1,151 @@
+"""The task table: every task is one ``Task`` entry in ``TASKS``.
+
+Each entry says what a demonstrator (robot expert or human hand) needs:
+
+- ``kind``: ``pick_place`` (move ``obj`` onto/into ``target``), ``stack``
+  (the same with a cube as target), ``push_button`` (press ``obj``, the
+  button, down) or ``knock_over`` (push ``obj``, the can, over).
+- ``obj``: body to move / press / knock (``world.objects`` keys are body names).
+- ``target``: body it must end on or in (``None`` for push_button / knock_over).
+- ``success(world) -> bool``: the SIMPLER-style check, on the final state.
+- ``datasets``: which generated datasets contain demonstrations of it:
+  ``labeled`` (robot, with actions), ``unlabeled`` (robot video, no actions),
+  ``human`` (hand video). ``red_cube_in_cup`` is in none: evaluation only.
+
+Success checks (SIMPLER's spirit: position inside the target's footprint and
+a height window at the end, and the gripper/hand has let go):
+
+- on/in: the object's centre is inside the target's inner footprint (a disc
+  for plate and cup, a square for basket and towel, in the target's own
+  frame), its height above the target's support surface is within
+  ``[half - 0.01, half + 0.02]`` m (``half`` = the cube's half size), and it
+  touches no embodiment body.
+- stack: the red cube's centre is within 2 cm (xy) of the yellow cube's and
+  3.5-5 cm above it, released.
+- push_button: the button's travel went past ``PRESS_THRESHOLD`` (half its
+  travel) at some control step (``world.button_travel_max``).
+- knock_over: the can's axis is tilted more than 60 degrees from vertical.
+
+Adding a task is one entry, e.g.
+``Task("green_cube_on_plate", "put the green cube on the plate", "pick_place", "green_cube", "plate", on_target("green_cube", "plate", "disc"), ())``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from .scene import BUTTON_TRAVEL, CUBE_HALF, OBJECTS
+
+KINDS = ("pick_place", "stack", "push_button", "knock_over")
+DATASETS = ("labeled", "unlabeled", "human")
+PRESS_THRESHOLD = 0.5 * BUTTON_TRAVEL  # m of button travel that counts as a press
+TILT_THRESHOLD = np.radians(60.0)  # can tilt that counts as knocked over
+Z_WINDOW = (-0.01, 0.02)  # allowed height of the object's centre above "resting on the support" (m)
+
+
+@dataclass(frozen=True)
+class Task:
+    """One task: instruction, what to move where, and how success is checked."""
+
+    name: str  # identifier used everywhere (files, manifests, CLI)
+    instruction: str  # the language instruction l
+    kind: str  # one of KINDS
+    obj: str  # body the demonstrator moves / presses / knocks over
+    target: str | None  # body it must end on/in (None for push_button / knock_over)
+    success: Callable  # success(world) -> bool on the final state
+    datasets: tuple  # which of DATASETS demonstrate it
+
+    @property
+    def objects(self) -> list[str]:
+        """Bodies that must be on the table for this task."""
+        return [self.obj] + ([self.target] if self.target else [])
+
+
+def _yaw(quat) -> float:
+    w, x, y, z = quat
+    return float(np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)))
+
+
+def released(world, obj: str) -> bool:
+    """True if ``obj`` touches no embodiment body (the gripper/hand let go)."""
+    return not world.in_contact(obj, world.embodiment_bodies)
+
+
+def on_target(obj: str, target: str, shape: str) -> Callable:
+    """Success check: ``obj`` rests inside ``target``'s footprint (``disc`` or ``square``)."""
+    inner, support = OBJECTS[target].inner, OBJECTS[target].height
+
+    def check(world) -> bool:
+        p, _ = world.body_pose(obj)
+        c, q = world.body_pose(target)
+        yaw = _yaw(q)
+        d = p[:2] - c[:2]
+        local = np.array([np.cos(yaw) * d[0] + np.sin(yaw) * d[1], -np.sin(yaw) * d[0] + np.cos(yaw) * d[1]])
+        inside = np.hypot(*local) < inner if shape == "disc" else bool(np.all(np.abs(local) < inner))
+        dz = p[2] - (c[2] + support + CUBE_HALF)
+        return bool(inside and Z_WINDOW[0] <= dz <= Z_WINDOW[1] and released(world, obj))
+
+    check.__doc__ = f"{obj} inside the {shape} footprint of {target}, resting on it, released"
+    return check
+
+
+def stacked(top: str, bottom: str) -> Callable:
+    """Success check: ``top`` cube sits on ``bottom`` cube, released."""
+    def check(world) -> bool:
+        p, _ = world.body_pose(top)
+        b, _ = world.body_pose(bottom)
+        dz = p[2] - b[2]
+        return bool(np.hypot(*(p[:2] - b[:2])) < CUBE_HALF and 0.035 <= dz <= 0.05 and released(world, top))
+
+    check.__doc__ = f"{top} stacked on {bottom}, released"
+    return check
+
+
+def button_pressed(world) -> bool:
+    """Success check: the button went down past PRESS_THRESHOLD during the episode."""
+    return bool(world.button_travel_max > PRESS_THRESHOLD)
+
+
+def can_tilt(world) -> float:
+    """Angle (rad) between the can's axis and the vertical."""
+    w, x, y, z = world.body_pose("can")[1]
+    axis_z = 1 - 2 * (x * x + y * y)  # z-component of the can's rotated z axis
+    return float(np.arccos(np.clip(axis_z, -1.0, 1.0)))
+
+
+def knocked_over(world) -> bool:
+    """Success check: the can is tilted more than 60 degrees."""
+    return can_tilt(world) > TILT_THRESHOLD
+
+
+_IN_DOMAIN = ("labeled", "unlabeled", "human")
+TASKS = {t.name: t for t in [
+    Task("red_cube_on_plate", "put the red cube on the plate", "pick_place", "red_cube", "plate",
+         on_target("red_cube", "plate", "disc"), _IN_DOMAIN),
+    Task("green_cube_in_basket", "put the green cube in the basket", "pick_place", "green_cube", "basket",
+         on_target("green_cube", "basket", "square"), _IN_DOMAIN),
+    Task("blue_cube_on_towel", "put the blue cube on the towel", "pick_place", "blue_cube", "towel",
+         on_target("blue_cube", "towel", "square"), _IN_DOMAIN),
+    Task("stack_red_on_yellow", "stack the red cube on the yellow cube", "stack", "red_cube", "yellow_cube",
+         stacked("red_cube", "yellow_cube"), _IN_DOMAIN),
+    Task("knock_over_can", "knock over the can", "knock_over", "can", None, knocked_over, ("unlabeled",)),
+    Task("push_button", "push the button", "push_button", "button", None, button_pressed, ("human",)),
+    Task("red_cube_in_cup", "put the red cube in the cup", "pick_place", "red_cube", "cup",
+         on_target("red_cube", "cup", "disc"), ()),
+]}
+
+
+def get_task(name: str) -> Task:
+    """The task called ``name``, or a clear error listing the known ones."""
+    if name not in TASKS:
+        raise KeyError(f"unknown task {name!r}; known tasks: {', '.join(TASKS)}")
+    return TASKS[name]
+
+
+def tasks_for(dataset: str) -> list[str]:
+    """Names of the tasks demonstrated in ``dataset`` (labeled / unlabeled / human)."""
+    if dataset not in DATASETS:
+        raise ValueError(f"dataset must be one of {DATASETS}, got {dataset!r}")
+    return [n for n, t in TASKS.items() if dataset in t.datasets]

@@ -1,0 +1,278 @@
+"""A world = the compiled scene + one randomised layout + the camera renderer.
+
+    world = build_world(seed=3, task="red_cube_on_plate")   # robot (WidowX) by default
+    world = build_world(seed=3, task="push_button", embodiment="human")
+    obs = world.render()           # rgb (H, W, 3) uint8, depth (H, W) float32 m, seg_body (H, W) int16
+    uv, z = world.project(points)  # world points (N, 3) -> pixels (N, 2) and camera depth (N,)
+    world.step(action)             # robot: execute one 5 Hz delta-EE action (see ik.py)
+    world.step()                   # human: physics only (the demonstrator moves the mocap hand)
+
+Speed: the MjModel of each embodiment is compiled once per process and
+shared by every world (treat ``world.model`` as read-only); absent objects
+are parked out of sight, so a layout lives entirely in ``world.data``. The
+offscreen renderer for each (embodiment, image size) is cached too, so
+``build_world`` costs about a millisecond after the first call.
+``world.close()`` drops the world's handle; ``close_renderers()`` frees all
+GL contexts.
+
+Camera: ``K`` (3, 3) intrinsics with pixel centres at integer coordinates;
+``T_world_cam`` (4, 4) camera-to-world in OpenCV axes (x right, y down, z
+forward). ``depth`` is the z-coordinate in that camera frame (metres), the
+same ``z`` that ``project`` returns. ``seg_body[v, u]`` is the body id
+(index into ``body_names``) of the geom seen at pixel (u, v), -1 for none.
+"""
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+
+from . import arm, ik, scene  # noqa: E402
+from .render import CameraRenderer  # noqa: E402
+from .tasks import get_task  # noqa: E402
+
+EMBODIMENTS = ("robot", "human")
+CONTROL_HZ = 5.0  # control (and video) rate, as in Bridge
+TIMESTEP = 0.004  # physics step (s); implicitfast is stable here at 4 ms
+DEFAULT_IMAGE_SIZE = (192, 192)  # (H, W) of rendered frames
+P_OPTIONAL = 0.5  # probability that each non-task object is on the table
+
+_MODELS: dict[str, tuple] = {}  # embodiment -> (MjModel, embodiment body names)
+_RENDERERS: dict[tuple, CameraRenderer] = {}  # (pid, embodiment, H, W) -> renderer
+
+
+def compile_model(embodiment: str = "robot"):
+    """(MjModel, embodiment body names) for ``embodiment``; compiled once per process."""
+    if embodiment not in EMBODIMENTS:
+        raise ValueError(f"embodiment must be one of {EMBODIMENTS}, got {embodiment!r}")
+    if embodiment not in _MODELS:
+        spec = mujoco.MjSpec()
+        spec.modelname = f"minimotovla_{embodiment}"
+        spec.compiler.degree = False  # all angles in radians
+        spec.option.timestep = TIMESTEP
+        spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
+        spec.option.cone = mujoco.mjtCone.mjCONE_ELLIPTIC
+        spec.option.impratio = 10
+        scene.add_table_and_camera(spec)
+        scene.add_objects(spec)
+        if embodiment == "robot":
+            bodies = arm.add_arm(spec, base_pos=scene.BASE_POS)
+        else:
+            from .hand import add_hand
+            bodies = add_hand(spec, "hand")
+        _MODELS[embodiment] = (spec.compile(), list(bodies))
+    return _MODELS[embodiment]
+
+
+def _renderer(embodiment: str, model, H: int, W: int) -> CameraRenderer:
+    key = (os.getpid(), embodiment, H, W)
+    if key not in _RENDERERS:
+        _RENDERERS[key] = CameraRenderer(model, scene.CAMERA_NAME, H, W)
+    return _RENDERERS[key]
+
+
+def close_renderers() -> None:
+    """Free every cached offscreen renderer (GL context) of this process."""
+    for key in [k for k in _RENDERERS if k[0] == os.getpid()]:
+        _RENDERERS.pop(key).close()
+
+
+def build_world(seed: int, task: str | None = None, embodiment: str = "robot",
+                image_size: tuple[int, int] = DEFAULT_IMAGE_SIZE, p_optional: float = P_OPTIONAL) -> "World":
+    """A randomised scene for ``seed``: the task's objects always, others with
+    probability ``p_optional``; the robot starts in a random top-down pose."""
+    H, W = (int(s) for s in image_size)
+    if not (16 <= H <= scene.OFFSCREEN and 16 <= W <= scene.OFFSCREEN):
+        raise ValueError(f"image_size must be (H, W) with 16 <= H, W <= {scene.OFFSCREEN}, got {image_size}")
+    model, bodies = compile_model(embodiment)
+    return World(model, bodies, int(seed), get_task(task) if task else None, embodiment, (H, W), p_optional)
+
+
+class World:
+    """One scene: MjModel (shared), MjData (own), layout, camera, renderer."""
+
+    def __init__(self, model, embodiment_bodies, seed, task, embodiment, image_size, p_optional):
+        self.model, self.data = model, mujoco.MjData(model)
+        self.seed, self.task, self.embodiment, self.image_size = seed, task, embodiment, image_size
+        self.embodiment_bodies = list(embodiment_bodies)
+        self.rng = np.random.default_rng(seed)
+        self.body_names = [model.body(i).name or "world" for i in range(model.nbody)]
+        self.T_world_base = np.eye(4)
+        self.T_world_base[:3, 3] = scene.BASE_POS
+        self.n_substeps = int(round(1.0 / (CONTROL_HZ * TIMESTEP)))
+        self._ik_data = mujoco.MjData(model)
+        self._arm_qadr = [model.jnt_qposadr[model.joint(j).id] for j in arm.ARM_JOINTS] if self.is_robot else []
+        required = task.objects if task else []
+        self.layout = scene.sample_layout(self.rng, required, p_optional)
+        self.objects = {name: name for name in self.layout}
+        self._place_objects()
+        if self.is_robot:
+            self._reset_arm()
+        mujoco.mj_forward(model, self.data)
+        self.settle()
+        self.button_travel_max = self.button_travel
+        self.t = 0  # control steps taken
+
+    # ------------------------------------------------------------ layout
+    @property
+    def is_robot(self) -> bool:
+        return self.embodiment == "robot"
+
+    def _place_objects(self) -> None:
+        for i, name in enumerate(scene.OBJECTS):
+            info = scene.OBJECTS[name]
+            if name in self.layout:
+                x, y, yaw = self.layout[name]
+                pos = np.array([x, y, info.height if info.kind == "free" else 0.0])
+            else:
+                pos, yaw = scene.parking_spot(i) + [0, 0, info.height if info.kind == "free" else 0], 0.0
+            self.set_object_pose(name, pos, yaw_quat(yaw))
+
+    def set_object_pose(self, name: str, pos, quat) -> None:
+        """Place a free object (its free joint) or a static one (its mocap body)."""
+        body = self.model.body(name)
+        if self.model.body_mocapid[body.id] >= 0:
+            self.data.mocap_pos[self.model.body_mocapid[body.id]] = pos
+            self.data.mocap_quat[self.model.body_mocapid[body.id]] = quat
+            return
+        joint = self.model.joint(f"{name}_joint")
+        adr, vadr = self.model.jnt_qposadr[joint.id], self.model.jnt_dofadr[joint.id]
+        self.data.qpos[adr:adr + 7] = np.concatenate([pos, quat])
+        self.data.qvel[vadr:vadr + 6] = 0.0
+
+    def _reset_arm(self) -> None:
+        """Random top-down start pose above the workspace, fingers open."""
+        for j, v in arm.HOME.items():
+            self.data.qpos[self.model.jnt_qposadr[self.model.joint(j).id]] = v
+        start = np.array([0.22, 0.0, 0.19]) + self.rng.uniform([-0.03, -0.06, -0.02], [0.03, 0.06, 0.03])
+        R = ik.rpy_to_mat([0.0, 0.0, self.rng.uniform(-0.3, 0.3)])
+        res = self.solve_ik(start, R)
+        if not res.ok:
+            raise ik.IKError(f"start pose {start} unreachable (error {res.pos_err * 1000:.1f} mm)")
+        self.data.qpos[self._arm_qadr] = res.qpos
+        self.data.ctrl[:6] = res.qpos
+        self._set_fingers(arm.FINGER_RANGE[1])
+
+    def _set_fingers(self, x: float) -> None:
+        for name, sign in (("left_finger", 1), ("right_finger", -1)):
+            self.data.qpos[self.model.jnt_qposadr[self.model.joint(name).id]] = sign * x
+        self.data.ctrl[6] = x
+
+    def settle(self, seconds: float = 0.1) -> None:
+        """Let objects come to rest (a few physics steps, controls unchanged)."""
+        for _ in range(int(seconds / TIMESTEP)):
+            mujoco.mj_step(self.model, self.data)
+
+    # ------------------------------------------------------------ state
+    def body_pose(self, name: str):
+        """(pos (3,), quat wxyz (4,)) of body ``name`` in the world."""
+        try:
+            bid = self.model.body(name).id
+        except KeyError:
+            raise KeyError(f"no body named {name!r}; bodies: {', '.join(self.body_names)}") from None
+        return self.data.xpos[bid].copy(), self.data.xquat[bid].copy()
+
+    @property
+    def button_travel(self) -> float:
+        """How far the button cap is pressed in (m, >= 0)."""
+        return float(-self.data.qpos[self.model.jnt_qposadr[self.model.joint("button_travel").id]])
+
+    def ee_pose(self) -> np.ndarray:
+        """Proprioception q (7,): pinch position and roll/pitch/yaw in the base frame, gripper closedness."""
+        if not self.is_robot:
+            raise ValueError("ee_pose: the human embodiment has no proprioception")
+        sid = self.model.site("pinch").id
+        pos = self.data.site_xpos[sid] - self.T_world_base[:3, 3]
+        rpy = ik.mat_to_rpy(self.data.site_xmat[sid])
+        g = arm.finger_to_gripper(self.data.qpos[self.model.jnt_qposadr[self.model.joint("left_finger").id]])
+        return np.concatenate([pos, rpy, [g]])
+
+    def in_contact(self, body_a: str, bodies_b) -> bool:
+        """True if any geom of ``body_a`` touches a geom of a body in ``bodies_b``."""
+        a = self.model.body(body_a).id
+        b = {self.model.body(n).id for n in bodies_b}
+        gb = self.model.geom_bodyid
+        for c in self.data.contact[: self.data.ncon]:
+            pair = (gb[c.geom1], gb[c.geom2])
+            if (pair[0] == a and pair[1] in b) or (pair[1] == a and pair[0] in b):
+                return True
+        return False
+
+    # ------------------------------------------------------------ control
+    def solve_ik(self, pos_base, R_base, strict: bool = False) -> ik.IKResult:
+        """IK for the pinch site to a pose in the base frame (scratch data, current q as start).
+        ``strict=True`` raises IKError for an unreachable target."""
+        self._ik_data.qpos[:] = self.data.qpos
+        res = ik.solve_ik(self.model, self._ik_data, "pinch", arm.ARM_JOINTS,
+                          np.asarray(pos_base) + self.T_world_base[:3, 3], R_base)
+        if strict and not res.ok:
+            raise ik.IKError(f"target {np.round(pos_base, 3)} (base frame) is unreachable: "
+                             f"closest is {res.pos_err * 1000:.1f} mm / {np.degrees(res.rot_err):.1f} deg away")
+        return res
+
+    def step(self, action=None) -> None:
+        """One control period (1/5 s). Robot: execute ``action`` (7,) via IK and the
+        servos (``None`` holds the current targets). Human: physics only."""
+        if action is not None:
+            if not self.is_robot:
+                raise ValueError("step(action): the human embodiment takes no actions")
+            pos, R = ik.action_target(self.ee_pose(), action)
+            self.last_ik = self.solve_ik(pos, R)
+            q_from, q_to = self.data.ctrl[:6].copy(), self.last_ik.qpos
+            self.data.ctrl[6] = arm.gripper_to_finger(ik.clip_action(action)[6])
+        ramp = self.n_substeps // 2
+        for k in range(self.n_substeps):
+            if action is not None and k < ramp:
+                self.data.ctrl[:6] = q_from + (q_to - q_from) * (k + 1) / ramp
+            mujoco.mj_step(self.model, self.data)
+            self.button_travel_max = max(self.button_travel_max, self.button_travel)
+        self.t += 1
+
+    # ------------------------------------------------------------ camera
+    @property
+    def K(self) -> np.ndarray:
+        """(3, 3) pinhole intrinsics of the rendered image (square pixels)."""
+        H, W = self.image_size
+        fovy = np.radians(self.model.cam_fovy[self.model.camera(scene.CAMERA_NAME).id])
+        f = 0.5 * H / np.tan(0.5 * fovy)
+        return np.array([[f, 0, (W - 1) / 2], [0, f, (H - 1) / 2], [0, 0, 1.0]])
+
+    @property
+    def T_world_cam(self) -> np.ndarray:
+        """(4, 4) camera-to-world, OpenCV axes (MuJoCo's camera y, z flipped)."""
+        cid = self.model.camera(scene.CAMERA_NAME).id
+        T = np.eye(4)
+        T[:3, :3] = self.data.cam_xmat[cid].reshape(3, 3) @ np.diag([1.0, -1.0, -1.0])
+        T[:3, 3] = self.data.cam_xpos[cid]
+        return T
+
+    def project(self, points_world):
+        """World points (N, 3) -> (uv (N, 2) pixels, z (N,) camera depth)."""
+        p = np.asarray(points_world, dtype=float)
+        if p.ndim != 2 or p.shape[1] != 3:
+            raise ValueError(f"points_world must have shape (N, 3), got {p.shape}")
+        T_cam_world = np.linalg.inv(self.T_world_cam)
+        pc = p @ T_cam_world[:3, :3].T + T_cam_world[:3, 3]  # (N, 3) in the camera frame
+        uv = pc[:, :2] / pc[:, 2:3] * np.diag(self.K)[:2] + self.K[:2, 2]  # (N, 2)
+        return uv, pc[:, 2]
+
+    def render(self) -> dict:
+        """rgb (H, W, 3) uint8, depth (H, W) float32 metres, seg_body (H, W) int16 (see render.py)."""
+        return _renderer(self.embodiment, self.model, *self.image_size).render(self.data)
+
+    def embodiment_mask(self, seg_body) -> np.ndarray:
+        """(H, W) bool: pixels that show the arm+gripper or the hand."""
+        ids = [self.model.body(n).id for n in self.embodiment_bodies]
+        return np.isin(seg_body, ids)
+
+    def close(self) -> None:
+        """Drop this world's data (the shared renderer stays cached; see close_renderers)."""
+        self.data = None
+
+
+def yaw_quat(yaw: float) -> np.ndarray:
+    """Quaternion (w, x, y, z) of a rotation by ``yaw`` about world z."""
+    return np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
