@@ -195,3 +195,21 @@ def test_unknown_or_unsupported_task_names_supported_ones():
     robot_world = build_world(0, "red_cube_on_plate", embodiment="robot", image_size=(32, 32))
     with pytest.raises(ValueError, match="embodiment='human'"):
         HumanDemonstrator(robot_world, "red_cube_on_plate", np.random.default_rng(0))
+
+
+def test_record_save_load_human_episode(tmp_path):
+    """End to end through the world's recorder and the episode file contract."""
+    from minimotovla.episode import load_episode, save_episode
+    from minimotovla.sim import build_world
+    from minimotovla.sim.record import record_episode
+
+    world = build_world(2, "push_button", embodiment="human", image_size=(48, 48))
+    demo = HumanDemonstrator(world, "push_button", np.random.default_rng(2))
+    ep = record_episode(world, demo, max_steps=demo.n_steps)
+    assert ep.T == demo.n_steps + 1  # frame 0 plus one per control step; done() exactly at n_steps
+    ep = load_episode(save_episode(ep, tmp_path / "ep.npz"))
+    assert ep.success and ep.embodiment == "human" and ep.q is None and ep.actions is None
+    assert "hand" in ep.embodiment_bodies and "hand_index_2" in ep.embodiment_bodies
+    assert ep.mask.any(axis=(1, 2)).mean() > 0.9  # the hand is in view in (almost) every frame
+    hand = ep.body_names.index("hand")
+    np.testing.assert_allclose(ep.body_pos[1:, hand], _run("push_button", 2)[2], atol=1e-12)  # same path

@@ -48,8 +48,8 @@ POINT = np.array([0.0, 1.0, 1.0, 1.0, 0.7])       # index finger out, others cur
 class HumanConfig:
     """How the person moves (lengths in metres, times in seconds, angles in radians)."""
 
-    mean_speed: float = 0.16            # mean hand speed of a move (its min-jerk peak is 1.875x this)
-    speed_range: tuple = (0.6, 1.5)     # per-episode pace factor: slower or faster than the robot
+    mean_speed: float = 0.15            # mean hand speed of a move (its min-jerk peak is 1.875x this)
+    speed_range: tuple = (0.7, 1.4)     # per-episode pace factor (the robot expert: 0.15-0.23 m/s, constant)
     segment_spread: float = 0.15        # +- relative variation of each move's duration
     min_move: float = 0.4               # shortest move (s)
     finger_time: float = 0.45           # time to close or open the fingers (s), >= one control step
@@ -58,8 +58,8 @@ class HumanConfig:
     jitter_rot: float = 0.02            # tremor amplitude per axis (rad)
     jitter_band: tuple = (0.3, 1.5)     # tremor frequencies (Hz)
     sector_half: float = np.radians(40)  # half-width of the sector the arm comes from
-    reach_from: float = 0.30            # horizontal start/end distance of the hand from the first object
-    rest_height: float = 0.20           # palm height above the table at start and end
+    reach_from: float = 0.22            # horizontal start/end distance of the hand from the first object
+    rest_height: float = 0.18           # palm height above the table at start and end
     hover: float = 0.08                 # pre-grasp / pre-press height above the contact pose
     carry_height: float = 0.10          # object bottom above the table top while carried
     grasp_pitch: tuple = (0.45, 0.75)   # fingers tilted down while grasping
@@ -70,7 +70,8 @@ class HumanConfig:
     place_noise: float = 0.004          # how far from the target centre things are put (m, per axis)
     clearance: float = 0.004            # gap under the object when it is released
     press_extra: float = 0.004          # how far past the cap's full travel the fingertip pushes
-    settle: float = 0.6                 # time after the last move before done() (s)
+    settle: float = 0.4                 # time after the last move before done() (s)
+    max_seconds: float = 8.6            # longest episode (s, settle included); slow paths are sped up to fit
 
 
 def min_jerk(p0, p1, s):
@@ -143,6 +144,7 @@ class Waypoint:
     curl: np.ndarray      # (5,) finger closure in [0, 1] (index, middle, ring, little, thumb)
     duration: float       # seconds the move to here takes (0 for the first waypoint)
     event: str = ""       # "grasp" or "release", fired once the waypoint is reached
+    still: bool = False   # the palm does not move (fingers only): its timing is fixed
 
 
 class Tremor:
@@ -209,7 +211,16 @@ class _PathBuilder:
     def still(self, seconds: float, curl=None, event: str = "") -> None:
         """Keep the palm where it is for ``seconds`` (fingers moving to ``curl``)."""
         curl = self.last.curl if curl is None else np.asarray(curl, float)
-        self.waypoints.append(Waypoint(self.last.pos, self.last.quat, curl, seconds, event))
+        self.waypoints.append(Waypoint(self.last.pos, self.last.quat, curl, seconds, event, still=True))
+
+    def fit(self, seconds: float) -> None:
+        """Speed every move up by one factor if the path would take longer than ``seconds``."""
+        total = sum(w.duration for w in self.waypoints)
+        fixed = sum(w.duration for w in self.waypoints if w.still)
+        if total > seconds:
+            k = max(seconds - fixed, 1e-3) / (total - fixed)
+            for w in self.waypoints:
+                w.duration *= 1.0 if w.still else k
 
 
 def supported_tasks() -> list[str]:
@@ -292,7 +303,9 @@ def plan_path(world, task: Task, rng: np.random.Generator, cfg: HumanConfig = Hu
         _plan_press(world, task, build, rng, cfg, hand, shoulder, roll)
     else:
         _plan_pick_place(world, task, build, rng, cfg, hand, shoulder, roll)
-    build.move(rest.pos + np.append(rng.normal(0, 0.02, 2), 0.0), rest.quat, OPEN)  # back to rest
+    away = 0.5 * (build.last.pos + rest.pos) + np.append(rng.normal(0, 0.02, 2), 0.0)
+    build.move(away, rest.quat, OPEN)  # withdraw, half way back to where it came from
+    build.fit(cfg.max_seconds - cfg.settle)
     return HumanPath(build.waypoints, Tremor(rng, cfg.jitter_pos, cfg.jitter_band),
                      Tremor(rng, cfg.jitter_rot, cfg.jitter_band))
 
@@ -404,6 +417,11 @@ class HumanDemonstrator:
                 self._release(world)
         if self._carry is not None:
             self._hold(world, pos, quat)
+
+    @property
+    def n_steps(self) -> int:
+        """Control steps until ``done`` (a recorder's ``max_steps`` must be at least this)."""
+        return int(np.ceil((self.path.duration + self.cfg.settle) * CONTROL_HZ - 1e-9))
 
     def done(self, world, t: int) -> bool:
         """True once the path is over and things had ``settle`` seconds to come to rest."""
