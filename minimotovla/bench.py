@@ -1,0 +1,174 @@
+"""``python -m minimotovla bench``: speed figures of the model, as JSON and as a table.
+
+- parameter counts of the tiny, classroom and paper presets (the paper one is
+  built on the meta device: no memory is allocated);
+- latency of one full action-chunk sample (VLM + 10 Euler steps) with and
+  without the KV cache, and their ratio; the VLM pass and one predictor step;
+- training throughput (samples/s) of a stage-1 step (flow-matching loss on
+  point-cloud chunks, the whole VLA, AdamW) and of a stage-0 step, and the
+  fraction of the machine's measured float32 matmul FLOP rate they reach
+  (FLOPs counted by ``torch.utils.flop_counter``).
+
+Timings are medians after a warm-up, with ``torch.set_num_threads(--threads)``.
+On a shared machine they are noisy: run it at a quiet moment, and compare
+figures only from the same machine.
+"""
+from __future__ import annotations
+
+import json
+import platform
+import statistics
+import time
+
+import torch
+
+from . import flow
+from .model import MotoVLA, io_shapes, model_config, parameter_table
+from .utils import atomic_write_text
+
+PROMPT = "put the red cube on the plate"
+RENDER_HW = (192, 192)  # image size handed to the model (resized inside to the ViT's input)
+
+
+def _median_ms(fn, repeats: int, warmup: int = 3) -> dict:
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        times.append((time.perf_counter() - t) * 1e3)
+    times.sort()
+    return {"median_ms": statistics.median(times), "min_ms": times[0], "p90_ms": times[int(0.9 * (len(times) - 1))]}
+
+
+def matmul_flops(n: int = 512, repeats: int = 20) -> float:
+    """Measured float32 matmul rate (FLOP/s): best of ``repeats`` (n x n) @ (n x n)."""
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    t = _median_ms(lambda: a @ b, repeats)
+    return 2 * n ** 3 / (t["min_ms"] / 1e3)
+
+
+def _inputs(model, tok, B: int, kind: str = "points", seed: int = 0):
+    g = torch.Generator().manual_seed(seed)
+    tokens, valid = tok.encode_prefix([PROMPT] * B)
+    image = torch.rand(B, 3, *RENDER_HW, generator=g)
+    s_shape, e_shape = io_shapes(kind, model.cfg.predictor)
+    return image, tokens, valid, torch.randn(B, *s_shape, generator=g), e_shape
+
+
+def sampling_latency(model, tok, repeats: int) -> dict:
+    image, tokens, valid, state, _ = _inputs(model, tok, 1)
+    with torch.inference_mode():
+        cached = _median_ms(lambda: model.sample(image, tokens, valid, state, use_cache=True), repeats)
+        uncached = _median_ms(lambda: model.sample(image, tokens, valid, state, use_cache=False), repeats)
+        prefix = _median_ms(lambda: model.encode_prefix(image, tokens, valid), repeats)
+        h = model.encode_prefix(image, tokens, valid)
+        x = torch.randn(1, model.cfg.predictor.chunk, *io_shapes("points", model.cfg.predictor)[1])
+        step = _median_ms(lambda: model.velocity(h, state, x, torch.zeros(1)), repeats)
+    return {"cached_ms": cached["median_ms"], "uncached_ms": uncached["median_ms"],
+            "ratio": cached["median_ms"] / uncached["median_ms"], "cached_p90_ms": cached["p90_ms"],
+            "vlm_prefix_ms": prefix["median_ms"], "predictor_step_ms": step["median_ms"]}
+
+
+def _stage1_step(model, opt, batch):
+    image, tokens, valid, state, x = batch
+    loss = flow.flow_matching_loss(lambda x_tau, tau: model.velocity_joint(image, tokens, valid, state, x_tau, tau), x)
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    opt.step()
+
+
+def _stage0_step(model, opt, batch):
+    from .train import stage0_loss
+
+    loss = stage0_loss(model.vlm, *batch)
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    opt.step()
+
+
+def _stage0_batch(tok, B):
+    prompts = ["detect red cube", "is there a cup", "list objects", "detect button"] * (B // 4 + 1)
+    answers = ["<loc0010><loc0020><loc0014><loc0024> red cube", "no", "red cube ; plate ; button",
+               "<loc0030><loc0010><loc0036><loc0018> button"] * (B // 4 + 1)
+    return (torch.rand(B, 3, 96, 96), *tok.encode_qa(prompts[:B], answers[:B]))
+
+
+def training_throughput(model, tok, B: int, repeats: int, peak: float) -> dict:
+    from torch.utils.flop_counter import FlopCounterMode
+
+    image, tokens, valid, state, e_shape = _inputs(model, tok, B)
+    s1 = (image, tokens, valid, state, torch.randn(B, model.cfg.predictor.chunk, *e_shape))
+    s0 = _stage0_batch(tok, B)
+    out = {}
+    for name, step, batch in (("stage1", _stage1_step, s1), ("stage0", _stage0_step, s0)):
+        opt = torch.optim.AdamW(model.parameters(), lr=1e-5)
+        with FlopCounterMode(display=False) as fc:
+            step(model, opt, batch)
+        t = _median_ms(lambda: step(model, opt, batch), repeats, warmup=2)
+        flops = fc.get_total_flops()
+        out[name] = {"batch": B, "samples_per_s": B / (t["median_ms"] / 1e3), "step_ms": t["median_ms"],
+                     "gflop_per_step": flops / 1e9, "fraction_of_matmul_peak": flops / (t["median_ms"] / 1e3) / peak}
+    return out
+
+
+def run_bench(preset: str = "classroom", threads: int = 2, repeats: int = 20, batch: int = 16) -> dict:
+    from .tokenizer import build_tokenizer
+
+    torch.set_num_threads(threads)
+    torch.manual_seed(0)
+    tok = build_tokenizer()
+    params = {name: parameter_table(model_config(name, None if name == "paper" else len(tok)))
+              for name in ("tiny", "classroom", "paper")}
+    model = MotoVLA(model_config(preset, len(tok))).eval()
+    peak = matmul_flops()
+    latency = sampling_latency(model, tok, repeats)
+    model.train()
+    throughput = training_throughput(model, tok, batch, max(5, repeats // 4), peak)
+    return {"preset": preset, "threads": threads, "machine": f"{platform.machine()} {platform.processor()}".strip(),
+            "torch": torch.__version__, "parameters": params, "matmul_gflops": peak / 1e9,
+            "sampling": latency, "training": throughput,
+            "targets": {"cached_ms_below": 30.0, "ratio_below": 0.35,
+                        "cached_ok": latency["cached_ms"] < 30.0, "ratio_ok": latency["ratio"] < 0.35}}
+
+
+def format_table(r: dict) -> str:
+    lines = [f"minimotovla bench  (preset {r['preset']}, {r['threads']} threads, torch {r['torch']})", "",
+             f"{'parameters':<24}{'tiny':>14}{'classroom':>14}{'paper':>16}"]
+    for part in r["parameters"]["tiny"]:
+        lines.append(f"  {part:<22}" + "".join(f"{r['parameters'][p][part]:>{w},}"
+                                               for p, w in (("tiny", 14), ("classroom", 14), ("paper", 16))))
+    s, t = r["sampling"], r["targets"]
+    lines += ["", "sampling one chunk (batch 1, VLM + 10 Euler steps)",
+              f"  with KV cache          {s['cached_ms']:8.2f} ms   (target < {t['cached_ms_below']:.0f} ms: "
+              f"{'ok' if t['cached_ok'] else 'MISSED'}; p90 {s['cached_p90_ms']:.2f} ms)",
+              f"  without KV cache       {s['uncached_ms']:8.2f} ms",
+              f"  ratio cached/uncached  {s['ratio']:8.3f}      (target < {t['ratio_below']}: "
+              f"{'ok' if t['ratio_ok'] else 'MISSED'})",
+              f"  VLM prefix pass        {s['vlm_prefix_ms']:8.2f} ms;  one predictor step {s['predictor_step_ms']:.2f} ms",
+              "", f"training throughput (matmul peak measured: {r['matmul_gflops']:.1f} GFLOP/s)"]
+    for name, d in r["training"].items():
+        lines.append(f"  {name}: {d['samples_per_s']:7.1f} samples/s (batch {d['batch']}, {d['step_ms']:.0f} ms/step, "
+                     f"{d['gflop_per_step']:.2f} GFLOP/step, {d['fraction_of_matmul_peak']:.1%} of matmul peak)")
+    return "\n".join(lines)
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("--preset", default="classroom", help="model preset to time (tiny, classroom)")
+    parser.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2)")
+    parser.add_argument("--repeats", type=int, default=20, help="timed repetitions per figure")
+    parser.add_argument("--batch", type=int, default=16, help="training batch size")
+    parser.add_argument("--json", default=None, help="also write the JSON here")
+
+
+def main(args) -> int:
+    if args.preset == "paper":
+        raise SystemExit("error: the paper preset is counted, not timed (it needs ~13 GB); use classroom")
+    r = run_bench(args.preset, args.threads, args.repeats, args.batch)
+    print(format_table(r))
+    print()
+    print(json.dumps(r, indent=1))
+    if args.json:
+        atomic_write_text(args.json, json.dumps(r, indent=1))
+    return 0

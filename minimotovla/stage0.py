@@ -1,0 +1,283 @@
+"""Stage 0: toy vision-language data over rendered scenes, and its accuracy metrics.
+
+PaliGemma arrives pretrained on web data; here "stage 0" stands in for that.
+Scenes come from ``build_world(seed)`` (objects present or absent per seed).
+Every scene yields three kinds of question, PaliGemma-style:
+
+=======================  ==============================================================
+prompt                   answer
+=======================  ==============================================================
+``detect red cube``      ``<locY0><locX0><locY1><locX1> red cube`` (box of its visible pixels)
+``is there a cup``       ``yes`` / ``no``
+``list objects``         ``red cube ; plate ; button`` (visible objects, table order)
+=======================  ==============================================================
+
+Every object of the world (cup and button included, though no demonstration
+uses the cup) appears in the questions. Boxes come from the renderer's
+segmentation, so "visible" means at least ``MIN_PIXELS`` pixels of the
+render; objects on the table but hidden (e.g. behind the arm) are left out
+of the questions rather than answered wrongly.
+
+Seeds: training scenes ``TRAIN_SEED_START + i``, held-out scenes
+``HELDOUT_SEED_START + i``; both far from the dataset seeds (below
+``sim.EVAL_SEED_START`` = 1e6) and from the evaluation seeds (1e6 upwards,
+a few thousand at most).
+
+Rendered scenes are cached in ``outputs_root()/stage0/<preset>/<split>_<S>px.npz``.
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from .presets import pick
+from .utils import atomic_path, outputs_root
+
+TRAIN_SEED_START = 3_000_000    # stage-0 training scenes
+HELDOUT_SEED_START = 3_500_000  # stage-0 held-out scenes (accuracy report)
+MIN_PIXELS = 12                 # visible pixels (at the render size) for an object to count as present
+KINDS = ("detect", "exists", "list")
+KIND_WEIGHTS = (0.5, 0.3, 0.2)  # how often each question kind is drawn in training
+
+# preset -> scenes, steps, batch, learning rate
+STAGE0 = {
+    "tiny": dict(n_train=6, n_heldout=4, steps=3, batch=8, lr=1e-3),
+    "smoke": dict(n_train=48, n_heldout=16, steps=15, batch=16, lr=1e-3),
+    "classroom": dict(n_train=1500, n_heldout=200, steps=2500, batch=32, lr=1e-3),
+}
+
+
+def stage0_settings(preset: str | None = None) -> dict:
+    return dict(pick(STAGE0, preset))
+
+
+def object_names() -> list[str]:
+    """Every object of the world, in the table's order (``sim.scene.OBJECTS``)."""
+    from .sim.scene import OBJECTS
+
+    return list(OBJECTS)
+
+
+def words(obj: str) -> str:
+    """``red_cube`` -> ``red cube``."""
+    return obj.replace("_", " ")
+
+
+def template_texts() -> list[str]:
+    """Every prompt and answer word stage 0 can produce (for the tokenizer)."""
+    names = [words(o) for o in object_names()]
+    return ([f"detect {n}" for n in names] + [f"is there a {n}" for n in names]
+            + ["list objects", "yes no ;"] + names)
+
+
+# ----------------------------------------------------------------------------- scenes
+def _object_masks(world, seg_body) -> dict[str, np.ndarray]:
+    """(H, W) bool mask of every object's visible pixels (its body and child bodies)."""
+    root = world.model.body_rootid
+    body_root = np.where(seg_body >= 0, root[np.clip(seg_body, 0, None)], -1)
+    return {o: body_root == world.model.body(o).id for o in object_names()}
+
+
+def render_scene(seed: int, render_size=(192, 192)) -> dict:
+    """One scene: rgb (H, W, 3) uint8; per object: on the table, visible pixels, box (y0, x0, y1, x1)
+    and projected centre (y, x), both in [0, 1] of the image."""
+    from .sim import build_world
+
+    world = build_world(seed, image_size=render_size)
+    obs = world.render()
+    H, W = render_size
+    names = object_names()
+    boxes, pixels = np.zeros((len(names), 4), np.float32), np.zeros(len(names), np.int32)
+    for i, mask in enumerate(_object_masks(world, obs["seg_body"]).values()):
+        ys, xs = np.nonzero(mask)
+        pixels[i] = len(ys)
+        if len(ys):
+            boxes[i] = [ys.min() / H, xs.min() / W, (ys.max() + 1) / H, (xs.max() + 1) / W]
+    on_table = np.array([o in world.objects for o in names])
+    uv, _ = world.project(np.stack([world.body_pose(o)[0] for o in names]))      # (O, 2) pixels (u, v)
+    centres = np.stack([uv[:, 1] / H, uv[:, 0] / W], 1).astype(np.float32)      # (O, 2) (y, x) in [0, 1]
+    world.close()
+    return {"rgb": obs["rgb"], "on_table": on_table, "pixels": pixels, "boxes": boxes, "centres": centres}
+
+
+def render_scenes(seeds, image_size: int, render_size=(192, 192), progress: bool = True) -> dict:
+    """Render ``seeds`` and resize the images to the VLM input (as :func:`model.preprocess_image` does)."""
+    from tqdm import tqdm
+
+    out = {k: [] for k in ("rgb", "on_table", "pixels", "boxes", "centres")}
+    for s in tqdm(list(seeds), desc="stage-0 scenes", disable=not progress, leave=False):
+        scene = render_scene(int(s), render_size)
+        for k in out:
+            out[k].append(scene[k])
+    rgb = torch.from_numpy(np.stack(out["rgb"])).permute(0, 3, 1, 2).float() / 255.0   # (N, 3, H, W)
+    small = F.interpolate(rgb, size=(image_size, image_size), mode="bilinear", antialias=True, align_corners=False)
+    out["rgb"] = (small.clamp(0, 1) * 255).round().byte().permute(0, 2, 3, 1).numpy()    # (N, S, S, 3)
+    out = {k: np.stack(v) if k != "rgb" else v for k, v in out.items()}
+    out["seeds"] = np.asarray(list(seeds), np.int64)
+    out["render_size"] = np.asarray(render_size, np.int64)
+    return out
+
+
+def load_scenes(split: str, preset: str | None = None, image_size: int = 96, root=None,
+                progress: bool = True) -> dict:
+    """The cached scenes of ``split`` (``train`` or ``heldout``) for ``preset``, rendered if missing."""
+    if split not in ("train", "heldout"):
+        raise ValueError(f"split must be 'train' or 'heldout', got {split!r}")
+    settings = stage0_settings(preset)
+    n, start = (settings["n_train"], TRAIN_SEED_START) if split == "train" else \
+        (settings["n_heldout"], HELDOUT_SEED_START)
+    seeds = np.arange(start, start + n)
+    path = (root or outputs_root()) / "stage0" / (preset or "default") / f"{split}_{image_size}px.npz"
+    if path.exists():
+        try:
+            with np.load(path) as f:
+                cached = {k: f[k] for k in f.files}
+            if np.array_equal(cached["seeds"], seeds) and cached["rgb"].shape[1] == image_size:
+                return cached
+        except (OSError, ValueError, KeyError, EOFError):
+            pass                                                  # corrupt or stale: render again
+    scenes = render_scenes(seeds, image_size, progress=progress)
+    with atomic_path(path) as tmp:
+        np.savez_compressed(tmp, **scenes)
+    return scenes
+
+
+# ----------------------------------------------------------------------------- questions
+def box_to_answer(box, n_loc: int) -> str:
+    """Box (y0, x0, y1, x1) in [0, 1] -> four location tokens (bin = floor(v K), clipped)."""
+    from .tokenizer import loc_token
+
+    bins = np.clip(np.floor(np.asarray(box) * n_loc), 0, n_loc - 1).astype(int)
+    return "".join(loc_token(b) for b in bins)
+
+
+def questions(scenes: dict, i: int, n_loc: int) -> list[tuple[str, str, str, int]]:
+    """Every unambiguous (kind, prompt, answer, object index) of scene ``i``."""
+    names, out = object_names(), []
+    visible = scenes["pixels"][i] >= MIN_PIXELS
+    ambiguous = scenes["on_table"][i] & ~visible            # on the table but (nearly) hidden
+    for j, name in enumerate(names):
+        if visible[j]:
+            out.append(("detect", f"detect {words(name)}", f"{box_to_answer(scenes['boxes'][i, j], n_loc)} "
+                        f"{words(name)}", j))
+        if not ambiguous[j]:
+            out.append(("exists", f"is there a {words(name)}", "yes" if visible[j] else "no", j))
+    if not ambiguous.any():
+        out.append(("list", "list objects", " ; ".join(words(names[j]) for j in np.nonzero(visible)[0]), -1))
+    return out
+
+
+def sample_batch(scenes: dict, tok, batch: int, rng: np.random.Generator):
+    """A training batch: images (B, 3, S, S) in [0, 1] and tokens, ar, valid, targets (B, T)."""
+    prompts, answers, idx = [], [], []
+    while len(prompts) < batch:
+        i = int(rng.integers(len(scenes["seeds"])))
+        kind = KINDS[rng.choice(len(KINDS), p=KIND_WEIGHTS)]
+        qs = [q for q in questions(scenes, i, tok.n_loc) if q[0] == kind]
+        if qs:
+            _, p, a, _ = qs[int(rng.integers(len(qs)))]
+            prompts.append(p), answers.append(a), idx.append(i)
+    images = torch.from_numpy(scenes["rgb"][idx]).permute(0, 3, 1, 2).float() / 255.0  # (B, 3, S, S)
+    return (images, *tok.encode_qa(prompts, answers))
+
+
+# ----------------------------------------------------------------------------- decoding and metrics
+@torch.no_grad()
+def greedy_answers(vlm, tok, images, prompts: list[str], max_new: int, batch: int = 64) -> list[list[int]]:
+    """Greedy decoding of answers (ids, without ``<eos>``) for ``prompts`` about ``images`` (B, 3, S, S)."""
+    out = []
+    for s in range(0, len(prompts), batch):
+        out += _greedy(vlm, tok, images[s:s + batch], prompts[s:s + batch], max_new)
+    return out
+
+
+def _greedy(vlm, tok, images, prompts, max_new):
+    tokens, valid = tok.encode_prefix(prompts)
+    ar = torch.zeros_like(tokens)
+    B = len(prompts)
+    lengths, answers, done = valid.sum(1), [[] for _ in range(B)], torch.zeros(B, dtype=torch.bool)
+    for _ in range(max_new):
+        logits = vlm(images, tokens, ar, valid)                        # (B, T, V)
+        nxt = logits[torch.arange(B), lengths - 1].argmax(-1)          # (B,)
+        for b in range(B):
+            if not done[b]:
+                done[b] = bool(nxt[b] == tok.eos_id)
+                if not done[b]:
+                    answers[b].append(int(nxt[b]))
+        if done.all():
+            break
+        tokens = torch.cat([tokens, torch.full((B, 1), tok.pad_id)], 1)
+        valid = torch.cat([valid, torch.zeros(B, 1, dtype=torch.bool)], 1)
+        ar = torch.cat([ar, torch.ones(B, 1, dtype=torch.long)], 1)
+        tokens[torch.arange(B), lengths], valid[torch.arange(B), lengths], ar[torch.arange(B), lengths] = nxt, True, 1
+        lengths = lengths + 1
+    return answers
+
+
+def parse_box(ids, tok):
+    """The first four location tokens of an answer -> box (y0, x0, y1, x1) in [0, 1] (bin centres), or None."""
+    locs = [int(i) - tok.loc0 for i in ids if tok.is_loc(i)][:4]
+    return None if len(locs) < 4 else (np.asarray(locs, np.float64) + 0.5) / tok.n_loc
+
+
+def box_iou(a, b) -> float:
+    ih = max(0.0, min(a[2], b[2]) - max(a[0], b[0]))
+    iw = max(0.0, min(a[3], b[3]) - max(a[1], b[1]))
+    inter = ih * iw
+    union = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter
+    return inter / union if union > 0 else 0.0
+
+
+def evaluate(vlm, tok, scenes: dict, max_list_len: int = 32) -> dict:
+    """Accuracy on ``scenes`` (held-out): detection centre error (pixels of the VLM input and
+    of the render), box IoU, yes/no accuracy, object-list exact match and F1."""
+    was_training = vlm.training
+    vlm.eval()
+    qs = [(i, *q) for i in range(len(scenes["seeds"])) for q in questions(scenes, i, tok.n_loc)]
+    images = torch.from_numpy(scenes["rgb"]).permute(0, 3, 1, 2).float() / 255.0
+    res = {}
+    for kind, max_new in (("detect", 8), ("exists", 2), ("list", max_list_len)):
+        sub = [q for q in qs if q[1] == kind]
+        preds = greedy_answers(vlm, tok, images[[q[0] for q in sub]], [q[2] for q in sub], max_new)
+        res[kind] = (sub, preds)
+    vlm.train(was_training)
+    return {**_detect_metrics(*res["detect"], tok, scenes), **_exists_metrics(*res["exists"], tok),
+            **_list_metrics(*res["list"], tok), "n_scenes": int(len(scenes["seeds"]))}
+
+
+def _detect_metrics(sub, preds, tok, scenes):
+    S, R = scenes["rgb"].shape[1], int(scenes["render_size"][0])
+    errs, ious, missing = [], [], 0
+    for (i, _, _, _, j), ids in zip(sub, preds):
+        box = parse_box(ids, tok)
+        if box is None:
+            missing += 1
+            continue
+        true = scenes["boxes"][i, j]
+        centre_err = np.hypot((box[0] + box[2] - true[0] - true[2]) / 2, (box[1] + box[3] - true[1] - true[3]) / 2)
+        errs.append(centre_err)
+        ious.append(box_iou(box, true))
+    errs = np.asarray(errs) if errs else np.full(1, np.nan)
+    return {"detect_n": len(sub), "detect_no_box": missing,
+            "detect_centre_err_px": float(np.mean(errs) * S), "detect_centre_err_median_px": float(np.median(errs) * S),
+            "detect_centre_err_render_px": float(np.mean(errs) * R),
+            "detect_iou": float(np.mean(ious)) if ious else float("nan"),
+            "detect_iou50": float(np.mean(np.asarray(ious) > 0.5)) if ious else float("nan")}
+
+
+def _exists_metrics(sub, preds, tok):
+    ok = [tok.decode(ids) == ans for (_, _, _, ans, _), ids in zip(sub, preds)]
+    return {"exists_n": len(sub), "exists_acc": float(np.mean(ok)) if ok else float("nan")}
+
+
+def _list_metrics(sub, preds, tok):
+    exact, f1s = [], []
+    for (_, _, _, ans, _), ids in zip(sub, preds):
+        true = set(s.strip() for s in ans.split(";") if s.strip())
+        got = set(s.strip() for s in tok.decode(ids).split(";") if s.strip())
+        exact.append(true == got)
+        tp = len(true & got)
+        f1s.append(1.0 if not true and not got else 2 * tp / max(1, len(true) + len(got)))
+    return {"list_n": len(sub), "list_exact": float(np.mean(exact)) if exact else float("nan"),
+            "list_f1": float(np.mean(f1s)) if f1s else float("nan")}
