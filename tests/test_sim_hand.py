@@ -83,13 +83,15 @@ def test_hand_compiles_with_textured_visual_bodies():
     hand_geoms = [g for g in range(model.ngeom) if model.body(model.geom_bodyid[g]).name in bodies]
     assert len(hand_geoms) >= 13  # palm, wrist, forearm, 10 phalanges (+ the press pad)
     assert all(model.geom_contype[g] == 0 and model.geom_conaffinity[g] == 0 for g in hand_geoms)
-    mat = model.material("hand_skin")
-    tex = model.tex(model.mat_texid[mat.id, mujoco.mjtTextureRole.mjTEXROLE_RGB])
-    assert all(model.geom_matid[g] == mat.id for g in hand_geoms)
-    pixels = model.tex_data[tex.adr[0]: tex.adr[0] + tex.height[0] * tex.width[0] * 3].reshape(-1, 3)
-    assert pixels.std(0).min() > 8  # textured, not flat
-    red, green, blue = pixels.mean(0)
-    assert red > green > blue  # skin-coloured
+    images = []
+    for g in hand_geoms:
+        tex = model.tex(model.mat_texid[model.geom_matid[g], mujoco.mjtTextureRole.mjTEXROLE_RGB])
+        images.append(model.tex_data[tex.adr[0]: tex.adr[0] + tex.height[0] * tex.width[0] * 3].reshape(-1, 3))
+        assert images[-1].std(0).min() > 8, "textured, not flat"
+        red, green, blue = images[-1].mean(0)
+        assert red > green > blue, "skin-coloured"
+    patterns = {img.tobytes() for img in images}
+    assert len(patterns) >= len(hand_geoms) - 1  # every part its own pattern (the press pad shares one)
     with pytest.raises(TypeError, match="MjSpec"):
         hand_lib.add_hand("not a spec")
 

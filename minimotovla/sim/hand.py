@@ -32,7 +32,8 @@ contact and its spring joint really travels.
 Texture. A point tracker (Lucas-Kanade) cannot lock onto flat colour, and real
 skin is not flat, so every hand geom wears a procedural skin texture
 (:func:`skin_texture`): blotchy speckle, darker crease stripes and small
-freckle marks, generated in code and added to the spec as a MuJoCo cube texture.
+freckle marks, generated in code and added to the spec as a MuJoCo cube
+texture, one tone for the hand and a different pattern for every geom.
 """
 from __future__ import annotations
 
@@ -59,7 +60,8 @@ class HandConfig:
     thumb_len: tuple = (0.040, 0.034)            # thumb segments (proximal, distal)
     thumb_radius: float = 0.0095                 # thumb capsule radius
     forearm_len: float = 0.26                    # wrist to elbow, along -x
-    forearm_radius: float = 0.027                # forearm capsule radius (near the wrist)
+    forearm_radius: float = 0.025                # forearm capsule radius (near the wrist)
+    forearm_pieces: int = 5                      # the forearm is drawn as this many capsules in a row
     curl_max: tuple = (1.2, 1.3)                 # finger hinge angles at full grip (rad), per segment
     thumb_flex: float = 0.5                      # thumb tip joint angle at full grip (rad)
 
@@ -106,46 +108,65 @@ def add_hand(spec: mujoco.MjSpec, name: str = "hand", seed: int = 0,
     """
     if not isinstance(spec, mujoco.MjSpec):
         raise TypeError(f"spec must be a mujoco.MjSpec, got {type(spec).__name__}")
-    material = _add_skin_material(spec, name, np.random.default_rng(seed))
+    skin = _Skin(spec, np.random.default_rng(seed))
     root = spec.worldbody.add_body(name=name, mocap=True, pos=[0, 0, 1.0])
-    bodies = [name, _add_palm_and_arm(root, name, material, cfg)]
+    bodies = [name, _add_palm_and_arm(root, name, skin, cfg)]
     for i, finger in enumerate(FINGERS[:4]):
-        bodies += _add_finger(root, name, finger, material, cfg,
+        bodies += _add_finger(root, name, finger, skin, cfg,
                               base=(cfg.knuckle_x, cfg.finger_y[i], 0.0), quat=[1, 0, 0, 0],
                               lengths=cfg.finger_len[i], radius=cfg.finger_radius[i])
     quat, _ = thumb_frame(cfg)
-    bodies += _add_finger(root, name, "thumb", material, cfg, base=cfg.thumb_base, quat=quat,
+    bodies += _add_finger(root, name, "thumb", skin, cfg, base=cfg.thumb_base, quat=quat,
                           lengths=cfg.thumb_len, radius=cfg.thumb_radius)
     return bodies
 
 
-def _add_skin_material(spec: mujoco.MjSpec, name: str, rng: np.random.Generator) -> str:
-    img = skin_texture(rng)
-    tex = spec.add_texture(name=f"{name}_skin", type=mujoco.mjtTexture.mjTEXTURE_CUBE,
-                           width=img.shape[1], height=img.shape[0], nchannel=3)
-    tex.data = img.tobytes()
-    mat = spec.add_material(name=f"{name}_skin", specular=0.15, shininess=0.2)
-    mat.textures[mujoco.mjtTextureRole.mjTEXROLE_RGB] = f"{name}_skin"
-    return f"{name}_skin"
+class _Skin:
+    """Makes one skin texture + material per hand geom: one tone, a different pattern each.
+
+    Every part gets its own pattern because a repeated one (five forearm
+    pieces, four fingers side by side) lets a tracker jump to the neighbouring
+    copy and still pass its forward-backward check.
+    """
+
+    def __init__(self, spec: mujoco.MjSpec, rng: np.random.Generator):
+        self.spec, self.rng = spec, rng
+        self.tone = SKIN_TONES[rng.integers(len(SKIN_TONES))]
+
+    def __call__(self, geom_name: str) -> str:
+        img = skin_texture(self.rng, tone=self.tone)
+        tex = self.spec.add_texture(name=f"{geom_name}_skin", type=mujoco.mjtTexture.mjTEXTURE_CUBE,
+                                    width=img.shape[1], height=img.shape[0], nchannel=3)
+        tex.data = img.tobytes()
+        mat = self.spec.add_material(name=f"{geom_name}_skin", specular=0.15, shininess=0.2)
+        mat.textures[mujoco.mjtTextureRole.mjTEXROLE_RGB] = f"{geom_name}_skin"
+        return mat.name
 
 
-def _visual(body, material: str, **kw):
-    """A hand geom: skin material, no collisions, light (mass only matters for gravcomp)."""
-    return body.add_geom(material=material, contype=0, conaffinity=0, density=300.0, **kw)
+def _visual(body, skin: _Skin, name: str, **kw):
+    """A hand geom: its own skin material, no collisions, light (mass only matters for gravcomp)."""
+    return body.add_geom(name=name, material=skin(name), contype=0, conaffinity=0, density=300.0, **kw)
 
 
-def _add_palm_and_arm(root, name: str, material: str, cfg: HandConfig) -> str:
+def _add_palm_and_arm(root, name: str, skin: _Skin, cfg: HandConfig) -> str:
     """Palm and wrist on the mocap body; the forearm on its own body, hinged at the wrist."""
     root.gravcomp = 1.0
-    _visual(root, material, name=f"{name}_palm", type=mujoco.mjtGeom.mjGEOM_ELLIPSOID, size=list(cfg.palm_half))
+    _visual(root, skin, name=f"{name}_palm", type=mujoco.mjtGeom.mjGEOM_ELLIPSOID, size=list(cfg.palm_half))
     x0 = -0.6 * cfg.palm_half[0]
-    _visual(root, material, name=f"{name}_wrist", type=mujoco.mjtGeom.mjGEOM_CAPSULE,
+    _visual(root, skin, name=f"{name}_wrist", type=mujoco.mjtGeom.mjGEOM_CAPSULE,
             fromto=[x0, 0, 0.002, x0 - 0.03, 0, 0.003], size=[0.024, 0, 0])
     forearm = root.add_body(name=f"{name}_forearm", pos=[x0 - 0.03, 0, 0.003], gravcomp=1.0)
     forearm.add_joint(name=f"{name}_wrist", type=mujoco.mjtJoint.mjJNT_HINGE, axis=[0, 1, 0],
                       range=[-1.6, 0.9], damping=0.05)
-    _visual(forearm, material, name=f"{name}_forearm", type=mujoco.mjtGeom.mjGEOM_CAPSULE,
-            fromto=[0, 0, 0, -cfg.forearm_len, 0, 0.008], size=[cfg.forearm_radius, 0, 0])
+    # several short capsules, not one long one: a cube texture is mapped by direction from the
+    # geom's centre, which smears it into streaks along a long capsule (bad for a tracker)
+    n = cfg.forearm_pieces
+    x = np.linspace(0.0, -cfg.forearm_len, n + 1)
+    z = np.linspace(0.0, 0.008, n + 1)
+    for k in range(n):
+        r = cfg.forearm_radius * (1.0 + 0.12 * k / max(n - 1, 1))  # a little thicker towards the elbow
+        _visual(forearm, skin, name=f"{name}_forearm_{k}", type=mujoco.mjtGeom.mjGEOM_CAPSULE,
+                fromto=[x[k], 0, z[k], x[k + 1], 0, z[k + 1]], size=[r, 0, 0])
     return forearm.name
 
 
@@ -165,7 +186,7 @@ def thumb_frame(cfg: HandConfig = HandConfig()) -> tuple[list, float]:
     return list(quat), float(np.arccos(np.clip(a @ b, -1, 1)))
 
 
-def _add_finger(root, name, finger, material, cfg, base, quat, lengths, radius) -> list[str]:
+def _add_finger(root, name, finger, skin, cfg, base, quat, lengths, radius) -> list[str]:
     """Two phalanges, each a body with a hinge at its root and a capsule along its +x.
 
     Fingers bend about their +y (towards the palm); the thumb about the z of
@@ -180,7 +201,7 @@ def _add_finger(root, name, finger, material, cfg, base, quat, lengths, radius) 
         body.add_joint(name=f"{name}_{finger}_{k}", type=mujoco.mjtJoint.mjJNT_HINGE, axis=axis,
                        range=[-0.2, 2.2], damping=0.05)
         r = radius * (0.92 if k == 2 else 1.0)
-        _visual(body, material, name=f"{name}_{finger}_{k}", type=mujoco.mjtGeom.mjGEOM_CAPSULE,
+        _visual(body, skin, name=f"{name}_{finger}_{k}", type=mujoco.mjtGeom.mjGEOM_CAPSULE,
                 fromto=[0, 0, 0, length - r, 0, 0], size=[r, 0, 0])
         names.append(body.name)
         parent, pos = body, [length, 0, 0]
@@ -188,7 +209,7 @@ def _add_finger(root, name, finger, material, cfg, base, quat, lengths, radius) 
     if finger == "index":
         # the one collidable geom, off by default: a pad at the index fingertip for pressing
         parent.add_geom(name=f"{name}_press_pad", type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[radius, 0, 0],
-                        pos=[lengths[-1] - radius, 0, 0], contype=0, conaffinity=0, material=material,
+                        pos=[lengths[-1] - radius, 0, 0], contype=0, conaffinity=0, material=f"{parent.name}_skin",
                         density=300.0, condim=3, friction=[1.0, 0.005, 0.0001])
     return names
 

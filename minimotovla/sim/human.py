@@ -48,7 +48,7 @@ POINT = np.array([0.0, 1.0, 1.0, 1.0, 0.7])       # index finger out, others cur
 class HumanConfig:
     """How the person moves (lengths in metres, times in seconds, angles in radians)."""
 
-    mean_speed: float = 0.15            # mean hand speed of a move (its min-jerk peak is 1.875x this)
+    mean_speed: float = 0.12            # mean hand speed of a move (its min-jerk peak is 1.875x this)
     speed_range: tuple = (0.7, 1.4)     # per-episode pace factor (the robot expert: 0.15-0.23 m/s, constant)
     segment_spread: float = 0.15        # +- relative variation of each move's duration
     min_move: float = 0.4               # shortest move (s)
@@ -71,7 +71,7 @@ class HumanConfig:
     clearance: float = 0.004            # gap under the object when it is released
     press_extra: float = 0.004          # how far past the cap's full travel the fingertip pushes
     settle: float = 0.4                 # time after the last move before done() (s)
-    max_seconds: float = 8.6            # longest episode (s, settle included); slow paths are sped up to fit
+    max_seconds: float = 10.4           # longest episode (s, settle included); slow paths are sped up to fit
 
 
 def min_jerk(p0, p1, s):
