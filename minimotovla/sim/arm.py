@@ -85,8 +85,7 @@ def _add_finger(parent, side: str, material: str):
     """A finger: slide joint along y, a pad box whose inner face is at y = 0, so
     the opening between the pads is 2 x the left finger's position."""
     sign = 1.0 if side == "left" else -1.0
-    body = parent.add_body(name=f"{side}_finger_link", pos=[0.066, 0, 0], mass=FINGER_MASS,
-                           inertia=[2e-6, 2e-6, 2e-6], gravcomp=1)
+    body = parent.add_body(name=f"{side}_finger_link", pos=[0.066, 0, 0], gravcomp=1)
     lo, hi = FINGER_RANGE
     body.add_joint(name=f"{side}_finger", type=mujoco.mjtJoint.mjJNT_SLIDE, axis=[0, 1, 0],
                    range=[lo, hi] if sign > 0 else [-hi, -lo], armature=ARMATURE, frictionloss=FRICTIONLOSS)
@@ -94,6 +93,7 @@ def _add_finger(parent, side: str, material: str):
     pad.friction = [1.5, 0.02, 0.002]
     pad.condim = 4
     pad.priority = 1  # the pad's friction wins in contacts
+    pad.mass = FINGER_MASS
     return body
 
 
@@ -130,10 +130,24 @@ def add_arm(spec: mujoco.MjSpec, base_pos=(0, 0, 0), menagerie_root: str | None 
     return list(ARM_BODIES)
 
 
+def _volume(geom) -> float:
+    """Volume of a primitive geom (capsule / cylinder given by size or fromto, box)."""
+    r = geom.size[0]
+    half = np.linalg.norm(np.subtract(geom.fromto[3:], geom.fromto[:3])) / 2 if not np.isnan(geom.fromto[0]) \
+        else geom.size[1]
+    if geom.type == _BOX:
+        return 8 * geom.size[0] * geom.size[1] * geom.size[2]
+    cylinder = np.pi * r**2 * 2 * half
+    return cylinder + (4 / 3 * np.pi * r**3 if geom.type == _CAPSULE else 0.0)
+
+
 def _set_mass(body, mass: float) -> None:
-    """Give a link the table's mass (inertia from the geoms, rescaled by the compiler)."""
-    body.mass = mass
-    body.explicitinertial = False
+    """Split the link's mass (widowx250s.md) over its geoms by volume; MuJoCo
+    then computes the inertia from the shapes."""
+    geoms = list(body.geoms)
+    volumes = np.array([_volume(g) for g in geoms])
+    for g, v in zip(geoms, volumes):
+        g.mass = mass * v / volumes.sum()
 
 
 def _add_stripes(upper_arm, forearm, material: str) -> None:
@@ -145,6 +159,7 @@ def _add_stripes(upper_arm, forearm, material: str) -> None:
     _add_geom(forearm, _CYL, (0.0215, 0.006, 0), material, pos=(0.11, 0, 0), zaxis=(1, 0, 0))
     for geom in (upper_arm.geoms[-2], upper_arm.geoms[-1], forearm.geoms[-1]):
         geom.contype = geom.conaffinity = 0  # bands are looks only
+        geom.mass = 0.0
 
 
 def _pinch_quat() -> list[float]:

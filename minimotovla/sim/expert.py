@@ -26,11 +26,14 @@ from dataclasses import dataclass
 import numpy as np
 
 from .ik import MAX_DELTA_ROT, wrap_angle
-from .scene import CAN_HALF_HEIGHT, CUBE_HALF, OBJECTS
+from .arm import finger_to_gripper
+from .scene import BUTTON_TRAVEL, CAN_HALF_HEIGHT, CUBE_HALF, OBJECTS
 
 CARRY_Z = 0.14  # pinch height while carrying (m above the table): clears every object
 HOVER = 0.08  # pre-grasp height above the grasp pose (m)
 FINGERTIP = 0.018  # fingertips reach this far below the pinch site (m)
+OPEN_FINGER_REACH = 0.05  # open fingers' outer faces, from the pinch axis (m)
+PAD_THICKNESS = 0.012  # finger pad thickness (m), see arm.py
 
 
 @dataclass
@@ -84,10 +87,29 @@ class RobotExpert:
         raise ValueError(f"RobotExpert: no plan for task kind {kind!r}")
 
     def _grasp_yaw(self, world, body: str) -> float:
-        """Cube yaw folded into [-pi/4, pi/4) (a cube looks the same every 90 degrees)."""
+        """Cube yaw folded into [-pi/4, pi/4) (a cube looks the same every 90 degrees),
+        or that plus 90 degrees if the open fingers then keep further from other objects."""
         w, x, y, z = world.body_pose(body)[1]
         yaw = np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
-        return float((yaw + np.pi / 4) % (np.pi / 2) - np.pi / 4)
+        yaw = float((yaw + np.pi / 4) % (np.pi / 2) - np.pi / 4)
+        alt = yaw + (np.pi / 2 if yaw < 0 else -np.pi / 2)
+        return max((yaw, alt), key=lambda a: self._finger_clearance(world, body, a))
+
+    def _finger_clearance(self, world, body: str, yaw: float) -> float:
+        """Smallest gap between the open fingers around ``body`` and any other object (m)."""
+        c = world.body_pose(body)[0][:2]
+        closing = np.array([-np.sin(yaw), np.cos(yaw)])  # the fingers slide along the pinch y axis
+        fingers = [c + s * OPEN_FINGER_REACH * closing for s in (-1, 1)]
+        gaps = [np.linalg.norm(f - world.body_pose(o)[0][:2]) - OBJECTS[o].radius
+                for o in world.objects if o != body for f in fingers]
+        return min(gaps, default=1.0)
+
+    def _release_closedness(self) -> float:
+        """How far to open when releasing: fully, unless the open fingers would not
+        fit inside the target (the cup), then just enough to let the cube go."""
+        inner = OBJECTS[self.task.target].inner if self.task.kind == "pick_place" else 1.0
+        finger = (2 * 0.9 * inner - 2 * PAD_THICKNESS) / 2  # left finger position whose pads fit inside
+        return finger_to_gripper(max(finger, CUBE_HALF + 0.003))
 
     def _plan_pick_place(self, world) -> list[Waypoint]:
         obj, tgt = self._base(world, self.task.obj), self._base(world, self.task.target)
@@ -96,6 +118,7 @@ class RobotExpert:
             place_z = tgt[2] + 2 * CUBE_HALF + 0.006
         else:
             place_z = OBJECTS[self.task.target].height + CUBE_HALF + 0.012
+        release = self._release_closedness()
         grasp = self._noisy([obj[0], obj[1], obj[2] + 0.002])
         place = self._noisy([tgt[0], tgt[1], place_z])
         return [
@@ -105,8 +128,8 @@ class RobotExpert:
             Waypoint(np.array([*grasp[:2], CARRY_Z]), yaw, 1.0, tol=0.015),
             Waypoint(np.array([*place[:2], CARRY_Z]), yaw, 1.0, tol=0.012),
             Waypoint(place, yaw, 1.0, tol=0.006, slow=True),
-            Waypoint(place, yaw, 0.0, tol=0.01, hold=2),
-            Waypoint(np.array([*place[:2], place[2] + 0.06]), yaw, 0.0, tol=0.015),
+            Waypoint(place, yaw, release, tol=0.01, hold=2),
+            Waypoint(np.array([*place[:2], place[2] + 0.06]), yaw, release, tol=0.015),
         ]
 
     def _plan_knock_over(self, world) -> list[Waypoint]:
@@ -128,7 +151,7 @@ class RobotExpert:
     def _plan_push_button(self, world) -> list[Waypoint]:
         cap = self._base(world, "button")
         top = OBJECTS["button"].height
-        press = np.array([cap[0], cap[1], top - 0.009 + FINGERTIP])
+        press = np.array([cap[0], cap[1], top - BUTTON_TRAVEL + FINGERTIP])  # push the cap all the way
         yaw = self._grasp_yaw(world, "button")
         return [
             Waypoint(press + [0, 0, HOVER], yaw, 1.0, tol=0.012),
@@ -163,3 +186,41 @@ class RobotExpert:
         """True once the last waypoint is reached."""
         last = self.waypoints[-1]
         return self.i == len(self.waypoints) - 1 and np.linalg.norm(last.pos - world.ee_pose()[:3]) < last.tol
+
+
+def success_rates(tasks, seeds, max_steps: int = 60) -> dict:
+    """Expert success rate per task over ``seeds`` (no rendering): task -> (successes, runs, failed seeds)."""
+    from .record import rollout
+    from .tasks import get_task
+    from .world import build_world
+
+    out = {}
+    for name in tasks:
+        fails = []
+        for seed in seeds:
+            world = build_world(seed, name, image_size=(16, 16))
+            if not rollout(world, RobotExpert(world, get_task(name), np.random.default_rng(seed + 7)), max_steps):
+                fails.append(int(seed))
+        out[name] = (len(seeds) - len(fails), len(seeds), fails)
+    return out
+
+
+def main(argv=None) -> int:
+    """``python -m minimotovla.sim.expert [--seeds N] [--start S] [--tasks a,b]``: measure the expert."""
+    import argparse
+
+    from .tasks import TASKS
+
+    p = argparse.ArgumentParser(prog="python -m minimotovla.sim.expert", description=main.__doc__)
+    p.add_argument("--seeds", type=int, default=50, help="episodes per task")
+    p.add_argument("--start", type=int, default=500_000, help="first seed (default: outside every dataset)")
+    p.add_argument("--tasks", default=",".join(TASKS), help="comma-separated task names")
+    args = p.parse_args(argv)
+    rates = success_rates(args.tasks.split(","), range(args.start, args.start + args.seeds))
+    for name, (ok, n, fails) in rates.items():
+        print(f"{name:22s} {ok:3d}/{n:3d} = {100 * ok / n:5.1f}%  failed seeds: {fails[:10]}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

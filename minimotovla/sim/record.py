@@ -76,6 +76,16 @@ def record_episode(world, agent, max_steps: int, extra: dict | None = None) -> E
     return _episode(world, frames, actions, get_task(world.task.name).success(world), extra or {})
 
 
+def rollout(world, agent, max_steps: int) -> bool:
+    """Run ``agent`` like ``record_episode`` but without rendering; return the success flag."""
+    for t in range(max_steps):
+        if agent.done(world, t):
+            break
+        a = agent.act(world, t)
+        world.step(np.asarray(a, dtype=float) if world.is_robot else None)
+    return bool(world.task.success(world))
+
+
 def _episode(world, frames: _Frames, actions: list, success: bool, extra: dict) -> Episode:
     seg = np.stack(frames.seg)  # (T, H, W)
     ids = [world.model.body(n).id for n in world.embodiment_bodies]

@@ -52,10 +52,10 @@ class ObjectInfo:
 
 
 OBJECTS = {
-    "red_cube": ObjectInfo("free", 0.03, CUBE_HALF, CUBE_HALF),
-    "green_cube": ObjectInfo("free", 0.03, CUBE_HALF, CUBE_HALF),
-    "blue_cube": ObjectInfo("free", 0.03, CUBE_HALF, CUBE_HALF),
-    "yellow_cube": ObjectInfo("free", 0.03, CUBE_HALF, CUBE_HALF),
+    "red_cube": ObjectInfo("free", 0.035, CUBE_HALF, CUBE_HALF),
+    "green_cube": ObjectInfo("free", 0.035, CUBE_HALF, CUBE_HALF),
+    "blue_cube": ObjectInfo("free", 0.035, CUBE_HALF, CUBE_HALF),
+    "yellow_cube": ObjectInfo("free", 0.035, CUBE_HALF, CUBE_HALF),
     "can": ObjectInfo("free", 0.04, CAN_HALF_HEIGHT),
     "plate": ObjectInfo("static", 0.075, 0.012, 0.06),
     "basket": ObjectInfo("static", 0.085, 0.006, 0.055),

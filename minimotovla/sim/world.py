@@ -223,7 +223,7 @@ class World:
             self.last_ik = self.solve_ik(pos, R)
             q_from, q_to = self.data.ctrl[:6].copy(), self.last_ik.qpos
             self.data.ctrl[6] = arm.gripper_to_finger(ik.clip_action(action)[6])
-        ramp = self.n_substeps // 2
+        ramp = max(1, self.n_substeps // 4)  # targets ramp over the first quarter, then the servos settle
         for k in range(self.n_substeps):
             if action is not None and k < ramp:
                 self.data.ctrl[:6] = q_from + (q_to - q_from) * (k + 1) / ramp

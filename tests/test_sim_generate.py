@@ -1,0 +1,65 @@
+"""The generated datasets: contents, caching, atomic writes and clear errors."""
+import json
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+
+from minimotovla.episode import EpisodeError, load_episode, read_manifest  # noqa: E402
+from minimotovla.sim import EVAL_SEED_START  # noqa: E402
+from minimotovla.sim.generate import PRESETS, ensure_datasets, episode_paths, task_list  # noqa: E402
+
+
+def test_three_datasets_with_the_right_contents(tiny_datasets):
+    cfg = PRESETS["tiny"]
+    for name in ("labeled", "unlabeled", "human"):
+        rows = read_manifest(tiny_datasets / name)
+        assert {r["task"] for r in rows} == set(task_list(cfg, name))
+        for path in episode_paths(tiny_datasets / name):
+            ep = load_episode(path)
+            assert ep.success and ep.seed < EVAL_SEED_START and ep.image_size == cfg.image_size
+            assert (ep.q is not None) == (name == "labeled") == (ep.actions is not None)
+            assert ep.embodiment == ("human" if name == "human" else "robot")
+            assert ep.mask.any(axis=(1, 2)).mean() > 0.8, "the embodiment is visible in most frames"
+            assert ep.instruction and ep.extra["dataset"] == name
+
+
+def test_second_run_is_cached(tiny_datasets):
+    before = {p: p.stat().st_mtime_ns for p in tiny_datasets.rglob("ep_*.npz")}
+    ensure_datasets(preset="tiny", root=tiny_datasets.parents[1])
+    after = {p: p.stat().st_mtime_ns for p in tiny_datasets.rglob("ep_*.npz")}
+    assert before == after
+    assert not list(tiny_datasets.rglob(".*tmp*")), "temporary files left behind"
+
+
+def test_interrupted_run_is_completed(tiny_datasets, tmp_path):
+    """A missing episode (as if the run had been killed) is regenerated, nothing else."""
+    import shutil
+
+    root = tmp_path / "home"
+    shutil.copytree(tiny_datasets, root / "datasets" / "tiny")
+    folder = root / "datasets" / "tiny" / "labeled"
+    victim = episode_paths(folder)[0]
+    victim.unlink()
+    others = {p: p.stat().st_mtime_ns for p in folder.glob("ep_*.npz")}
+    ensure_datasets(preset="tiny", root=root, datasets=["labeled"])
+    assert victim.is_file() and load_episode(victim).success
+    assert all(p.stat().st_mtime_ns == t for p, t in others.items())
+
+
+def test_bad_files_and_folders_give_clear_errors(tiny_datasets, tmp_path):
+    with pytest.raises(EpisodeError, match="not found"):
+        episode_paths(tmp_path / "no_such_dataset")
+    path = episode_paths(tiny_datasets / "labeled")[0]
+    (tmp_path / "cut.npz").write_bytes(path.read_bytes()[:1000])
+    with pytest.raises(EpisodeError, match="corrupt or truncated"):
+        load_episode(tmp_path / "cut.npz")
+    with pytest.raises(ValueError, match="unknown datasets"):
+        ensure_datasets(preset="tiny", root=tmp_path, datasets=["imagenet"])
+    with pytest.raises(ValueError, match="unknown preset"):
+        ensure_datasets(preset="huge", root=tmp_path)
+    manifest = json.loads((tiny_datasets / "labeled" / "manifest.json").read_text())
+    assert manifest["failed"] == [] or all(not r["success"] for r in manifest["failed"])
+    assert np.all([r["success"] for r in manifest["episodes"]])
