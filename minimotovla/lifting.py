@@ -244,9 +244,9 @@ def to_gray(frames) -> np.ndarray:
 
 
 def inside_image(uv: np.ndarray, H: int, W: int) -> np.ndarray:
-    """True where a pixel position (u, v) lies on the image (pixel centres 0..W-1, 0..H-1)."""
+    """True where a position (u, v) lies on the image: pixel (i, j) covers [i - 0.5, i + 0.5) x [j - 0.5, j + 0.5)."""
     u, v = uv[..., 0], uv[..., 1]
-    return np.isfinite(u) & np.isfinite(v) & (u >= 0) & (u <= W - 1) & (v >= 0) & (v <= H - 1)
+    return np.isfinite(u) & np.isfinite(v) & (u >= -0.5) & (u < W - 0.5) & (v >= -0.5) & (v < H - 0.5)
 
 
 def _lk(img0, img1, p, window, levels):
