@@ -9,8 +9,8 @@ program writes directly; physics never moves it)::
                             x towards the fingertips, y towards the thumb,
                             z out of the back of the hand (the palm faces -z)
       palm  (ellipsoid) and wrist (capsule)
-      <name>_forearm        capsule going back along -x (the arm enters the picture
-                            from off the table), hinge <name>_wrist about y
+      <name>_forearm        short capsules going back along -x (the arm enters the
+                            picture from off the table), hinge <name>_wrist about y
       <name>_<finger>_1     proximal phalanx, hinge <name>_<finger>_1 at the knuckle
         <name>_<finger>_2   distal phalanx, hinge <name>_<finger>_2
     fingers: index, middle, ring, little (curl about +y) and thumb (curls
@@ -19,8 +19,9 @@ program writes directly; physics never moves it)::
 Fingers curl through their hinge joints and the forearm bends at the wrist
 (so a finger can point down while the arm still slopes up towards the
 shoulder). No joint has an actuator: the demonstrator writes their ``qpos``
-directly (:func:`set_fingers`, :func:`set_wrist`) once per control step, and because every hand body is gravity-compensated and, with one
-exception, touches nothing, the fingers hold that pose while physics runs.
+directly (:func:`set_fingers`, :func:`set_wrist`) once per control step, and
+because every hand body is gravity-compensated and, with one exception,
+touches nothing, the joints hold that pose while physics runs.
 
 Contacts. The hand is *visual*: its geoms have ``contype = conaffinity = 0``,
 so it never shoves objects around (carried objects are attached kinematically
@@ -101,9 +102,9 @@ def _box_blur(x: np.ndarray, k: int) -> np.ndarray:
 
 def add_hand(spec: mujoco.MjSpec, name: str = "hand", seed: int = 0,
              cfg: HandConfig = HandConfig()) -> list[str]:
-    """Add the mocap hand, its skin texture and material to ``spec``; return its body names.
+    """Add the mocap hand and its skin textures/materials to ``spec``; return its body names.
 
-    ``seed`` picks the skin tone and texture pattern. The hand starts parked
+    ``seed`` picks the skin tone and the texture patterns. The hand starts parked
     high above the origin; the demonstrator poses it.
     """
     if not isinstance(spec, mujoco.MjSpec):

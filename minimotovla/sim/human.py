@@ -35,7 +35,6 @@ import mujoco
 import numpy as np
 
 from . import hand as hand_lib
-
 from .tasks import TASKS, Task
 from .world import CONTROL_HZ
 
