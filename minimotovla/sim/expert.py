@@ -46,6 +46,7 @@ class Waypoint:
     tol: float = 0.01  # position tolerance to pass it (m)
     hold: int = 0  # extra control steps to stay once reached (grasp / release)
     slow: bool = False  # move at reduced speed (near contact)
+    carry: str | None = None  # body held in the gripper: aim so that *it* (not the pinch) reaches pos in xy
 
 
 @dataclass
@@ -126,8 +127,8 @@ class RobotExpert:
             Waypoint(grasp, yaw, 0.0, tol=0.005, slow=True),
             Waypoint(grasp, yaw, 1.0, tol=0.01, hold=2),
             Waypoint(np.array([*grasp[:2], CARRY_Z]), yaw, 1.0, tol=0.015),
-            Waypoint(np.array([*place[:2], CARRY_Z]), yaw, 1.0, tol=0.012),
-            Waypoint(place, yaw, 1.0, tol=0.006, slow=True),
+            Waypoint(np.array([*place[:2], CARRY_Z]), yaw, 1.0, tol=0.006, carry=self.task.obj),
+            Waypoint(place, yaw, 1.0, tol=0.005, slow=True, carry=self.task.obj),
             Waypoint(place, yaw, release, tol=0.01, hold=2),
             Waypoint(np.array([*place[:2], place[2] + 0.06]), yaw, release, tol=0.015),
         ]
@@ -163,18 +164,25 @@ class RobotExpert:
     def act(self, world, t: int) -> np.ndarray:
         """The next action (7,) towards the current waypoint."""
         q = world.ee_pose()
-        wp = self._current(q)
+        wp = self._current(q, world)
         step = self.speed * (self.cfg.slow_factor if wp.slow else 1.0)
-        d = wp.pos - q[:3]
+        d = self._aim(wp, world) - q[:3]
         d = d * min(1.0, step / (np.linalg.norm(d) + 1e-9)) + self.rng.normal(0, self.cfg.noise, 3)
         rot = np.clip([-q[3], -q[4], wrap_angle(wp.yaw - q[5])], -MAX_DELTA_ROT, MAX_DELTA_ROT)
         return np.concatenate([d, rot, [wp.gripper]])
 
-    def _current(self, q) -> Waypoint:
+    def _aim(self, wp: Waypoint, world) -> np.ndarray:
+        """Pinch target for ``wp``: shifted by the carried object's offset from the pinch."""
+        if wp.carry is None:
+            return wp.pos
+        offset = world.ee_pose()[:2] - (world.body_pose(wp.carry)[0][:2] - world.T_world_base[:2, 3])
+        return wp.pos + np.array([*offset, 0.0])
+
+    def _current(self, q, world) -> Waypoint:
         """Advance past reached waypoints (after their hold steps); return the active one."""
         while self.i < len(self.waypoints) - 1:
             wp = self.waypoints[self.i]
-            if np.linalg.norm(wp.pos - q[:3]) > wp.tol:
+            if np.linalg.norm(self._aim(wp, world) - q[:3]) > wp.tol:
                 break
             if self.held < wp.hold:
                 self.held += 1

@@ -60,7 +60,7 @@ OBJECTS = {
     "plate": ObjectInfo("static", 0.075, 0.012, 0.06),
     "basket": ObjectInfo("static", 0.085, 0.006, 0.055),
     "towel": ObjectInfo("static", 0.08, 0.006, 0.065),
-    "cup": ObjectInfo("static", 0.058, 0.006, 0.04),
+    "cup": ObjectInfo("static", 0.066, 0.006, 0.046),
     "button": ObjectInfo("static", 0.05, 0.04, 0.022),
 }
 
@@ -168,10 +168,10 @@ def _add_towel(spec):
 def _add_cup(spec, n_walls: int = 12):
     mat = add_speckle_material(spec, "cup", (0.55, 0.85, 0.85, 1), contrast=0.3, seed=71)
     body = _static(spec, "cup")
-    body.add_geom(type=mujoco.mjtGeom.mjGEOM_CYLINDER, size=[0.05, 0.003, 0], pos=[0, 0, 0.003], material=mat)
+    body.add_geom(type=mujoco.mjtGeom.mjGEOM_CYLINDER, size=[0.058, 0.003, 0], pos=[0, 0, 0.003], material=mat)
     for k in range(n_walls):
         a = 2 * np.pi * k / n_walls
-        geom = _box(body, [0.004, 0.0135, 0.032], [0.048 * np.cos(a), 0.048 * np.sin(a), 0.035], mat)
+        geom = _box(body, [0.004, 0.0155, 0.032], [0.054 * np.cos(a), 0.054 * np.sin(a), 0.035], mat)
         geom.alt.euler = [0, 0, a]
 
 
