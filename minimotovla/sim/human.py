@@ -315,6 +315,13 @@ def _heading(shoulder, xy, rng) -> float:
     return float(np.arctan2(d[1], d[0]) + rng.uniform(-0.15, 0.15))
 
 
+def _face_aligned(heading: float, obj_quat) -> float:
+    """The heading nearest ``heading`` that squares the pinch with the object's faces (its yaw + k 90 deg)."""
+    w, x, y, z = obj_quat
+    yaw = np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+    return float(yaw + np.pi / 2 * np.round((heading - yaw) / (np.pi / 2)))
+
+
 def _plan_pick_place(world, task, build, rng, cfg, hand, shoulder, roll) -> None:
     """Reach over the object, descend, close the fingers, lift, carry, lower, open, lift."""
     model, data = world.model, world.data
@@ -324,7 +331,7 @@ def _plan_pick_place(world, task, build, rng, cfg, hand, shoulder, roll) -> None
     grip = np.full(5, cfg.grasp_curl)
     tips = _hand_points(model, hand, grip)["tips"]  # (5, 3) index, middle, ring, little, thumb
     centre = 0.5 * (tips[4] + tips[:2].mean(0))  # pinch centre, thumb vs index+middle, hand frame
-    q_grasp = quat_ypr(_heading(shoulder, p_obj, rng), pitch, roll)
+    q_grasp = quat_ypr(_face_aligned(_heading(shoulder, p_obj, rng), world.body_pose(task.obj)[1]), pitch, roll)
     p_grasp = p_obj - _rotate(q_grasp, centre)
     back = _rotate(q_grasp, [-1.0, 0, 0]) * 0.04  # come in from above and a little behind
     build.move(p_grasp + back + [0, 0, cfg.hover], q_grasp, OPEN)
