@@ -46,13 +46,13 @@ def _cached(path: Path, cfg: LiftConfig):
     return pc if pc.extra.get("config") == cfg.to_dict() else None
 
 
-def _old_drops(out_dir: Path, cfg: LiftConfig) -> dict:
-    """Episodes a previous run with the same settings dropped (file -> reason)."""
+def _old_report(out_dir: Path, cfg: LiftConfig) -> dict:
+    """The report of a previous run with the same settings, or {}."""
     try:
         old = json.loads((out_dir / REPORT).read_text())
     except (OSError, json.JSONDecodeError):
         return {}
-    return {d["file"]: d["reason"] for d in old.get("dropped", [])} if old.get("config") == cfg.to_dict() else {}
+    return old if old.get("config") == cfg.to_dict() else {}
 
 
 def _lift_one(src_dir: Path, row: dict, cfg: LiftConfig):
@@ -72,12 +72,13 @@ def _lift_one(src_dir: Path, row: dict, cfg: LiftConfig):
 def lift_dataset(src_dir, out_dir, cfg: LiftConfig | None = None, force: bool = False,
                  progress: bool = True) -> dict:
     """Lift every episode of ``src_dir`` into ``out_dir``; return (and write) the report."""
-    from tqdm.auto import tqdm
+    from tqdm import tqdm
 
     cfg = (cfg or LiftConfig()).validate()
     src_dir, out_dir = Path(src_dir), Path(out_dir)
     rows = read_manifest(src_dir)
-    drops = {} if force else _old_drops(out_dir, cfg)
+    old = {} if force else _old_report(out_dir, cfg)
+    drops = {d["file"]: d["reason"] for d in old.get("dropped", [])}
     kept, dropped, clouds, frames, seconds = [], [], [], 0, 0.0
     for row in tqdm(rows, desc=f"lift {src_dir.name}", disable=not progress, leave=False):
         out = out_dir / row["file"]
@@ -99,6 +100,8 @@ def lift_dataset(src_dir, out_dir, cfg: LiftConfig | None = None, force: bool = 
                      "valid_fraction": round(pc.extra["valid_fraction"], 4)})
     write_manifest(out_dir, kept)
     report = _report(src_dir, cfg, clouds, dropped, len(rows), frames, seconds)
+    if frames == 0 and old.get("throughput"):  # everything was cached: keep the last measured speed
+        report["throughput"] = {**old["throughput"], "cached": True}
     atomic_write_text(out_dir / REPORT, json.dumps(report, indent=1))
     return report
 

@@ -36,7 +36,7 @@ def test_lift_dataset_keeps_drops_and_caches(tmp_path):
     assert json.loads((out / "report.json").read_text())["kept"] == 2
     assert not list(out.glob(".*tmp*"))
     again = lift_dataset(src, out, cfg, progress=False)          # cached: nothing is lifted again
-    assert again["throughput"]["lifted_frames"] == 0 and again["metrics"] == report["metrics"]
+    assert again["throughput"] == {**report["throughput"], "cached": True} and again["metrics"] == report["metrics"]
     other = lift_dataset(src, out, LiftConfig(n_points=20), progress=False)  # other settings: lifted again
     assert other["throughput"]["lifted_frames"] == 24 and load_pointcloud(out / "ep_00000.npz").n == 20
 
