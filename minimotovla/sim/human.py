@@ -398,9 +398,14 @@ class HumanDemonstrator:
                  hand: str = "hand"):
         self.task = check_task(task)
         if not isinstance(rng, np.random.Generator):
-            raise TypeError(f"rng must be a numpy Generator (np.random.default_rng(seed)), got {type(rng).__name__}")
+            raise TypeError(f"rng must be a numpy Generator (np.random.default_rng(seed)), "
+                            f"got {type(rng).__name__}")
         if hand not in world.embodiment_bodies:
             raise ValueError(f"world has no hand {hand!r}: build it with embodiment='human'")
+        if self.task.kind != "push_button":
+            joint = world.model.body_jntadr[world.model.body(self.task.obj).id]
+            if joint < 0 or world.model.jnt_type[joint] != mujoco.mjtJoint.mjJNT_FREE:
+                raise ValueError(f"human demonstrator: cannot carry {self.task.obj!r}, it has no free joint")
         self.cfg, self.hand = cfg, hand
         self._mocap = hand_lib.mocap_index(world.model, hand)
         hand_lib.set_press_contact(world.model, hand, self.task.kind == "push_button")
