@@ -14,8 +14,9 @@ step  paper                                       here
 3     200 pixels uniformly inside the mask        :func:`sample_pixels` / :func:`grid_pixels`
 4     BootsTAPIR, forward and backward from t     :func:`track_points` (pyramidal
                                                   Lucas-Kanade + forward-backward check)
-5     MoGe depth + intrinsics -> 3D               :func:`mono_depth`, :func:`align_depth`,
-                                                  :func:`unproject`, :func:`lift_tracks`
+5     MoGe depth + intrinsics -> 3D               :func:`unproject`, :func:`lift_tracks`;
+                                                  :func:`mono_depth` + :func:`align_to_points`
+                                                  / :func:`align_to_plane` (:func:`episode_depth`)
 6     drop bad episodes, package                  :func:`lift_episode` (the dataset loop
                                                   lives in :mod:`minimotovla.lifting_cli`)
 ====  ==========================================  =====================================
@@ -153,6 +154,14 @@ COLOR_RANGES = {
 FOREGROUND_THRESHOLD = 25  # grey levels: a pixel moves if it differs this much from the median background
 
 
+def _in_ranges(hsv: np.ndarray, ranges) -> np.ndarray:
+    """(H, W) True where the HSV pixel lies in any of the (low, high) ranges."""
+    out = np.zeros(hsv.shape[:2], bool)
+    for lo, hi in ranges:
+        out |= cv2.inRange(hsv, np.array(lo, np.uint8), np.array(hi, np.uint8)) > 0
+    return out
+
+
 def background(rgb: np.ndarray) -> np.ndarray:
     """(H, W, 3) static background of a fixed-camera video (T, H, W, 3): the per-pixel median."""
     return np.median(rgb, axis=0).astype(np.uint8)
@@ -171,11 +180,10 @@ def color_mask(rgb: np.ndarray, embodiment: str, bg: np.ndarray | None = None, m
     if rgb.ndim != 3 or rgb.shape[-1] != 3 or rgb.dtype != np.uint8:
         raise LiftingError(f"color_mask expects one (H, W, 3) uint8 frame, got {rgb.shape} {rgb.dtype}")
     hsv = cv2.cvtColor(rgb, cv2.COLOR_RGB2HSV)
-    inrange = lambda kind: np.any([cv2.inRange(hsv, np.array(lo, np.uint8), np.array(hi, np.uint8)) > 0
-                                   for lo, hi in COLOR_RANGES[embodiment][kind]] or [np.zeros(rgb.shape[:2], bool)], 0)
+    ranges = COLOR_RANGES[embodiment]
     moving = np.ones(rgb.shape[:2], bool) if bg is None else (
         np.abs(rgb.astype(np.int16) - bg.astype(np.int16)).max(-1) > FOREGROUND_THRESHOLD)
-    mask = (inrange("always") | (inrange("moving") & moving)).astype(np.uint8)
+    mask = (_in_ranges(hsv, ranges["always"]) | (_in_ranges(hsv, ranges["moving"]) & moving)).astype(np.uint8)
     kernel = np.ones((3, 3), np.uint8)
     mask = cv2.morphologyEx(cv2.morphologyEx(mask, cv2.MORPH_CLOSE, kernel), cv2.MORPH_OPEN, kernel)
     count, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
@@ -302,13 +310,18 @@ def track_points(frames, uv, t: int, window: int = 9, levels: int = 2, fb_thresh
     return tracks, alive, fb
 
 
+def nearest_pixel(tracks: np.ndarray, H: int, W: int):
+    """Integer (u, v) of the pixel nearest to each position (T, n, 2), clipped to the image."""
+    u = np.clip(np.rint(np.nan_to_num(tracks[..., 0])), 0, W - 1).astype(int)
+    v = np.clip(np.rint(np.nan_to_num(tracks[..., 1])), 0, H - 1).astype(int)
+    return u, v
+
+
 def in_masks(masks: np.ndarray, tracks: np.ndarray) -> np.ndarray:
     """(T, n) True where the track's nearest pixel lies inside that frame's mask."""
     T, H, W = masks.shape
-    ok = inside_image(tracks, H, W)
-    u = np.clip(np.rint(np.nan_to_num(tracks[..., 0])), 0, W - 1).astype(int)
-    v = np.clip(np.rint(np.nan_to_num(tracks[..., 1])), 0, H - 1).astype(int)
-    return ok & masks[np.arange(T)[:, None], v, u]
+    u, v = nearest_pixel(tracks, H, W)
+    return inside_image(tracks, H, W) & masks[np.arange(T)[:, None], v, u]
 
 
 # ------------------------------------------------------- 5. lifting to 3D
@@ -335,11 +348,9 @@ def sample_depth(depth: np.ndarray, tracks: np.ndarray) -> np.ndarray:
     Nearest, not bilinear: at a silhouette, bilinear interpolation would mix
     foreground and background depths into a point floating in mid-air."""
     T, H, W = depth.shape
-    ok = inside_image(tracks, H, W)
-    u = np.clip(np.rint(np.nan_to_num(tracks[..., 0])), 0, W - 1).astype(int)
-    v = np.clip(np.rint(np.nan_to_num(tracks[..., 1])), 0, H - 1).astype(int)
+    u, v = nearest_pixel(tracks, H, W)
     z = depth[np.arange(T)[:, None], v, u].astype(np.float64)
-    return np.where(ok, z, np.nan)
+    return np.where(inside_image(tracks, H, W), z, np.nan)
 
 
 def hold_fill(x: np.ndarray, valid: np.ndarray) -> np.ndarray:
