@@ -68,6 +68,7 @@ def sampling_latency(model, tok, repeats: int) -> dict:
         step = _median_ms(lambda: model.velocity(h, state, x, torch.zeros(1)), repeats)
     return {"cached_ms": cached["median_ms"], "uncached_ms": uncached["median_ms"],
             "ratio": cached["median_ms"] / uncached["median_ms"], "cached_p90_ms": cached["p90_ms"],
+            "cached_min_ms": cached["min_ms"], "uncached_min_ms": uncached["min_ms"],
             "vlm_prefix_ms": prefix["median_ms"], "predictor_step_ms": step["median_ms"]}
 
 
@@ -144,6 +145,8 @@ def format_table(r: dict) -> str:
               f"  with KV cache          {s['cached_ms']:8.2f} ms   (target < {t['cached_ms_below']:.0f} ms: "
               f"{'ok' if t['cached_ok'] else 'MISSED'}; p90 {s['cached_p90_ms']:.2f} ms)",
               f"  without KV cache       {s['uncached_ms']:8.2f} ms",
+              f"  best of the runs       {s['cached_min_ms']:8.2f} ms cached, {s['uncached_min_ms']:.2f} ms uncached "
+              "(closest to a quiet machine)",
               f"  ratio cached/uncached  {s['ratio']:8.3f}      (target < {t['ratio_below']}: "
               f"{'ok' if t['ratio_ok'] else 'MISSED'})",
               f"  VLM prefix pass        {s['vlm_prefix_ms']:8.2f} ms;  one predictor step {s['predictor_step_ms']:.2f} ms",

@@ -53,10 +53,10 @@ IO_KINDS = ("points", "actions", "tracks2d")  # interchangeable encoder/decoder 
 class VisionConfig:
     image_size: int = 96     # side of the square image the ViT sees (renders are resized to it)
     patch_size: int = 12     # side of one square patch; (image_size // patch_size)**2 image tokens
-    width: int = 96          # ViT width
-    depth: int = 3           # number of ViT blocks
+    width: int = 64          # ViT width
+    depth: int = 2           # number of ViT blocks
     n_heads: int = 4         # ViT attention heads
-    mlp_dim: int = 384       # ViT MLP hidden width (GELU)
+    mlp_dim: int = 256       # ViT MLP hidden width (GELU)
 
     @property
     def n_patches(self) -> int:
@@ -70,9 +70,9 @@ class VLMConfig:
     width: int = 128         # decoder width (Gemma 2B: 2048)
     depth: int = 4           # decoder layers (shared with the Predictor)
     n_heads: int = 4         # query heads (shared with the Predictor)
-    n_kv_heads: int = 4      # key/value heads; 1 = multi-query as in Gemma 2B (shared)
+    n_kv_heads: int = 1      # key/value heads; 1 = multi-query as in Gemma 2B (shared)
     head_dim: int = 32       # per-head dimension (shared with the Predictor)
-    mlp_dim: int = 512       # gated-GELU hidden width
+    mlp_dim: int = 256       # gated-GELU hidden width
     rope_base: float = 10_000.0  # rotary wavelength base
     norm_eps: float = 1e-6   # RMSNorm epsilon
 
@@ -82,7 +82,7 @@ class PredictorConfig:
     width: int = 64          # predictor width (paper: 1024)
     depth: int = 4           # must equal the VLM decoder depth
     n_heads: int = 4         # must equal the VLM's
-    n_kv_heads: int = 4      # must equal the VLM's
+    n_kv_heads: int = 1      # must equal the VLM's
     head_dim: int = 32       # must equal the VLM's
     mlp_dim: int = 256       # gated-GELU hidden width (paper: 4096)
     chunk: int = 4           # c, chunk length (future point clouds or actions)

@@ -43,8 +43,8 @@ KIND_WEIGHTS = (0.5, 0.3, 0.2)  # how often each question kind is drawn in train
 # preset -> scenes, steps, batch, learning rate
 STAGE0 = {
     "tiny": dict(n_train=6, n_heldout=4, steps=3, batch=8, lr=1e-3),
-    "smoke": dict(n_train=48, n_heldout=16, steps=15, batch=16, lr=1e-3),
-    "classroom": dict(n_train=1500, n_heldout=200, steps=2500, batch=32, lr=1e-3),
+    "smoke": dict(n_train=16, n_heldout=6, steps=10, batch=16, lr=1e-3),
+    "classroom": dict(n_train=1000, n_heldout=100, steps=2000, batch=32, lr=2e-3),
 }
 
 
@@ -152,15 +152,21 @@ def box_to_answer(box, n_loc: int) -> str:
     return "".join(loc_token(b) for b in bins)
 
 
-def questions(scenes: dict, i: int, n_loc: int) -> list[tuple[str, str, str, int]]:
-    """Every unambiguous (kind, prompt, answer, object index) of scene ``i``."""
+def flip_box(box):
+    """The box of the mirrored image (x -> 1 - x)."""
+    y0, x0, y1, x1 = box
+    return np.array([y0, 1 - x1, y1, 1 - x0], np.float32)
+
+
+def questions(scenes: dict, i: int, n_loc: int, flip: bool = False) -> list[tuple[str, str, str, int]]:
+    """Every unambiguous (kind, prompt, answer, object index) of scene ``i`` (of its mirror image if ``flip``)."""
     names, out = object_names(), []
     visible = scenes["pixels"][i] >= MIN_PIXELS
     ambiguous = scenes["on_table"][i] & ~visible            # on the table but (nearly) hidden
     for j, name in enumerate(names):
         if visible[j]:
-            out.append(("detect", f"detect {words(name)}", f"{box_to_answer(scenes['boxes'][i, j], n_loc)} "
-                        f"{words(name)}", j))
+            box = flip_box(scenes["boxes"][i, j]) if flip else scenes["boxes"][i, j]
+            out.append(("detect", f"detect {words(name)}", f"{box_to_answer(box, n_loc)} {words(name)}", j))
         if not ambiguous[j]:
             out.append(("exists", f"is there a {words(name)}", "yes" if visible[j] else "no", j))
     if not ambiguous.any():
@@ -168,17 +174,22 @@ def questions(scenes: dict, i: int, n_loc: int) -> list[tuple[str, str, str, int
     return out
 
 
-def sample_batch(scenes: dict, tok, batch: int, rng: np.random.Generator):
-    """A training batch: images (B, 3, S, S) in [0, 1] and tokens, ar, valid, targets (B, T)."""
-    prompts, answers, idx = [], [], []
+def sample_batch(scenes: dict, tok, batch: int, rng: np.random.Generator, augment: bool = True):
+    """A training batch: images (B, 3, S, S) in [0, 1] and tokens, ar, valid, targets (B, T).
+
+    With ``augment`` half the images are mirrored left-right (boxes mirrored with them).
+    """
+    prompts, answers, idx, flips = [], [], [], []
     while len(prompts) < batch:
-        i = int(rng.integers(len(scenes["seeds"])))
+        i, flip = int(rng.integers(len(scenes["seeds"]))), bool(augment and rng.random() < 0.5)
         kind = KINDS[rng.choice(len(KINDS), p=KIND_WEIGHTS)]
-        qs = [q for q in questions(scenes, i, tok.n_loc) if q[0] == kind]
+        qs = [q for q in questions(scenes, i, tok.n_loc, flip) if q[0] == kind]
         if qs:
             _, p, a, _ = qs[int(rng.integers(len(qs)))]
-            prompts.append(p), answers.append(a), idx.append(i)
+            prompts.append(p), answers.append(a), idx.append(i), flips.append(flip)
     images = torch.from_numpy(scenes["rgb"][idx]).permute(0, 3, 1, 2).float() / 255.0  # (B, 3, S, S)
+    flips = torch.tensor(flips)
+    images[flips] = images[flips].flip(-1)
     return (images, *tok.encode_qa(prompts, answers))
 
 

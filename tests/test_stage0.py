@@ -65,6 +65,17 @@ def test_box_answers_parse_back_within_half_a_bin(tok):
     assert s0.box_iou([0, 0, 0.5, 0.5], [0, 0.25, 0.5, 0.75]) == pytest.approx(1 / 3)
 
 
+def test_mirrored_questions_mirror_the_boxes(scenes, tok):
+    plain = {q[3]: q[2] for q in s0.questions(scenes, 0, tok.n_loc) if q[0] == "detect"}
+    flipped = {q[3]: q[2] for q in s0.questions(scenes, 0, tok.n_loc, flip=True) if q[0] == "detect"}
+    assert plain.keys() == flipped.keys() and plain
+    for j in plain:
+        a, b = s0.parse_box(tok.encode(plain[j]), tok), s0.parse_box(tok.encode(flipped[j]), tok)
+        assert np.allclose([a[0], a[2]], [b[0], b[2]]) and abs(a[1] - (1 - b[3])) <= 1.01 / tok.n_loc
+    images = s0.sample_batch(scenes, tok, 6, np.random.default_rng(1))[0]
+    assert images.shape == (6, 3, 32, 32) and 0 <= images.min() and images.max() <= 1
+
+
 def test_detection_metric_measures_a_known_shift(tok):
     scenes = {"rgb": np.zeros((1, 64, 64, 3), np.uint8), "render_size": np.array([192, 192]),
               "boxes": np.array([[[8.5, 8.5, 16.5, 16.5]]]) / 64}
