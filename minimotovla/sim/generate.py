@@ -61,7 +61,7 @@ PRESETS = {
     # CI notebooks (~30 s)
     "smoke": GenConfig(image_size=(128, 128), per_task={"labeled": 2, "unlabeled": 1, "human": 1}),
     # the default: what a student trains on (< 5 min on a 2-core CPU)
-    "classroom": GenConfig(image_size=(160, 160), per_task={"labeled": 12, "unlabeled": 5, "human": 6}),
+    "classroom": GenConfig(image_size=(160, 160), per_task={"labeled": 12, "unlabeled": 6, "human": 8}),
 }
 
 

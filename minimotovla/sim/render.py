@@ -75,3 +75,4 @@ class CameraRenderer:
             self.ctx.free()
             self.gl.free()
             self.gl = None
+

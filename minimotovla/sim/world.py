@@ -129,19 +129,22 @@ class World:
                 pos = np.array([x, y, info.height if info.kind == "free" else 0.0])
             else:
                 pos, yaw = scene.parking_spot(i) + [0, 0, info.height if info.kind == "free" else 0], 0.0
-            self.set_object_pose(name, pos, yaw_quat(yaw))
+            self.set_object_pose(name, pos, yaw_quat(yaw), forward=False)
 
-    def set_object_pose(self, name: str, pos, quat) -> None:
-        """Place a free object (its free joint) or a static one (its mocap body)."""
+    def set_object_pose(self, name: str, pos, quat, forward: bool = True) -> None:
+        """Place a free object (its free joint, velocity zeroed) or a static one (its
+        mocap body); ``forward`` recomputes poses and contacts (``mj_forward``)."""
         body = self.model.body(name)
         if self.model.body_mocapid[body.id] >= 0:
             self.data.mocap_pos[self.model.body_mocapid[body.id]] = pos
             self.data.mocap_quat[self.model.body_mocapid[body.id]] = quat
-            return
-        joint = self.model.joint(f"{name}_joint")
-        adr, vadr = self.model.jnt_qposadr[joint.id], self.model.jnt_dofadr[joint.id]
-        self.data.qpos[adr:adr + 7] = np.concatenate([pos, quat])
-        self.data.qvel[vadr:vadr + 6] = 0.0
+        else:
+            joint = self.model.joint(f"{name}_joint")
+            adr, vadr = self.model.jnt_qposadr[joint.id], self.model.jnt_dofadr[joint.id]
+            self.data.qpos[adr:adr + 7] = np.concatenate([pos, quat])
+            self.data.qvel[vadr:vadr + 6] = 0.0
+        if forward:
+            mujoco.mj_forward(self.model, self.data)
 
     def _reset_arm(self) -> None:
         """Random top-down start pose above the workspace, fingers open."""
