@@ -215,3 +215,10 @@ def test_record_save_load_human_episode(tmp_path):
     assert ep.mask.any(axis=(1, 2)).mean() > 0.9  # the hand is in view in (almost) every frame
     hand = ep.body_names.index("hand")
     np.testing.assert_allclose(ep.body_pos[1:, hand], _run("push_button", 2)[2], atol=1e-12)  # same path
+
+
+def test_success_rates_report():
+    from minimotovla.sim.human import success_rates
+
+    ok, n, fails, (lo, mid, hi) = success_rates(["push_button"], [500_000])["push_button"]
+    assert (ok, n, fails) == (1, 1, []) and 5 < lo == mid == hi <= 60

@@ -471,3 +471,46 @@ class HumanDemonstrator:
         world.data.xfrc_applied[bid] = 0.0
         world.data.qvel[vadr:vadr + 6] = 0.0
         self._carry = None
+
+
+# ------------------------------------------------------------------ measuring it
+def success_rates(tasks, seeds, max_steps: int = 60) -> dict:
+    """Human success per task over ``seeds`` (no rendering; rng seeded ``seed + 7`` as in
+    ``generate.py``): task -> (successes, runs, failed seeds, (min, median, max) steps)."""
+    from .record import rollout
+    from .world import build_world
+
+    out = {}
+    for name in tasks:
+        fails, steps = [], []
+        for seed in seeds:
+            world = build_world(seed, name, embodiment="human", image_size=(16, 16))
+            demo = HumanDemonstrator(world, name, np.random.default_rng(seed + 7))
+            if not rollout(world, demo, max_steps):
+                fails.append(int(seed))
+            steps.append(world.t)
+        out[name] = (len(seeds) - len(fails), len(seeds), fails,
+                     (min(steps), int(np.median(steps)), max(steps)))
+    return out
+
+
+def main(argv=None) -> int:
+    """``python -m minimotovla.sim.human [--seeds N] [--start S] [--tasks a,b]``: measure the hand."""
+    import argparse
+
+    from .tasks import tasks_for
+
+    p = argparse.ArgumentParser(prog="python -m minimotovla.sim.human", description=main.__doc__)
+    p.add_argument("--seeds", type=int, default=50, help="episodes per task")
+    p.add_argument("--start", type=int, default=500_000, help="first seed (default: outside every dataset)")
+    p.add_argument("--tasks", default=",".join(tasks_for("human")), help="comma-separated task names")
+    args = p.parse_args(argv)
+    rates = success_rates(args.tasks.split(","), range(args.start, args.start + args.seeds))
+    for name, (ok, n, fails, (lo, mid, hi)) in rates.items():
+        print(f"{name:22s} {ok:3d}/{n:3d} = {100 * ok / n:5.1f}%  steps {lo}-{hi} (median {mid})  "
+              f"failed seeds: {fails[:10]}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
