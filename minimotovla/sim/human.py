@@ -25,7 +25,9 @@ reached at s = 1/2, is 1.875 times the mean. On top of that:
 
 Tasks: the four in-domain pick-and-place tasks and ``push_button`` (reach,
 point, press the spring-loaded cap down past its travel through a real contact
-of the index fingertip, release).
+of the index fingertip, release). An episode takes at most ``max_seconds``
+(53 control steps); ``python -m minimotovla.sim.human`` measures the success
+rate per task.
 """
 from __future__ import annotations
 
