@@ -63,3 +63,25 @@ def test_bad_files_and_folders_give_clear_errors(tiny_datasets, tmp_path):
     manifest = json.loads((tiny_datasets / "labeled" / "manifest.json").read_text())
     assert manifest["failed"] == [] or all(not r["success"] for r in manifest["failed"])
     assert np.all([r["success"] for r in manifest["episodes"]])
+
+
+def test_failed_runs_are_counted_and_kept_out(tmp_path, monkeypatch):
+    """A run whose success check fails is listed under "failed", never under "episodes",
+    and the generator tries the next seed instead."""
+    from minimotovla.sim import generate
+
+    real = generate.run_episode
+    first = generate.seed_for("labeled", "red_cube_on_plate", 0)
+
+    def flaky(dataset, task, seed, image_size, max_steps):
+        ep = real(dataset, task, seed, image_size, max_steps)
+        ep.success = ep.success and seed != first  # pretend the first seed failed
+        return ep
+
+    monkeypatch.setattr(generate, "run_episode", flaky)
+    cfg = generate.GenConfig(image_size=(32, 32), per_task={"labeled": 1}, tasks={"labeled": ["red_cube_on_plate"]})
+    rows = generate.generate_dataset("labeled", cfg, tmp_path / "labeled")
+    manifest = json.loads((tmp_path / "labeled" / "manifest.json").read_text())
+    assert [r["seed"] for r in manifest["failed"]] == [first]
+    assert [r["seed"] for r in manifest["episodes"]] == [first + 1]
+    assert [r["seed"] for r in read_manifest(tmp_path / "labeled")] == [first + 1] and len(rows) == 2

@@ -84,3 +84,30 @@ def test_bad_arguments_are_rejected_clearly():
         build_world(0).project(np.zeros((3, 2)))
     with pytest.raises(KeyError, match="no body"):
         build_world(0).body_pose("unicorn")
+
+
+def test_menagerie_loader_keeps_joint_names(tmp_path, monkeypatch):
+    """A stand-in for Menagerie's trossen_wx250s/wx250s.xml (the primitive arm written as MJCF,
+    without its pinch site) loads through MENAGERIE_ROOT and the expert still works."""
+    from minimotovla.sim.expert import RobotExpert
+    from minimotovla.sim.record import rollout
+    from minimotovla.sim import get_task
+
+    spec = mujoco.MjSpec()
+    spec.compiler.degree = False
+    arm.add_arm(spec)
+    spec.delete(spec.site("pinch"))
+    for g in spec.geoms:
+        g.material = ""
+    for item in list(spec.materials) + list(spec.textures):
+        spec.delete(item)
+    folder = tmp_path / "trossen_wx250s"
+    folder.mkdir()
+    (folder / "wx250s.xml").write_text(spec.to_xml())
+    monkeypatch.setenv(arm.MENAGERIE_ENV, str(tmp_path))
+    world = build_world(0, "red_cube_on_plate", image_size=(32, 32))
+    assert world.model.site("pinch") is not None and set(arm.ARM_BODIES) <= set(world.embodiment_bodies)
+    assert rollout(world, RobotExpert(world, get_task("red_cube_on_plate"), np.random.default_rng(0)), 60)
+    monkeypatch.setenv(arm.MENAGERIE_ENV, str(tmp_path / "nowhere"))
+    with pytest.raises(FileNotFoundError, match="wx250s.xml"):
+        build_world(0, image_size=(32, 32))

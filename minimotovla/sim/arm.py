@@ -104,10 +104,10 @@ def add_arm(spec: mujoco.MjSpec, base_pos=(0, 0, 0), menagerie_root: str | None 
     Menagerie checkout (``menagerie_root`` or ``$MENAGERIE_ROOT``) the meshes
     are used instead of primitive shapes.
     """
-    root = menagerie_root or os.environ.get(MENAGERIE_ENV)
+    root = find_menagerie(menagerie_root)
     if root:
-        return _add_menagerie_arm(spec, Path(root), base_pos)
-    dark = add_speckle_material(spec, "arm_dark", rgba=(0.16, 0.16, 0.18, 1), contrast=0.7, seed=11)
+        return _add_menagerie_arm(spec, root, base_pos)
+    dark = add_speckle_material(spec, "arm_dark", rgba=(0.32, 0.32, 0.35, 1), contrast=0.85, seed=11)
     light = add_speckle_material(spec, "arm_light", rgba=(0.85, 0.85, 0.82, 1), contrast=0.6, seed=12)
     bodies = {None: spec.worldbody}
     for name, parent, offset, joint, axis, rng, mass in LINKS:
@@ -205,8 +205,16 @@ def finger_to_gripper(x) -> float:
     return float(np.clip((hi - x) / (hi - lo), 0.0, 1.0))
 
 
+def find_menagerie(menagerie_root: str | None = None) -> Path | None:
+    """The Menagerie checkout to load meshes from (argument, else ``$MENAGERIE_ROOT``), or None."""
+    root = menagerie_root or os.environ.get(MENAGERIE_ENV)
+    return Path(root) if root else None
+
+
 def _add_menagerie_arm(spec: mujoco.MjSpec, root: Path, base_pos) -> list[str]:
-    """Attach Menagerie's ``trossen_wx250s/wx250s.xml`` (same joint names) and a pinch site."""
+    """Attach Menagerie's ``trossen_wx250s/wx250s.xml`` (same joint and body
+    names, its own servos and meshes), add the pinch site and gravity
+    compensation. Its keyframes are dropped (the world sets its own pose)."""
     path = root / "trossen_wx250s" / "wx250s.xml"
     if not path.is_file():
         raise FileNotFoundError(f"{MENAGERIE_ENV}={root} has no trossen_wx250s/wx250s.xml")
@@ -215,9 +223,12 @@ def _add_menagerie_arm(spec: mujoco.MjSpec, root: Path, base_pos) -> list[str]:
         arm.delete(key)
     frame = spec.worldbody.add_frame(pos=list(base_pos))
     spec.attach(arm, frame=frame, prefix="")
-    gripper = spec.body("gripper_link")
-    gripper.add_site(name="pinch", pos=list(PINCH_POS), quat=_pinch_quat(), size=[0.005, 0, 0], rgba=[1, 0, 0, 0])
-    for name in ARM_BODIES:
-        if spec.body(name) is not None:
-            spec.body(name).gravcomp = 1
-    return [b.name for b in spec.bodies if b.name in ARM_BODIES or b.name.endswith("finger_link")]
+    missing = [j for j in ARM_JOINTS + ["left_finger", "right_finger"] if spec.joint(j) is None]
+    if missing:
+        raise ValueError(f"{path} lacks the joints {missing}; expected Menagerie's wx250s joint names")
+    spec.body("gripper_link").add_site(name="pinch", pos=list(PINCH_POS), quat=_pinch_quat(),
+                                       size=[0.005, 0, 0], rgba=[1, 0, 0, 0])
+    names = [b.name for b in spec.bodies if b.name in ARM_BODIES or b.name.startswith(("gripper", "ee_"))]
+    for name in names:
+        spec.body(name).gravcomp = 1
+    return names

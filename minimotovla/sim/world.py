@@ -24,6 +24,7 @@ same ``z`` that ``project`` returns. ``seg_body[v, u]`` is the body id
 from __future__ import annotations
 
 import os
+import warnings
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -40,7 +41,7 @@ TIMESTEP = 0.004  # physics step (s); implicitfast is stable here at 4 ms
 DEFAULT_IMAGE_SIZE = (192, 192)  # (H, W) of rendered frames
 P_OPTIONAL = 0.5  # probability that each non-task object is on the table
 
-_MODELS: dict[str, tuple] = {}  # embodiment -> (MjModel, embodiment body names)
+_MODELS: dict[tuple, tuple] = {}  # (embodiment, Menagerie root) -> (MjModel, embodiment body names)
 _RENDERERS: dict[tuple, CameraRenderer] = {}  # (pid, embodiment, H, W) -> renderer
 
 
@@ -48,7 +49,8 @@ def compile_model(embodiment: str = "robot"):
     """(MjModel, embodiment body names) for ``embodiment``; compiled once per process."""
     if embodiment not in EMBODIMENTS:
         raise ValueError(f"embodiment must be one of {EMBODIMENTS}, got {embodiment!r}")
-    if embodiment not in _MODELS:
+    key = (embodiment, str(arm.find_menagerie() or ""))
+    if key not in _MODELS:
         spec = mujoco.MjSpec()
         spec.modelname = f"minimotovla_{embodiment}"
         spec.compiler.degree = False  # all angles in radians
@@ -63,12 +65,14 @@ def compile_model(embodiment: str = "robot"):
         else:
             from .hand import add_hand
             bodies = add_hand(spec, "hand")
-        _MODELS[embodiment] = (spec.compile(), list(bodies))
-    return _MODELS[embodiment]
+        with warnings.catch_warnings():  # Menagerie is attached with an empty prefix (same names) on purpose
+            warnings.filterwarnings("ignore", message="Attaching a spec with an empty prefix")
+            _MODELS[key] = (spec.compile(), list(bodies))
+    return _MODELS[key]
 
 
 def _renderer(embodiment: str, model, H: int, W: int) -> CameraRenderer:
-    key = (os.getpid(), embodiment, H, W)
+    key = (os.getpid(), id(model), H, W)
     if key not in _RENDERERS:
         _RENDERERS[key] = CameraRenderer(model, scene.CAMERA_NAME, H, W)
     return _RENDERERS[key]
