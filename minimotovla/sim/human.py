@@ -26,7 +26,7 @@ reached at s = 1/2, is 1.875 times the mean. On top of that:
 Tasks: the four in-domain pick-and-place tasks and ``push_button`` (reach,
 point, press the spring-loaded cap down past its travel through a real contact
 of the index fingertip, release). An episode takes at most ``max_seconds``
-(53 control steps); ``python -m minimotovla.sim.human`` measures the success
+(52 control steps); ``python -m minimotovla.sim.human`` measures the success
 rate per task.
 """
 from __future__ import annotations
@@ -434,11 +434,11 @@ class HumanDemonstrator:
     @property
     def n_steps(self) -> int:
         """Control steps until ``done`` (a recorder's ``max_steps`` must be at least this)."""
-        return int(np.ceil((self.path.duration + self.cfg.settle) * CONTROL_HZ - 1e-9))
+        return int(np.ceil((self.path.duration + self.cfg.settle) * CONTROL_HZ - 1e-6))
 
     def done(self, world, t: int) -> bool:
         """True once the path is over and things had ``settle`` seconds to come to rest."""
-        return t / CONTROL_HZ >= self.path.duration + self.cfg.settle
+        return t >= self.n_steps
 
     def _pose_hand(self, world, time: float):
         pos, quat, curl = self.path.pose(time)
