@@ -19,8 +19,9 @@ all below ``sim.EVAL_SEED_START`` (evaluation uses seeds from there up).
 
 Caching: an episode whose file and manifest row exist is skipped, so a second
 run is quick; files and the manifest are written atomically (an interrupted
-run leaves no half episode, and the next run continues). A changed image size
-or step limit regenerates the dataset; ``--force`` always does.
+run leaves no half episode, and the next run continues). A changed image size,
+step limit or world (``world_fingerprint``: a hash of the sim's source files)
+regenerates the dataset; ``--force`` always does.
 """
 from __future__ import annotations
 
@@ -40,6 +41,7 @@ from ..presets import check_preset, current_preset, pick
 from ..utils import atomic_write_text, outputs_root
 from .tasks import DATASETS, TASKS, get_task, tasks_for
 
+DEFAULT_WORKERS = min(2, os.cpu_count() or 1)  # parallel generation processes (the classroom laptop has 2 cores)
 SEED_BASE = {"labeled": 0, "unlabeled": 100_000, "human": 200_000}  # + 1000 * task index + attempt
 
 
@@ -68,6 +70,21 @@ PRESETS = {
 def dataset_dir(preset: str | None = None, root: str | Path | None = None) -> Path:
     """``root/datasets/<preset>`` (root defaults to ``outputs_root()``)."""
     return Path(root or outputs_root()) / "datasets" / check_preset(preset or current_preset())
+
+
+WORLD_SOURCES = ("arm.py", "scene.py", "textures.py", "tasks.py", "world.py", "render.py", "ik.py",
+                 "expert.py", "record.py", "hand.py", "human.py")  # the files that decide what an episode holds
+
+
+def world_fingerprint() -> str:
+    """Short hash of the simulator's source: cached episodes made by other code are regenerated."""
+    import hashlib
+
+    h = hashlib.sha1()
+    for name in WORLD_SOURCES:
+        path = Path(__file__).with_name(name)
+        h.update(path.read_bytes() if path.is_file() else b"")
+    return h.hexdigest()[:12]
 
 
 def config_for(preset: str) -> GenConfig:
@@ -114,11 +131,11 @@ def _job(args) -> dict:
     t0 = time.perf_counter()
     ep = run_episode(dataset, task, seed, tuple(image_size), max_steps)
     path = save_episode(ep, Path(folder) / f"ep_{seed:06d}.npz")
-    return _row(ep, path.name, time.perf_counter() - t0, path.stat().st_size)
+    return _row(ep, dataset, path.name, time.perf_counter() - t0, path.stat().st_size)
 
 
-def _row(ep, file: str, seconds: float, nbytes: int) -> dict:
-    return {"file": file, "task": ep.task, "instruction": ep.instruction, "embodiment": ep.embodiment,
+def _row(ep, dataset: str, file: str, seconds: float, nbytes: int) -> dict:
+    return {"file": file, "dataset": dataset, "task": ep.task, "instruction": ep.instruction, "embodiment": ep.embodiment,
             "seed": int(ep.seed), "success": bool(ep.success), "T": ep.T, "image_size": list(ep.image_size),
             "seconds": round(seconds, 3), "bytes": int(nbytes)}
 
@@ -134,7 +151,7 @@ def _load_state(folder: Path, cfg_json: dict, force: bool) -> list[dict]:
         old = data.get("config", {})
     except json.JSONDecodeError:
         return []
-    if any(old.get(k) != cfg_json[k] for k in ("image_size", "max_steps", "embodiment")):
+    if any(old.get(k) != cfg_json[k] for k in ("image_size", "max_steps", "embodiment", "world")):
         return []
     rows = data.get("episodes", []) + data.get("failed", [])
     return [r for r in rows if (folder / r["file"]).is_file()]
@@ -147,31 +164,48 @@ def _write_manifest(folder: Path, rows: list[dict], cfg_json: dict) -> None:
     atomic_write_text(folder / MANIFEST, json.dumps(data, indent=1))
 
 
-def generate_dataset(dataset: str, cfg: GenConfig, folder: Path, force: bool = False, pool=None,
-                     progress=None) -> list[dict]:
-    """Fill ``folder`` with ``cfg.per_task[dataset]`` successful episodes per task; return all rows."""
+def _prepare(dataset: str, cfg: GenConfig, folder: Path, force: bool) -> tuple[dict, list[dict]]:
+    """(config record, rows already done) of one dataset folder; stale files removed."""
     if dataset not in DATASETS:
         raise ValueError(f"dataset must be one of {DATASETS}, got {dataset!r}")
     folder.mkdir(parents=True, exist_ok=True)
     cfg_json = {"dataset": dataset, "embodiment": "human" if dataset == "human" else "robot",
                 "image_size": list(cfg.image_size), "max_steps": cfg.max_steps, "per_task": cfg.per_task[dataset],
-                "tasks": task_list(cfg, dataset)}
+                "tasks": task_list(cfg, dataset), "world": world_fingerprint()}
     rows = _load_state(folder, cfg_json, force)
-    if force or not rows:
+    if not rows:
         for old in folder.glob("ep_*.npz"):
             old.unlink()
-    n = cfg.per_task[dataset]
+    return cfg_json, rows
+
+
+def generate_datasets(folders: dict, cfg: GenConfig, force: bool = False, pool=None, progress=None) -> dict:
+    """Fill each ``folders[dataset]`` with ``cfg.per_task[dataset]`` successful episodes per
+    task, all datasets' jobs in one queue (so workers stay busy); return dataset -> rows."""
+    state = {name: _prepare(name, cfg, Path(folder), force) for name, folder in folders.items()}
     while True:
-        jobs = _pending_jobs(folder, dataset, cfg, rows, n)
+        jobs = [job for name, folder in folders.items()
+                for job in _pending_jobs(Path(folder), name, cfg, state[name][1], cfg.per_task[name])]
         if not jobs:
             break
+        if progress is not None:
+            progress.total = progress.n + len(jobs)
+            progress.refresh()
         for row in (pool.map(_job, jobs) if pool else map(_job, jobs)):
+            cfg_json, rows = state[row["dataset"]]
             rows.append(row)
+            _write_manifest(Path(folders[row["dataset"]]), rows, cfg_json)  # after every episode: resumable
             if progress is not None:
                 progress.update(1)
-        _write_manifest(folder, rows, cfg_json)
-    _write_manifest(folder, rows, cfg_json)
-    return rows
+    for name, (cfg_json, rows) in state.items():
+        _write_manifest(Path(folders[name]), rows, cfg_json)
+    return {name: rows for name, (_, rows) in state.items()}
+
+
+def generate_dataset(dataset: str, cfg: GenConfig, folder: Path, force: bool = False, pool=None,
+                     progress=None) -> list[dict]:
+    """One dataset only (see ``generate_datasets``); return its rows."""
+    return generate_datasets({dataset: folder}, cfg, force, pool, progress)[dataset]
 
 
 def _pending_jobs(folder, dataset, cfg, rows, n) -> list[tuple]:
@@ -188,8 +222,11 @@ def _pending_jobs(folder, dataset, cfg, rows, n) -> list[tuple]:
 
 
 def ensure_datasets(preset: str | None = None, root: str | Path | None = None,
-                    datasets=DATASETS, force: bool = False, workers: int = 1, show_progress: bool = False) -> Path:
-    """Generate whatever is missing of ``datasets`` for ``preset``; return ``root/datasets/<preset>``."""
+                    datasets=DATASETS, force: bool = False, workers: int | None = None,
+                    show_progress: bool = False) -> Path:
+    """Generate whatever is missing of ``datasets`` for ``preset``; return ``root/datasets/<preset>``.
+    ``workers`` processes render in parallel (default: ``DEFAULT_WORKERS``)."""
+    workers = DEFAULT_WORKERS if workers is None else int(workers)
     preset = check_preset(preset or current_preset())
     cfg, out = config_for(preset), dataset_dir(preset, root)
     unknown = set(datasets) - set(DATASETS)
@@ -201,8 +238,7 @@ def ensure_datasets(preset: str | None = None, root: str | Path | None = None,
         progress = tqdm(desc=f"generate {preset}", unit="ep")
     pool = ProcessPoolExecutor(workers, mp_context=get_context("spawn")) if workers > 1 else None
     try:
-        for name in datasets:
-            generate_dataset(name, cfg, out / name, force=force, pool=pool, progress=progress)
+        generate_datasets({name: out / name for name in datasets}, cfg, force=force, pool=pool, progress=progress)
     finally:
         if pool:
             pool.shutdown()
@@ -217,7 +253,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default=None, help="outputs root (default: outputs_root()); data goes to OUT/datasets/PRESET")
     parser.add_argument("--datasets", default=",".join(DATASETS), help="comma-separated subset of labeled,unlabeled,human")
     parser.add_argument("--force", action="store_true", help="regenerate even if episodes exist")
-    parser.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1), help="parallel processes")
+    parser.add_argument("--workers", type=int, default=DEFAULT_WORKERS, help="parallel processes")
 
 
 def summary(folder: Path, datasets) -> str:
