@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from .flow import euler_sample, flow_matching_loss, sinusoidal_embedding
+from .flow import SIGMA_MIN, euler_sample, flow_matching_loss, sinusoidal_embedding
 
 # ----------------------------------------------------------------------------- ring of Gaussians
 
@@ -45,6 +45,24 @@ def sample_ring(n: int, toy: RingToy = RingToy(), generator: torch.Generator | N
     """n samples of the mixture (equal weights), shape (n, 2)."""
     k = torch.randint(toy.modes, (n,), generator=generator)
     return ring_centers(toy)[k] + toy.std * torch.randn(n, 2, generator=generator)
+
+
+def exact_ring_velocity(x_tau: torch.Tensor, tau: torch.Tensor, toy: RingToy = RingToy()) -> torch.Tensor:
+    """The exact marginal velocity E[u | x_tau] of the ring (a reference for a learned field), (B, 2).
+
+    Given mode k (centre m_k, std s), x_tau and u are jointly Gaussian, with a = 1 - (1 - sigma_min) tau:
+        x_tau | k ~ N(tau m_k, (a^2 + tau^2 s^2) I),   Cov(u, x_tau | k) = (tau s^2 - (1 - sigma_min) a) I,
+    so E[u | x_tau, k] = m_k + beta (x_tau - tau m_k), beta = (tau s^2 - (1 - sigma_min) a) / (a^2 + tau^2 s^2),
+    and the modes are weighted by their posterior w_k(x_tau) (softmax of the Gaussian log-likelihoods).
+    """
+    m = ring_centers(toy).to(x_tau)  # (K, 2)
+    t = tau.to(x_tau)[:, None]  # (B, 1)
+    a = 1 - (1 - SIGMA_MIN) * t
+    var = a ** 2 + t ** 2 * toy.std ** 2  # (B, 1)
+    d2 = ((x_tau[:, None, :] - t[:, None, :] * m[None]) ** 2).sum(-1)  # (B, K)
+    Em = torch.softmax(-d2 / (2 * var), dim=1) @ m  # (B, 2) posterior mean of the centre
+    beta = (t * toy.std ** 2 - (1 - SIGMA_MIN) * a) / var  # (B, 1)
+    return Em + beta * (x_tau - t * Em)
 
 
 def mode_stats(samples: torch.Tensor, toy: RingToy = RingToy(), k_std: float = 3.0) -> dict:
@@ -93,13 +111,17 @@ def _bump(toy: ObstacleToy) -> tuple[torch.Tensor, torch.Tensor]:
     return START[1] + s * (GOAL[1] - START[1]), torch.sin(math.pi * s)
 
 
-def obstacle_demos(n: int, toy: ObstacleToy = ObstacleToy(), generator: torch.Generator | None = None):
+def obstacle_demos(n: int, toy: ObstacleToy = ObstacleToy(), generator: torch.Generator | None = None,
+                   o: torch.Tensor | None = None):
     """n expert demos: observation o (n, 1), action chunk A (n, c, 2), side (n,) in {-1 left, +1 right}.
 
     x_k = (o + side * w) b_k + noise: the path bends around the obstacle by w,
-    w ~ U(radius + clearance, radius + clearance + spread).
+    w ~ U(radius + clearance, radius + clearance + spread). o ~ U(-shift, shift) unless given.
     """
-    o = toy.shift * (2 * torch.rand(n, 1, generator=generator) - 1)  # (n, 1)
+    if o is None:
+        o = toy.shift * (2 * torch.rand(n, 1, generator=generator) - 1)  # (n, 1)
+    elif o.shape != (n, 1):
+        raise ValueError(f"o must have shape (n, 1) = ({n}, 1), got {tuple(o.shape)}")
     side = 2 * torch.randint(2, (n,), generator=generator).float() - 1  # (n,)
     w = toy.radius + toy.clearance + toy.spread * torch.rand(n, 1, generator=generator)  # (n, 1)
     y, b = _bump(toy)  # (c,), (c,)
@@ -188,7 +210,7 @@ class RegressorMLP(nn.Module):
 class TrainConfig:
     steps: int = 2000       # optimiser steps
     batch: int = 256        # samples per step (drawn with replacement from the data set)
-    lr: float = 2e-3        # Adam learning rate, cosine-decayed to 0
+    lr: float = 5e-3        # Adam learning rate, cosine-decayed to 0 (chosen on seeds 0-1: 2e-3 underfits the ring)
     dist: str = "beta"      # flow-matching time sampler: "beta" (pi0) or "uniform"
     seed: int = 0           # seeds the minibatches, eps and tau
     progress: bool = False  # show a progress bar
@@ -255,15 +277,15 @@ def sample_flow(model: VelocityMLP, n: int, cond: torch.Tensor | None = None, nu
 # ----------------------------------------------------------------------------- pictures
 
 
-def plot_velocity_field(ax, model: VelocityMLP, tau: float, lim: float = 3.0, n: int = 17) -> None:
-    """Quiver plot of the learned 2D field v(x, tau) on an n x n grid."""
+def plot_velocity_field(ax, model, tau: float, lim: float = 3.0, n: int = 13, title: str = "v") -> None:
+    """Quiver plot of a 2D field model(x, tau) (B, 2) on an n x n grid."""
     g = torch.linspace(-lim, lim, n)
     X, Y = torch.meshgrid(g, g, indexing="xy")
     pts = torch.stack([X.reshape(-1), Y.reshape(-1)], dim=1)  # (n*n, 2)
     with torch.no_grad():
         v = model(pts, torch.full((len(pts),), float(tau)))
-    ax.quiver(pts[:, 0], pts[:, 1], v[:, 0], v[:, 1], v.norm(dim=1), cmap="viridis", angles="xy")
-    ax.set(title=f"v(x, tau={tau:.1f})", xlim=(-lim, lim), ylim=(-lim, lim), aspect="equal")
+    ax.quiver(pts[:, 0], pts[:, 1], v[:, 0], v[:, 1], v.norm(dim=1), cmap="viridis", angles="xy", width=0.006)
+    ax.set(title=f"{title}(x, tau={tau:.1f})", xlim=(-lim, lim), ylim=(-lim, lim), aspect="equal")
 
 
 def plot_paths(ax, path: torch.Tensor, n_paths: int = 40, lim: float = 3.0) -> None:

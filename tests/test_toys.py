@@ -4,7 +4,8 @@ import math
 import pytest
 import torch
 
-from minimotovla.toys import (START, ObstacleToy, RegressorMLP, RingToy, TrainConfig, VelocityMLP,
+from minimotovla.flow import SIGMA_MIN, euler_sample, noisy_sample, target_velocity
+from minimotovla.toys import (START, exact_ring_velocity, ObstacleToy, RegressorMLP, RingToy, TrainConfig, VelocityMLP,
                               collision_rate, mode_stats, obstacle_clearance, obstacle_demos,
                               passing_side, ring_centers, sample_flow, sample_ring, sliced_wasserstein,
                               train_flow, train_regressor)
@@ -25,6 +26,29 @@ def test_ring_samples_sit_on_their_modes():
     assert stats["modes"] == toy.modes
     one_mode = ring_centers(toy)[:1] + 0.01 * torch.randn(500, 2, generator=_g(1))
     assert mode_stats(one_mode, toy) == {"near": 1.0, "modes": 1}
+
+
+@pytest.mark.parametrize("tau", [0.1, 0.5, 0.9])
+def test_exact_ring_velocity_is_the_conditional_mean_of_u(tau):
+    # E[u | x_tau] is the only field whose residual u - v(x_tau) is orthogonal to every function
+    # of x_tau; test against 1, the coordinates and a bump, by Monte Carlo (error ~ 3 / sqrt(n)).
+    n, g = 200_000, _g(4)
+    x = sample_ring(n, generator=g).double()
+    eps = torch.randn(n, 2, generator=g, dtype=torch.float64)
+    x_tau, u = noisy_sample(x, eps, tau), target_velocity(x, eps)
+    r = u - exact_ring_velocity(x_tau, torch.full((n,), tau, dtype=torch.float64))
+    for f in (torch.ones(n), x_tau[:, 0], x_tau[:, 1], torch.exp(-((x_tau - 0.4) ** 2).sum(1))):
+        assert (r * f[:, None]).mean(0).abs().max() < 4 * (r * f[:, None]).std(0).max() / n ** 0.5
+    wrong = u - 1.1 * exact_ring_velocity(x_tau, torch.full((n,), tau, dtype=torch.float64))
+    assert (wrong * x_tau).mean(0).abs().max() > 10 * (wrong * x_tau).std(0).max() / n ** 0.5
+
+
+def test_euler_on_the_exact_ring_field_samples_the_ring():
+    toy = RingToy()
+    eps = torch.randn(2000, 2, generator=_g(5), dtype=torch.float64)
+    x = euler_sample(lambda x, tau: exact_ring_velocity(x, tau, toy), eps, num_steps=50)
+    assert mode_stats(x, toy)["near"] > 0.97
+    assert exact_ring_velocity(eps, torch.zeros(2000, dtype=torch.float64)).sub(-(1 - SIGMA_MIN) * eps).abs().max() < 1e-6
 
 
 def test_sliced_wasserstein_of_a_shift():
@@ -93,3 +117,19 @@ def test_flow_policy_avoids_the_obstacle_where_regression_cannot():
     assert collision_rate(oe, A_flow, toy) < 0.5
     right = (passing_side(oe, A_flow) > 0).float().mean().item()
     assert 0.25 < right < 0.75  # both modes are sampled
+
+
+def test_demo_flow_matching_step_writes_figure_and_metrics(tmp_path):
+    # The demo's first step (minimotovla/demo.py) is built from these toys; run it in the tiny preset.
+    import json
+
+    from minimotovla import demo
+
+    written = demo.run(tmp_path, preset="tiny")
+    assert [p.name for p in written] == ["flow_matching.png", "flow_matching.json"]
+    assert (tmp_path / "flow_matching.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    metrics = json.loads((tmp_path / "flow_matching.json").read_text())
+    assert metrics["preset"] == "tiny" and metrics["seed"] == demo.DEMO_SEED
+    assert 0 <= metrics["obstacle_collision_rate_flow"] <= 1 and metrics["obstacle_collision_rate_mse"] > 0.5
+    with pytest.raises(ValueError, match="unknown demo step"):
+        demo.run(tmp_path, preset="tiny", only=["nope"])

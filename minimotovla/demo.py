@@ -1,0 +1,152 @@
+"""The project's main job: ``python -m minimotovla demo`` (``make demo``).
+
+The demo is an ordered list of steps, :data:`STEPS`. Each step is a function
+``step(ctx) -> list[Path]`` that writes its outputs under ``ctx.out`` and
+returns what it wrote; the demo runs them in order and prints where everything
+went. Later parts of the pipeline append their steps (generate data, lift,
+train, evaluate) to the list.
+
+Every loop is sized by the preset (``MINIMOTOVLA_SMOKE=1`` selects ``smoke``).
+The demo's seeds (3000 and up) are disjoint from notebook 01's training and
+evaluation seeds (1000s, 2000s) and from the seeds the toys were tuned on (0-9).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+from .presets import current_preset, pick
+from .utils import atomic_path, atomic_write_text, git_revision, outputs_root, set_seed
+
+DEMO_SEED = 3000  # training seed of the demo; evaluation draws use DEMO_SEED + 100 and up
+
+
+@dataclass
+class DemoContext:
+    out: Path                 # folder the steps write into
+    preset: str               # "tiny", "smoke" or "classroom"
+    seed: int = DEMO_SEED     # base seed of every step
+
+
+# ----------------------------------------------------------------------------- step: flow-matching toys
+
+FLOW_SIZES = {  # training steps / data sizes of the flow-matching step, per preset
+    "tiny": dict(ring_steps=100, obstacle_steps=100, hidden=32, n=500),
+    "smoke": dict(ring_steps=300, obstacle_steps=300, hidden=64, n=1000),
+    "classroom": dict(ring_steps=1500, obstacle_steps=1000, hidden=128, n=4000),
+}
+
+
+def step_flow_matching(ctx: DemoContext) -> list[Path]:
+    """Train the 2D ring and the obstacle toy (flow matching vs MSE regression); write a figure and metrics."""
+    from . import toys
+
+    size, g = pick(FLOW_SIZES, ctx.preset), lambda k: torch.Generator().manual_seed(ctx.seed + k)
+    ring, obstacle = toys.RingToy(), toys.ObstacleToy()
+    set_seed(ctx.seed)
+    ring_model = toys.VelocityMLP((2,), hidden=size["hidden"])
+    toys.train_flow(ring_model, toys.sample_ring(size["n"], ring, g(1)),
+                    toys.TrainConfig(steps=size["ring_steps"], batch=512, seed=ctx.seed))
+    o, A, _ = toys.obstacle_demos(size["n"], obstacle, g(2))
+    policy = toys.VelocityMLP((obstacle.c, 2), cond_dim=1, hidden=size["hidden"])
+    regressor = toys.RegressorMLP((obstacle.c, 2), cond_dim=1, hidden=size["hidden"])
+    cfg = toys.TrainConfig(steps=size["obstacle_steps"], seed=ctx.seed)
+    toys.train_flow(policy, A, cfg, cond=o)
+    toys.train_regressor(regressor, o, A, cfg)
+
+    samples, path = toys.sample_flow(ring_model, size["n"], generator=g(101), return_path=True)
+    o_eval, _, _ = toys.obstacle_demos(size["n"], obstacle, g(102))
+    A_flow = toys.sample_flow(policy, size["n"], cond=o_eval, generator=g(103))
+    with torch.no_grad():
+        A_reg = regressor(o_eval)
+    metrics = {
+        "preset": ctx.preset, "seed": ctx.seed, "git": git_revision(), "euler_steps": 10,
+        "ring_sliced_wasserstein": toys.sliced_wasserstein(samples, toys.sample_ring(size["n"], ring, g(104)),
+                                                           generator=g(105)),
+        "ring_near_mode_fraction": toys.mode_stats(samples, ring)["near"],
+        "obstacle_collision_rate_flow": toys.collision_rate(o_eval, A_flow, obstacle),
+        "obstacle_collision_rate_mse": toys.collision_rate(o_eval, A_reg, obstacle),
+        "obstacle_right_fraction_flow": (toys.passing_side(o_eval, A_flow) > 0).double().mean().item(),
+    }
+    png, js = ctx.out / "flow_matching.png", ctx.out / "flow_matching.json"
+    _flow_figure(png, ring_model, samples, path, policy, regressor, metrics, g(106))
+    atomic_write_text(js, json.dumps(metrics, indent=2) + "\n")
+    print(f"  ring: SW {metrics['ring_sliced_wasserstein']:.3f}, near a mode {metrics['ring_near_mode_fraction']:.2f}"
+          f" | obstacle collisions: flow {metrics['obstacle_collision_rate_flow']:.3f},"
+          f" MSE {metrics['obstacle_collision_rate_mse']:.3f}")
+    return [png, js]
+
+
+def _flow_figure(png: Path, ring_model, samples, path, policy, regressor, metrics: dict, g) -> None:
+    from matplotlib.figure import Figure  # no pyplot: no GUI backend needed
+
+    from . import toys
+
+    fig = Figure(figsize=(16, 4.2))
+    ax = fig.subplots(1, 4)
+    toys.plot_velocity_field(ax[0], ring_model, 0.8, title="learned v")
+    toys.plot_paths(ax[1], path)
+    ax[2].scatter(samples[:, 0], samples[:, 1], s=2, alpha=0.4, c="tab:red")
+    ax[2].set(title=f"ring samples, SW={metrics['ring_sliced_wasserstein']:.2f}", xlim=(-3, 3), ylim=(-3, 3),
+              aspect="equal")
+    o = torch.full((30, 1), 0.2)
+    toys.plot_obstacle(ax[3], 0.2, toys.sample_flow(policy, 30, cond=o, generator=g), title=(
+        f"collisions: flow {metrics['obstacle_collision_rate_flow']:.0%} (blue), "
+        f"MSE {metrics['obstacle_collision_rate_mse']:.0%} (black)"))
+    with torch.no_grad():
+        reg = torch.cat([torch.tensor([toys.START]), regressor(o[:1])[0]])  # (c + 1, 2)
+    ax[3].plot(reg[:, 0], reg[:, 1], "k-", lw=3)
+    fig.suptitle(f"flow matching toys ({metrics['preset']} preset, seed {metrics['seed']}, 10 Euler steps)")
+    fig.tight_layout()
+    with atomic_path(png) as tmp:
+        fig.savefig(tmp, dpi=90)
+
+
+# ----------------------------------------------------------------------------- the list of steps
+
+STEPS = [  # (name, function) in the order they run; later issues append here
+    ("flow_matching", step_flow_matching),
+]
+
+
+def run(out: Path, preset: str | None = None, only: list[str] | None = None, seed: int = DEMO_SEED) -> list[Path]:
+    """Run the steps (all, or those named in ``only``) in order; return every path written."""
+    names = [name for name, _ in STEPS]
+    unknown = sorted(set(only or []) - set(names))
+    if unknown:
+        raise ValueError(f"unknown demo step(s) {unknown}; available: {', '.join(names)}")
+    ctx, written = DemoContext(Path(out), preset or current_preset(), seed), []
+    ctx.out.mkdir(parents=True, exist_ok=True)
+    for i, (name, step) in enumerate(STEPS, 1):
+        if only and name not in only:
+            continue
+        print(f"[{i}/{len(STEPS)}] {name} ({ctx.preset} preset) ...", flush=True)
+        t0 = time.time()
+        paths = step(ctx)
+        print(f"  done in {time.time() - t0:.1f} s: " + ", ".join(str(p) for p in paths), flush=True)
+        written += paths
+    return written
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--out", default=None, help="output folder (default: <outputs>/demo)")
+    parser.add_argument("--only", nargs="+", default=None, metavar="STEP",
+                        help=f"run only these steps ({', '.join(n for n, _ in STEPS)})")
+    parser.add_argument("--seed", type=int, default=DEMO_SEED, help=f"base seed (default {DEMO_SEED})")
+
+
+def main(args: argparse.Namespace) -> int:
+    out = Path(args.out) if args.out else outputs_root() / "demo"
+    try:
+        written = run(out, only=args.only, seed=args.seed)
+    except ValueError as exc:
+        raise SystemExit(f"error: {exc}") from exc
+    print(f"\ndemo outputs are in {out.resolve()}:")
+    for p in written:
+        print(f"  {p}")
+    return 0
