@@ -40,7 +40,7 @@ COLORS = {
 }
 TRAIL_FRAMES = 6       # frames of past trajectory shown behind each point cloud
 TRAIL_MAX_POINTS = 48  # trails are drawn for at most this many points (decimation)
-POINT_SIZE = 0.008     # metres
+POINT_SIZE = 0.006     # metres
 FRUSTUM_DEPTH = 0.06   # distance (m) from the camera centre to the image drawn on its frustum
 
 

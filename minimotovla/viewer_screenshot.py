@@ -93,9 +93,9 @@ _HIDE_TOASTS = "document.querySelectorAll('.mantine-Notification-root').forEach(
 
 
 def screenshot(html_path, png_path, size: tuple = (800, 600), ready=not_blank, timeout: float = 180,
-               poll: float = 2.0) -> Path:
+               poll: float = 2.0, settle: float = 3.0) -> Path:
     """Open ``html_path`` in headless Chromium and save a ``size`` (W, H) PNG to ``png_path``
-    once ``ready(image)`` holds (default: something is drawn), polling every ``poll`` s.
+    ``settle`` s after ``ready(image)`` first holds (default: something is drawn), polling every ``poll`` s.
 
     Software WebGL on a busy CPU can take tens of seconds to draw the first frame,
     hence polling instead of a fixed wait. The browser runs in its own process group
@@ -110,7 +110,8 @@ def screenshot(html_path, png_path, size: tuple = (800, 600), ready=not_blank, t
     with tempfile.TemporaryDirectory(prefix="minimotovla-chromium-") as profile:
         proc = _launch(browser, profile)
         try:
-            png = _capture_when_ready(_page_socket(profile, deadline), html_path, size, ready, deadline, poll)
+            png = _capture_when_ready(_page_socket(profile, deadline), html_path, size, ready, deadline, poll,
+                                     settle)
         finally:
             with contextlib.suppress(ProcessLookupError):
                 os.killpg(proc.pid, signal.SIGKILL)
@@ -120,7 +121,7 @@ def screenshot(html_path, png_path, size: tuple = (800, 600), ready=not_blank, t
     return png_path
 
 
-def _capture_when_ready(url, html_path, size, ready, deadline, poll) -> bytes:
+def _capture_when_ready(url, html_path, size, ready, deadline, poll, settle) -> bytes:
     cdp = _DevTools(url)
     try:
         cdp("Emulation.setDeviceMetricsOverride", width=int(size[0]), height=int(size[1]),
@@ -131,7 +132,8 @@ def _capture_when_ready(url, html_path, size, ready, deadline, poll) -> bytes:
             cdp("Runtime.evaluate", expression=_HIDE_TOASTS)
             png = base64.b64decode(cdp("Page.captureScreenshot", format="png")["data"])
             if ready(decode_png(png)):
-                return png
+                time.sleep(settle)  # let the first frames (textures, environment light) finish
+                return base64.b64decode(cdp("Page.captureScreenshot", format="png")["data"])
     finally:
         cdp.ws.close()
     raise ViewerError(f"Chromium did not draw {html_path.name} within the timeout (is WebGL available?)")
