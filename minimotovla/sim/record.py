@@ -10,6 +10,10 @@ has moved the mocap hand (and any carried object) itself, ``world.step()``
 runs the physics. After the loop the task's success check runs on the final
 state. ``q`` is recorded per frame and ``actions[t]`` is the action executed
 after frame ``t`` (robot only).
+
+Depth is stored rounded to ``DEPTH_RESOLUTION`` (0.1 mm, still float32
+metres): the rendered depth's last bits are noise that zlib cannot compress,
+and dropping them makes episode files about a quarter smaller.
 """
 from __future__ import annotations
 
@@ -19,6 +23,7 @@ import numpy as np
 from ..episode import Episode
 from .tasks import get_task
 
+DEPTH_RESOLUTION = 1e-4  # m: depth is stored rounded to this (far below any tracking error)
 GEOM_TYPES = {int(mujoco.mjtGeom.mjGEOM_PLANE): "plane", int(mujoco.mjtGeom.mjGEOM_SPHERE): "sphere",
               int(mujoco.mjtGeom.mjGEOM_CAPSULE): "capsule", int(mujoco.mjtGeom.mjGEOM_ELLIPSOID): "ellipsoid",
               int(mujoco.mjtGeom.mjGEOM_CYLINDER): "cylinder", int(mujoco.mjtGeom.mjGEOM_BOX): "box"}
@@ -86,11 +91,16 @@ def rollout(world, agent, max_steps: int) -> bool:
     return bool(world.task.success(world))
 
 
+def quantize_depth(depth: np.ndarray) -> np.ndarray:
+    """Depth (m) rounded to DEPTH_RESOLUTION, float32."""
+    return (np.round(depth / DEPTH_RESOLUTION) * DEPTH_RESOLUTION).astype(np.float32)
+
+
 def _episode(world, frames: _Frames, actions: list, success: bool, extra: dict) -> Episode:
     seg = np.stack(frames.seg)  # (T, H, W)
     ids = [world.model.body(n).id for n in world.embodiment_bodies]
     return Episode(
-        rgb=np.stack(frames.rgb), depth=np.stack(frames.depth), mask=np.isin(seg, ids), seg_body=seg,
+        rgb=np.stack(frames.rgb), depth=quantize_depth(np.stack(frames.depth)), mask=np.isin(seg, ids), seg_body=seg,
         K=world.K, T_world_cam=world.T_world_cam, T_world_base=world.T_world_base.copy(),
         body_names=list(world.body_names), body_pos=np.stack(frames.pos), body_quat=np.stack(frames.quat),
         **geom_table(world), instruction=world.task.instruction, task=world.task.name,
