@@ -18,6 +18,8 @@ OpenGL's image origin is the bottom-left corner, so images are flipped.
 """
 from __future__ import annotations
 
+import os
+
 import mujoco
 import numpy as np
 
@@ -29,8 +31,13 @@ class CameraRenderer:
 
     def __init__(self, model: mujoco.MjModel, camera: str, height: int, width: int):
         self.model, self.H, self.W = model, height, width
-        self.gl = mujoco.GLContext(width, height)
-        self.gl.make_current()
+        try:
+            self.gl = mujoco.GLContext(width, height)
+            self.gl.make_current()
+        except Exception as exc:  # no EGL driver / display: say what to do
+            raise RuntimeError(f"cannot create an offscreen OpenGL context with MUJOCO_GL="
+                               f"{os.environ.get('MUJOCO_GL')!r} ({exc}); try MUJOCO_GL=osmesa (software) "
+                               f"or MUJOCO_GL=glfw (with a display), set before importing mujoco") from exc
         self.ctx = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_150)
         mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self.ctx)
         self.scene = mujoco.MjvScene(model, maxgeom=max(200, 2 * model.ngeom))

@@ -10,10 +10,17 @@
 Speed: the MjModel of each embodiment is compiled once per process and
 shared by every world (treat ``world.model`` as read-only); absent objects
 are parked out of sight, so a layout lives entirely in ``world.data``. The
-offscreen renderer for each (embodiment, image size) is cached too, so
-``build_world`` costs about a millisecond after the first call.
-``world.close()`` drops the world's handle; ``close_renderers()`` frees all
-GL contexts.
+offscreen renderer for each (model, image size) is cached too, so
+``build_world`` costs a few milliseconds after the first call (no
+recompilation, no new GL context; most of it is 0.1 s of settling physics).
+``world.close()`` drops the world's data; ``close_renderers()`` frees all
+GL contexts. Import ``minimotovla.sim`` before ``mujoco`` (or set
+``MUJOCO_GL=egl`` yourself) so that headless rendering is selected.
+
+The robot starts each episode in a random top-down pose above the table
+(``_reset_arm``), fingers open. ``world.t`` counts control steps;
+``world.button_travel_max`` is the deepest button press so far (the
+push-button check reads it).
 
 Camera: ``K`` (3, 3) intrinsics with pixel centres at integer coordinates;
 ``T_world_cam`` (4, 4) camera-to-world in OpenCV axes (x right, y down, z
