@@ -140,13 +140,18 @@ def sample_tau(batch: int, generator: torch.Generator | None = None, dist: str =
 
 def flow_matching_loss(velocity_fn: VelocityFn, x: torch.Tensor, eps: torch.Tensor | None = None,
                        tau: torch.Tensor | None = None, generator: torch.Generator | None = None,
-                       dist: str = "beta", reduction: str = "mean") -> torch.Tensor:
+                       dist: str = "beta", reduction: str = "mean",
+                       mask: torch.Tensor | None = None) -> torch.Tensor:
     """L = || v_theta(x_tau, tau) - u ||^2, averaged over the chunk's elements.
 
     eps and tau are drawn (N(0, I) and :func:`sample_tau`) when not given.
-    reduction="mean": a scalar (mean over batch and elements); "none": shape (B,).
+    mask: optional, shape x.shape[:k] (e.g. (B, c, n) valid points for x (B, c, n, 3)); only
+    elements where it is true count. reduction="mean": a scalar (mean over every counted
+    element of the batch); "none": per-sample means, shape (B,).
     """
     _check_tensor("x", x)
+    if reduction not in ("mean", "none"):
+        raise ValueError(f"reduction must be 'mean' or 'none', got {reduction!r}")
     if eps is None:
         eps = torch.randn(x.shape, generator=generator, dtype=x.dtype, device=x.device)
     if tau is None:
@@ -156,12 +161,25 @@ def flow_matching_loss(velocity_fn: VelocityFn, x: torch.Tensor, eps: torch.Tens
     v = velocity_fn(x_tau, tau)
     _check_velocity(v, x_tau, "flow_matching_loss")
     err = (v - target_velocity(x, eps)) ** 2  # (B, ...)
-    per_sample = err.reshape(err.shape[0], -1).mean(dim=1)  # (B,)
+    m = _expand_mask(mask, x).flatten(1)  # (B, D)
+    err = err.flatten(1)  # (B, D)
     if reduction == "none":
-        return per_sample
-    if reduction != "mean":
-        raise ValueError(f"reduction must be 'mean' or 'none', got {reduction!r}")
-    return per_sample.mean()
+        return (err * m).sum(1) / m.sum(1)
+    return (err * m).sum() / m.sum()
+
+
+def _expand_mask(mask: torch.Tensor | None, x: torch.Tensor) -> torch.Tensor:
+    """A mask of shape x.shape[:k] -> float weights of x's shape (every sample must keep an element)."""
+    if mask is None:
+        return torch.ones_like(x)
+    if not isinstance(mask, torch.Tensor) or mask.shape != x.shape[:mask.ndim] or mask.ndim == 0:
+        got = tuple(mask.shape) if isinstance(mask, torch.Tensor) else type(mask).__name__
+        raise ValueError(f"mask must have a leading part of x's shape {tuple(x.shape)} (e.g. (B, c, n)), got {got}")
+    m = mask.to(x.dtype).reshape(*mask.shape, *([1] * (x.ndim - mask.ndim))).expand_as(x)
+    empty = (m.flatten(1).sum(1) == 0).nonzero().flatten().tolist()
+    if empty:
+        raise ValueError(f"mask selects no element in sample(s) {empty[:10]}")
+    return m
 
 
 def _check_velocity(v, x: torch.Tensor, where: str) -> None:

@@ -111,6 +111,26 @@ def test_loss_zero_for_the_marginal_field_of_one_data_point():
     assert loss.max().item() < 1e-20
 
 
+def test_masked_loss_counts_only_valid_elements():
+    x, eps = _pair((2, 4, 5, 3), seed=4, dtype=torch.float64)   # (B, c, n, 3) point-cloud chunks
+    u = target_velocity(x, eps)
+    valid = torch.ones(2, 4, 5, dtype=torch.bool)
+    valid[0, :, 3:] = False                                     # points 3, 4 of sample 0 are lost
+    garbage = u.clone()
+    garbage[0, :, 3:] += 100.0                                  # wrong only where invalid
+    assert flow_matching_loss(lambda a, t: garbage, x, eps=eps, mask=valid).item() == pytest.approx(0.0, abs=1e-20)
+    off = u + 0.5 * (torch.arange(2, dtype=torch.float64)[:, None, None, None] + 1)   # error 0.5 / 1.0 per sample
+    per = flow_matching_loss(lambda a, t: off, x, eps=eps, mask=valid, reduction="none")
+    torch.testing.assert_close(per, torch.tensor([0.25, 1.0], dtype=torch.float64))
+    n0, n1 = 4 * 3 * 3, 4 * 5 * 3                               # counted elements per sample
+    mean = flow_matching_loss(lambda a, t: off, x, eps=eps, mask=valid)
+    assert mean.item() == pytest.approx((0.25 * n0 + 1.0 * n1) / (n0 + n1))
+    with pytest.raises(ValueError, match="mask must have a leading part"):
+        flow_matching_loss(lambda a, t: u, x, eps=eps, mask=valid[:, :, :2])
+    with pytest.raises(ValueError, match=r"mask selects no element in sample\(s\) \[1\]"):
+        flow_matching_loss(lambda a, t: u, x, eps=eps, mask=torch.tensor([True, False]))
+
+
 def test_loss_draws_eps_and_tau_reproducibly():
     x = torch.randn(16, 2)
     f = lambda x_tau, tau: x_tau * tau[:, None]  # noqa: E731
