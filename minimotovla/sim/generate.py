@@ -17,7 +17,7 @@ them. For every task the generator tries seeds until ``n`` runs succeeded or
 Image size: 160 x 160 in the classroom preset. DESIGN.md section 2 measured
 LK tracking at 0.8 px / 4.9 mm (128 px) and 0.5 px / 2.0 mm (224 px); the
 videos are rendered larger than the model's input (which downsamples), and
-160 px keeps a classroom dataset near 1.7 MB per episode (depth dominates)
+160 px keeps a classroom episode near 2 MB on disk (depth is most of it)
 and its generation under 5 minutes on two cores.
 
 Seeds: dataset episode seeds are ``SEED_BASE[dataset] + 1000 * task_index + k``,

@@ -45,7 +45,7 @@ from .tasks import get_task  # noqa: E402
 EMBODIMENTS = ("robot", "human")
 CONTROL_HZ = 5.0  # control (and video) rate, as in Bridge
 TIMESTEP = 0.004  # physics step (s); implicitfast is stable here at 4 ms
-DEFAULT_IMAGE_SIZE = (192, 192)  # (H, W) of rendered frames
+DEFAULT_IMAGE_SIZE = (160, 160)  # (H, W) of rendered frames (the classroom datasets use the same)
 P_OPTIONAL = 0.5  # probability that each non-task object is on the table
 
 _MODELS: dict[tuple, tuple] = {}  # (embodiment, Menagerie root) -> (MjModel, embodiment body names)
