@@ -14,7 +14,9 @@ any shape, batch first), noise ``eps ~ N(0, I)`` of the same shape and
                     Euler from tau = 0 to 1 with dt = 0.1 (10 steps)
 
 ``z ~ Beta(1.5, 1)`` piles up near 1, so ``tau`` piles up near 0: training
-spends more time on the noisy end, where predicting the velocity is hardest.
+spends more time on the noisy end, where a well-conditioned predictor has the
+most to decide (pi0's argument; its density is 0 at tau = 1, and notebook 01
+measures that this hurts on an unconditional 2D toy with sharp modes).
 Its CDF is ``P(z <= a) = a^1.5``, hence ``P(tau <= t) = 1 - (1 - t / (1 -
 sigma_min))^1.5`` on ``[0, 1 - sigma_min]`` (:func:`tau_cdf`).
 
@@ -28,7 +30,8 @@ openpi's pi0 and LeRobot's pi0 write time ``t`` with **t = 1 = noise**::
 So ``t = 1 - tau`` and their target is ``eps - x = -u`` (their sigma_min is 0;
 ours shifts the noise coefficient by 0.001). Their time sampler is exactly
 ours: ``1 - tau = 1 - 0.999 (1 - z) = 0.001 + 0.999 z``. A velocity network
-trained in one convention serves the other as ``v_ours(x, tau) = -v_theirs(x, 1 - tau)``.
+trained in one convention serves the other as ``v_ours(x, tau) = -v_theirs(x, 1 - tau)``
+(exact for sigma_min = 0; with ours the paths differ by 0.001 of the noise).
 
 Shapes
 ------
