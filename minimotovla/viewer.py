@@ -155,7 +155,8 @@ class ViewerServer:
     def _set_frame(self, t: int) -> None:
         with self._lock:
             if self.view is not None and t != self.view.t:
-                self.view.set_frame(t)
+                with self.server.atomic():  # the browser applies poses and points of a frame together
+                    self.view.set_frame(t)
 
     def _play_loop(self) -> None:
         while not self._stop.is_set():

@@ -94,7 +94,7 @@ _HIDE_TOASTS = "document.querySelectorAll('.mantine-Notification-root').forEach(
 
 def screenshot(html_path, png_path, size: tuple = (800, 600), ready=not_blank, timeout: float = 180,
                poll: float = 2.0, settle: float = 3.0) -> Path:
-    """Open ``html_path`` in headless Chromium and save a ``size`` (W, H) PNG to ``png_path``
+    """Open ``html_path`` (or an http URL) in headless Chromium and save a ``size`` (W, H) PNG to ``png_path``
     ``settle`` s after ``ready(image)`` first holds (default: something is drawn), polling every ``poll`` s.
 
     Software WebGL on a busy CPU can take tens of seconds to draw the first frame,
@@ -103,15 +103,19 @@ def screenshot(html_path, png_path, size: tuple = (800, 600), ready=not_blank, t
     browser = find_browser()
     if browser is None:
         raise ViewerError("no Chromium found on PATH (install Debian's `chromium`: `make browser`)")
-    html_path, png_path = Path(html_path).resolve(), Path(png_path)
-    if not html_path.is_file():
-        raise ViewerError(f"HTML file not found: {html_path}")
+    if str(html_path).startswith(("http://", "https://")):
+        url = str(html_path)  # a live viewer page
+    else:
+        html_path = Path(html_path).resolve()
+        if not html_path.is_file():
+            raise ViewerError(f"HTML file not found: {html_path}")
+        url = html_path.as_uri()
+    png_path = Path(png_path)
     deadline = time.time() + timeout
     with tempfile.TemporaryDirectory(prefix="minimotovla-chromium-") as profile:
         proc = _launch(browser, profile)
         try:
-            png = _capture_when_ready(_page_socket(profile, deadline), html_path, size, ready, deadline, poll,
-                                     settle)
+            png = _capture_when_ready(_page_socket(profile, deadline), url, size, ready, deadline, poll, settle)
         finally:
             with contextlib.suppress(ProcessLookupError):
                 os.killpg(proc.pid, signal.SIGKILL)
@@ -121,12 +125,12 @@ def screenshot(html_path, png_path, size: tuple = (800, 600), ready=not_blank, t
     return png_path
 
 
-def _capture_when_ready(url, html_path, size, ready, deadline, poll, settle) -> bytes:
-    cdp = _DevTools(url)
+def _capture_when_ready(ws_url, url, size, ready, deadline, poll, settle) -> bytes:
+    cdp = _DevTools(ws_url)
     try:
         cdp("Emulation.setDeviceMetricsOverride", width=int(size[0]), height=int(size[1]),
             deviceScaleFactor=1, mobile=False)
-        cdp("Page.navigate", url=html_path.as_uri())
+        cdp("Page.navigate", url=url)
         while time.time() < deadline:
             time.sleep(poll)
             cdp("Runtime.evaluate", expression=_HIDE_TOASTS)
@@ -136,7 +140,7 @@ def _capture_when_ready(url, html_path, size, ready, deadline, poll, settle) -> 
                 return base64.b64decode(cdp("Page.captureScreenshot", format="png")["data"])
     finally:
         cdp.ws.close()
-    raise ViewerError(f"Chromium did not draw {html_path.name} within the timeout (is WebGL available?)")
+    raise ViewerError(f"Chromium did not draw {url[:80]} within the timeout (is WebGL available?)")
 
 
 def decode_png(data: bytes) -> np.ndarray:
