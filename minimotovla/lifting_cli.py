@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .episode import load_episode, read_manifest, write_manifest
+from .episode import EpisodeError, load_episode, read_manifest, write_manifest
 from .lifting import ALIGNMENTS, DEPTH_SOURCES, MASK_SOURCES, SAMPLINGS, LiftConfig, LiftingError, lift_episode
 from .lifting_metrics import summarize
 from .pointcloud import PointCloudError, load_pointcloud, save_pointcloud
@@ -35,15 +35,25 @@ DATASETS = ("labeled", "unlabeled", "human")
 REPORT = "report.json"
 
 
-def _cached(path: Path, cfg: LiftConfig):
-    """The cloud at ``path`` if it exists, is readable and was lifted with ``cfg``; else None."""
+def _source_stamp(path: Path) -> list:
+    """[size, mtime_ns] of a source episode: a regenerated episode invalidates its cached cloud."""
+    if not path.is_file():
+        return []
+    st = path.stat()
+    return [int(st.st_size), int(st.st_mtime_ns)]
+
+
+def _cached(path: Path, cfg: LiftConfig, stamp: list):
+    """The cloud at ``path`` if it exists, is readable and was lifted with ``cfg`` from
+    the same source file (``stamp``); else None."""
     if not path.is_file():
         return None
     try:
         pc = load_pointcloud(path)
     except PointCloudError:
         return None
-    return pc if pc.extra.get("config") == cfg.to_dict() else None
+    ok = pc.extra.get("config") == cfg.to_dict() and pc.extra.get("source_stamp") == stamp
+    return pc if ok else None
 
 
 def _old_report(out_dir: Path, cfg: LiftConfig) -> dict:
@@ -56,13 +66,17 @@ def _old_report(out_dir: Path, cfg: LiftConfig) -> dict:
 
 
 def _lift_one(src_dir: Path, row: dict, cfg: LiftConfig):
-    """(cloud, None, T) for a kept episode, (None, reason, T) for a dropped one."""
-    ep = load_episode(src_dir / row["file"])
+    """(cloud, None, T) for a kept episode, (None, reason, T) for a dropped one (or a missing/corrupt file)."""
+    try:
+        ep = load_episode(src_dir / row["file"])
+    except EpisodeError as exc:
+        return None, str(exc), 0
     try:
         pc = lift_episode(ep, cfg, name=row["file"])
     except LiftingError as exc:
         return None, str(exc), ep.T
     pc.extra["episode_path"] = str((src_dir / row["file"]).resolve())  # for the viewer
+    pc.extra["source_stamp"] = _source_stamp(src_dir / row["file"])
     if pc.extra["valid_fraction"] < cfg.min_valid_fraction:
         return None, (f"valid fraction {pc.extra['valid_fraction']:.3f} below "
                       f"min_valid_fraction {cfg.min_valid_fraction}"), ep.T
@@ -78,12 +92,13 @@ def lift_dataset(src_dir, out_dir, cfg: LiftConfig | None = None, force: bool = 
     src_dir, out_dir = Path(src_dir), Path(out_dir)
     rows = read_manifest(src_dir)
     old = {} if force else _old_report(out_dir, cfg)
-    drops = {d["file"]: d["reason"] for d in old.get("dropped", [])}
+    drops = {(d["file"], tuple(d.get("source_stamp", ()))): d["reason"] for d in old.get("dropped", [])}
     kept, dropped, clouds, frames, seconds = [], [], [], 0, 0.0
     for row in tqdm(rows, desc=f"lift {src_dir.name}", disable=not progress, leave=False):
         out = out_dir / row["file"]
-        pc = None if force else _cached(out, cfg)
-        reason = drops.get(row["file"]) if pc is None else None
+        stamp = _source_stamp(src_dir / row["file"])
+        pc = None if force else _cached(out, cfg, stamp)
+        reason = drops.get((row["file"], tuple(stamp))) if pc is None else None
         if pc is None and reason is None:
             start = time.perf_counter()
             pc, reason, T = _lift_one(src_dir, row, cfg)
@@ -92,7 +107,7 @@ def lift_dataset(src_dir, out_dir, cfg: LiftConfig | None = None, force: bool = 
                 save_pointcloud(pc, out)
         if pc is None:
             out.unlink(missing_ok=True)  # a stale cloud from other settings must not look kept
-            dropped.append({"file": row["file"], "reason": reason})
+            dropped.append({"file": row["file"], "reason": reason, "source_stamp": stamp})
             continue
         clouds.append(pc)
         kept.append({"file": row["file"], "task": pc.task, "embodiment": pc.embodiment, "seed": pc.seed,

@@ -58,3 +58,16 @@ def test_cli_lifts_a_folder(tmp_path, capsys):
     assert "3D med" in text and "mask-render-mono_points-n16" in text and "1 dropped" in text
     pc = load_pointcloud(tmp_path / "o" / "ep_00001.npz")
     assert pc.depth_source == "mono" and pc.n == 16 and np.isfinite(pc.extra["mono_scale"])
+
+
+def test_changed_or_corrupt_sources_are_not_served_from_the_cache(tmp_path):
+    src, out = _dataset(tmp_path / "src"), tmp_path / "out"
+    cfg = LiftConfig(n_points=40)
+    lift_dataset(src, out, cfg, progress=False)
+    save_episode(synthetic_episode(T=6, step=(0.3, 0.3), seed=7), src / "ep_00000.npz")  # regenerated
+    data = (src / "ep_00001.npz").read_bytes()
+    (src / "ep_00001.npz").write_bytes(data[: len(data) // 3])                        # truncated
+    report = lift_dataset(src, out, cfg, progress=False)
+    assert report["throughput"]["lifted_frames"] == 6 and load_pointcloud(out / "ep_00000.npz").T == 6
+    reasons = {d["file"]: d["reason"] for d in report["dropped"]}
+    assert "corrupt or truncated" in reasons["ep_00001.npz"] and not (out / "ep_00001.npz").exists()
