@@ -73,6 +73,7 @@ class Recording:
     K: np.ndarray                   # (3, 3) intrinsics of the dataset camera
     T_world_cam: np.ndarray         # (4, 4) camera-to-world, OpenCV camera axes
     image_size: tuple               # (H, W) of the camera images
+    T_world_base: np.ndarray = field(default_factory=lambda: np.eye(4))  # (4, 4) robot base frame (frame="base")
     rgb: np.ndarray | None = None   # (T, H, W, 3) uint8 camera frames (None: frustum without image)
     body_names: list = field(default_factory=list)         # B body names
     body_pos: np.ndarray | None = None                     # (T, B, 3) world positions
@@ -92,12 +93,12 @@ class Recording:
                   np.asarray(c, float)) for b, t, s, p, q, c in zip(ep.geom_body, ep.geom_type, ep.geom_size,
                                                                      ep.geom_pos, ep.geom_quat, ep.geom_rgba)]
         rec = cls(T=ep.T, fps=float(ep.fps), K=np.asarray(ep.K, float), T_world_cam=np.asarray(ep.T_world_cam, float),
-                  image_size=ep.image_size, rgb=ep.rgb, body_names=list(ep.body_names),
+                  image_size=ep.image_size, T_world_base=np.asarray(ep.T_world_base, float), rgb=ep.rgb,
+                  body_names=list(ep.body_names),
                   body_pos=np.asarray(ep.body_pos, float), body_quat=np.asarray(ep.body_quat, float), geoms=geoms,
                   title=title or f"{ep.task} (seed {ep.seed}, {ep.embodiment})",
                   info={"instruction": ep.instruction, "task": ep.task, "embodiment": ep.embodiment,
                         "seed": int(ep.seed), "success": bool(ep.success)})
-        rec._T_world_base = np.asarray(ep.T_world_base, float)
         if ep.q is not None:
             rec.ee = pose_from_q(ep.q, ep.T_world_base)  # (T, 4, 4)
         else:
@@ -117,7 +118,7 @@ class Recording:
         if frame == "camera":
             return transform_points(self.T_world_cam, x)
         if frame == "base":
-            return transform_points(getattr(self, "_T_world_base", np.eye(4)), x)
+            return transform_points(self.T_world_base, x)
         raise ViewerError(f"frame must be 'camera', 'world' or 'base', got {frame!r}")
 
     def add_points(self, name: str, points, color=None, frame: str = "camera", valid=None,
@@ -147,11 +148,11 @@ class Recording:
         ``(S, c, 7)`` proprio vectors (q's convention, ``frame="base"``), made at ``steps``."""
         x = np.asarray(poses, dtype=np.float64)
         if x.ndim == 3 and x.shape[-1] == 7:
-            x, frame = pose_from_q(x, getattr(self, "_T_world_base", np.eye(4))), "world"
+            x, frame = pose_from_q(x, self.T_world_base), "world"
         if x.ndim != 4 or x.shape[-2:] != (4, 4) or not np.all(np.isfinite(x)):
             raise ViewerError(f"layer {name!r}: poses must be finite (S, c, 4, 4) or (S, c, 7), got {x.shape}")
         if frame != "world":
-            M = self.T_world_cam if frame == "camera" else getattr(self, "_T_world_base", np.eye(4))
+            M = self.T_world_cam if frame == "camera" else self.T_world_base
             x = M @ x
         layer = Layer(name, "path", x, _color(name, color), steps=self._steps(name, steps, x.shape[0]))
         self.layers[name] = layer
@@ -210,6 +211,7 @@ class SceneView:
         self.scene, self.rec, self.jpeg_quality = scene, rec, jpeg_quality
         self.nodes: dict = {}   # node name -> viser handle
         self.groups: dict = {"scene": [], "camera": [], "end-effector": [], "frames": []}
+        self.hidden: set = set()  # groups toggled off
         self.t = -1
         self._draw_static()
         for layer in rec.layers.values():
@@ -305,19 +307,23 @@ class SceneView:
 
     def _set_layer_frame(self, layer: Layer, t: int) -> None:
         base, i = f"/layers/{_slug(layer.name)}", layer.index_at(t)
+        shown = layer.name not in self.hidden
         if layer.kind == "points":
             pts = layer.data[t][layer.valid[t]]  # (n_valid, 3)
-            self.nodes[base + "/points"].points = (pts if len(pts) else layer.data[t, :1]).astype(np.float32)
+            node = self.nodes[base + "/points"]
+            node.visible = shown and len(pts) > 0  # every point lost: show none
+            if len(pts):
+                node.points = pts.astype(np.float32)
             if layer.trail > 0:
                 self.nodes[base + "/trail"].points = _trail_segments(layer, t)
         elif layer.kind == "chunk":
             node = self.nodes[base + "/points"]
-            node.visible = i >= 0
+            node.visible = shown and i >= 0  # nothing before the first prediction
             if i >= 0:
                 node.points = layer.data[i].reshape(-1, 3).astype(np.float32)  # (c * n, 3)
         else:
             path, poses = self.nodes[base + "/path"], self.nodes[base + "/poses"]
-            path.visible = poses.visible = i >= 0
+            path.visible = poses.visible = shown and i >= 0
             if i >= 0:
                 P = layer.data[i]  # (c, 4, 4)
                 ends = P[:, :3, 3]
@@ -330,14 +336,16 @@ class SceneView:
         """Show or hide one group: a layer's name, or "scene", "camera", "end-effector", "frames"."""
         if group not in self.groups:
             raise ViewerError(f"no layer {group!r}; have {sorted(self.groups)}")
+        (self.hidden.discard if visible else self.hidden.add)(group)
         for handle in self.groups[group]:
             handle.visible = bool(visible)
         if group in self.rec.layers:
-            self._set_layer_frame(self.rec.layers[group], max(self.t, 0))  # chunks re-hide before their step
+            self._set_layer_frame(self.rec.layers[group], max(self.t, 0))  # e.g. a chunk stays hidden before its step
 
     def remove(self) -> None:
+        """Remove every node this view added."""
         for name in ("/world", "/scene", "/camera", "/ee", "/layers"):
-            self.scene.remove_by_name(name) if name in self.nodes or name in ("/scene", "/layers") else None
+            self.scene.remove_by_name(name)
         self.nodes, self.groups = {}, {}
 
     def camera_view(self, distance: float = 0.6) -> dict:

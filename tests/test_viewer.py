@@ -308,3 +308,34 @@ def test_view_command_prints_the_url_and_stops_on_ctrl_c(toy_tree):
     finally:
         proc.kill()
     assert proc.returncode == 0 and "viewer stopped" in out
+
+
+def test_scene_view_follows_the_recording_frame_by_frame():
+    import viser
+
+    from minimotovla.viewer import _quiet
+    from minimotovla.viewer_scene import SceneView
+
+    rec = toy_recording(T=8)
+    rec.add_points("predicted points", np.zeros((2, 4, 5, 3)), steps=[3, 6])
+    with _quiet():
+        server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    try:
+        view = SceneView(server.scene, rec)
+        chunk = view.nodes["/layers/predicted_points/points"]
+        assert not chunk.visible  # nothing predicted before frame 3
+        view.set_frame(4)
+        assert chunk.visible
+        np.testing.assert_allclose(view.nodes["/scene/link2"].wxyz, rec.body_quat[4, 4], atol=1e-6)
+        lifted = rec.layers["lifted metric"]
+        np.testing.assert_allclose(view.nodes["/layers/lifted_metric/points"].points, lifted.data[4], atol=1e-6)
+        view.set_frame(0)  # 5 points are lost at frame 0: they are not drawn
+        assert len(view.nodes["/layers/lifted_metric/points"].points) == lifted.data.shape[1] - 5
+        view.set_visible("predicted points", False)
+        view.set_frame(7)
+        assert not chunk.visible  # a toggled-off layer stays off as time moves
+        static = "/scene/world/g0_plane"  # meshes hang under body frames; only those move
+        assert static in view.nodes and "/scene/world" not in [f"/scene/{rec.body_names[b]}" for b in view._moving]
+    finally:
+        with _quiet():
+            server.stop()
