@@ -226,14 +226,15 @@ def sample_pixels(mask: np.ndarray, n: int, rng: np.random.Generator) -> np.ndar
 
 
 def grid_pixels(H: int, W: int, n: int) -> np.ndarray:
-    """(n, 2) pixel centres on a regular grid over the whole image (the 'grid' ablation)."""
+    """(n, 2) pixel centres on a regular grid over the whole image (the 'grid' ablation):
+    rows x cols cells of about square shape, filled row by row (the last row may be partial)."""
     rows = max(1, int(round(np.sqrt(n * H / W))))
     cols = int(np.ceil(n / rows))
+    rows = int(np.ceil(n / cols))
     us = (np.arange(cols) + 0.5) * W / cols - 0.5
     vs = (np.arange(rows) + 0.5) * H / rows - 0.5
-    uv = np.stack(np.meshgrid(np.rint(us), np.rint(vs)), axis=-1).reshape(-1, 2)  # (rows*cols, 2)
-    keep = np.linspace(0, len(uv) - 1, n).round().astype(int)
-    return uv[keep].astype(np.float32)
+    uv = np.stack(np.meshgrid(np.rint(us), np.rint(vs)), axis=-1).reshape(-1, 2)  # (rows*cols, 2), row-major
+    return uv[:n].astype(np.float32)
 
 
 # ------------------------------------------------------------ 4. tracking
