@@ -24,8 +24,12 @@ from .viewer_meshes import ViewerError
 from .viewer_scene import Recording, SceneView
 
 
-def export_html(rec: Recording, speed: float = 1.0, jpeg_quality: int = 75, dark_mode: bool = False) -> str:
-    """The recording as one self-contained HTML document (the viser client + the scene)."""
+def export_html(rec: Recording, speed: float = 1.0, jpeg_quality: int = 75, dark_mode: bool = False,
+                environment: str | None = None) -> str:
+    """The recording as one self-contained HTML document (the viser client + the scene).
+
+    ``speed`` scales the playback rate (``rec.fps``); ``environment`` is passed to
+    :class:`SceneView` (None: plain lights; ``"city"``: viser's image-based lighting)."""
     import viser
 
     if not isinstance(rec, Recording):
@@ -35,7 +39,7 @@ def export_html(rec: Recording, speed: float = 1.0, jpeg_quality: int = 75, dark
     with _quiet():
         server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
     try:
-        view = SceneView(server.scene, rec, jpeg_quality=jpeg_quality)
+        view = SceneView(server.scene, rec, jpeg_quality=jpeg_quality, environment=environment)
         cam = view.camera_view()
         ic = server.initial_camera
         ic.position, ic.look_at, ic.up, ic.fov = cam["position"], cam["look_at"], cam["up"], cam["fov"]

@@ -129,7 +129,7 @@ def _build_recording(entry: Entry, cat: Catalog, group: str, name: str) -> Recor
         rec.title = f"{title} - {rec.info['task']}"
     elif pcs:
         pc = pcs[0]
-        H, W = int(round(2 * pc.K[1, 2])) or 1, int(round(2 * pc.K[0, 2])) or 1
+        H, W = (max(int(round(2 * c + 1)), 1) for c in (pc.K[1, 2], pc.K[0, 2]))  # pixel centres: c = (size - 1) / 2
         rec = Recording.camera_only(pc.T, pc.K, pc.T_world_cam, (H, W), title=title)
         rec.notes.append(f"source episode {pc.episode!r} not found: scene and images not shown")
     else:

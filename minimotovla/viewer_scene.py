@@ -207,16 +207,26 @@ class SceneView:
         /layers/<layer>/points, /layers/<layer>/trail, /layers/<layer>/path, /layers/<layer>/poses
     """
 
-    def __init__(self, scene, rec: Recording, jpeg_quality: int = 80):
+    def __init__(self, scene, rec: Recording, jpeg_quality: int = 80, environment: str | None = None):
+        """``environment``: None for plain lights (true colours, and fast in software WebGL,
+        where viser's image-based lighting costs tens of seconds per page), or one of
+        viser's HDRI presets (e.g. ``"city"``) for nicer shading on a GPU."""
         self.scene, self.rec, self.jpeg_quality = scene, rec, jpeg_quality
         self.nodes: dict = {}   # node name -> viser handle
         self.groups: dict = {"scene": [], "camera": [], "end-effector": [], "frames": []}
         self.hidden: set = set()  # groups toggled off
         self.t = -1
+        self._light(environment)
         self._draw_static()
         for layer in rec.layers.values():
             self._draw_layer(layer)
         self.set_frame(0)
+
+    def _light(self, environment: str | None) -> None:
+        self.scene.configure_environment_map(hdri=environment)
+        if environment is None:  # a sky/ground hemisphere besides viser's default lights
+            self.nodes["/lights/sky"] = self.scene.add_light_hemisphere(
+                "/lights/sky", sky_color=(255, 255, 255), ground_color=(110, 100, 90), intensity=2.0)
 
     def _add(self, group: str, name: str, handle):
         self.nodes[name] = handle
@@ -344,7 +354,7 @@ class SceneView:
 
     def remove(self) -> None:
         """Remove every node this view added."""
-        for name in ("/world", "/scene", "/camera", "/ee", "/layers"):
+        for name in ("/world", "/scene", "/camera", "/ee", "/layers", "/lights"):
             self.scene.remove_by_name(name)
         self.nodes, self.groups = {}, {}
 

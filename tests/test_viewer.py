@@ -1,5 +1,4 @@
 """The 3D viewer: meshes, layers, paths on disk, the live server and the static export."""
-import json
 import socket
 import threading
 import time
@@ -339,3 +338,17 @@ def test_scene_view_follows_the_recording_frame_by_frame():
     finally:
         with _quiet():
             server.stop()
+
+
+def test_lifted_cloud_without_its_episode_still_shows(tmp_path):
+    pc_path = save_pointcloud(toy_cloud(toy_episode()), tmp_path / "lifted" / "tiny" / "labeled" / "v" / "ep_00000.npz")
+    rec = open_path(pc_path).recording()
+    assert rec.rgb is None and not rec.geoms and "lifted metric" in rec.layers
+    assert any("source episode 'ep_00000.npz' not found" in n for n in rec.notes)
+
+
+def test_view_command_exports_html(toy_tree, tmp_path, capsys):
+    args = type("A", (), {"path": str(toy_tree / "results"), "host": "127.0.0.1", "port": 0, "episode": None,
+                          "model": "motovla_RH", "export": str(tmp_path / "r.html")})
+    assert main(args) == 0
+    assert "wrote" in capsys.readouterr().out and (tmp_path / "r.html").stat().st_size > 1e5

@@ -22,9 +22,10 @@ def _shows_points(img) -> bool:
 def test_screenshot_of_the_export_shows_the_point_cloud(tmp_path):
     html = save_html(toy_recording(T=8), tmp_path / "toy_scene.html")
     png = outputs_root() / "viewer" / "test_screenshot.png"
-    screenshot(html, png, size=(640, 480), ready=_shows_points, timeout=240)
+    # ready once the points are drawn in their true colour (i.e. after the client's fade-in)
+    screenshot(html, png, size=(480, 360), ready=_shows_points, timeout=240, poll=1.0, settle=0.5)
     img = read_png(png)
-    assert img.shape == (480, 640, 3)
+    assert img.shape == (360, 480, 3)
     assert not_blank(img)
     assert _shows_points(img), "the lifted point cloud's colour is not on screen"
     # the scene is drawn too: the wooden table (warm: R > G > B) covers much of the view, the red cube some
