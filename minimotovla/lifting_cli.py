@@ -185,6 +185,13 @@ def format_report(name: str, r: dict) -> str:
 
 
 def main(args) -> int:
+    try:
+        return _run(args)
+    except (LiftingError, EpisodeError) as exc:  # bad settings or a bad dataset folder: a clear message
+        raise SystemExit(f"error: {exc}") from exc
+
+
+def _run(args) -> int:
     cfg = _config(args)
     if args.src:
         if not args.out:

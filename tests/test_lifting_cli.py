@@ -71,3 +71,14 @@ def test_changed_or_corrupt_sources_are_not_served_from_the_cache(tmp_path):
     assert report["throughput"]["lifted_frames"] == 6 and load_pointcloud(out / "ep_00000.npz").T == 6
     reasons = {d["file"]: d["reason"] for d in report["dropped"]}
     assert "corrupt or truncated" in reasons["ep_00001.npz"] and not (out / "ep_00001.npz").exists()
+
+
+def test_cli_bad_input_gives_a_clear_message(tmp_path):
+    import pytest
+
+    from minimotovla.__main__ import main
+
+    with pytest.raises(SystemExit, match="n_points >= 1"):
+        main(["lift", "--src", str(tmp_path), "--out", str(tmp_path / "o"), "--n-points", "0"])
+    with pytest.raises(SystemExit, match="dataset directory not found"):
+        main(["lift", "--src", str(tmp_path / "nope"), "--out", str(tmp_path / "o")])
