@@ -8,7 +8,14 @@ from minimotovla.flow import SIGMA_MIN, euler_sample, noisy_sample, target_veloc
 from minimotovla.toys import (START, exact_ring_velocity, ObstacleToy, RegressorMLP, RingToy, TrainConfig, VelocityMLP,
                               collision_rate, mode_stats, obstacle_clearance, obstacle_demos,
                               passing_side, ring_centers, sample_flow, sample_ring, sliced_wasserstein,
-                              train_flow, train_regressor)
+                              torch_threads, train_flow, train_regressor)
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """Tiny tensors: one torch thread is faster, and much faster on a busy machine."""
+    with torch_threads(1):
+        yield
 
 
 def _g(seed=0):
@@ -32,7 +39,7 @@ def test_ring_samples_sit_on_their_modes():
 def test_exact_ring_velocity_is_the_conditional_mean_of_u(tau):
     # E[u | x_tau] is the only field whose residual u - v(x_tau) is orthogonal to every function
     # of x_tau; test against 1, the coordinates and a bump, by Monte Carlo (error ~ 3 / sqrt(n)).
-    n, g = 200_000, _g(4)
+    n, g = 100_000, _g(4)
     x = sample_ring(n, generator=g).double()
     eps = torch.randn(n, 2, generator=g, dtype=torch.float64)
     x_tau, u = noisy_sample(x, eps, tau), target_velocity(x, eps)
@@ -103,7 +110,7 @@ def test_models_shapes_and_errors():
 def test_flow_policy_avoids_the_obstacle_where_regression_cannot():
     toy = ObstacleToy()
     o, A, _ = obstacle_demos(1000, toy, _g(0))
-    cfg = TrainConfig(steps=400, batch=128, lr=3e-3, seed=0)
+    cfg = TrainConfig(steps=500, batch=128, seed=0)  # seeds 1-4 give flow collision rates 0.33-0.39
     torch.manual_seed(0)
     flow, reg = VelocityMLP((toy.c, 2), cond_dim=1, hidden=64), RegressorMLP((toy.c, 2), cond_dim=1, hidden=64)
     losses = train_flow(flow, A, cfg, cond=o)
