@@ -352,3 +352,21 @@ def test_view_command_exports_html(toy_tree, tmp_path, capsys):
                           "model": "motovla_RH", "export": str(tmp_path / "r.html")})
     assert main(args) == 0
     assert "wrote" in capsys.readouterr().out and (tmp_path / "r.html").stat().st_size > 1e5
+
+
+def test_real_tiny_episode_scene_and_export(tiny_datasets, tmp_path):
+    """A simulator episode: every geom drawable, the end-effector frame from q sits on the
+    pinch point of the gripper body (0.108 m along its x axis), the export stays small."""
+    from minimotovla.episode import read_manifest
+    from minimotovla.viewer_export import save_html
+
+    folder = tiny_datasets / "labeled"
+    cat = open_path(folder)
+    rec = cat.recording(read_manifest(folder)[0]["file"])
+    kinds = {g[1] for g in rec.geoms}
+    assert kinds <= {"box", "sphere", "capsule", "cylinder", "ellipsoid", "plane"}, kinds
+    g = rec.body_names.index("gripper_link")
+    pinch = rec.body_pos[:, g] + quat_to_matrix(rec.body_quat[:, g])[..., 0] * 0.108  # (T, 3)
+    np.testing.assert_allclose(rec.ee[:, :3, 3], pinch, atol=2e-3)
+    out = save_html(rec, tmp_path / "real.html")
+    assert out.stat().st_size < 4e6, f"export of one episode is {out.stat().st_size / 1e6:.1f} MB"
