@@ -88,9 +88,13 @@ class ViewerServer:
             raise ViewerError(f"port {port} on {host} is in use; pick another with --port")
         self.host, self.port = host, self.server.get_port()
         self.view: SceneView | None = None
-        self._lock, self._stop = threading.RLock(), threading.Event()
-        self._build_gui(play)
-        self.show(episode, group)
+        self._lock, self._stop, self._selecting = threading.RLock(), threading.Event(), False
+        try:
+            self._build_gui(play, episode, group)
+            self.show(episode, group)
+        except Exception:
+            self.stop()  # e.g. an unknown --episode/--model: leave no server behind
+            raise
         self._thread = threading.Thread(target=self._play_loop, name="minimotovla-viewer-play", daemon=True)
         self._thread.start()
 
@@ -99,15 +103,19 @@ class ViewerServer:
         return f"http://{self.host}:{self.port}"
 
     # ---------------------------------------------------------------- GUI
-    def _build_gui(self, play: bool) -> None:
+    def _build_gui(self, play: bool, episode: str | None, group: str | None) -> None:
         gui, cat = self.server.gui, self.catalog
         self._info = gui.add_markdown("")
         self._group = self._episode = None
-        if cat is not None and (len(cat.groups) > 1 or cat.kind == "results"):
-            self._group = gui.add_dropdown(cat.group_label, cat.groups)
-            self._group.on_update(lambda _: self._on_select(group_changed=True))
         if cat is not None:
-            self._episode = gui.add_dropdown("episode", cat.episodes(cat.groups[0]))
+            group = cat.groups[0] if group is None else group
+            if group not in cat.entries:
+                raise ViewerError(f"no {cat.group_label} {group!r} in {cat.root}; have {cat.groups}")
+            if len(cat.groups) > 1 or cat.kind == "results":
+                self._group = gui.add_dropdown(cat.group_label, cat.groups, initial_value=group)
+                self._group.on_update(lambda _: self._on_select(group_changed=True))
+            eps = cat.episodes(group)
+            self._episode = gui.add_dropdown("episode", eps, initial_value=episode if episode in eps else eps[0])
             self._episode.on_update(lambda _: self._on_select())
         self._frame = gui.add_slider("frame", min=0, max=1, step=1, initial_value=0)
         self._frame.on_update(lambda ev: self._set_frame(int(ev.target.value)))
@@ -118,12 +126,17 @@ class ViewerServer:
         self._toggles: dict = {}
 
     def _on_select(self, group_changed: bool = False) -> None:
+        if self._selecting:  # our own change of the episode dropdown below
+            return
         group = self._group.value if self._group is not None else None
         if group_changed:  # keep the episode if the new model has it
             eps = self.catalog.episodes(group)
-            keep = self._episode.value if self._episode.value in eps else eps[0]
-            self._episode.options = eps
-            self._episode.value = keep
+            self._selecting = True
+            try:
+                self._episode.options = eps
+                self._episode.value = self._episode.value if self._episode.value in eps else eps[0]
+            finally:
+                self._selecting = False
         self.show(self._episode.value, group)
 
     def show(self, episode: str | None = None, group: str | None = None) -> Recording:

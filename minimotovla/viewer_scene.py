@@ -102,7 +102,7 @@ class Recording:
         if ep.q is not None:
             rec.ee = pose_from_q(ep.q, ep.T_world_base)  # (T, 4, 4)
         else:
-            rec.notes.append("no proprioception in this episode (human video): no end-effector frame")
+            rec.notes.append("no proprioception in this episode (video only): no end-effector frame")
         return rec
 
     @classmethod

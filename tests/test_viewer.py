@@ -263,6 +263,13 @@ def test_server_shows_lifted_layers_of_an_episode(toy_tree):
         assert v._toggles.keys() >= {"scene", "camera", "end-effector", "ground truth", "lifted mono"}
 
 
+def test_unknown_model_stops_the_server(toy_tree):
+    before = _threads()
+    with pytest.raises(ViewerError, match="no model 'gpt'"):
+        ViewerServer(open_path(toy_tree / "results"), group="gpt")
+    assert _new_threads(before) == []
+
+
 def test_port_in_use_is_a_clear_error(toy_tree):
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
