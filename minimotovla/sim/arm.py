@@ -77,8 +77,15 @@ def _add_geom(body, gtype, size, material, **where):
     if "pos" in where:
         geom.pos = list(where["pos"])
     if "zaxis" in where:
-        geom.alt.zaxis = list(where["zaxis"])
+        geom.quat = zaxis_quat(where["zaxis"])
     return geom
+
+
+def zaxis_quat(z) -> list[float]:
+    """Quaternion turning the geom's z axis (a cylinder's axis) onto direction ``z``."""
+    quat = np.zeros(4)
+    mujoco.mju_quatZ2Vec(quat, np.asarray(z, dtype=float))
+    return list(quat)
 
 
 def _add_finger(parent, side: str, material: str):

@@ -57,6 +57,7 @@ class ExpertConfig:
     slow_factor: float = 0.6  # speed multiplier on slow (contact) segments
     noise: float = 0.0015  # std of Gaussian noise on the translation (m)
     waypoint_noise: float = 0.002  # std of noise on grasp/place waypoint positions (m)
+    max_opening: float = 0.35  # largest decrease of gripper closedness per step
 
 
 class RobotExpert:
@@ -169,7 +170,8 @@ class RobotExpert:
         d = self._aim(wp, world) - q[:3]
         d = d * min(1.0, step / (np.linalg.norm(d) + 1e-9)) + self.rng.normal(0, self.cfg.noise, 3)
         rot = np.clip([-q[3], -q[4], wrap_angle(wp.yaw - q[5])], -MAX_DELTA_ROT, MAX_DELTA_ROT)
-        return np.concatenate([d, rot, [wp.gripper]])
+        g = max(wp.gripper, q[6] - self.cfg.max_opening)  # open gently: a snapping finger can flick the cube
+        return np.concatenate([d, rot, [g]])
 
     def _aim(self, wp: Waypoint, world) -> np.ndarray:
         """Pinch target for ``wp``: shifted by the carried object's offset from the pinch."""

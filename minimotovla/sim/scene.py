@@ -172,7 +172,7 @@ def _add_cup(spec, n_walls: int = 12):
     for k in range(n_walls):
         a = 2 * np.pi * k / n_walls
         geom = _box(body, [0.004, 0.0155, 0.032], [0.054 * np.cos(a), 0.054 * np.sin(a), 0.035], mat)
-        geom.alt.euler = [0, 0, a]
+        geom.quat = [np.cos(a / 2), 0, 0, np.sin(a / 2)]  # wall turned to face the centre
 
 
 def _add_button(spec):
