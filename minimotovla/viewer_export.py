@@ -25,11 +25,12 @@ from .viewer_scene import Recording, SceneView
 
 
 def export_html(rec: Recording, speed: float = 1.0, jpeg_quality: int = 75, dark_mode: bool = False,
-                environment: str | None = None) -> str:
+                environment: str | None = None, caption: bool = True) -> str:
     """The recording as one self-contained HTML document (the viser client + the scene).
 
     ``speed`` scales the playback rate (``rec.fps``); ``environment`` is passed to
-    :class:`SceneView` (None: plain lights; ``"city"``: viser's image-based lighting)."""
+    :class:`SceneView` (None: plain lights; ``"city"``: viser's image-based lighting);
+    ``caption`` overlays the title, the layers and what is missing (``rec.notes``)."""
     import viser
 
     if not isinstance(rec, Recording):
@@ -48,10 +49,33 @@ def export_html(rec: Recording, speed: float = 1.0, jpeg_quality: int = 75, dark
             recorder.insert_sleep(1.0 / (rec.fps * speed))
             view.set_frame(t)
         recorder.insert_sleep(1.0 / (rec.fps * speed))
-        return recorder.as_html(dark_mode=dark_mode)
+        doc = recorder.as_html(dark_mode=dark_mode)
     finally:
         with _quiet():
             server.stop()
+    return _with_caption(doc, rec) if caption else doc
+
+
+def caption_html(rec: Recording) -> str:
+    """One HTML paragraph: title, instruction, layers (with their colours) and what is missing."""
+    esc = html_module.escape
+    swatch = ('<span style="color:rgb({},{},{})">&#9679;</span> {}')
+    layers = ", ".join(swatch.format(*layer.color, esc(name)) for name, layer in rec.layers.items()) or "none"
+    lines = [f"<b>{esc(rec.title)}</b>"]
+    if rec.info.get("instruction"):
+        lines.append(f"<i>{esc(rec.info['instruction'])}</i>")
+    lines.append(f"layers: {layers}")
+    lines += [f"missing: {esc(n)}" for n in rec.notes]
+    return "<br>".join(lines)
+
+
+def _with_caption(doc: str, rec: Recording) -> str:
+    """The export with a small caption in the top-left corner (it lets clicks through)."""
+    div = ('<div style="position:fixed;left:8px;top:8px;z-index:5;max-width:45%;padding:4px 8px;'
+           'font:12px/1.35 sans-serif;color:#222;background:rgba(255,255,255,0.8);border-radius:4px;'
+           f'pointer-events:none" data-minimotovla-caption>{caption_html(rec)}</div>')
+    end = doc.rindex("</body>")
+    return doc[:end] + div + doc[end:]
 
 
 def save_html(rec: Recording, path, **kw) -> Path:

@@ -292,6 +292,7 @@ def test_export_is_self_contained_and_small(tmp_path):
     assert "http://" not in text.split("__VISER_EMBED_DATA__")[1][:200]
     assert out.stat().st_size < 3e6
     assert "srcdoc=" in show_inline(rec).data
+    assert "data-minimotovla-caption" in text and "lifted metric" in text.split("data-minimotovla-caption")[1]
     with pytest.raises(ViewerError, match="must end in .html"):
         save_html(rec, tmp_path / "scene.png")
 
@@ -359,6 +360,9 @@ def test_view_command_exports_html(toy_tree, tmp_path, capsys):
                           "model": "motovla_RH", "export": str(tmp_path / "r.html")})
     assert main(args) == 0
     assert "wrote" in capsys.readouterr().out and (tmp_path / "r.html").stat().st_size > 1e5
+    args.model, args.export = "pi0_B", str(tmp_path / "pi0.html")  # the export says what is missing too
+    assert main(args) == 0
+    assert "missing: no predictions for pi0_B" in (tmp_path / "pi0.html").read_text()
 
 
 def test_real_tiny_episode_scene_and_export(tiny_datasets, tmp_path):

@@ -20,7 +20,8 @@ def _shows_points(img) -> bool:
 
 @pytest.mark.skipif(find_browser() is None, reason="chromium is not installed (`make browser` installs it with apt)")
 def test_screenshot_of_the_export_shows_the_point_cloud(tmp_path):
-    html = save_html(toy_recording(T=8), tmp_path / "toy_scene.html")
+    # no caption: its colour swatches must not be what the colour check finds
+    html = save_html(toy_recording(T=8), tmp_path / "toy_scene.html", caption=False)
     png = outputs_root() / "viewer" / "test_screenshot.png"
     # ready once the points are drawn in their true colour (i.e. after the client's fade-in)
     screenshot(html, png, size=(480, 360), ready=_shows_points, timeout=240, poll=1.0, settle=0.5)
