@@ -153,6 +153,8 @@ def _add_predictions(rec: Recording, entry: Entry, group: str) -> None:
         rec.notes.append(f"no predictions for {group}: no {entry.episode.name[:-4]}{PRED_SUFFIX} beside the rollout")
         return
     pred = load_predictions(entry.predictions)
+    if pred["model"]:
+        rec.title += f" [{pred['model']}]"  # the model's display name, e.g. "MotoVLA (R+H)"
     if "pred_points" in pred:
         rec.add_points("predicted points", pred["pred_points"], frame="camera", steps=pred["steps"])
     else:

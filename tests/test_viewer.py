@@ -198,6 +198,7 @@ def test_open_every_kind_of_path(toy_tree):
     assert cat.kind == "results" and cat.groups == ["motovla_RH", "pi0_B"]
     rec = cat.recording("ep_00000.npz", "motovla_RH")
     assert rec.layers["predicted points"].kind == "chunk" and rec.layers["predicted actions"].kind == "path"
+    assert rec.title.endswith("[MotoVLA (R+H)]")
     rec = cat.recording("ep_00000.npz", "pi0_B")  # shows what exists, says what is missing
     assert "predicted points" not in rec.layers and any("no predictions for pi0_B" in n for n in rec.notes)
 
