@@ -86,9 +86,16 @@ class LiftConfig:
         return self
 
     def variant(self) -> str:
-        """Folder name of this setting, e.g. ``mask-render-metric-n200``."""
+        """Folder name of this setting, e.g. ``mask-render-metric-n200``; any other field that
+        differs from its default is appended (``...-n200-fb_threshold_inf``)."""
         depth = self.depth_source if self.depth_source == "metric" else f"mono_{self.align}"
-        return f"{self.sampling}-{self.mask_source}-{depth}-n{self.n_points}"
+        name = f"{self.sampling}-{self.mask_source}-{depth}-n{self.n_points}"
+        named = {"sampling", "mask_source", "depth_source", "n_points"} | ({"align"} if depth != "metric" else set())
+        default = LiftConfig().to_dict()
+        for key, value in self.to_dict().items():
+            if key not in named and value != default[key] and not (key == "align" and depth == "metric"):
+                name += f"-{key}_{value}".replace(" ", "").replace("[", "").replace("]", "").replace(",", "_")
+        return name
 
     def to_dict(self) -> dict:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}

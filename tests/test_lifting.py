@@ -290,3 +290,10 @@ def test_query_frame_is_drawn_again_where_the_hand_is_missing():
     assert min(ts) >= 14
     with pytest.raises(LiftingError, match="largest mask in the video: 32 pixels"):
         choose_query_frame(masks, 40, rng)
+
+
+def test_variant_names_tell_settings_apart():
+    names = {LiftConfig().variant(), LiftConfig(fb_threshold=np.inf).variant(), LiftConfig(n_points=32).variant(),
+             LiftConfig(depth_source="mono", align="table").variant(), LiftConfig(sampling="grid").variant(),
+             LiftConfig(seed=1).variant()}
+    assert len(names) == 6 and LiftConfig().variant() == "mask-render-metric-n200"
