@@ -57,6 +57,7 @@ class VisionConfig:
     depth: int = 2           # number of ViT blocks
     n_heads: int = 4         # ViT attention heads
     mlp_dim: int = 256       # ViT MLP hidden width (GELU)
+    stem: str = "patch"      # "patch": one linear patch embedding (SigLIP); "conv": small conv stem, same grid
 
     @property
     def n_patches(self) -> int:
@@ -118,7 +119,8 @@ def _tiny() -> ModelConfig:
 
 
 def _classroom() -> ModelConfig:
-    return ModelConfig(VLMConfig(), PredictorConfig())
+    # a small conv stem (early convolutions help small from-scratch ViTs); the paper preset keeps linear patches
+    return ModelConfig(VLMConfig(vision=VisionConfig(stem="conv")), PredictorConfig())
 
 
 def _paper() -> ModelConfig:
@@ -160,16 +162,21 @@ def check_towers(vlm: VLMConfig, pred: PredictorConfig) -> None:
 
 
 # ----------------------------------------------------------------------------- masks and positions
-def attention_mask(ar: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+def attention_mask(ar: torch.Tensor, valid: torch.Tensor, segment: torch.Tensor | None = None) -> torch.Tensor:
     """Boolean (B, N, N) mask, True = may attend. ``ar`` (B, N) in {0, 1}, ``valid`` (B, N).
 
     With g = cumsum(ar): query i sees key j iff g[j] <= g[i] and j is valid.
     ar = 0 tokens join the block before them (bidirectional), ar = 1 starts a
     new block that later blocks see but earlier ones do not.
+
+    ``segment`` (B, N) (optional, stage-0 packing of several questions about one
+    image): a query also needs seg[j] == seg[i] or seg[j] == 0 (the shared image).
     """
     g = torch.cumsum(ar.long(), dim=1)                       # (B, N)
     mask = g[:, None, :] <= g[:, :, None]                    # (B, Nq, Nk)
     mask = mask & valid.bool()[:, None, :]
+    if segment is not None:
+        mask = mask & ((segment[:, None, :] == segment[:, :, None]) | (segment[:, None, :] == 0))
     eye = torch.eye(ar.shape[1], dtype=torch.bool, device=ar.device)
     return mask | eye                                        # padding queries see themselves: no empty rows
 
@@ -213,7 +220,7 @@ class RMSNorm(nn.Module):
     def forward(self, x):
         if x.dtype != torch.float32:                          # compute the statistics in float32
             return self(x.float()).type_as(x)
-        return x * torch.rsqrt(x.pow(2).mean(-1, keepdim=True) + self.eps) * (1.0 + self.weight)
+        return F.rms_norm(x, x.shape[-1:], 1.0 + self.weight, self.eps)  # x / sqrt(mean(x^2) + eps) * (1 + w)
 
 
 class GatedGELU(nn.Module):
@@ -334,6 +341,20 @@ class ViTBlock(nn.Module):
         return x + self.fc2(F.gelu(self.fc1(self.norm2(x)), approximate="tanh"))
 
 
+def _stem(cfg: VisionConfig) -> nn.Module:
+    """Image -> (B, width, S/patch, S/patch). "patch": SigLIP's linear patch embedding;
+    "conv": two stride-2 3x3 convolutions then a patch/4 patchify (early convolutions help
+    small ViTs trained from scratch; Xiao et al. 2021), the same token grid."""
+    if cfg.stem == "patch":
+        return nn.Conv2d(3, cfg.width, cfg.patch_size, stride=cfg.patch_size)
+    if cfg.stem != "conv" or cfg.patch_size % 4:
+        raise ValueError(f"stem must be 'patch' or 'conv' (conv needs patch_size % 4 == 0), got {cfg.stem!r}, "
+                         f"patch_size {cfg.patch_size}")
+    w, k = cfg.width, cfg.patch_size // 4
+    return nn.Sequential(nn.Conv2d(3, w // 4, 3, 2, 1), nn.GELU(), nn.Conv2d(w // 4, w // 2, 3, 2, 1), nn.GELU(),
+                         nn.Conv2d(w // 2, w, k, stride=k))
+
+
 class VisionEncoder(nn.Module):
     """SigLIP-like ViT: (B, 3, S, S) in [-1, 1] -> (B, n_patches, width)."""
 
@@ -344,7 +365,7 @@ class VisionEncoder(nn.Module):
         if cfg.width % cfg.n_heads:
             raise ValueError(f"vision width {cfg.width} must be a multiple of n_heads {cfg.n_heads}")
         self.cfg = cfg
-        self.patch = nn.Conv2d(3, cfg.width, cfg.patch_size, stride=cfg.patch_size)
+        self.patch = _stem(cfg)
         self.pos = nn.Parameter(torch.randn(1, cfg.n_patches, cfg.width) * 0.02)
         self.blocks = nn.ModuleList([ViTBlock(cfg.width, cfg.n_heads, cfg.mlp_dim) for _ in range(cfg.depth)])
         self.norm = nn.LayerNorm(cfg.width, eps=1e-6)
@@ -411,12 +432,26 @@ class VLM(nn.Module):
         return (torch.cat([img, txt], 1), torch.cat([torch.zeros_like(ones, dtype=ar.dtype), ar], 1),
                 torch.cat([ones, valid], 1))
 
-    def forward(self, image, tokens, ar=None, valid=None):
-        """Stage-0 language model: logits (B, T, vocab) at the text positions."""
+    def forward(self, image, tokens, ar=None, valid=None, segment=None, text_pos=None):
+        """Stage-0 language model: logits (B, T, vocab) at the text positions.
+
+        Packed batches (several questions about one image in one row) pass
+        ``segment`` (B, T) >= 1 (one id per question) and ``text_pos`` (B, T)
+        (each question's own positions 0, 1, ...): each question then sees the
+        image and itself only, at the positions it would have alone. The one
+        approximation: packed image tokens see no prompt (they would see
+        several), where an unpacked prefix lets them see theirs.
+        """
         x, ar_all, valid_all = self.embed_sequence(image, tokens, ar, valid)
-        pos = torch.arange(x.shape[1], device=x.device).expand(x.shape[0], -1)
+        B, N = ar_all.shape
+        P = N - tokens.shape[1]
+        pos = torch.arange(N, device=x.device).expand(B, -1)
+        seg = None
+        if segment is not None:
+            seg = torch.cat([torch.zeros(B, P, dtype=torch.long, device=x.device), segment.long()], 1)
+            pos = torch.cat([pos[:, :P], P + text_pos.long()], 1)
         rope = self.rotary(pos)
-        mask = attention_mask(ar_all, valid_all)
+        mask = attention_mask(ar_all, valid_all, seg)
         for blk in self.blocks:
             (x,), _ = mot_layer([blk], [x], [rope], mask)
         x = self.final_norm(x[:, -tokens.shape[1]:])

@@ -40,11 +40,11 @@ MIN_PIXELS = 12                 # visible pixels (at the render size) for an obj
 KINDS = ("detect", "exists", "list")
 KIND_WEIGHTS = (0.5, 0.3, 0.2)  # how often each question kind is drawn in training
 
-# preset -> scenes, steps, batch, learning rate
+# preset -> scenes, steps, images per batch, questions packed per image, learning rate
 STAGE0 = {
-    "tiny": dict(n_train=6, n_heldout=4, steps=3, batch=8, lr=1e-3),
-    "smoke": dict(n_train=16, n_heldout=6, steps=10, batch=16, lr=1e-3),
-    "classroom": dict(n_train=1000, n_heldout=100, steps=2000, batch=32, lr=2e-3),
+    "tiny": dict(n_train=6, n_heldout=4, steps=3, batch=4, per_image=4, lr=1e-3),
+    "smoke": dict(n_train=16, n_heldout=6, steps=10, batch=8, per_image=4, lr=1e-3),
+    "classroom": dict(n_train=1000, n_heldout=100, steps=1200, batch=8, per_image=8, lr=1e-3),
 }
 
 
@@ -191,6 +191,26 @@ def sample_batch(scenes: dict, tok, batch: int, rng: np.random.Generator, augmen
     flips = torch.tensor(flips)
     images[flips] = images[flips].flip(-1)
     return (images, *tok.encode_qa(prompts, answers))
+
+
+def sample_packed(scenes: dict, tok, n_images: int, per_image: int, rng: np.random.Generator,
+                  augment: bool = True):
+    """A packed training batch: ``per_image`` questions about each of ``n_images`` images in one
+    row each (they see the image and themselves only; see :meth:`Tokenizer.encode_packed`).
+
+    Returns images (B, 3, S, S) and tokens, ar, valid, targets, segment, text_pos (B, T).
+    """
+    rows, idx, flips = [], [], []
+    for _ in range(n_images):
+        i, flip = int(rng.integers(len(scenes["seeds"]))), bool(augment and rng.random() < 0.5)
+        qs = questions(scenes, i, tok.n_loc, flip)
+        w = np.array([KIND_WEIGHTS[KINDS.index(q[0])] / sum(q2[0] == q[0] for q2 in qs) for q in qs])
+        pick_ = rng.choice(len(qs), size=min(per_image, int((w > 0).sum())), replace=False, p=w / w.sum())
+        rows.append([(qs[k][1], qs[k][2]) for k in pick_]), idx.append(i), flips.append(flip)
+    images = torch.from_numpy(scenes["rgb"][idx]).permute(0, 3, 1, 2).float() / 255.0  # (B, 3, S, S)
+    flips = torch.tensor(flips)
+    images[flips] = images[flips].flip(-1)
+    return (images, *tok.encode_packed(rows))
 
 
 # ----------------------------------------------------------------------------- decoding and metrics

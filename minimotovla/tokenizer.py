@@ -88,7 +88,7 @@ class Tokenizer:
         return self._pad(seqs, max_len)[:2]
 
     def encode_qa(self, prompts: list[str], answers: list[str]):
-        """Stage-0 sequences ``<bos> prompt <sep> answer <eos>``.
+        """Stage-0 sequences ``<bos> prompt <sep> answer <eos>``, one per row.
 
         Returns tokens (B, T), ar (B, T) (0 prefix, 1 answer), valid (B, T) and
         targets (B, T): the next token at each position where it is an answer
@@ -96,16 +96,32 @@ class Tokenizer:
         """
         if len(prompts) != len(answers):
             raise ValueError(f"{len(prompts)} prompts but {len(answers)} answers")
-        seqs, ars = [], []
-        for p, a in zip(prompts, answers):
-            pre, ans = [self.bos_id, *self.encode(p), self.sep_id], [*self.encode(a), self.eos_id]
-            seqs.append(pre + ans)
-            ars.append([0] * len(pre) + [1] * len(ans))
+        return self.encode_packed([[(p, a)] for p, a in zip(prompts, answers)])[:4]
+
+    def encode_packed(self, rows: list[list[tuple[str, str]]]):
+        """Several (prompt, answer) pairs about the same image packed in one row.
+
+        Returns tokens, ar, valid, targets as :meth:`encode_qa`, plus segment
+        (B, T) (question k of a row has id k + 1) and text_pos (B, T) (positions
+        restart at 0 for each question), for :meth:`model.VLM.forward`.
+        """
+        seqs, ars, segs, poss = [], [], [], []
+        for row in rows:
+            seq, ar, seg, pos = [], [], [], []
+            for k, (p, a) in enumerate(row):
+                pre, ans = [self.bos_id, *self.encode(p), self.sep_id], [*self.encode(a), self.eos_id]
+                seq += pre + ans
+                ar += [0] * len(pre) + [1] * len(ans)
+                seg += [k + 1] * (len(pre) + len(ans))
+                pos += list(range(len(pre) + len(ans)))
+            seqs.append(seq), ars.append(ar), segs.append(seg), poss.append(pos)
         tokens, valid, ar = self._pad(seqs, None, ars)
+        segment, text_pos = self._pad(segs, None)[0], self._pad(poss, None)[0]
+        segment[~valid], text_pos[~valid] = 0, 0
         targets = torch.full_like(tokens, -100)
         nxt = torch.where(ar[:, 1:] == 1, tokens[:, 1:], -100)    # predict answer tokens only
         targets[:, :-1] = torch.where(valid[:, 1:], nxt, -100)
-        return tokens, ar, valid, targets
+        return tokens, ar, valid, targets, segment, text_pos
 
     def _pad(self, seqs, max_len, ars=None):
         T = max(len(s) for s in seqs) if max_len is None else max_len

@@ -89,9 +89,9 @@ def lr_at(step: int, total: int, lr: float, warmup: int) -> float:
     return lr * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * frac)))
 
 
-def stage0_loss(vlm, images, tokens, ar, valid, targets):
+def stage0_loss(vlm, images, tokens, ar, valid, targets, segment=None, text_pos=None):
     """Cross-entropy of the answer tokens (prefix-LM: the prompt is not predicted)."""
-    logits = vlm(images, tokens, ar, valid)                     # (B, T, V)
+    logits = vlm(images, tokens, ar, valid, segment, text_pos)  # (B, T, V)
     return F.cross_entropy(logits.reshape(-1, logits.shape[-1]), targets.reshape(-1), ignore_index=-100)
 
 
@@ -119,7 +119,7 @@ def train_stage0(preset: str | None = None, steps: int | None = None, batch: int
     for step in bar:
         for g in opt.param_groups:
             g["lr"] = lr_at(step, steps, lr, warmup=min(100, max(1, steps // 10)))
-        b = [t.to(device) for t in s0.sample_batch(train, tok, batch, rng)]
+        b = [t.to(device) for t in s0.sample_packed(train, tok, batch, st["per_image"], rng)]
         loss = stage0_loss(vlm, *b)
         opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -133,7 +133,7 @@ def train_stage0(preset: str | None = None, steps: int | None = None, batch: int
         held = s0.load_scenes("heldout", preset, cfg.vlm.vision.image_size, root=root, progress=progress)
         metrics = s0.evaluate(vlm.cpu(), tok, held)
         vlm.to(device)
-    settings = {"preset": preset, "steps": steps, "batch": batch, "lr": lr, "seed": seed, "train_seconds": train_s,
+    settings = {"preset": preset, "steps": steps, "batch": batch, "per_image": st["per_image"], "lr": lr, "seed": seed, "train_seconds": train_s,
                 "train_seeds": [s0.TRAIN_SEED_START, s0.TRAIN_SEED_START + st["n_train"]],
                 "heldout_seeds": [s0.HELDOUT_SEED_START, s0.HELDOUT_SEED_START + st["n_heldout"]]}
     path = None
@@ -151,7 +151,8 @@ def _main_stage0(args) -> int:
     out = train_stage0(args.preset, args.steps, args.batch, args.lr, args.seed, args.device,
                        progress=not args.no_progress)
     m, s = out["metrics"], out["settings"]
-    print(f"stage 0 ({s['preset']}): {s['steps']} steps x batch {s['batch']} in {s['train_seconds']:.0f} s, "
+    print(f"stage 0 ({s['preset']}): {s['steps']} steps x {s['batch']} images x {s['per_image']} questions "
+          f"in {s['train_seconds']:.0f} s, "
           f"final loss {np.mean(out['history']['loss'][-20:]):.3f}")
     if m:
         print(f"held-out scenes (seeds {s['heldout_seeds'][0]}..{s['heldout_seeds'][1] - 1}, n={m['n_scenes']}): "
@@ -170,7 +171,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--stage", type=int, required=True, choices=[0, 1, 2], help="which stage to train")
     parser.add_argument("--preset", default=None, help="tiny / smoke / classroom (default: the current preset)")
     parser.add_argument("--steps", type=int, default=None, help="optimiser steps (default: the preset's)")
-    parser.add_argument("--batch", type=int, default=None, help="batch size (default: the preset's)")
+    parser.add_argument("--batch", type=int, default=None, help="images per batch (default: the preset's)")
     parser.add_argument("--lr", type=float, default=None, help="peak learning rate (default: the preset's)")
     parser.add_argument("--seed", type=int, default=0, help="training seed")
     parser.add_argument("--device", default=None, help="cpu (default), cuda, auto")

@@ -220,3 +220,38 @@ def test_paper_preset_counts_parameters_on_the_meta_device():
     assert 2.8e9 < t["vlm_total"] < 3.0e9                        # PaliGemma 3B (SigLIP So400m + Gemma 2B)
     assert 380e6 < t["vision_encoder"] < 430e6
     assert model_config("paper").predictor.width == 1024 and model_config("paper").vlm.width == 2048
+
+
+def test_packed_questions_see_the_image_and_themselves_only():
+    from minimotovla.tokenizer import Tokenizer
+
+    tok = Tokenizer.build(["detect red cube is there a cup yes no ; plate"], n_loc=8)
+    torch.manual_seed(0)
+    vlm = MotoVLA(model_config("tiny", len(tok))).vlm.eval()
+    image = torch.rand(1, 3, 32, 32)
+    rows = [[("detect red cube", "<loc0001><loc0002><loc0003><loc0004> red cube"), ("is there a cup", "no")]]
+    other = [[("detect red cube", "<loc0001><loc0002><loc0003><loc0004> red cube"), ("is there a plate", "yes")]]
+    with torch.no_grad():
+        a = vlm(image, *_packed(tok, rows))
+        b = vlm(image, *_packed(tok, other))
+        alone = vlm(image, *_packed(tok, [rows[0][1:]]))                 # the second question by itself
+    n1 = 5 + 7                                     # <bos> detect red cube <sep> + 4 locs, 2 words, <eos>
+    torch.testing.assert_close(b[0, :n1], a[0, :n1], atol=1e-6, rtol=0)          # q1 does not see q2
+    torch.testing.assert_close(a[0, n1:n1 + alone.shape[1]], alone[0], atol=1e-5, rtol=1e-5)  # positions restart
+    assert (b[0, n1:] - a[0, n1:]).abs().max() > 1e-4
+
+
+def _packed(tok, rows):
+    tokens, ar, valid, _, segment, text_pos = tok.encode_packed(rows)
+    return tokens, ar, valid, segment, text_pos
+
+
+def test_conv_stem_keeps_the_token_grid():
+    from minimotovla.model import VisionConfig, VisionEncoder
+
+    for stem in ("patch", "conv"):
+        enc = VisionEncoder(VisionConfig(image_size=48, patch_size=12, width=32, depth=1, n_heads=2, mlp_dim=64,
+                                         stem=stem))
+        assert enc(torch.rand(2, 3, 48, 48)).shape == (2, 16, 32)
+    with pytest.raises(ValueError, match="stem"):
+        VisionEncoder(VisionConfig(image_size=48, patch_size=12, stem="fancy"))

@@ -109,7 +109,7 @@ def test_the_vlm_can_fit_a_stage0_batch(scenes, tok):
         opt.zero_grad()
         loss.backward()
         opt.step()
-    assert float(loss) < 0.5 * first, (first, float(loss))
+    assert loss.item() < 0.5 * first, (first, loss.item())
 
 
 def test_train_stage0_writes_a_checkpoint_later_stages_can_load(tmp_path, tok):
