@@ -220,7 +220,7 @@ class RMSNorm(nn.Module):
     def forward(self, x):
         if x.dtype != torch.float32:                          # compute the statistics in float32
             return self(x.float()).type_as(x)
-        return F.rms_norm(x, x.shape[-1:], 1.0 + self.weight, self.eps)  # x / sqrt(mean(x^2) + eps) * (1 + w)
+        return x * torch.rsqrt(x.pow(2).mean(-1, keepdim=True) + self.eps) * (1.0 + self.weight)
 
 
 class GatedGELU(nn.Module):
@@ -279,17 +279,13 @@ def mot_layer(blocks, xs, ropes, mask, past=None):
     """
     live = [i for i, x in enumerate(xs) if x is not None]
     parts = [blocks[i].qkv(xs[i], *ropes[i]) for i in live]
-    q = torch.cat([p[0] for p in parts], dim=2)              # (B, H, Nq, hd)
-    k = torch.cat([p[1] for p in parts], dim=2)              # (B, Hkv, Nq, hd)
-    v = torch.cat([p[2] for p in parts], dim=2)
+    q, k, v = parts[0] if len(parts) == 1 else [torch.cat(t, dim=2) for t in zip(*parts)]  # (B, heads, Nq, hd)
     new_kv = (k, v)
     if past is not None:
         k, v = torch.cat([past[0], k], dim=2), torch.cat([past[1], v], dim=2)  # (B, Hkv, Nk, hd)
-    rep = q.shape[1] // k.shape[1]
-    if rep > 1:                                              # grouped / multi-query attention
-        k, v = k.repeat_interleave(rep, dim=1), v.repeat_interleave(rep, dim=1)
-    y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask[:, None])    # (B, H, Nq, hd)
-    ys = y.split([xs[i].shape[1] for i in live], dim=2)
+    # grouped / multi-query attention: each key/value head serves n_heads / n_kv_heads query heads
+    y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask[:, None], enable_gqa=q.shape[1] != k.shape[1])
+    ys = [y] if len(live) == 1 else y.split([xs[i].shape[1] for i in live], dim=2)  # (B, H, N_i, hd)
     out = list(xs)
     for i, yi in zip(live, ys):
         out[i] = blocks[i].finish(xs[i], yi)
