@@ -107,10 +107,84 @@ def _flow_figure(png: Path, ring_model, samples, path, policy, regressor, metric
         fig.savefig(tmp, dpi=90)
 
 
+# ----------------------------------------------------------------------------- step: the world
+
+def step_world(ctx: DemoContext) -> list[Path]:
+    """Generate the three datasets (cached) and draw a robot and a human episode as film strips."""
+    from .episode import load_episode
+    from .sim import show
+    from .sim.generate import DATASETS, ensure_datasets, episode_paths, summary
+
+    root = ensure_datasets(ctx.preset, show_progress=True)
+    print(summary(root, DATASETS))
+    stats = show.dataset_stats(root)
+    episodes = [load_episode(episode_paths(root / name)[0]) for name in ("labeled", "human")]
+    png, js = ctx.out / "world_episodes.png", ctx.out / "world_datasets.json"
+    _film_strips(png, episodes)
+    atomic_write_text(js, json.dumps({"datasets": str(root), "preset": ctx.preset, "rows": stats}, indent=1))
+    return [png, js]
+
+
+def _film_strips(png: Path, episodes, n_frames: int = 6) -> None:
+    """One row of evenly spaced frames per episode."""
+    from matplotlib.figure import Figure
+    import numpy as np
+
+    fig = Figure(figsize=(2.2 * n_frames, 2.5 * len(episodes)))
+    axes = fig.subplots(len(episodes), n_frames, squeeze=False)
+    for row, ep in zip(axes, episodes):
+        for ax, t in zip(row, np.linspace(0, ep.T - 1, n_frames).astype(int)):
+            ax.imshow(ep.rgb[t])
+            ax.set_title(f"frame {t}", fontsize=8)
+            ax.axis("off")
+        row[0].set_title("")
+        row[0].set_title(f"{ep.embodiment}: \"{ep.instruction}\"\nframe 0", fontsize=8, loc="left")
+    fig.tight_layout()
+    with atomic_path(png) as tmp:
+        fig.savefig(tmp, dpi=90)
+
+
+# ----------------------------------------------------------------------------- step: lifting
+
+def step_lift(ctx: DemoContext) -> list[Path]:
+    """Lift every dataset to dynamic point clouds (cached); report the errors against ground truth."""
+    from .lifting import LiftConfig
+    from .lifting_cli import REPORT, ensure_lifted, format_report
+
+    cfg, rows = LiftConfig(), {}
+    print(f"  {'dataset':<10} {'kept':>9} {'IoU':>6} {'valid':>6} {'2D med':>6} {'2D p90':>6}"
+          f" {'3D med':>7} {'3D p90':>7} {'frames/s':>8}   (px, mm)")
+    for name in ("labeled", "unlabeled", "human"):
+        folder = ensure_lifted(ctx.preset, name, cfg)
+        rows[name] = json.loads((folder / REPORT).read_text())
+        print("  " + format_report(name, rows[name]))
+    js = ctx.out / "lifting_report.json"
+    atomic_write_text(js, json.dumps(rows, indent=1))
+    return [js]
+
+
+# ----------------------------------------------------------------------------- step: the viewer
+
+def step_viewer(ctx: DemoContext) -> list[Path]:
+    """A static, self-contained 3D scene of one lifted robot episode (open it in a browser)."""
+    from .lifting import LiftConfig
+    from .lifting_cli import ensure_lifted
+    from .viewer import open_path
+    from .viewer_export import save_html
+
+    folder = ensure_lifted(ctx.preset, "labeled", LiftConfig())
+    html = save_html(open_path(folder).recording(), ctx.out / "viewer_episode.html")
+    print(f"  3D scene: {html} ({html.stat().st_size / 1e6:.1f} MB)")
+    return [html]
+
+
 # ----------------------------------------------------------------------------- the list of steps
 
 STEPS = [  # (name, function) in the order they run; later issues append here
     ("flow_matching", step_flow_matching),
+    ("world", step_world),
+    ("lift", step_lift),
+    ("viewer", step_viewer),
 ]
 
 

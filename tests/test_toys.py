@@ -124,19 +124,3 @@ def test_flow_policy_avoids_the_obstacle_where_regression_cannot():
     assert collision_rate(oe, A_flow, toy) < 0.5
     right = (passing_side(oe, A_flow) > 0).float().mean().item()
     assert 0.25 < right < 0.75  # both modes are sampled
-
-
-def test_demo_flow_matching_step_writes_figure_and_metrics(tmp_path):
-    # The demo's first step (minimotovla/demo.py) is built from these toys; run it in the tiny preset.
-    import json
-
-    from minimotovla import demo
-
-    written = demo.run(tmp_path, preset="tiny")
-    assert [p.name for p in written] == ["flow_matching.png", "flow_matching.json"]
-    assert (tmp_path / "flow_matching.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    metrics = json.loads((tmp_path / "flow_matching.json").read_text())
-    assert metrics["preset"] == "tiny" and metrics["seed"] == demo.DEMO_SEED
-    assert 0 <= metrics["obstacle_collision_rate_flow"] <= 1 and metrics["obstacle_collision_rate_mse"] > 0.5
-    with pytest.raises(ValueError, match="unknown demo step"):
-        demo.run(tmp_path, preset="tiny", only=["nope"])

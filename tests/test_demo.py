@@ -1,0 +1,34 @@
+"""`make demo`: every step runs in the tiny preset and writes what it says."""
+import json
+
+import pytest
+
+from minimotovla import demo
+
+
+def test_flow_matching_step_writes_figure_and_metrics(tmp_path):
+    written = demo.run(tmp_path, preset="tiny", only=["flow_matching"])
+    assert [p.name for p in written] == ["flow_matching.png", "flow_matching.json"]
+    assert (tmp_path / "flow_matching.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    metrics = json.loads((tmp_path / "flow_matching.json").read_text())
+    assert metrics["preset"] == "tiny" and metrics["seed"] == demo.DEMO_SEED
+    assert 0 <= metrics["obstacle_collision_rate_flow"] <= 1 and metrics["obstacle_collision_rate_mse"] > 0.5
+
+
+def test_unknown_step_is_named():
+    with pytest.raises(ValueError, match="unknown demo step"):
+        demo.run("/nonexistent", preset="tiny", only=["nope"])
+
+
+def test_pipeline_steps_on_tiny(tmp_path, tiny_datasets, monkeypatch):
+    # tiny_datasets lives in <home>/datasets/tiny: point the outputs root there so the demo reuses it.
+    monkeypatch.setenv("MINIMOTOVLA_HOME", str(tiny_datasets.parents[1]))
+    written = demo.run(tmp_path, preset="tiny", only=["world", "lift", "viewer"])
+    names = [p.name for p in written]
+    assert names == ["world_episodes.png", "world_datasets.json", "lifting_report.json", "viewer_episode.html"]
+    report = json.loads((tmp_path / "lifting_report.json").read_text())
+    assert set(report) == {"labeled", "unlabeled", "human"}
+    assert report["labeled"]["kept"] > 0 and report["labeled"]["metrics"]["err_3d_mm"]["median"] > 0
+    assert 0.1e6 < (tmp_path / "viewer_episode.html").stat().st_size < 4e6
+    rows = json.loads((tmp_path / "world_datasets.json").read_text())["rows"]
+    assert {r["dataset"] for r in rows} == {"labeled", "unlabeled", "human"}
