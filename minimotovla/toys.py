@@ -232,7 +232,7 @@ def torch_threads(n: int | None):
 
 def _train(model: nn.Module, loss_fn, n_data: int, cfg: TrainConfig) -> list[float]:
     """Adam + cosine decay; ``loss_fn(idx, generator)`` gives the loss on minibatch ``idx``."""
-    from tqdm.auto import tqdm
+    from tqdm import tqdm  # plain text bars: no ipywidgets needed in notebooks
 
     g = torch.Generator().manual_seed(cfg.seed)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
