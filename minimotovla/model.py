@@ -119,8 +119,9 @@ def _tiny() -> ModelConfig:
 
 
 def _classroom() -> ModelConfig:
-    # a small conv stem (early convolutions help small from-scratch ViTs); the paper preset keeps linear patches
-    return ModelConfig(VLMConfig(vision=VisionConfig(stem="conv")), PredictorConfig())
+    # a small conv stem (early convolutions help small from-scratch ViTs); the paper preset keeps linear patches;
+    # 16 image tokens (patch 24): with 64 (patch 12), 1200 stage-0 steps left the VLM blind (yes/no at chance)
+    return ModelConfig(VLMConfig(vision=VisionConfig(patch_size=24, stem="conv")), PredictorConfig())
 
 
 def _paper() -> ModelConfig:

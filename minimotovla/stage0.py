@@ -44,7 +44,7 @@ KIND_WEIGHTS = (0.5, 0.3, 0.2)  # how often each question kind is drawn in train
 STAGE0 = {
     "tiny": dict(n_train=6, n_heldout=4, steps=3, batch=4, per_image=4, lr=1e-3),
     "smoke": dict(n_train=16, n_heldout=6, steps=10, batch=8, per_image=4, lr=1e-3),
-    "classroom": dict(n_train=1000, n_heldout=100, steps=1200, batch=8, per_image=8, lr=1e-3),
+    "classroom": dict(n_train=1000, n_heldout=100, steps=6000, batch=8, per_image=8, lr=1e-3),
 }
 
 
