@@ -10,6 +10,10 @@
   (FLOPs counted by ``torch.utils.flop_counter``).
 
 Timings are medians after a warm-up, with ``torch.set_num_threads(--threads)``.
+The default is one thread: at classroom size (about a million parameters) a
+second thread buys little, and when the other core is busy (the simulator in a
+closed-loop rollout, another program) PyTorch's threads wait on each other and
+a 24 ms chunk can take close to a second. Try ``--threads 2`` on a quiet machine.
 On a shared machine they are noisy: run it at a quiet moment, and compare
 figures only from the same machine.
 """
@@ -114,7 +118,7 @@ def training_throughput(model, tok, B: int, repeats: int, peak: float) -> dict:
     return out
 
 
-def run_bench(preset: str = "classroom", threads: int = 2, repeats: int = 20, batch: int = 16) -> dict:
+def run_bench(preset: str = "classroom", threads: int = 1, repeats: int = 20, batch: int = 16) -> dict:
     from .tokenizer import build_tokenizer
 
     torch.set_num_threads(threads)
@@ -159,7 +163,7 @@ def format_table(r: dict) -> str:
 
 def add_arguments(parser) -> None:
     parser.add_argument("--preset", default="classroom", help="model preset to time (tiny, classroom)")
-    parser.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2)")
+    parser.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1; see the module docstring)")
     parser.add_argument("--repeats", type=int, default=20, help="timed repetitions per figure")
     parser.add_argument("--batch", type=int, default=16, help="training batch size")
     parser.add_argument("--json", default=None, help="also write the JSON here")
