@@ -2,13 +2,18 @@
 
 Each command lives in its own module, which provides two functions:
 ``add_arguments(parser)`` and ``main(args) -> int``. A module is imported
-only when its command runs, so ``--help`` is instant.
+only when its command runs, so ``--help`` is instant. Bad input (a
+ValueError, KeyError or FileNotFoundError raised by a command) is printed as
+one ``error: ...`` line with exit status 2.
 """
 from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
+
+DEBUG_ENV = "MINIMOTOVLA_DEBUG"  # set to 1 to see the full traceback of a bad-input error
 
 # command -> (module, one-line help)
 COMMANDS = {
@@ -52,7 +57,14 @@ def main(argv: list[str] | None = None) -> int:
     if not args.command:
         parser.print_help()
         return 1
-    return int(_load(args._module).main(args) or 0)
+    try:
+        return int(_load(args._module).main(args) or 0)
+    except (ValueError, KeyError, FileNotFoundError) as exc:  # bad input: one clear line, no traceback
+        if os.environ.get(DEBUG_ENV):
+            raise
+        message = exc.args[0] if isinstance(exc, KeyError) and exc.args else exc
+        print(f"error: {message}  (set {DEBUG_ENV}=1 for the traceback)", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

@@ -51,3 +51,11 @@ def test_cli_help_lists_commands(capsys):
     help_text = build_parser().format_help()
     for name in COMMANDS:
         assert name in help_text
+
+
+def test_cli_bad_input_is_one_clear_line(capsys):
+    from minimotovla.__main__ import main
+
+    assert main(["generate", "--preset", "nope"]) == 2
+    err = capsys.readouterr().err
+    assert "unknown preset 'nope'" in err and "Traceback" not in err
