@@ -35,13 +35,12 @@ Arrays (T frames, H x W images, B bodies, G geoms)::
 from __future__ import annotations
 
 import json
-import zipfile
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
 
-from .utils import atomic_path, atomic_write_text
+from .utils import atomic_write_text, load_npz, save_npz
 
 EMBODIMENTS = ("robot", "human")
 FORMAT_VERSION = 1
@@ -154,25 +153,12 @@ def save_episode(ep: Episode, path: str | Path) -> Path:
     arrays["mask"] = np.asarray(ep.mask, dtype=bool)
     arrays["seg_body"] = np.asarray(ep.seg_body, dtype=np.int16)
     arrays["depth"] = np.asarray(ep.depth, dtype=np.float32)
-    with atomic_path(path) as tmp:
-        with open(tmp, "wb") as fh:
-            np.savez_compressed(fh, meta_json=np.array(json.dumps(meta)), **arrays)
-    return path
+    return save_npz(path, meta, arrays)
 
 
 def load_episode(path: str | Path) -> Episode:
     """Read and validate an episode file; clear EpisodeError if missing/corrupt."""
-    path = Path(path)
-    if not path.is_file():
-        raise EpisodeError(f"episode file not found: {path}")
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            data = {k: z[k] for k in z.files}
-    except (zipfile.BadZipFile, OSError, ValueError, EOFError) as exc:
-        raise EpisodeError(f"episode file {path} is corrupt or truncated ({exc})") from exc
-    if "meta_json" not in data:
-        raise EpisodeError(f"episode file {path} has no metadata (not an episode?)")
-    meta = json.loads(str(data.pop("meta_json")))
+    data, meta = load_npz(path, EpisodeError, "episode")
     meta.pop("format_version", None)
     missing = [f.name for f in fields(Episode)
                if f.name not in data and f.name not in meta and f.name not in _OPTIONAL_ARRAYS]

@@ -18,14 +18,12 @@ Arrays::
 """
 from __future__ import annotations
 
-import json
-import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from .utils import atomic_path
+from .utils import load_npz, save_npz
 
 
 class PointCloudError(ValueError):
@@ -87,21 +85,10 @@ def save_pointcloud(pc: DynamicPointCloud, path: str | Path) -> Path:
     arrays = {k: getattr(pc, k) for k in _ARRAYS if getattr(pc, k) is not None}
     meta = {k: v for k, v in pc.__dict__.items() if k not in _ARRAYS}
     meta["query_frame"], meta["seed"] = int(pc.query_frame), int(pc.seed)
-    with atomic_path(path) as tmp:
-        with open(tmp, "wb") as fh:
-            np.savez_compressed(fh, meta_json=np.array(json.dumps(meta)), **arrays)
-    return Path(path)
+    return save_npz(path, meta, arrays)
 
 
 def load_pointcloud(path: str | Path) -> DynamicPointCloud:
     """Read and validate a dynamic point cloud; clear PointCloudError if bad."""
-    path = Path(path)
-    if not path.is_file():
-        raise PointCloudError(f"point-cloud file not found: {path}")
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            data = {k: z[k] for k in z.files}
-        meta = json.loads(str(data.pop("meta_json")))
-    except (zipfile.BadZipFile, OSError, ValueError, EOFError, KeyError) as exc:
-        raise PointCloudError(f"point-cloud file {path} is corrupt or truncated ({exc})") from exc
+    data, meta = load_npz(path, PointCloudError, "point-cloud")
     return DynamicPointCloud(**data, **meta).validate()

@@ -94,3 +94,33 @@ def atomic_write_text(path: str | os.PathLike, text: str) -> None:
     """Write ``text`` to ``path`` atomically."""
     with atomic_path(path) as tmp:
         Path(tmp).write_text(text)
+
+
+def save_npz(path: str | os.PathLike, meta: dict, arrays: dict) -> Path:
+    """Write ``arrays`` plus the JSON-able ``meta`` (stored as ``meta_json``) to a
+    compressed ``.npz``, atomically. The format of episodes and point clouds."""
+    import json
+
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as fh:
+            np.savez_compressed(fh, meta_json=np.array(json.dumps(meta)), **arrays)
+    return Path(path)
+
+
+def load_npz(path: str | os.PathLike, error: type[Exception], what: str) -> tuple[dict, dict]:
+    """Read a file written by :func:`save_npz`: ``(arrays, meta)``. A missing,
+    truncated or corrupt file raises ``error`` with a message naming ``what`` it should be."""
+    import json
+    import zipfile
+
+    path = Path(path)
+    if not path.is_file():
+        raise error(f"{what} file not found: {path}")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            data = {k: z[k] for k in z.files}
+    except (zipfile.BadZipFile, OSError, ValueError, EOFError) as exc:
+        raise error(f"{what} file {path} is corrupt or truncated ({exc})") from exc
+    if "meta_json" not in data:
+        raise error(f"{what} file {path} has no metadata (not a {what} file?)")
+    return data, json.loads(str(data.pop("meta_json")))
