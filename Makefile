@@ -6,15 +6,18 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 export MUJOCO_GL ?= egl
 
-.PHONY: install test demo lab exercises bench browser clean
+.PHONY: install lint test demo lab exercises bench browser clean
 
 $(STAMP): pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e .
+	$(PY) -m pip install --quiet -e '.[dev]'
 	@touch $(STAMP)
 
-install: $(STAMP)  ## create .venv and install the package with its pinned dependencies
+install: $(STAMP)  ## create .venv and install the package with its pinned dependencies (and the linter)
+
+lint: install  ## ruff, configured in pyproject.toml (make test runs it first)
+	$(VENV)/bin/ruff check .
 
 # Headless Chromium for the viewer's screenshot test (Debian package; skipped
 # quietly where apt is not usable, and the test then says why it skipped).
@@ -23,7 +26,7 @@ browser:
 	  (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null) \
 	  || echo "note: chromium not installed; the viewer screenshot test will be skipped"; }
 
-test: install browser  ## unit tests + every notebook, in the smoke preset
+test: install lint browser  ## lint, then unit tests + every notebook, in the smoke preset
 	MINIMOTOVLA_SMOKE=1 $(PY) -m pytest -q tests --nbmake notebooks
 
 demo: install  ## the project's main job; prints where its outputs went

@@ -17,3 +17,5 @@ dependencies:
       - pytest==9.2.0
       - nbmake==1.5.5
       - tqdm==4.70.1
+      - nbformat==5.11.1
+      - ruff==0.17.7

@@ -19,9 +19,9 @@ DEBUG_ENV = "MINIMOTOVLA_DEBUG"  # set to 1 to see the full traceback of a bad-i
 COMMANDS = {
     "demo": ("minimotovla.demo", "run the project's main job and say where its outputs went"),
     "generate": ("minimotovla.sim.generate", "generate the labeled robot, unlabeled robot and human datasets"),
-    "lift": ("minimotovla.lifting_cli", "turn episodes into dynamic point clouds"),
-    "view": ("minimotovla.viewer", "open an episode / lifted dataset / result folder in the 3D viewer"),
-    "train": ("minimotovla.train", "train a stage (0: VLM pretraining, 1: dynamics, 2: actions)"),
+    "lift": ("minimotovla.lifting.cli", "turn episodes into dynamic point clouds"),
+    "view": ("minimotovla.viewer.server", "open an episode / lifted dataset / result folder in the 3D viewer"),
+    "train": ("minimotovla.train.cli", "train a stage (0: VLM pretraining, 1: dynamics, 2: actions)"),
     "bench": ("minimotovla.bench", "speed figures: parameters, sampling latency, throughput"),
     "exercises": ("minimotovla.exercises", "write student copies of the notebooks (solutions stubbed)"),
 }

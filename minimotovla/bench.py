@@ -85,7 +85,7 @@ def _stage1_step(model, opt, batch):
 
 
 def _stage0_step(model, opt, batch):
-    from .train import stage0_loss
+    from .train.stage0 import stage0_loss
 
     loss = stage0_loss(model.vlm, *batch)
     opt.zero_grad(set_to_none=True)
@@ -119,7 +119,7 @@ def training_throughput(model, tok, B: int, repeats: int, peak: float) -> dict:
 
 
 def run_bench(preset: str = "classroom", threads: int = 1, repeats: int = 20, batch: int = 16) -> dict:
-    from .tokenizer import build_tokenizer
+    from .train.stage0_data import build_tokenizer
 
     torch.set_num_threads(threads)
     torch.manual_seed(0)

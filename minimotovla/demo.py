@@ -111,7 +111,7 @@ def _flow_figure(png: Path, ring_model, samples, path, policy, regressor, metric
 
 def step_world(ctx: DemoContext) -> list[Path]:
     """Generate the three datasets (cached) and draw a robot and a human episode as film strips."""
-    from .episode import load_episode
+    from .datasets.episode import load_episode
     from .sim import show
     from .sim.generate import DATASETS, ensure_datasets, episode_paths, summary
 
@@ -127,8 +127,8 @@ def step_world(ctx: DemoContext) -> list[Path]:
 
 def _film_strips(png: Path, episodes, n_frames: int = 6) -> None:
     """One row of evenly spaced frames per episode."""
-    from matplotlib.figure import Figure
     import numpy as np
+    from matplotlib.figure import Figure
 
     fig = Figure(figsize=(2.2 * n_frames, 2.5 * len(episodes)))
     axes = fig.subplots(len(episodes), n_frames, squeeze=False)
@@ -148,8 +148,8 @@ def _film_strips(png: Path, episodes, n_frames: int = 6) -> None:
 
 def step_lift(ctx: DemoContext) -> list[Path]:
     """Lift every dataset to dynamic point clouds (cached); report the errors against ground truth."""
-    from .lifting import LiftConfig
-    from .lifting_cli import REPORT, ensure_lifted, format_report
+    from .lifting.cli import REPORT, ensure_lifted, format_report
+    from .lifting.pipeline import LiftConfig
 
     cfg, rows = LiftConfig(), {}
     print(f"  {'dataset':<10} {'kept':>9} {'IoU':>6} {'valid':>6} {'2D med':>6} {'2D p90':>6}"
@@ -167,10 +167,10 @@ def step_lift(ctx: DemoContext) -> list[Path]:
 
 def step_viewer(ctx: DemoContext) -> list[Path]:
     """A static, self-contained 3D scene of one lifted robot episode (open it in a browser)."""
-    from .lifting import LiftConfig
-    from .lifting_cli import ensure_lifted
-    from .viewer import open_path
-    from .viewer_export import save_html
+    from .lifting.cli import ensure_lifted
+    from .lifting.pipeline import LiftConfig
+    from .viewer.export import save_html
+    from .viewer.server import open_path
 
     folder = ensure_lifted(ctx.preset, "labeled", LiftConfig())
     html = save_html(open_path(folder).recording(), ctx.out / "viewer_episode.html")

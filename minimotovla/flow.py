@@ -45,7 +45,7 @@ condition it on an observation ``o`` with a closure
 from __future__ import annotations
 
 import math
-from typing import Callable
+from collections.abc import Callable
 
 import torch
 

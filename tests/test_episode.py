@@ -2,7 +2,14 @@
 import numpy as np
 import pytest
 
-from minimotovla.episode import Episode, EpisodeError, load_episode, read_manifest, save_episode, write_manifest
+from minimotovla.datasets.episode import (
+    Episode,
+    EpisodeError,
+    load_episode,
+    read_manifest,
+    save_episode,
+    write_manifest,
+)
 
 
 def dummy_episode(T=3, H=8, W=10, robot=True) -> Episode:
@@ -73,7 +80,7 @@ def test_manifest(tmp_path):
 
 
 def test_pointcloud_roundtrip_and_errors(tmp_path):
-    from minimotovla.pointcloud import DynamicPointCloud, PointCloudError, load_pointcloud, save_pointcloud
+    from minimotovla.datasets.pointcloud import DynamicPointCloud, PointCloudError, load_pointcloud, save_pointcloud
 
     rng = np.random.default_rng(1)
     pc = DynamicPointCloud(points=rng.normal(size=(5, 4, 3)).astype(np.float32), valid=np.ones((5, 4), bool),

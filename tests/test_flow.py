@@ -4,8 +4,16 @@ import math
 import pytest
 import torch
 
-from minimotovla.flow import (SIGMA_MIN, euler_sample, flow_matching_loss, noisy_sample,
-                              sample_tau, sinusoidal_embedding, target_velocity, tau_cdf)
+from minimotovla.flow import (
+    SIGMA_MIN,
+    euler_sample,
+    flow_matching_loss,
+    noisy_sample,
+    sample_tau,
+    sinusoidal_embedding,
+    target_velocity,
+    tau_cdf,
+)
 
 SHAPES = [(5, 2), (3, 4, 7), (2, 4, 200, 3)]  # 2D toy, action chunk (B, c, 7), point clouds (B, c, n, 3)
 

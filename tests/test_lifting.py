@@ -3,12 +3,27 @@ import cv2
 import numpy as np
 import pytest
 
-from minimotovla.episode import Episode
-from minimotovla.lifting import (LiftConfig, LiftingError, align_to_plane, align_to_points, check_intrinsics,
-                                 fit_affine, grid_pixels, hold_fill, lift_episode, lift_tracks, mono_depth,
-                                 project, sample_pixels, sample_query_frame, to_gray, track_points, track_step,
-                                 unproject)
-from minimotovla.lifting_metrics import ground_truth, quat_to_rot, summarize
+from minimotovla.datasets.episode import Episode
+from minimotovla.geometry import project, quat_to_matrix, unproject
+from minimotovla.lifting.metrics import ground_truth, lift_with_truth, summarize
+from minimotovla.lifting.pipeline import (
+    LiftConfig,
+    LiftingError,
+    align_to_plane,
+    align_to_points,
+    check_intrinsics,
+    fit_affine,
+    grid_pixels,
+    hold_fill,
+    lift_episode,
+    lift_tracks,
+    mono_depth,
+    sample_pixels,
+    sample_query_frame,
+    to_gray,
+    track_points,
+    track_step,
+)
 
 H, W, F = 96, 112, 110.0
 K = np.array([[F, 0, (W - 1) / 2], [0, F, (H - 1) / 2], [0, 0, 1]])
@@ -28,7 +43,8 @@ def shifted(tex, du, dv):
     th, tw = tex.shape
     ox, oy = (tw - W) / 2, (th - H) / 2
     u, v = np.meshgrid(np.arange(W, dtype=np.float32), np.arange(H, dtype=np.float32))
-    return cv2.remap(tex, (u + ox - du).astype(np.float32), (v + oy - dv).astype(np.float32), cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+    return cv2.remap(tex, (u + ox - du).astype(np.float32), (v + oy - dv).astype(np.float32), cv2.INTER_LINEAR,
+                     borderMode=cv2.BORDER_REFLECT)
 
 
 def synthetic_episode(T=12, step=(1.3, -0.6), z0=0.8, z1=1.4, side=0.25, theta=0.4, seed=3):
@@ -78,7 +94,7 @@ def test_unproject_project_roundtrip():
 
 def test_quaternion_matches_axis_angle():
     a = 0.3
-    R = quat_to_rot(np.array([np.cos(a / 2), 0, 0, np.sin(a / 2)]))
+    R = quat_to_matrix(np.array([np.cos(a / 2), 0, 0, np.sin(a / 2)]))
     np.testing.assert_allclose(R, [[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]], atol=1e-12)
 
 
@@ -218,7 +234,7 @@ def test_ground_truth_is_the_analytic_shift():
 
 def test_lift_episode_matches_ground_truth_with_metric_depth():
     ep = synthetic_episode()
-    pc = lift_episode(ep, LiftConfig(n_points=60))
+    pc = lift_with_truth(ep, LiftConfig(n_points=60))
     T, n = ep.T, 60
     assert pc.points.shape == (T, n, 3) and pc.valid.shape == (T, n) and pc.tracks_2d.shape == (T, n, 2)
     assert pc.valid[pc.query_frame].all() and pc.points.dtype == np.float32
@@ -229,11 +245,20 @@ def test_lift_episode_matches_ground_truth_with_metric_depth():
     assert pc.extra["valid_but_hidden"] < 0.05  # only silhouette pixels
 
 
+def test_lift_episode_is_lift_with_truth_without_the_truth():
+    ep = synthetic_episode()
+    plain, scored = lift_episode(ep, LiftConfig(n_points=40)), lift_with_truth(ep, LiftConfig(n_points=40))
+    assert plain.points_gt is None and plain.tracks_gt is None and "visible_gt_fraction" not in plain.extra
+    np.testing.assert_array_equal(plain.points, scored.points)
+    np.testing.assert_array_equal(plain.valid, scored.valid)
+    assert scored.points_gt.shape == plain.points.shape
+
+
 def test_mono_depth_without_alignment_is_wrong_and_alignment_fixes_it():
     ep = synthetic_episode()
     errs = {}
     for align in ("none", "points"):
-        pc = lift_episode(ep, LiftConfig(n_points=60, depth_source="mono", align=align, mono_noise=0.0))
+        pc = lift_with_truth(ep, LiftConfig(n_points=60, depth_source="mono", align=align, mono_noise=0.0))
         errs[align] = summarize([pc])["err_3d_mm"]["median"]
         assert pc.depth_source == "mono" and pc.extra["mono_scale"] > 0
     assert errs["none"] > 50 and errs["points"] < 1.0
@@ -241,7 +266,7 @@ def test_mono_depth_without_alignment_is_wrong_and_alignment_fixes_it():
 
 def test_grid_sampling_covers_the_image():
     ep = synthetic_episode()
-    pc = lift_episode(ep, LiftConfig(n_points=32, sampling="grid"))
+    pc = lift_with_truth(ep, LiftConfig(n_points=32, sampling="grid"))
     q = pc.tracks_2d[pc.query_frame]
     assert q[:, 0].min() < W / 4 and q[:, 0].max() > 3 * W / 4 and q[:, 1].min() < H / 4
     assert pc.sampling == "grid" and summarize([pc])["err_2d_px"]["median"] < 0.3
@@ -258,7 +283,7 @@ def test_color_detector_finds_a_moving_hand_not_the_static_table():
         img[hand] = np.clip(skin + rng.normal(0, 4, (hand.sum(), 3)), 0, 255)
         video.append(img.astype(np.uint8))
         truth.append(hand)
-    from minimotovla.lifting import background, color_mask, mask_iou
+    from minimotovla.lifting.pipeline import background, color_mask, mask_iou
 
     bg = background(np.stack(video))
     ious = [mask_iou(color_mask(f, "human", bg), m) for f, m in zip(video, truth)]
@@ -271,17 +296,17 @@ def test_color_detector_finds_a_moving_hand_not_the_static_table():
 def test_points_outside_the_mask_are_flagged_but_keep_tracking():
     ep = synthetic_episode()
     cfg = LiftConfig(n_points=60)
-    t = lift_episode(ep, cfg).query_frame
+    t = lift_with_truth(ep, cfg).query_frame
     k = (t + 2) % ep.T
     ep.mask[k] = False                                 # the detector misses the plate in frame k
-    pc = lift_episode(ep, cfg)
+    pc = lift_with_truth(ep, cfg)
     assert pc.query_frame == t and not pc.valid[k].any()
     assert pc.extra["alive_fraction"] > 0.9 and pc.valid[(k + 1) % ep.T].mean() > 0.9  # tracking went on
     np.testing.assert_array_equal(pc.valid, pc.valid & np.isfinite(pc.points).all(-1))
 
 
 def test_query_frame_is_drawn_again_where_the_hand_is_missing():
-    from minimotovla.lifting import choose_query_frame
+    from minimotovla.lifting.pipeline import choose_query_frame
 
     masks = np.zeros((20, 8, 8), bool)
     masks[14:, :4] = True                                 # the hand enters at frame 14, 32 pixels

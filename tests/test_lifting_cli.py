@@ -4,10 +4,10 @@ import json
 import numpy as np
 from test_lifting import synthetic_episode
 
-from minimotovla.episode import save_episode, write_manifest
-from minimotovla.lifting import LiftConfig
-from minimotovla.lifting_cli import lift_dataset
-from minimotovla.pointcloud import load_pointcloud
+from minimotovla.datasets.episode import save_episode, write_manifest
+from minimotovla.datasets.pointcloud import load_pointcloud
+from minimotovla.lifting.cli import lift_dataset
+from minimotovla.lifting.pipeline import LiftConfig
 
 
 def _dataset(folder):

@@ -2,10 +2,11 @@
 import numpy as np
 import pytest
 
-from minimotovla.episode import load_episode, read_manifest
-from minimotovla.lifting import (LiftConfig, lift_episode, sample_pixels, table_reference, unproject)
-from minimotovla.lifting_cli import lift_dataset
-from minimotovla.lifting_metrics import ground_truth, summarize
+from minimotovla.datasets.episode import load_episode, read_manifest
+from minimotovla.geometry import unproject
+from minimotovla.lifting.cli import lift_dataset
+from minimotovla.lifting.metrics import ground_truth, lift_with_truth, summarize
+from minimotovla.lifting.pipeline import LiftConfig, sample_pixels, table_reference
 
 
 def _episode(root, dataset):
@@ -45,13 +46,13 @@ def test_table_pixels_lie_on_the_table_plane(episodes):
 @pytest.mark.parametrize("emb", ["robot", "human"])
 def test_lift_real_episode(episodes, emb):
     ep = episodes[emb]
-    pc = lift_episode(ep, LiftConfig(n_points=100))
+    pc = lift_with_truth(ep, LiftConfig(n_points=100))
     t = pc.query_frame
     assert pc.points.shape == (ep.T, 100, 3) and pc.valid[t].all() and pc.embodiment == emb
     np.testing.assert_allclose(pc.points[t], pc.points_gt[t], atol=1e-5)  # metric depth: exact at t
     assert summarize([pc])["valid_fraction"] > 0 and 0.3 < pc.extra["mask_iou_mean"] <= 1
     for align in ("points", "table"):
-        mono = lift_episode(ep, LiftConfig(n_points=100, depth_source="mono", align=align))
+        mono = lift_with_truth(ep, LiftConfig(n_points=100, depth_source="mono", align=align))
         np.testing.assert_allclose(mono.extra["align_a"], mono.extra["exact_a"], rtol=0.05)
         err = 1000 * np.linalg.norm(mono.points[t] - mono.points_gt[t], axis=-1)
         assert np.median(err) < 30  # 1 % depth noise at about 1 m, plus the alignment error

@@ -2,8 +2,17 @@
 import pytest
 import torch
 
-from minimotovla.model import (IO_KINDS, ModelConfig, MotoVLA, PredictorConfig, attention_mask,
-                               io_shapes, model_config, parameter_table, predictor_ar)
+from minimotovla.model import (
+    IO_KINDS,
+    ModelConfig,
+    MotoVLA,
+    PredictorConfig,
+    attention_mask,
+    io_shapes,
+    model_config,
+    parameter_table,
+    predictor_ar,
+)
 
 torch.set_num_threads(1)  # tiny models: threads only add contention on a shared CPU
 VOCAB = 40
@@ -115,8 +124,9 @@ def test_prefix_lm_stage0_answer_is_causal_prompt_bidirectional():
     ar = torch.tensor([[0, 0, 0, 1, 1, 1]])
     with torch.no_grad():
         base = m.vlm(image, tokens, ar)
-        later = tokens.clone(); later[0, 5] = (later[0, 5] + 1) % VOCAB       # last answer token
-        prompt = tokens.clone(); prompt[0, 2] = (prompt[0, 2] + 1) % VOCAB    # last prompt token
+        later, prompt = tokens.clone(), tokens.clone()
+        later[0, 5] = (later[0, 5] + 1) % VOCAB       # last answer token
+        prompt[0, 2] = (prompt[0, 2] + 1) % VOCAB     # last prompt token
         l1, l2 = m.vlm(image, later, ar), m.vlm(image, prompt, ar)
     torch.testing.assert_close(l1[0, :5], base[0, :5], atol=1e-6, rtol=0)    # the past ignores the future
     assert (l2[0, 0] - base[0, 0]).abs().max() > 1e-4     # the first prompt token sees the last one
@@ -223,7 +233,7 @@ def test_paper_preset_counts_parameters_on_the_meta_device():
 
 
 def test_packed_questions_see_the_image_and_themselves_only():
-    from minimotovla.tokenizer import Tokenizer
+    from minimotovla.model.tokenizer import Tokenizer
 
     tok = Tokenizer.build(["detect red cube is there a cup yes no ; plate"], n_loc=8)
     torch.manual_seed(0)

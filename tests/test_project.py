@@ -1,16 +1,17 @@
 """Project-level checks: pins in step, notebooks clean, CLI wired."""
 import json
 import re
-import tomllib
 from pathlib import Path
 
 import pytest
+import tomllib
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def _pyproject_pins():
-    deps = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["dependencies"]
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    deps = project["dependencies"] + project["optional-dependencies"]["dev"]
     return {re.split(r"[=<>!~ ]", d)[0].lower(): d.replace(" ", "") for d in deps}
 
 

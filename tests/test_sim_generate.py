@@ -7,7 +7,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
-from minimotovla.episode import EpisodeError, load_episode, read_manifest  # noqa: E402
+from minimotovla.datasets.episode import EpisodeError, load_episode, read_manifest  # noqa: E402
 from minimotovla.sim import EVAL_SEED_START  # noqa: E402
 from minimotovla.sim.generate import PRESETS, ensure_datasets, episode_paths, task_list  # noqa: E402
 

@@ -8,8 +8,8 @@ import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
 from minimotovla.sim import hand as hand_lib  # noqa: E402
-from minimotovla.sim.human import (HumanDemonstrator, min_jerk, quat_ypr, slerp,  # noqa: E402
-                                   supported_tasks)
+from minimotovla.sim.human import HumanDemonstrator, supported_tasks  # noqa: E402
+from minimotovla.sim.human_path import min_jerk, quat_ypr, slerp  # noqa: E402
 
 
 # ------------------------------------------------------------------ min-jerk
@@ -173,9 +173,8 @@ def test_same_seed_same_path_and_hand_in_segmentation():
 
 def test_approach_differs_from_robot():
     """The arm comes from the side (about 90 degrees from the robot's reach), not from the base."""
-    from minimotovla.sim import build_world
+    from minimotovla.sim import build_world, get_task
     from minimotovla.sim.human import plan_path
-    from minimotovla.sim import get_task
 
     world = build_world(0, "red_cube_on_plate", embodiment="human", image_size=(32, 32))
     start = plan_path(world, get_task("red_cube_on_plate"), np.random.default_rng(0)).waypoints[0].pos
@@ -201,7 +200,7 @@ def test_unknown_or_unsupported_task_names_supported_ones():
 
 def test_record_save_load_human_episode(tmp_path):
     """End to end through the world's recorder and the episode file contract."""
-    from minimotovla.episode import load_episode, save_episode
+    from minimotovla.datasets.episode import load_episode, save_episode
     from minimotovla.sim import build_world
     from minimotovla.sim.record import record_episode
 

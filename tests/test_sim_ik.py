@@ -7,6 +7,7 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
+from minimotovla.geometry import matrix_to_rpy, rpy_to_matrix  # noqa: E402
 from minimotovla.sim import build_world, ik  # noqa: E402
 from minimotovla.sim.arm import ARM_JOINTS  # noqa: E402
 
@@ -15,12 +16,12 @@ def test_euler_round_trip():
     rng = np.random.default_rng(0)
     for _ in range(50):
         rpy = rng.uniform([-np.pi, -1.5, -np.pi], [np.pi, 1.5, np.pi])
-        np.testing.assert_allclose(ik.mat_to_rpy(ik.rpy_to_mat(rpy)), rpy, atol=1e-9)
+        np.testing.assert_allclose(matrix_to_rpy(rpy_to_matrix(rpy)), rpy, atol=1e-9)
     quat = np.zeros(4)
     mujoco.mju_euler2Quat(quat, np.array([0.3, -0.2, 0.5]), "XYZ")  # extrinsic x, then y, then z
     mat = np.zeros(9)
     mujoco.mju_quat2Mat(mat, quat)
-    np.testing.assert_allclose(ik.rpy_to_mat([0.3, -0.2, 0.5]), mat.reshape(3, 3), atol=1e-12)
+    np.testing.assert_allclose(rpy_to_matrix([0.3, -0.2, 0.5]), mat.reshape(3, 3), atol=1e-12)
 
 
 def test_reaches_poses_the_arm_can_reach():

@@ -7,8 +7,11 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
-from minimotovla.sim import TASKS, build_world  # noqa: E402
-from minimotovla.sim import arm  # noqa: E402
+from minimotovla.sim import (  # noqa: E402
+    TASKS,
+    arm,  # noqa: E402
+    build_world,
+)
 from minimotovla.sim.scene import CUBE_HALF  # noqa: E402
 
 
@@ -89,9 +92,9 @@ def test_bad_arguments_are_rejected_clearly():
 def test_menagerie_loader_keeps_joint_names(tmp_path, monkeypatch):
     """A stand-in for Menagerie's trossen_wx250s/wx250s.xml (the primitive arm written as MJCF,
     without its pinch site) loads through MENAGERIE_ROOT and the expert still works."""
+    from minimotovla.sim import get_task
     from minimotovla.sim.expert import RobotExpert
     from minimotovla.sim.record import rollout
-    from minimotovla.sim import get_task
 
     spec = mujoco.MjSpec()
     spec.compiler.degree = False

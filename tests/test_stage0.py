@@ -3,10 +3,11 @@ import numpy as np
 import pytest
 import torch
 
-from minimotovla import stage0 as s0
-from minimotovla.tokenizer import build_tokenizer, loc_token
-from minimotovla.train import (checkpoint_path, load_checkpoint, load_stage0, motovla_from_stage0,
-                               stage0_loss, train_stage0)
+from minimotovla.train import stage0_data as s0
+from minimotovla.train import stage0_eval as ev
+from minimotovla.train.checkpoint import checkpoint_path, load_checkpoint, load_stage0, motovla_from_stage0
+from minimotovla.train.stage0 import stage0_loss, train_stage0
+from minimotovla.train.stage0_data import build_tokenizer
 
 torch.set_num_threads(1)  # tiny models: threads only add contention on a shared CPU
 
@@ -58,11 +59,11 @@ def test_questions_follow_the_scene_and_use_known_words(scenes, tok):
 def test_box_answers_parse_back_within_half_a_bin(tok):
     box = np.array([0.10, 0.52, 0.31, 0.77])
     ids = tok.encode(s0.box_to_answer(box, tok.n_loc) + " red cube")
-    back = s0.parse_box(ids, tok)
+    back = ev.parse_box(ids, tok)
     assert np.all(np.abs(back - box) <= 0.5 / tok.n_loc + 1e-9)
-    assert s0.parse_box(tok.encode("red cube"), tok) is None
-    assert s0.box_iou(box, box) == pytest.approx(1.0)
-    assert s0.box_iou([0, 0, 0.5, 0.5], [0, 0.25, 0.5, 0.75]) == pytest.approx(1 / 3)
+    assert ev.parse_box(tok.encode("red cube"), tok) is None
+    assert ev.box_iou(box, box) == pytest.approx(1.0)
+    assert ev.box_iou([0, 0, 0.5, 0.5], [0, 0.25, 0.5, 0.75]) == pytest.approx(1 / 3)
 
 
 def test_mirrored_questions_mirror_the_boxes(scenes, tok):
@@ -70,7 +71,7 @@ def test_mirrored_questions_mirror_the_boxes(scenes, tok):
     flipped = {q[3]: q[2] for q in s0.questions(scenes, 0, tok.n_loc, flip=True) if q[0] == "detect"}
     assert plain.keys() == flipped.keys() and plain
     for j in plain:
-        a, b = s0.parse_box(tok.encode(plain[j]), tok), s0.parse_box(tok.encode(flipped[j]), tok)
+        a, b = ev.parse_box(tok.encode(plain[j]), tok), ev.parse_box(tok.encode(flipped[j]), tok)
         assert np.allclose([a[0], a[2]], [b[0], b[2]]) and abs(a[1] - (1 - b[3])) <= 1.01 / tok.n_loc
     images = s0.sample_batch(scenes, tok, 6, np.random.default_rng(1))[0]
     assert images.shape == (6, 3, 32, 32) and 0 <= images.min() and images.max() <= 1
@@ -81,7 +82,7 @@ def test_detection_metric_measures_a_known_shift(tok):
               "boxes": np.array([[[8.5, 8.5, 16.5, 16.5]]]) / 64}
     # predicted box: bins 8..16 -> centres (b + 0.5) / 64; shift it by 3 bins in x
     ids = [tok.loc_id(b) for b in (8, 8 + 3, 16, 16 + 3)]
-    m = s0._detect_metrics([(0, "detect", "", "", 0)], [ids], tok, scenes)
+    m = ev._detect_metrics([(0, "detect", "", "", 0)], [ids], tok, scenes)
     assert m["detect_centre_err_px"] == pytest.approx(3.0)       # 3 bins of 1/64 at a 64-px input
     assert m["detect_centre_err_render_px"] == pytest.approx(9.0)
     assert m["detect_no_box"] == 0
@@ -89,11 +90,11 @@ def test_detection_metric_measures_a_known_shift(tok):
 
 def test_exists_and_list_metrics(tok):
     sub = [(0, "exists", "", "yes", 0), (0, "exists", "", "no", 1)]
-    assert s0._exists_metrics(sub, [tok.encode("yes"), tok.encode("yes")], tok)["exists_acc"] == 0.5
+    assert ev._exists_metrics(sub, [tok.encode("yes"), tok.encode("yes")], tok)["exists_acc"] == 0.5
     lsub = [(0, "list", "", "red cube ; plate", -1)]
-    m = s0._list_metrics(lsub, [tok.encode("plate ; red cube")], tok)
+    m = ev._list_metrics(lsub, [tok.encode("plate ; red cube")], tok)
     assert m["list_exact"] == 1.0 and m["list_f1"] == 1.0
-    assert s0._list_metrics(lsub, [tok.encode("plate")], tok)["list_f1"] == pytest.approx(2 / 3)
+    assert ev._list_metrics(lsub, [tok.encode("plate")], tok)["list_f1"] == pytest.approx(2 / 3)
 
 
 def test_the_vlm_can_fit_a_stage0_batch(scenes, tok):

@@ -4,8 +4,9 @@ import warnings
 import pytest
 import torch
 
+from minimotovla.model.tokenizer import SPECIALS, Tokenizer, loc_token, split_words
 from minimotovla.sim import TASKS
-from minimotovla.tokenizer import SPECIALS, Tokenizer, build_tokenizer, loc_token, split_words
+from minimotovla.train.stage0_data import build_tokenizer
 
 
 @pytest.fixture(scope="module")

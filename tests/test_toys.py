@@ -5,10 +5,27 @@ import pytest
 import torch
 
 from minimotovla.flow import SIGMA_MIN, euler_sample, noisy_sample, target_velocity
-from minimotovla.toys import (START, exact_ring_velocity, ObstacleToy, RegressorMLP, RingToy, TrainConfig, VelocityMLP,
-                              collision_rate, mode_stats, obstacle_clearance, obstacle_demos,
-                              passing_side, ring_centers, sample_flow, sample_ring, sliced_wasserstein,
-                              torch_threads, train_flow, train_regressor)
+from minimotovla.toys import (
+    START,
+    ObstacleToy,
+    RegressorMLP,
+    RingToy,
+    TrainConfig,
+    VelocityMLP,
+    collision_rate,
+    exact_ring_velocity,
+    mode_stats,
+    obstacle_clearance,
+    obstacle_demos,
+    passing_side,
+    ring_centers,
+    sample_flow,
+    sample_ring,
+    sliced_wasserstein,
+    torch_threads,
+    train_flow,
+    train_regressor,
+)
 
 
 @pytest.fixture(autouse=True)

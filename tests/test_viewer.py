@@ -7,12 +7,14 @@ import urllib.request
 import numpy as np
 import pytest
 
-from minimotovla.episode import Episode, save_episode, write_manifest
-from minimotovla.pointcloud import DynamicPointCloud, save_pointcloud
-from minimotovla.viewer import ViewerError, ViewerServer, main, open_path, save_predictions
-from minimotovla.viewer_meshes import (euler_to_matrix, geom_mesh, matrix_to_quat, pose_from_q, posed_geom_mesh,
-                                       quat_to_matrix)
-from minimotovla.viewer_scene import Recording
+from minimotovla.datasets.episode import Episode, save_episode, write_manifest
+from minimotovla.datasets.pointcloud import DynamicPointCloud, save_pointcloud
+from minimotovla.datasets.results import save_predictions
+from minimotovla.geometry import matrix_to_quat, quat_to_matrix, rpy_to_matrix
+from minimotovla.viewer import ViewerError, ViewerServer, open_path
+from minimotovla.viewer.meshes import geom_mesh, pose_from_q, posed_geom_mesh
+from minimotovla.viewer.recording import Recording
+from minimotovla.viewer.server import main
 
 
 # ------------------------------------------------------------------ a toy world
@@ -91,9 +93,9 @@ def test_rotations_roundtrip():
     np.testing.assert_allclose(R @ R.transpose(0, 2, 1), np.broadcast_to(np.eye(3), R.shape), atol=1e-12)
     np.testing.assert_allclose(quat_to_matrix(matrix_to_quat(R)), R, atol=1e-10)
     # a quarter turn about z maps x to y
-    np.testing.assert_allclose(euler_to_matrix([0, 0, np.pi / 2]) @ [1, 0, 0], [0, 1, 0], atol=1e-12)
+    np.testing.assert_allclose(rpy_to_matrix([0, 0, np.pi / 2]) @ [1, 0, 0], [0, 1, 0], atol=1e-12)
     np.testing.assert_allclose(quat_to_matrix([np.cos(np.pi / 4), 0, 0, np.sin(np.pi / 4)]),
-                               euler_to_matrix([0, 0, np.pi / 2]), atol=1e-12)
+                               rpy_to_matrix([0, 0, np.pi / 2]), atol=1e-12)
     T = pose_from_q(np.array([0.1, 0.2, 0.3, 0, 0, 0, 1.0]), np.eye(4))
     np.testing.assert_allclose(T[:3, 3], [0.1, 0.2, 0.3])
 
@@ -284,7 +286,7 @@ def test_port_in_use_is_a_clear_error(toy_tree):
 
 # ------------------------------------------------------------------ static export
 def test_export_is_self_contained_and_small(tmp_path):
-    from minimotovla.viewer_export import save_html, show_inline
+    from minimotovla.viewer.export import save_html, show_inline
 
     rec = toy_recording(T=8)
     out = save_html(rec, tmp_path / "scene.html")
@@ -321,12 +323,11 @@ def test_view_command_prints_the_url_and_stops_on_ctrl_c(toy_tree):
 def test_scene_view_follows_the_recording_frame_by_frame():
     import viser
 
-    from minimotovla.viewer import _quiet
-    from minimotovla.viewer_scene import SceneView
+    from minimotovla.viewer.scene import SceneView, quiet
 
     rec = toy_recording(T=8)
     rec.add_points("predicted points", np.zeros((2, 4, 5, 3)), steps=[3, 6])
-    with _quiet():
+    with quiet():
         server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
     try:
         view = SceneView(server.scene, rec)
@@ -345,7 +346,7 @@ def test_scene_view_follows_the_recording_frame_by_frame():
         static = "/scene/world/g0_plane"  # meshes hang under body frames; only those move
         assert static in view.nodes and "/scene/world" not in [f"/scene/{rec.body_names[b]}" for b in view._moving]
     finally:
-        with _quiet():
+        with quiet():
             server.stop()
 
 
@@ -369,8 +370,8 @@ def test_view_command_exports_html(toy_tree, tmp_path, capsys):
 def test_real_tiny_episode_scene_and_export(tiny_datasets, tmp_path):
     """A simulator episode: every geom drawable, the end-effector frame from q sits on the
     pinch point of the gripper body (0.108 m along its x axis), the export stays small."""
-    from minimotovla.episode import read_manifest
-    from minimotovla.viewer_export import save_html
+    from minimotovla.datasets.episode import read_manifest
+    from minimotovla.viewer.export import save_html
 
     folder = tiny_datasets / "labeled"
     cat = open_path(folder)

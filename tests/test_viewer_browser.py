@@ -4,12 +4,12 @@ import subprocess
 
 import numpy as np
 import pytest
+from test_viewer import toy_recording
 
 from minimotovla.utils import outputs_root
-from minimotovla.viewer_export import save_html
-from minimotovla.viewer_scene import COLORS
-from minimotovla.viewer_screenshot import color_fraction, find_browser, not_blank, read_png, screenshot
-from test_viewer import toy_recording
+from minimotovla.viewer.export import save_html
+from minimotovla.viewer.recording import COLORS
+from minimotovla.viewer.screenshot import color_fraction, find_browser, not_blank, read_png, screenshot
 
 MAGENTA = COLORS["lifted metric"]  # the lifted cloud's colour, used nowhere else in the toy scene
 

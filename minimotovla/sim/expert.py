@@ -25,8 +25,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .ik import MAX_DELTA_ROT, wrap_angle
 from .arm import finger_to_gripper
+from .ik import MAX_DELTA_ROT, wrap_angle
 from .scene import BUTTON_TRAVEL, CAN_HALF_HEIGHT, CUBE_HALF, OBJECTS
 
 CARRY_Z = 0.14  # pinch height while carrying (m above the table): clears every object

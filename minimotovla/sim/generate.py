@@ -42,7 +42,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..episode import MANIFEST, save_episode
+from ..datasets.episode import MANIFEST, save_episode
 from ..presets import check_preset, current_preset, pick
 from ..utils import atomic_write_text, outputs_root
 from .tasks import DATASETS, TASKS, get_task, tasks_for
@@ -288,7 +288,7 @@ def main(args) -> int:
 
 def episode_paths(folder: str | Path) -> list[Path]:
     """Paths of the kept (successful) episodes of one dataset folder, in manifest order."""
-    from ..episode import read_manifest
+    from ..datasets.episode import read_manifest
     return [Path(folder) / r["file"] for r in read_manifest(folder)]
 
 

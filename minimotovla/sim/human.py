@@ -37,6 +37,7 @@ import mujoco
 import numpy as np
 
 from . import hand as hand_lib
+from .human_path import HumanPath, PathBuilder, Tremor, Waypoint, quat_mul, quat_ypr, rotate
 from .tasks import TASKS, Task
 from .world import CONTROL_HZ
 
@@ -73,155 +74,6 @@ class HumanConfig:
     press_extra: float = 0.004          # how far past the cap's full travel the fingertip pushes
     settle: float = 0.4                 # time after the last move before done() (s)
     max_seconds: float = 10.4           # longest episode (s, settle included); slow paths are sped up to fit
-
-
-def min_jerk(p0, p1, s):
-    """Minimum-jerk interpolation x(s) = p0 + (p1 - p0)(10 s^3 - 15 s^4 + 6 s^5), s in [0, 1].
-
-    ``p0``, ``p1``: arrays of one shape (or scalars); ``s``: a scalar. Returns
-    an array of that shape.
-    """
-    s = float(s)
-    if not np.isfinite(s) or not 0.0 <= s <= 1.0:
-        raise ValueError(f"min_jerk: s must be a number in [0, 1], got {s!r}")
-    p0, p1 = np.asarray(p0, dtype=float), np.asarray(p1, dtype=float)
-    if p0.shape != p1.shape:
-        raise ValueError(f"min_jerk: p0 and p1 must have one shape, got {p0.shape} and {p1.shape}")
-    return p0 + (p1 - p0) * (10 * s**3 - 15 * s**4 + 6 * s**5)
-
-
-# ------------------------------------------------------------------ rotations
-def quat_ypr(yaw: float, pitch: float, roll: float) -> np.ndarray:
-    """Hand orientation R = Rz(yaw) Ry(pitch) Rx(roll) as a (w, x, y, z) quaternion.
-
-    With the hand frame of ``hand.py``, yaw is the heading of the fingers and a
-    positive pitch tips the fingertips down.
-    """
-    out = np.zeros(4)
-    mujoco.mju_euler2Quat(out, np.array([yaw, pitch, roll], dtype=float), "zyx")  # intrinsic z, y', x''
-    return out
-
-
-def slerp(q0: np.ndarray, q1: np.ndarray, s: float) -> np.ndarray:
-    """Spherical linear interpolation of unit quaternions, s in [0, 1] (shortest way)."""
-    q0, q1 = np.asarray(q0, float), np.asarray(q1, float)
-    dot = float(q0 @ q1)
-    if dot < 0:
-        q1, dot = -q1, -dot
-    if dot > 0.9995:
-        q = q0 + s * (q1 - q0)
-        return q / np.linalg.norm(q)
-    theta = np.arccos(dot)
-    return (np.sin((1 - s) * theta) * q0 + np.sin(s * theta) * q1) / np.sin(theta)
-
-
-def _rotate(quat: np.ndarray, v) -> np.ndarray:
-    out = np.zeros(3)
-    mujoco.mju_rotVecQuat(out, np.asarray(v, float), np.asarray(quat, float))
-    return out
-
-
-def _quat_rotvec(v: np.ndarray) -> np.ndarray:
-    """Quaternion of the rotation vector ``v`` (axis * angle)."""
-    angle = float(np.linalg.norm(v))
-    if angle < 1e-12:
-        return np.array([1.0, 0, 0, 0])
-    return np.concatenate([[np.cos(angle / 2)], np.sin(angle / 2) * np.asarray(v) / angle])
-
-
-def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    out = np.zeros(4)
-    mujoco.mju_mulQuat(out, np.asarray(a, float), np.asarray(b, float))
-    return out
-
-
-# ------------------------------------------------------------------ the path
-@dataclass
-class Waypoint:
-    """Where the hand should be when a move ends."""
-
-    pos: np.ndarray       # (3,) palm (mocap) position, world
-    quat: np.ndarray      # (4,) palm orientation (w, x, y, z)
-    curl: np.ndarray      # (5,) finger closure in [0, 1] (index, middle, ring, little, thumb)
-    duration: float       # seconds the move to here takes (0 for the first waypoint)
-    event: str = ""       # "grasp" or "release", fired once the waypoint is reached
-    still: bool = False   # the palm does not move (fingers only): its timing is fixed
-
-
-class Tremor:
-    """Smooth jitter: a sum of three random sinusoids per axis, amplitude ``amp``."""
-
-    def __init__(self, rng: np.random.Generator, amp: float, band: tuple, dim: int = 3):
-        self.freq = rng.uniform(*band, size=(3, dim))           # (3, dim) Hz
-        self.phase = rng.uniform(0, 2 * np.pi, size=(3, dim))
-        self.amp = amp * rng.uniform(0.5, 1.0, size=(3, dim)) / np.sqrt(3)
-
-    def __call__(self, t: float) -> np.ndarray:
-        return (self.amp * np.sin(2 * np.pi * self.freq * t + self.phase)).sum(0)  # (dim,)
-
-
-class HumanPath:
-    """Min-jerk moves through waypoints, plus tremor: the hand's pose at any time."""
-
-    def __init__(self, waypoints: list[Waypoint], tremor_pos: Tremor, tremor_rot: Tremor):
-        self.waypoints = waypoints
-        self.t_end = np.cumsum([w.duration for w in waypoints])  # arrival time at each waypoint
-        self.tremor_pos, self.tremor_rot = tremor_pos, tremor_rot
-
-    @property
-    def duration(self) -> float:
-        return float(self.t_end[-1])
-
-    def events(self) -> list[tuple[float, str]]:
-        """(time, event) of every waypoint that has one."""
-        return [(float(t), w.event) for t, w in zip(self.t_end, self.waypoints) if w.event]
-
-    def pose(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(pos (3,), quat (4,), curl (5,)) of the hand at time ``t`` seconds."""
-        t = float(np.clip(t, 0.0, self.duration))
-        i = int(np.searchsorted(self.t_end, t, side="left"))
-        a, b = self.waypoints[max(i - 1, 0)], self.waypoints[i]
-        s = 1.0 if b.duration <= 0 else (t - (self.t_end[i] - b.duration)) / b.duration
-        s = float(np.clip(s, 0.0, 1.0))
-        pos = min_jerk(a.pos, b.pos, s) + self.tremor_pos(t)
-        quat = slerp(a.quat, b.quat, float(min_jerk(0.0, 1.0, s)))
-        quat = _quat_mul(_quat_rotvec(self.tremor_rot(t)), quat)
-        return pos, quat, np.clip(min_jerk(a.curl, b.curl, s), 0.0, 1.0)
-
-
-class _PathBuilder:
-    """Appends waypoints, timing each move from its length and the person's pace."""
-
-    def __init__(self, rng: np.random.Generator, cfg: HumanConfig, pace: float, start: Waypoint):
-        self.rng, self.cfg, self.pace = rng, cfg, pace
-        self.waypoints = [start]
-
-    @property
-    def last(self) -> Waypoint:
-        return self.waypoints[-1]
-
-    def move(self, pos, quat, curl=None, event: str = "", slow: float = 1.0) -> None:
-        """Move the palm to ``pos``/``quat`` (fingers to ``curl``) in one min-jerk segment."""
-        turn = 2 * np.arccos(min(1.0, abs(float(np.dot(quat, self.last.quat)))))
-        length = np.linalg.norm(np.subtract(pos, self.last.pos)) + 0.05 * turn  # 1 rad ~ 5 cm
-        T = max(self.cfg.min_move, length / (self.cfg.mean_speed * self.pace)) * slow
-        T *= 1 + self.rng.uniform(-self.cfg.segment_spread, self.cfg.segment_spread)
-        curl = self.last.curl if curl is None else np.asarray(curl, float)
-        self.waypoints.append(Waypoint(np.asarray(pos, float), np.asarray(quat, float), curl, T, event))
-
-    def still(self, seconds: float, curl=None, event: str = "") -> None:
-        """Keep the palm where it is for ``seconds`` (fingers moving to ``curl``)."""
-        curl = self.last.curl if curl is None else np.asarray(curl, float)
-        self.waypoints.append(Waypoint(self.last.pos, self.last.quat, curl, seconds, event, still=True))
-
-    def fit(self, seconds: float) -> None:
-        """Speed every move up by one factor if the path would take longer than ``seconds``."""
-        total = sum(w.duration for w in self.waypoints)
-        fixed = sum(w.duration for w in self.waypoints if w.still)
-        if total > seconds:
-            k = max(seconds - fixed, 1e-3) / (total - fixed)
-            for w in self.waypoints:
-                w.duration *= 1.0 if w.still else k
 
 
 def supported_tasks() -> list[str]:
@@ -299,7 +151,7 @@ def plan_path(world, task: Task, rng: np.random.Generator, cfg: HumanConfig = Hu
     shoulder = p_obj[:2] + cfg.reach_from * np.array([np.cos(come_from), np.sin(come_from)])
     roll = rng.uniform(-cfg.roll_range, cfg.roll_range)
     rest = Waypoint(np.array([*shoulder, cfg.rest_height]), quat_ypr(come_from + np.pi, 0.25, roll), OPEN, 0.0)
-    build = _PathBuilder(rng, cfg, pace, rest)
+    build = PathBuilder(rng, cfg, pace, rest)
     if task.kind == "push_button":
         _plan_press(world, task, build, rng, cfg, hand, shoulder, roll)
     else:
@@ -334,8 +186,8 @@ def _plan_pick_place(world, task, build, rng, cfg, hand, shoulder, roll) -> None
     tips = _hand_points(model, hand, grip)["tips"]  # (5, 3) index, middle, ring, little, thumb
     centre = 0.5 * (tips[4] + tips[:2].mean(0))  # pinch centre, thumb vs index+middle, hand frame
     q_grasp = quat_ypr(_face_aligned(_heading(shoulder, p_obj, rng), world.body_pose(task.obj)[1]), pitch, roll)
-    p_grasp = p_obj - _rotate(q_grasp, centre)
-    back = _rotate(q_grasp, [-1.0, 0, 0]) * 0.04  # come in from above and a little behind
+    p_grasp = p_obj - rotate(q_grasp, centre)
+    back = rotate(q_grasp, [-1.0, 0, 0]) * 0.04  # come in from above and a little behind
     build.move(p_grasp + back + [0, 0, cfg.hover], q_grasp, OPEN)
     build.move(p_grasp, q_grasp, OPEN, slow=1.3)
     build.still(cfg.finger_time, grip, event="grasp")
@@ -345,7 +197,7 @@ def _plan_pick_place(world, task, build, rng, cfg, hand, shoulder, roll) -> None
     c = world.body_pose(task.target)[0][:2] + rng.normal(0, cfg.place_noise, 2)
     z = _surface_z(model, data, task.target, c, exclude=task.obj) + below + cfg.clearance
     q_place = quat_ypr(_heading(shoulder, c, rng), pitch, roll)
-    p_place = np.array([*c, z]) - _rotate(q_place, centre)
+    p_place = np.array([*c, z]) - rotate(q_place, centre)
     build.move(p_place + [0, 0, cfg.carry_height - (z - below)], q_place)
     build.move(p_place, q_place, slow=1.3, event="release")
     build.still(cfg.finger_time, OPEN)  # >= one control step: the release fires while the hand is still
@@ -363,7 +215,7 @@ def _plan_press(world, task, build, rng, cfg, hand, shoulder, roll) -> None:
     xy = p_cap[:2] + rng.normal(0, 0.003, 2)
 
     def palm_for(pad_bottom_z):  # palm position putting the pad's lowest point at (xy, z)
-        return np.array([*xy, pad_bottom_z + pts["pad_radius"]]) - _rotate(q, pts["pad"])
+        return np.array([*xy, pad_bottom_z + pts["pad_radius"]]) - rotate(q, pts["pad"])
 
     build.move(palm_for(cap_top + cfg.hover), q, POINT)
     build.move(palm_for(cap_top + 0.004), q, slow=1.2)
@@ -453,16 +305,16 @@ class HumanDemonstrator:
         bid = model.body(self.task.obj).id
         joint = model.body_jntadr[bid]
         inv = np.array([quat[0], *-np.asarray(quat[1:])])  # the inverse of a unit quaternion
-        rel_p = _rotate(inv, data.xpos[bid] - pos)
+        rel_p = rotate(inv, data.xpos[bid] - pos)
         self._carry = (bid, model.jnt_qposadr[joint], model.jnt_dofadr[joint], rel_p,
-                       _quat_mul(inv, data.xquat[bid]))
+                       quat_mul(inv, data.xquat[bid]))
 
     def _hold(self, world, pos, quat) -> None:
         """Carried object: pose follows the palm, velocity zero, gravity cancelled."""
         bid, qadr, vadr, rel_p, rel_q = self._carry
         data = world.data
-        data.qpos[qadr:qadr + 3] = pos + _rotate(quat, rel_p)
-        data.qpos[qadr + 3:qadr + 7] = _quat_mul(quat, rel_q)
+        data.qpos[qadr:qadr + 3] = pos + rotate(quat, rel_p)
+        data.qpos[qadr + 3:qadr + 7] = quat_mul(quat, rel_q)
         data.qvel[vadr:vadr + 6] = 0.0
         data.xfrc_applied[bid] = [0, 0, -world.model.opt.gravity[2] * world.model.body_subtreemass[bid], 0, 0, 0]
 

@@ -29,28 +29,14 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
+from ..geometry import rpy_to_matrix
+
 MAX_DELTA_POS = 0.05  # largest |dx|, |dy|, |dz| per action (m); larger ones are clipped
 MAX_DELTA_ROT = 0.4  # largest |droll|, |dpitch|, |dyaw| per action (rad)
 
 
 class IKError(RuntimeError):
     """An end-effector target the arm cannot reach."""
-
-
-def rpy_to_mat(rpy) -> np.ndarray:
-    """(3,) roll, pitch, yaw -> (3, 3) rotation, R = Rz(yaw) Ry(pitch) Rx(roll)."""
-    r, p, y = rpy
-    cr, sr, cp, sp, cy, sy = np.cos(r), np.sin(r), np.cos(p), np.sin(p), np.cos(y), np.sin(y)
-    return np.array([[cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-                     [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-                     [-sp, cp * sr, cp * cr]])
-
-
-def mat_to_rpy(R) -> np.ndarray:
-    """(3, 3) rotation -> (3,) roll, pitch, yaw (inverse of ``rpy_to_mat``)."""
-    R = np.asarray(R).reshape(3, 3)
-    pitch = np.arcsin(np.clip(-R[2, 0], -1.0, 1.0))
-    return np.array([np.arctan2(R[2, 1], R[2, 2]), pitch, np.arctan2(R[1, 0], R[0, 0])])
 
 
 def wrap_angle(a):
@@ -128,4 +114,4 @@ def action_target(q, action):
     """Target pinch pose (position (3,), rotation (3, 3)) in the base frame for
     proprioception ``q`` (7,) and an action (7,)."""
     a = clip_action(action)
-    return np.asarray(q[:3]) + a[:3], rpy_to_mat(np.asarray(q[3:6]) + a[3:6])
+    return np.asarray(q[:3]) + a[:3], rpy_to_matrix(np.asarray(q[3:6]) + a[3:6])

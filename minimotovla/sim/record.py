@@ -20,7 +20,7 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
-from ..episode import Episode
+from ..datasets.episode import Episode
 from .tasks import get_task
 
 DEPTH_RESOLUTION = 1e-4  # m: depth is stored rounded to this (far below any tracking error)

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..episode import MANIFEST
+from ..datasets.episode import MANIFEST
 
 
 def show_views(obs: dict, title: str = ""):

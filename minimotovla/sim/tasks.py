@@ -27,12 +27,13 @@ a height window at the end, and the gripper/hand has let go):
 - knock_over: the can's axis is tilted more than 60 degrees from vertical.
 
 Adding a task is one entry, e.g.
-``Task("green_cube_on_plate", "put the green cube on the plate", "pick_place", "green_cube", "plate", on_target("green_cube", "plate", "disc"), ())``.
+``Task("green_cube_on_plate", "put the green cube on the plate", "pick_place", "green_cube", "plate",
+on_target("green_cube", "plate", "disc"), ())``.
 """
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 

@@ -38,6 +38,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
+from ..geometry import matrix_to_rpy, project_world, rpy_to_matrix, yaw_quat  # noqa: E402
 from . import arm, ik, scene  # noqa: E402
 from .render import CameraRenderer  # noqa: E402
 from .tasks import get_task  # noqa: E402
@@ -92,7 +93,7 @@ def close_renderers() -> None:
 
 
 def build_world(seed: int, task: str | None = None, embodiment: str = "robot",
-                image_size: tuple[int, int] = DEFAULT_IMAGE_SIZE, p_optional: float = P_OPTIONAL) -> "World":
+                image_size: tuple[int, int] = DEFAULT_IMAGE_SIZE, p_optional: float = P_OPTIONAL) -> World:
     """A randomised scene for ``seed``: the task's objects always, others with
     probability ``p_optional``; the robot starts in a random top-down pose."""
     H, W = (int(s) for s in image_size)
@@ -162,7 +163,7 @@ class World:
         for j, v in arm.HOME.items():
             self.data.qpos[self.model.jnt_qposadr[self.model.joint(j).id]] = v
         start = np.array([0.22, 0.0, 0.19]) + self.rng.uniform([-0.03, -0.06, -0.02], [0.03, 0.06, 0.03])
-        R = ik.rpy_to_mat([0.0, 0.0, self.rng.uniform(-0.3, 0.3)])
+        R = rpy_to_matrix([0.0, 0.0, self.rng.uniform(-0.3, 0.3)])
         res = self.solve_ik(start, R)
         if not res.ok:
             raise ik.IKError(f"start pose {start} unreachable (error {res.pos_err * 1000:.1f} mm)")
@@ -200,7 +201,7 @@ class World:
             raise ValueError("ee_pose: the human embodiment has no proprioception")
         sid = self.model.site("pinch").id
         pos = self.data.site_xpos[sid] - self.T_world_base[:3, 3]
-        rpy = ik.mat_to_rpy(self.data.site_xmat[sid])
+        rpy = matrix_to_rpy(self.data.site_xmat[sid].reshape(3, 3))
         g = arm.finger_to_gripper(self.data.qpos[self.model.jnt_qposadr[self.model.joint("left_finger").id]])
         return np.concatenate([pos, rpy, [g]])
 
@@ -268,10 +269,7 @@ class World:
         p = np.asarray(points_world, dtype=float)
         if p.ndim != 2 or p.shape[1] != 3:
             raise ValueError(f"points_world must have shape (N, 3), got {p.shape}")
-        T_cam_world = np.linalg.inv(self.T_world_cam)
-        pc = p @ T_cam_world[:3, :3].T + T_cam_world[:3, 3]  # (N, 3) in the camera frame
-        uv = pc[:, :2] / pc[:, 2:3] * np.diag(self.K)[:2] + self.K[:2, 2]  # (N, 2)
-        return uv, pc[:, 2]
+        return project_world(p, self.K, self.T_world_cam)
 
     def render(self) -> dict:
         """rgb (H, W, 3) uint8, depth (H, W) float32 metres, seg_body (H, W) int16 (see render.py)."""
@@ -285,8 +283,3 @@ class World:
     def close(self) -> None:
         """Drop this world's data (the shared renderer stays cached; see close_renderers)."""
         self.data = None
-
-
-def yaw_quat(yaw: float) -> np.ndarray:
-    """Quaternion (w, x, y, z) of a rotation by ``yaw`` about world z."""
-    return np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])

@@ -11,35 +11,35 @@ dataset camera's viewpoint.
 
 The pieces, one file each::
 
-    viewer_meshes.py      rotations, meshes of primitive geoms
-    viewer_scene.py       Recording (what is drawn, world frame) and SceneView (drawing it in viser)
-    viewer_files.py       open_path: episodes, lifted datasets, result folders (+ the predictions format)
-    viewer.py             this file: the live server (ViewerServer, serve) and the `view` command
-    viewer_export.py      static self-contained HTML with playback; show_inline for notebooks
-    viewer_screenshot.py  a PNG of an exported scene from headless Chromium
+    meshes.py       meshes of primitive geoms (rotations: ../geometry.py)
+    recording.py    Recording: what is drawn, in the world frame
+    scene.py        SceneView: drawing a Recording into a viser scene
+    files.py        open_path: episodes, lifted datasets, result folders (format: ../datasets/results.py)
+    server.py       this file: the live server (ViewerServer, serve) and the `view` command
+    export.py       static self-contained HTML with playback; show_inline for notebooks
+    screenshot.py   a PNG of an exported scene from headless Chromium
 
 Quick use::
 
-    from minimotovla.viewer import Recording, open_path, serve
-    from minimotovla.viewer_export import show_inline, save_html
+    from minimotovla.viewer import Recording, open_path, serve, show_inline, save_html
     rec = open_path("outputs/datasets/smoke/labeled/ep_00000.npz").recording()
     show_inline(rec)                      # notebooks: no server left running
     v = serve(rec); print(v.url); v.stop()  # live viewer on 127.0.0.1, a free port
 """
 from __future__ import annotations
 
-import contextlib
-import io
 import signal
 import socket
 import threading
 from pathlib import Path
 
-from .episode import EpisodeError
-from .pointcloud import PointCloudError
-from .viewer_files import Catalog, load_predictions, open_path, save_predictions  # noqa: F401 (public API)
-from .viewer_meshes import ViewerError
-from .viewer_scene import COLORS, Layer, Recording, SceneView  # noqa: F401 (public API)
+from ..datasets.episode import EpisodeError
+from ..datasets.pointcloud import PointCloudError
+from ..datasets.results import ResultsError, load_predictions, save_predictions  # noqa: F401 (public API)
+from .files import Catalog, open_path
+from .meshes import ViewerError
+from .recording import COLORS, Layer, Recording  # noqa: F401 (public API)
+from .scene import SceneView, quiet
 
 SPEEDS = ("0.25x", "0.5x", "1x", "2x", "4x")
 
@@ -58,13 +58,6 @@ def check_port(host: str, port: int) -> None:
                               "pick another with --port, or leave it out for a free one") from exc
 
 
-@contextlib.contextmanager
-def _quiet():
-    """Silence viser's own banner (we print our own URL)."""
-    with contextlib.redirect_stdout(io.StringIO()):
-        yield
-
-
 class ViewerServer:
     """The live viewer of a :class:`Catalog` (or a single :class:`Recording`).
 
@@ -81,7 +74,7 @@ class ViewerServer:
         if self.catalog is None and self._single is None:
             raise ViewerError(f"ViewerServer needs a Catalog (open_path) or a Recording, got {type(source).__name__}")
         check_port(host, port)
-        with _quiet():
+        with quiet():
             self.server = viser.ViserServer(host=host, port=int(port), label="minimotovla", verbose=False)
         if port and self.server.get_port() != int(port):  # viser moves to the next port silently
             self.stop()
@@ -207,7 +200,7 @@ class ViewerServer:
         if thread is not None and thread is not threading.current_thread():
             thread.join(timeout=5)
         if getattr(self, "server", None) is not None:
-            with _quiet():
+            with quiet():
                 self.server.stop()
             self.server = None
 
@@ -223,7 +216,7 @@ class ViewerServer:
         finally:
             self.stop()
 
-    def __enter__(self) -> "ViewerServer":
+    def __enter__(self) -> ViewerServer:
         return self
 
     def __exit__(self, *exc) -> None:
@@ -270,13 +263,13 @@ def main(args) -> int:
     try:
         cat = open_path(args.path)
         if args.export:
-            from .viewer_export import save_html
+            from .export import save_html
 
             out = save_html(cat.recording(args.episode, args.model), args.export)
             print(f"wrote {out} ({out.stat().st_size / 1e6:.2f} MB)")
             return 0
         viewer = ViewerServer(cat, host=args.host, port=args.port, episode=args.episode, group=args.model)
-    except (ViewerError, EpisodeError, PointCloudError) as exc:
+    except (ViewerError, EpisodeError, PointCloudError, ResultsError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     if args.host not in ("127.0.0.1", "localhost", "::1"):

@@ -24,22 +24,23 @@ from __future__ import annotations
 
 import numpy as np
 
-from .lifting import LiftingError, check_intrinsics, inside_image, project, sample_depth, unproject
+from ..datasets.pointcloud import DynamicPointCloud
+from ..geometry import project, quat_to_matrix, unproject
+from .pipeline import (
+    LiftConfig,
+    LiftingError,
+    check_intrinsics,
+    detect_masks,
+    inside_image,
+    lift_steps,
+    mask_iou,
+    package,
+    sample_depth,
+)
 
 VISIBLE_TOL = 0.01                              # m; depth disagreement that counts as occluded
 DT_BINS = (1, 3, 6, 11, 21, 10**9)              # |k - t| bins: 1-2, 3-5, 6-10, 11-20, 21+
 SPEED_BINS = (0.0, 1.0, 3.0, 6.0, 12.0, np.inf)  # px/frame bins of the ground-truth image speed
-
-
-def quat_to_rot(q: np.ndarray) -> np.ndarray:
-    """Rotation matrices (..., 3, 3) from MuJoCo quaternions (..., 4) in (w, x, y, z) order."""
-    q = np.asarray(q, np.float64)
-    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
-    w, x, y, z = np.moveaxis(q, -1, 0)
-    return np.stack([
-        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
-        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
-        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1)], -2)
 
 
 def ground_truth(ep, uv: np.ndarray, t: int):
@@ -54,7 +55,7 @@ def ground_truth(ep, uv: np.ndarray, t: int):
     R_wc, p_wc = ep.T_world_cam[:3, :3], ep.T_world_cam[:3, 3]
     X_world = X_cam @ R_wc.T + p_wc                                   # (n, 3)
     b = ep.seg_body[t, v, u].astype(int)                              # (n,) body index or -1
-    R = quat_to_rot(ep.body_quat)                                     # (T, B, 3, 3)
+    R = quat_to_matrix(ep.body_quat)                                     # (T, B, 3, 3)
     R_b, p_b = R[:, np.maximum(b, 0)], ep.body_pos[:, np.maximum(b, 0)]  # (T, n, 3, 3), (T, n, 3)
     x_local = np.einsum("nji,nj->ni", R_b[t], X_world - p_b[t])       # R^T (X - p), (n, 3)
     X_world_k = np.einsum("knij,nj->kni", R_b, x_local) + p_b         # (T, n, 3)
@@ -63,6 +64,23 @@ def ground_truth(ep, uv: np.ndarray, t: int):
     tracks_gt, z = project(points_gt, K)                              # (T, n, 2), (T, n)
     visible = visible_gt(tracks_gt, z, ep.depth)
     return tracks_gt.astype(np.float32), points_gt.astype(np.float32), visible
+
+
+def lift_with_truth(ep, cfg: LiftConfig | None = None, name: str = "") -> DynamicPointCloud:
+    """``lift_episode`` plus the simulator's truth: ``points_gt``, ``tracks_gt`` and, in
+    ``extra``, the visible fraction, valid-but-hidden share and the colour detector's mask IoU
+    against the renderer's segmentation. For scoring and viewing, never model input."""
+    cfg = (cfg or LiftConfig()).validate()
+    r = lift_steps(ep, cfg)
+    pc = package(ep, cfg, r, name)
+    pc.tracks_gt, pc.points_gt, vis = ground_truth(ep, r.uv, r.t)
+    color = r.masks if cfg.mask_source == "color" else detect_masks(ep, "color")
+    ious = [mask_iou(c, g) for c, g in zip(color, ep.mask)]
+    off = np.arange(ep.T) != r.t
+    pc.extra.update({"visible_gt_fraction": float(vis[off].mean()) if off.any() else 1.0,
+                     "valid_but_hidden": float((r.valid & ~vis)[off].sum() / max(r.valid[off].sum(), 1)),
+                     "mask_iou_query": ious[r.t], "mask_iou_mean": float(np.mean(ious))})
+    return pc.validate()
 
 
 def visible_gt(tracks_gt: np.ndarray, z: np.ndarray, depth: np.ndarray) -> np.ndarray:

@@ -3,7 +3,7 @@
 A *dynamic point cloud* is the 3D trajectory of n points on the hand or
 gripper over an episode's T frames, in the **camera frame** (OpenCV axes:
 x right, y down, z forward, metres), as in the paper. It is written by
-``minimotovla.lifting`` and read by the datasets, the training stages and the
+``minimotovla.lifting.pipeline`` and read by the datasets, the training stages and the
 viewer.
 
 Arrays::
@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .utils import load_npz, save_npz
+from ..utils import load_npz, save_npz
 
 
 class PointCloudError(ValueError):
@@ -58,7 +58,7 @@ class DynamicPointCloud:
     def n(self) -> int:
         return int(self.points.shape[1])
 
-    def validate(self) -> "DynamicPointCloud":
+    def validate(self) -> DynamicPointCloud:
         T, n = self.points.shape[:2] if self.points.ndim == 3 else (None, None)
         if self.points.ndim != 3 or self.points.shape[2] != 3:
             raise PointCloudError(f"points must be (T, n, 3), got {self.points.shape}")

@@ -1,4 +1,4 @@
-"""Geometry for the viewer: rotations and the meshes of MuJoCo's primitive geoms.
+"""Meshes of MuJoCo's primitive geoms for the viewer (rotations live in ``geometry.py``).
 
 MuJoCo draws box, sphere, capsule, cylinder, ellipsoid and plane geoms from
 their sizes (half-lengths and radii). A browser needs triangles: each function
@@ -11,66 +11,17 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..geometry import make_transform, quat_to_matrix, rpy_to_matrix
+
 
 class ViewerError(ValueError):
     """A path, layer or option the viewer cannot show (reason in the message)."""
 
 
-# ------------------------------------------------------------- rotations
-def quat_to_matrix(wxyz: np.ndarray) -> np.ndarray:
-    """(..., 4) unit quaternions (w, x, y, z) -> (..., 3, 3) rotation matrices."""
-    q = np.asarray(wxyz, dtype=np.float64)
-    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
-    w, x, y, z = np.moveaxis(q, -1, 0)
-    R = np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
-                  2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
-                  2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1)
-    return R.reshape(q.shape[:-1] + (3, 3))
-
-
-def matrix_to_quat(R: np.ndarray) -> np.ndarray:
-    """(..., 3, 3) rotation matrices -> (..., 4) quaternions (w, x, y, z), w >= 0."""
-    R = np.asarray(R, dtype=np.float64)
-    m = R.reshape(-1, 3, 3)
-    q = np.empty((len(m), 4))
-    for i, r in enumerate(m):  # Shepperd's method: divide by the largest of 4 candidates
-        d = [r.trace(), r[0, 0], r[1, 1], r[2, 2]]
-        k = int(np.argmax(d))
-        if k == 0:
-            s = 2 * np.sqrt(1 + d[0])
-            q[i] = [s / 4, (r[2, 1] - r[1, 2]) / s, (r[0, 2] - r[2, 0]) / s, (r[1, 0] - r[0, 1]) / s]
-        else:
-            j, l = (k % 3) + 1, ((k + 1) % 3) + 1  # the two other axes (1-based)
-            s = 2 * np.sqrt(1 + 2 * r[k - 1, k - 1] - d[0])
-            q[i, k] = s / 4
-            q[i, 0] = (r[l - 1, j - 1] - r[j - 1, l - 1]) / s
-            q[i, j] = (r[j - 1, k - 1] + r[k - 1, j - 1]) / s
-            q[i, l] = (r[l - 1, k - 1] + r[k - 1, l - 1]) / s
-    q *= np.where(q[:, :1] < 0, -1.0, 1.0)
-    return q.reshape(R.shape[:-2] + (4,))
-
-
-def euler_to_matrix(rpy: np.ndarray) -> np.ndarray:
-    """(..., 3) roll, pitch, yaw -> (..., 3, 3), R = Rz(yaw) Ry(pitch) Rx(roll) (extrinsic xyz)."""
-    r, p, y = np.moveaxis(np.asarray(rpy, dtype=np.float64), -1, 0)
-    cr, sr, cp, sp, cy, sy = np.cos(r), np.sin(r), np.cos(p), np.sin(p), np.cos(y), np.sin(y)
-    R = np.stack([cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr,
-                  sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr,
-                  -sp, cp * sr, cp * cr], -1)
-    return R.reshape(np.shape(r) + (3, 3))
-
-
 def pose_from_q(q: np.ndarray, T_world_base: np.ndarray) -> np.ndarray:
     """(..., 7) proprio (x, y, z, roll, pitch, yaw, gripper) in the base frame -> (..., 4, 4) world poses."""
     q = np.asarray(q, dtype=np.float64)
-    T = np.zeros(q.shape[:-1] + (4, 4))
-    T[..., :3, :3], T[..., :3, 3], T[..., 3, 3] = euler_to_matrix(q[..., 3:6]), q[..., :3], 1.0
-    return np.asarray(T_world_base, dtype=np.float64) @ T
-
-
-def transform_points(T: np.ndarray, p: np.ndarray) -> np.ndarray:
-    """Apply a (4, 4) transform to points (..., 3): R p + t."""
-    return p @ T[:3, :3].T + T[:3, 3]
+    return np.asarray(T_world_base, dtype=np.float64) @ make_transform(rpy_to_matrix(q[..., 3:6]), q[..., :3])
 
 
 # ------------------------------------------------------ primitive meshes

@@ -18,10 +18,10 @@ from __future__ import annotations
 import html as html_module
 from pathlib import Path
 
-from .utils import atomic_write_text
-from .viewer import _quiet
-from .viewer_meshes import ViewerError
-from .viewer_scene import Recording, SceneView
+from ..utils import atomic_write_text
+from .meshes import ViewerError
+from .recording import Recording
+from .scene import SceneView, quiet
 
 
 def export_html(rec: Recording, speed: float = 1.0, jpeg_quality: int = 75, dark_mode: bool = False,
@@ -37,7 +37,7 @@ def export_html(rec: Recording, speed: float = 1.0, jpeg_quality: int = 75, dark
         raise ViewerError(f"export_html needs a Recording, got {type(rec).__name__}")
     if not speed > 0:
         raise ViewerError(f"speed must be > 0, got {speed}")
-    with _quiet():
+    with quiet():
         server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
     try:
         view = SceneView(server.scene, rec, jpeg_quality=jpeg_quality, environment=environment)
@@ -51,7 +51,7 @@ def export_html(rec: Recording, speed: float = 1.0, jpeg_quality: int = 75, dark
         recorder.insert_sleep(1.0 / (rec.fps * speed))
         doc = recorder.as_html(dark_mode=dark_mode)
     finally:
-        with _quiet():
+        with quiet():
             server.stop()
     return _with_caption(doc, rec) if caption else doc
 
@@ -95,7 +95,7 @@ def show_inline(rec, height: int = 480, **kw):
     from IPython.display import HTML
 
     if not isinstance(rec, Recording):
-        from .viewer_files import open_path
+        from .files import open_path
 
         rec = open_path(rec).recording()
     doc = html_module.escape(export_html(rec, **kw), quote=True)

@@ -40,7 +40,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .utils import atomic_write_text, load_npz, save_npz
+from ..utils import atomic_write_text, load_npz, save_npz
 
 EMBODIMENTS = ("robot", "human")
 FORMAT_VERSION = 1
@@ -91,7 +91,7 @@ class Episode:
         """(H, W) of the frames."""
         return int(self.rgb.shape[1]), int(self.rgb.shape[2])
 
-    def validate(self) -> "Episode":
+    def validate(self) -> Episode:
         """Check every shape and value the contract promises; raise EpisodeError."""
         _check_shapes(self)
         _check_values(self)

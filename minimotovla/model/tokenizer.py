@@ -2,7 +2,7 @@
 
 The vocabulary is every word of the task instructions (``minimotovla.sim.TASKS``,
 including tasks no demonstration uses, such as "put the red cube in the cup"),
-of the stage-0 question and answer templates (``minimotovla.stage0``), the
+of the stage-0 question and answer templates (``minimotovla.train.stage0``), the
 object names, ``yes`` / ``no``, and ``K`` location tokens ``<loc0000>`` ..
 ``<locK-1>`` shared by both image axes, as PaliGemma's 1024 detection tokens::
 
@@ -49,7 +49,7 @@ class Tokenizer:
         self.loc0 = self.ids[loc_token(0)] if n_loc else -1   # loc tokens are contiguous
 
     @staticmethod
-    def build(texts, n_loc: int = N_LOC_BINS) -> "Tokenizer":
+    def build(texts, n_loc: int = N_LOC_BINS) -> Tokenizer:
         """Vocabulary of every word in ``texts`` (sorted, deterministic) plus loc tokens."""
         words = sorted({w for t in texts for w in split_words(t)} - set(SPECIALS)
                        - {loc_token(b) for b in range(n_loc)})
@@ -141,18 +141,5 @@ class Tokenizer:
         return {"vocab": list(self.vocab), "n_loc": self.n_loc}
 
     @staticmethod
-    def from_dict(d: dict) -> "Tokenizer":
+    def from_dict(d: dict) -> Tokenizer:
         return Tokenizer(list(d["vocab"]), int(d["n_loc"]))
-
-
-def default_texts() -> list[str]:
-    """Every text the project's tokenizer must know: task instructions + stage-0 templates."""
-    from .sim import TASKS
-    from .stage0 import template_texts
-
-    return [t.instruction for t in TASKS.values()] + template_texts()
-
-
-def build_tokenizer(n_loc: int = N_LOC_BINS) -> Tokenizer:
-    """The project's tokenizer (deterministic: the same vocabulary on every machine)."""
-    return Tokenizer.build(default_texts(), n_loc)

@@ -24,8 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .utils import atomic_path
-from .viewer_meshes import ViewerError
+from ..utils import atomic_path
+from .meshes import ViewerError
 
 BROWSERS = ("chromium", "chromium-browser", "google-chrome", "google-chrome-stable")
 

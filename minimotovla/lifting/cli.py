@@ -8,7 +8,7 @@ Output (cached: an episode already lifted with the same settings is skipped
 unless ``--force``; every file is written atomically)::
 
     outputs_root()/lifted/<preset>/<dataset>/<variant>/
-        ep_XXXXX.npz     one DynamicPointCloud per kept episode (minimotovla.pointcloud)
+        ep_XXXXX.npz     one DynamicPointCloud per kept episode (minimotovla.datasets.pointcloud)
         manifest.json    one row per kept episode
         report.json      settings, kept/dropped counts with reasons, metrics against
                          the simulator's ground truth, throughput
@@ -24,12 +24,12 @@ from pathlib import Path
 
 import numpy as np
 
-from .episode import EpisodeError, load_episode, read_manifest, write_manifest
-from .lifting import ALIGNMENTS, DEPTH_SOURCES, MASK_SOURCES, SAMPLINGS, LiftConfig, LiftingError, lift_episode
-from .lifting_metrics import summarize
-from .pointcloud import PointCloudError, load_pointcloud, save_pointcloud
-from .presets import current_preset
-from .utils import atomic_write_text, git_revision, outputs_root
+from ..datasets.episode import EpisodeError, load_episode, read_manifest, write_manifest
+from ..datasets.pointcloud import PointCloudError, load_pointcloud, save_pointcloud
+from ..presets import current_preset
+from ..utils import atomic_write_text, git_revision, outputs_root
+from .metrics import lift_with_truth, summarize
+from .pipeline import ALIGNMENTS, DEPTH_SOURCES, MASK_SOURCES, SAMPLINGS, LiftConfig, LiftingError
 
 DATASETS = ("labeled", "unlabeled", "human")
 REPORT = "report.json"
@@ -72,7 +72,7 @@ def _lift_one(src_dir: Path, row: dict, cfg: LiftConfig):
     except EpisodeError as exc:
         return None, str(exc), 0
     try:
-        pc = lift_episode(ep, cfg, name=row["file"])
+        pc = lift_with_truth(ep, cfg, name=row["file"])
     except LiftingError as exc:
         return None, str(exc), ep.T
     pc.extra["episode_path"] = str((src_dir / row["file"]).resolve())  # for the viewer
@@ -140,7 +140,7 @@ def lifted_dir(preset: str, dataset: str, cfg: LiftConfig, root=None) -> Path:
 def ensure_lifted(preset: str | None = None, dataset: str = "human", cfg: LiftConfig | None = None,
                   root=None, force: bool = False, progress: bool = False) -> Path:
     """Generate the episodes if needed, lift them (cached) and return the lifted folder."""
-    from .sim.generate import ensure_datasets
+    from ..sim.generate import ensure_datasets
 
     if dataset not in DATASETS:
         raise LiftingError(f"dataset must be one of {DATASETS}, got {dataset!r}")
@@ -198,7 +198,7 @@ def _run(args) -> int:
             raise SystemExit("error: --src needs --out")
         jobs = [(Path(args.src).name, Path(args.src), Path(args.out))]
     else:
-        from .sim.generate import ensure_datasets
+        from ..sim.generate import ensure_datasets
 
         preset = args.preset or current_preset()
         root = Path(ensure_datasets(preset=preset))

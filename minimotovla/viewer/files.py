@@ -10,14 +10,7 @@ noting what is missing:
 - a lifted dataset folder ``lifted/<preset>/<dataset>[/<variant>]`` (point-cloud
   ``.npz`` files; each variant becomes a layer; the source episode is looked up
   in ``extra["episode_path"]``, else in the ``datasets/`` twin folder);
-- an evaluation result folder, in this format (written by evaluation)::
-
-    RESULTS/<model>/ep_XXXXX.npz        a rollout (an Episode file, save_episode)
-    RESULTS/<model>/ep_XXXXX.pred.npz   its predictions (save_predictions), optional:
-        steps       (S,) int         frames at which the model predicted
-        pred_points (S, c, n, 3)     predicted future point clouds, camera frame
-        pred_q      (S, c, 7)        predicted end-effector poses, q's convention (base frame)
-    RESULTS/results.json             optional (marks the folder as results even without predictions)
+- an evaluation result folder (rollouts + predictions; the format is ``datasets/results.py``).
 """
 from __future__ import annotations
 
@@ -28,45 +21,11 @@ from pathlib import Path
 
 import numpy as np
 
-from .episode import load_episode
-from .pointcloud import PointCloudError, load_pointcloud
-from .utils import atomic_path
-from .viewer_meshes import ViewerError
-from .viewer_scene import Recording
-
-PRED_SUFFIX = ".pred.npz"
-
-
-def save_predictions(path, steps=None, pred_points=None, pred_q=None, model: str = "") -> Path:
-    """Write a rollout's predictions beside it (``ep_XXXXX.pred.npz``) atomically.
-
-    ``pred_points`` (S, c, n, 3) camera frame; ``pred_q`` (S, c, 7) in q's convention;
-    ``steps`` (S,) the frames they were predicted at (default 0..S-1)."""
-    arrays = {k: np.asarray(v) for k, v in (("pred_points", pred_points), ("pred_q", pred_q)) if v is not None}
-    if not arrays:
-        raise ViewerError("save_predictions needs pred_points and/or pred_q")
-    S = {len(v) for v in arrays.values()}
-    if len(S) != 1:
-        raise ViewerError(f"pred_points and pred_q must have the same number of steps, got {sorted(S)}")
-    arrays["steps"] = np.arange(S.pop()) if steps is None else np.asarray(steps, dtype=np.int64)
-    path = Path(path)
-    with atomic_path(path) as tmp:
-        with open(tmp, "wb") as fh:
-            np.savez_compressed(fh, meta_json=np.array(json.dumps({"model": model})), **arrays)
-    return path
-
-
-def load_predictions(path) -> dict:
-    """Arrays of a ``.pred.npz`` file (``steps`` and ``pred_points`` and/or ``pred_q``) plus ``model``."""
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            out = {k: z[k] for k in z.files}
-        out["model"] = json.loads(str(out.pop("meta_json", "{}"))).get("model", "")
-    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
-        raise ViewerError(f"predictions file {path} is missing or corrupt ({exc})") from exc
-    if "pred_points" not in out and "pred_q" not in out:
-        raise ViewerError(f"predictions file {path} holds neither pred_points nor pred_q")
-    return out
+from ..datasets.episode import load_episode
+from ..datasets.pointcloud import PointCloudError, load_pointcloud
+from ..datasets.results import PRED_SUFFIX, load_predictions
+from .meshes import ViewerError
+from .recording import Recording
 
 
 def npz_kind(path: Path) -> str | None:

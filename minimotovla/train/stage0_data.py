@@ -1,4 +1,4 @@
-"""Stage 0: toy vision-language data over rendered scenes, and its accuracy metrics.
+"""Stage 0's data: toy vision-language questions over rendered scenes, and the vocabulary.
 
 PaliGemma arrives pretrained on web data; here "stage 0" stands in for that.
 Scenes come from ``build_world(seed)`` (objects present or absent per seed).
@@ -31,8 +31,10 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from .presets import pick
-from .utils import atomic_path, outputs_root
+from ..model.tokenizer import N_LOC_BINS, Tokenizer, loc_token
+from ..model.vlm import images_from_uint8
+from ..presets import pick
+from ..utils import atomic_path, outputs_root
 
 TRAIN_SEED_START = 3_000_000    # stage-0 training scenes
 HELDOUT_SEED_START = 3_500_000  # stage-0 held-out scenes (accuracy report)
@@ -54,7 +56,7 @@ def stage0_settings(preset: str | None = None) -> dict:
 
 def object_names() -> list[str]:
     """Every object of the world, in the table's order (``sim.scene.OBJECTS``)."""
-    from .sim.scene import OBJECTS
+    from ..sim.scene import OBJECTS
 
     return list(OBJECTS)
 
@@ -82,7 +84,7 @@ def _object_masks(world, seg_body) -> dict[str, np.ndarray]:
 def render_scene(seed: int, render_size=(192, 192)) -> dict:
     """One scene: rgb (H, W, 3) uint8; per object: on the table, visible pixels, box (y0, x0, y1, x1)
     and projected centre (y, x), both in [0, 1] of the image."""
-    from .sim import build_world
+    from ..sim import build_world
 
     world = build_world(seed, image_size=render_size)
     obs = world.render()
@@ -110,7 +112,7 @@ def render_scenes(seeds, image_size: int, render_size=(192, 192), progress: bool
         scene = render_scene(int(s), render_size)
         for k in out:
             out[k].append(scene[k])
-    rgb = torch.from_numpy(np.stack(out["rgb"])).permute(0, 3, 1, 2).float() / 255.0   # (N, 3, H, W)
+    rgb = images_from_uint8(np.stack(out["rgb"]))                                       # (N, 3, H, W)
     small = F.interpolate(rgb, size=(image_size, image_size), mode="bilinear", antialias=True, align_corners=False)
     out["rgb"] = (small.clamp(0, 1) * 255).round().byte().permute(0, 2, 3, 1).numpy()    # (N, S, S, 3)
     out = {k: np.stack(v) if k != "rgb" else v for k, v in out.items()}
@@ -146,8 +148,6 @@ def load_scenes(split: str, preset: str | None = None, image_size: int = 96, roo
 # ----------------------------------------------------------------------------- questions
 def box_to_answer(box, n_loc: int) -> str:
     """Box (y0, x0, y1, x1) in [0, 1] -> four location tokens (bin = floor(v K), clipped)."""
-    from .tokenizer import loc_token
-
     bins = np.clip(np.floor(np.asarray(box) * n_loc), 0, n_loc - 1).astype(int)
     return "".join(loc_token(b) for b in bins)
 
@@ -187,7 +187,7 @@ def sample_batch(scenes: dict, tok, batch: int, rng: np.random.Generator, augmen
         if qs:
             _, p, a, _ = qs[int(rng.integers(len(qs)))]
             prompts.append(p), answers.append(a), idx.append(i), flips.append(flip)
-    images = torch.from_numpy(scenes["rgb"][idx]).permute(0, 3, 1, 2).float() / 255.0  # (B, 3, S, S)
+    images = images_from_uint8(scenes["rgb"][idx])  # (B, 3, S, S)
     flips = torch.tensor(flips)
     images[flips] = images[flips].flip(-1)
     return (images, *tok.encode_qa(prompts, answers))
@@ -207,108 +207,20 @@ def sample_packed(scenes: dict, tok, n_images: int, per_image: int, rng: np.rand
         w = np.array([KIND_WEIGHTS[KINDS.index(q[0])] / sum(q2[0] == q[0] for q2 in qs) for q in qs])
         pick_ = rng.choice(len(qs), size=min(per_image, int((w > 0).sum())), replace=False, p=w / w.sum())
         rows.append([(qs[k][1], qs[k][2]) for k in pick_]), idx.append(i), flips.append(flip)
-    images = torch.from_numpy(scenes["rgb"][idx]).permute(0, 3, 1, 2).float() / 255.0  # (B, 3, S, S)
+    images = images_from_uint8(scenes["rgb"][idx])  # (B, 3, S, S)
     flips = torch.tensor(flips)
     images[flips] = images[flips].flip(-1)
     return (images, *tok.encode_packed(rows))
 
 
-# ----------------------------------------------------------------------------- decoding and metrics
-@torch.no_grad()
-def greedy_answers(vlm, tok, images, prompts: list[str], max_new: int, batch: int = 64) -> list[list[int]]:
-    """Greedy decoding of answers (ids, without ``<eos>``) for ``prompts`` about ``images`` (B, 3, S, S)."""
-    out = []
-    for s in range(0, len(prompts), batch):
-        out += _greedy(vlm, tok, images[s:s + batch], prompts[s:s + batch], max_new)
-    return out
+# ----------------------------------------------------------------------------- vocabulary
+def default_texts() -> list[str]:
+    """Every text the project's tokenizer must know: task instructions + stage-0 templates."""
+    from ..sim import TASKS
+
+    return [t.instruction for t in TASKS.values()] + template_texts()
 
 
-def _greedy(vlm, tok, images, prompts, max_new):
-    tokens, valid = tok.encode_prefix(prompts)
-    ar = torch.zeros_like(tokens)
-    B = len(prompts)
-    lengths, answers, done = valid.sum(1), [[] for _ in range(B)], torch.zeros(B, dtype=torch.bool)
-    for _ in range(max_new):
-        logits = vlm(images, tokens, ar, valid)                        # (B, T, V)
-        nxt = logits[torch.arange(B), lengths - 1].argmax(-1)          # (B,)
-        for b in range(B):
-            if not done[b]:
-                done[b] = bool(nxt[b] == tok.eos_id)
-                if not done[b]:
-                    answers[b].append(int(nxt[b]))
-        if done.all():
-            break
-        tokens = torch.cat([tokens, torch.full((B, 1), tok.pad_id)], 1)
-        valid = torch.cat([valid, torch.zeros(B, 1, dtype=torch.bool)], 1)
-        ar = torch.cat([ar, torch.ones(B, 1, dtype=torch.long)], 1)
-        tokens[torch.arange(B), lengths], valid[torch.arange(B), lengths], ar[torch.arange(B), lengths] = nxt, True, 1
-        lengths = lengths + 1
-    return answers
-
-
-def parse_box(ids, tok):
-    """The first four location tokens of an answer -> box (y0, x0, y1, x1) in [0, 1] (bin centres), or None."""
-    locs = [int(i) - tok.loc0 for i in ids if tok.is_loc(i)][:4]
-    return None if len(locs) < 4 else (np.asarray(locs, np.float64) + 0.5) / tok.n_loc
-
-
-def box_iou(a, b) -> float:
-    ih = max(0.0, min(a[2], b[2]) - max(a[0], b[0]))
-    iw = max(0.0, min(a[3], b[3]) - max(a[1], b[1]))
-    inter = ih * iw
-    union = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter
-    return inter / union if union > 0 else 0.0
-
-
-def evaluate(vlm, tok, scenes: dict, max_list_len: int = 32) -> dict:
-    """Accuracy on ``scenes`` (held-out): detection centre error (pixels of the VLM input and
-    of the render), box IoU, yes/no accuracy, object-list exact match and F1."""
-    was_training = vlm.training
-    vlm.eval()
-    qs = [(i, *q) for i in range(len(scenes["seeds"])) for q in questions(scenes, i, tok.n_loc)]
-    images = torch.from_numpy(scenes["rgb"]).permute(0, 3, 1, 2).float() / 255.0
-    res = {}
-    for kind, max_new in (("detect", 8), ("exists", 2), ("list", max_list_len)):
-        sub = [q for q in qs if q[1] == kind]
-        preds = greedy_answers(vlm, tok, images[[q[0] for q in sub]], [q[2] for q in sub], max_new)
-        res[kind] = (sub, preds)
-    vlm.train(was_training)
-    return {**_detect_metrics(*res["detect"], tok, scenes), **_exists_metrics(*res["exists"], tok),
-            **_list_metrics(*res["list"], tok), "n_scenes": int(len(scenes["seeds"]))}
-
-
-def _detect_metrics(sub, preds, tok, scenes):
-    S, R = scenes["rgb"].shape[1], int(scenes["render_size"][0])
-    errs, ious, missing = [], [], 0
-    for (i, _, _, _, j), ids in zip(sub, preds):
-        box = parse_box(ids, tok)
-        if box is None:
-            missing += 1
-            continue
-        true = scenes["boxes"][i, j]
-        centre_err = np.hypot((box[0] + box[2] - true[0] - true[2]) / 2, (box[1] + box[3] - true[1] - true[3]) / 2)
-        errs.append(centre_err)
-        ious.append(box_iou(box, true))
-    errs = np.asarray(errs) if errs else np.full(1, np.nan)
-    return {"detect_n": len(sub), "detect_no_box": missing,
-            "detect_centre_err_px": float(np.mean(errs) * S), "detect_centre_err_median_px": float(np.median(errs) * S),
-            "detect_centre_err_render_px": float(np.mean(errs) * R),
-            "detect_iou": float(np.mean(ious)) if ious else float("nan"),
-            "detect_iou50": float(np.mean(np.asarray(ious) > 0.5)) if ious else float("nan")}
-
-
-def _exists_metrics(sub, preds, tok):
-    ok = [tok.decode(ids) == ans for (_, _, _, ans, _), ids in zip(sub, preds)]
-    return {"exists_n": len(sub), "exists_acc": float(np.mean(ok)) if ok else float("nan")}
-
-
-def _list_metrics(sub, preds, tok):
-    exact, f1s = [], []
-    for (_, _, _, ans, _), ids in zip(sub, preds):
-        true = set(s.strip() for s in ans.split(";") if s.strip())
-        got = set(s.strip() for s in tok.decode(ids).split(";") if s.strip())
-        exact.append(true == got)
-        tp = len(true & got)
-        f1s.append(1.0 if not true and not got else 2 * tp / max(1, len(true) + len(got)))
-    return {"list_n": len(sub), "list_exact": float(np.mean(exact)) if exact else float("nan"),
-            "list_f1": float(np.mean(f1s)) if f1s else float("nan")}
+def build_tokenizer(n_loc: int = N_LOC_BINS) -> Tokenizer:
+    """The project's tokenizer (deterministic: the same vocabulary on every machine)."""
+    return Tokenizer.build(default_texts(), n_loc)

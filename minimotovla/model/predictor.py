@@ -1,0 +1,110 @@
+"""The Predictor: a Mixture-of-Transformers tower and its interchangeable ends.
+
+Gemma-like blocks with their own weights, the same depth / heads / head
+dimension as the VLM decoder, a smaller width (paper: 1024, MLP 4096). An
+:class:`IOSet` embeds the state token and the noise tokens of one kind of data
+(``points``: point clouds, stage 1; ``actions``: proprioception and actions,
+stage 2; ``tracks2d``: the 2D ablation) and decodes the velocity. Stage 2 keeps
+the transformer and puts fresh IO sets in.
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn as nn
+
+from .. import flow
+from .attention import Block, RMSNorm
+from .config import IO_KINDS, PredictorConfig
+
+
+def io_shapes(kind: str, cfg: PredictorConfig):
+    """(state shape, chunk-element shape) of an encoder/decoder set, batch excluded."""
+    if kind == "points":
+        return (cfg.n_points, 3), (cfg.n_points, 3)           # p_{t-1}; changes of p_{t..t+c-1}
+    if kind == "tracks2d":
+        return (cfg.n_points, 2), (cfg.n_points, 2)           # 2D pixel tracks (ablation)
+    if kind == "actions":
+        return (cfg.proprio_dim,), (cfg.action_dim,)          # q_{t-1}; actions a_t..a_{t+c-1}
+    raise ValueError(f"unknown io kind {kind!r}; expected one of {', '.join(IO_KINDS)}")
+
+
+class IOSet(nn.Module):
+    """The interchangeable ends of the Predictor for one kind of data.
+
+    state token   = Linear(state flattened)
+    noise token k = Linear(Swish(Linear([Linear(x_tau[k]) ; sinusoid(tau)])))
+    velocity[k]   = Linear(output of noise token k)
+    """
+
+    def __init__(self, kind: str, cfg: PredictorConfig):
+        super().__init__()
+        self.kind, self.cfg = kind, cfg
+        self.state_shape, self.elem_shape = io_shapes(kind, cfg)
+        s_dim, e_dim, D = math.prod(self.state_shape), math.prod(self.elem_shape), cfg.width
+        self.state_in = nn.Linear(s_dim, D)
+        self.chunk_in = nn.Linear(e_dim, D)
+        self.time_mlp = nn.Sequential(nn.Linear(2 * D, D), nn.SiLU(), nn.Linear(D, D))
+        self.out = nn.Linear(D, e_dim)
+
+    def check(self, state, x_tau):
+        B, c = state.shape[0], self.cfg.chunk
+        if tuple(state.shape[1:]) != self.state_shape:
+            raise ValueError(f"state for io set {self.kind!r} must be (B, {', '.join(map(str, self.state_shape))}), "
+                             f"got {tuple(state.shape)}")
+        if x_tau.shape[0] != B or x_tau.shape[1] != c or tuple(x_tau.shape[2:]) != self.elem_shape:
+            raise ValueError(f"x_tau for io set {self.kind!r} must be (B={B}, c={c}, "
+                             f"{', '.join(map(str, self.elem_shape))}) (chunk length from the config), "
+                             f"got {tuple(x_tau.shape)}")
+
+    def encode(self, state, x_tau, tau):
+        """state (B, *state_shape), x_tau (B, c, *elem_shape), tau (B,) -> tokens (B, 1 + c, D)."""
+        self.check(state, x_tau)
+        B, c, D = x_tau.shape[0], x_tau.shape[1], self.cfg.width
+        s = self.state_in(state.reshape(B, 1, -1))                       # (B, 1, D)
+        e = self.chunk_in(x_tau.reshape(B, c, -1))                       # (B, c, D)
+        t = flow.sinusoidal_embedding(tau.to(e.dtype), D, self.cfg.tau_max_freq)  # (B, D)
+        n = self.time_mlp(torch.cat([e, t[:, None].expand(B, c, D)], -1))  # (B, c, D)
+        return torch.cat([s, n], 1)
+
+    def decode(self, hidden):
+        """hidden of the noise tokens (B, c, D) -> velocity (B, c, *elem_shape)."""
+        B, c, _ = hidden.shape
+        return self.out(hidden).view(B, c, *self.elem_shape)
+
+
+class Predictor(nn.Module):
+    """The Mixture-of-Transformers tower: own blocks, shared depth/heads/head_dim."""
+
+    def __init__(self, cfg: PredictorConfig, io=("points",)):
+        super().__init__()
+        self.cfg = cfg
+        self.blocks = nn.ModuleList([Block(cfg.width, cfg.n_heads, cfg.n_kv_heads, cfg.head_dim,
+                                           cfg.mlp_dim, cfg.norm_eps) for _ in range(cfg.depth)])
+        self.final_norm = RMSNorm(cfg.width, cfg.norm_eps)
+        self.io = nn.ModuleDict()
+        for kind in io:
+            self.add_io(kind)
+
+    def add_io(self, kind: str) -> IOSet:
+        """Put a *fresh* encoder/decoder set in (replacing one of the same kind)."""
+        self.io[kind] = IOSet(kind, self.cfg).to(self.final_norm.weight.device)
+        return self.io[kind]
+
+    def remove_io(self, kind: str) -> None:
+        del self.io[self._io_name(kind)]
+
+    def transformer_parameters(self):
+        """The weights stage 2 keeps from stage 1 (everything except the io sets)."""
+        return {n: p for n, p in self.named_parameters() if not n.startswith("io.")}
+
+    def _io_name(self, kind):
+        if kind is None:
+            if len(self.io) != 1:
+                raise ValueError(f"several io sets ({', '.join(self.io)}): pass io=")
+            return next(iter(self.io))
+        if kind not in self.io:
+            raise ValueError(f"io set {kind!r} not in this Predictor (has: {', '.join(self.io) or 'none'})")
+        return kind
+

@@ -1,0 +1,169 @@
+"""The tiny PaliGemma-like VLM: a SigLIP-like vision encoder + a Gemma-like decoder.
+
+- :class:`VisionEncoder` -- SigLIP-like ViT: patches -> learned absolute
+  positions -> pre-LayerNorm blocks (GELU MLP) -> final LayerNorm.
+- :class:`VLM` -- PaliGemma-like: a linear projector maps the patch features
+  to the Gemma-like decoder (RMSNorm, rotary positions, gated-GELU MLP,
+  embeddings scaled by sqrt(width), LM head tied to the embedding). Image and
+  prompt attend bidirectionally (prefix-LM), answer tokens causally
+  (the rule in ``attention.py``).
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from .attention import Block, RMSNorm, Rotary, attention_mask, mot_layer
+from .config import VisionConfig, VLMConfig
+
+
+def preprocess_image(image: torch.Tensor, size: int) -> torch.Tensor:
+    """(B, 3, H, W) float in [0, 1] -> (B, 3, size, size) in [-1, 1] (SigLIP's range).
+
+    Renders are resized (bilinear with antialiasing; non-square images are
+    stretched) to the ViT's input size.
+    """
+    if image.ndim != 4 or image.shape[1] != 3:
+        raise ValueError(f"image must be (B, 3, H, W) in [0, 1], got shape {tuple(image.shape)}")
+    if not image.is_floating_point():
+        raise ValueError(f"image must be float in [0, 1], got dtype {image.dtype} "
+                         "(use images_from_uint8 for uint8 renders)")
+    if not torch.isfinite(image).all() or image.min() < -1e-3 or image.max() > 1 + 1e-3:
+        raise ValueError("image values must be finite and in [0, 1]")
+    if image.shape[-2:] != (size, size):
+        image = F.interpolate(image, size=(size, size), mode="bilinear", antialias=True, align_corners=False)
+    return image * 2.0 - 1.0
+
+
+def images_from_uint8(rgb) -> torch.Tensor:
+    """(B, H, W, 3) uint8 renders (numpy or torch) -> (B, 3, H, W) float in [0, 1]."""
+    rgb = torch.as_tensor(rgb)
+    if rgb.ndim != 4 or rgb.shape[-1] != 3 or rgb.dtype != torch.uint8:
+        raise ValueError(f"rgb must be (B, H, W, 3) uint8, got {tuple(rgb.shape)} {rgb.dtype}")
+    return rgb.permute(0, 3, 1, 2).float() / 255.0
+
+
+class ViTBlock(nn.Module):
+    """Pre-LayerNorm transformer block (SigLIP / ViT): x + MHA(LN(x)), x + MLP(LN(x))."""
+
+    def __init__(self, width: int, n_heads: int, mlp_dim: int):
+        super().__init__()
+        self.n_heads = n_heads
+        self.norm1, self.norm2 = nn.LayerNorm(width, eps=1e-6), nn.LayerNorm(width, eps=1e-6)
+        self.qkv, self.proj = nn.Linear(width, 3 * width), nn.Linear(width, width)
+        self.fc1, self.fc2 = nn.Linear(width, mlp_dim), nn.Linear(mlp_dim, width)
+
+    def forward(self, x):
+        B, N, D = x.shape
+        q, k, v = self.qkv(self.norm1(x)).view(B, N, 3, self.n_heads, D // self.n_heads).permute(2, 0, 3, 1, 4)
+        y = F.scaled_dot_product_attention(q, k, v)                          # (B, H, N, D/H)
+        x = x + self.proj(y.transpose(1, 2).reshape(B, N, D))
+        return x + self.fc2(F.gelu(self.fc1(self.norm2(x)), approximate="tanh"))
+
+
+def _stem(cfg: VisionConfig) -> nn.Module:
+    """Image -> (B, width, S/patch, S/patch). "patch": SigLIP's linear patch embedding;
+    "conv": two stride-2 3x3 convolutions then a patch/4 patchify (early convolutions help
+    small ViTs trained from scratch; Xiao et al. 2021), the same token grid."""
+    if cfg.stem == "patch":
+        return nn.Conv2d(3, cfg.width, cfg.patch_size, stride=cfg.patch_size)
+    if cfg.stem != "conv" or cfg.patch_size % 4:
+        raise ValueError(f"stem must be 'patch' or 'conv' (conv needs patch_size % 4 == 0), got {cfg.stem!r}, "
+                         f"patch_size {cfg.patch_size}")
+    w, k = cfg.width, cfg.patch_size // 4
+    return nn.Sequential(nn.Conv2d(3, w // 4, 3, 2, 1), nn.GELU(), nn.Conv2d(w // 4, w // 2, 3, 2, 1), nn.GELU(),
+                         nn.Conv2d(w // 2, w, k, stride=k))
+
+
+class VisionEncoder(nn.Module):
+    """SigLIP-like ViT: (B, 3, S, S) in [-1, 1] -> (B, n_patches, width)."""
+
+    def __init__(self, cfg: VisionConfig):
+        super().__init__()
+        if cfg.image_size % cfg.patch_size:
+            raise ValueError(f"image_size {cfg.image_size} must be a multiple of patch_size {cfg.patch_size}")
+        if cfg.width % cfg.n_heads:
+            raise ValueError(f"vision width {cfg.width} must be a multiple of n_heads {cfg.n_heads}")
+        self.cfg = cfg
+        self.patch = _stem(cfg)
+        self.pos = nn.Parameter(torch.randn(1, cfg.n_patches, cfg.width) * 0.02)
+        self.blocks = nn.ModuleList([ViTBlock(cfg.width, cfg.n_heads, cfg.mlp_dim) for _ in range(cfg.depth)])
+        self.norm = nn.LayerNorm(cfg.width, eps=1e-6)
+
+    def forward(self, x):
+        x = self.patch(x).flatten(2).transpose(1, 2) + self.pos              # (B, P, Dv)
+        for blk in self.blocks:
+            x = blk(x)
+        return self.norm(x)
+
+
+
+class VLM(nn.Module):
+    """PaliGemma-like: vision encoder -> linear projector -> Gemma-like decoder."""
+
+    def __init__(self, cfg: VLMConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.vision = VisionEncoder(cfg.vision)
+        self.projector = nn.Linear(cfg.vision.width, cfg.width)
+        self.embed = nn.Embedding(cfg.vocab_size, cfg.width)
+        nn.init.normal_(self.embed.weight, std=cfg.width ** -0.5)
+        self.blocks = nn.ModuleList([Block(cfg.width, cfg.n_heads, cfg.n_kv_heads, cfg.head_dim,
+                                           cfg.mlp_dim, cfg.norm_eps) for _ in range(cfg.depth)])
+        self.final_norm = RMSNorm(cfg.width, cfg.norm_eps)
+        self.rotary = Rotary(cfg.head_dim, cfg.rope_base)
+
+    def freeze_vision(self, frozen: bool = True) -> None:
+        """Freeze (or unfreeze) the SigLIP-like encoder; the projector keeps training.
+        Stage 1 freezes it, stage 2 trains everything."""
+        for p in self.vision.parameters():
+            p.requires_grad_(not frozen)
+
+    def embed_sequence(self, image, tokens, ar=None, valid=None):
+        """Image tokens followed by text tokens.
+
+        image (B, 3, H, W) in [0, 1]; tokens (B, T) ids; ar, valid (B, T) (default:
+        all-prefix, all valid). Returns x (B, P + T, D), ar and valid (B, P + T).
+        """
+        B, T = tokens.shape
+        if image.shape[0] != B:
+            raise ValueError(f"image batch {image.shape[0]} != tokens batch {B}")
+        if int(tokens.max()) >= self.cfg.vocab_size or int(tokens.min()) < 0:
+            raise ValueError(f"token ids must be in [0, {self.cfg.vocab_size}), got {int(tokens.min())}..{int(tokens.max())}")
+        ar = torch.zeros_like(tokens) if ar is None else ar
+        valid = torch.ones_like(tokens, dtype=torch.bool) if valid is None else valid.bool()
+        img = self.projector(self.vision(preprocess_image(image, self.cfg.vision.image_size)))  # (B, P, D)
+        txt = self.embed(tokens) * math.sqrt(self.cfg.width)   # Gemma scales embeddings
+        P = img.shape[1]
+        ones = torch.ones(B, P, dtype=torch.bool, device=tokens.device)
+        return (torch.cat([img, txt], 1), torch.cat([torch.zeros_like(ones, dtype=ar.dtype), ar], 1),
+                torch.cat([ones, valid], 1))
+
+    def forward(self, image, tokens, ar=None, valid=None, segment=None, text_pos=None):
+        """Stage-0 language model: logits (B, T, vocab) at the text positions.
+
+        Packed batches (several questions about one image in one row) pass
+        ``segment`` (B, T) >= 1 (one id per question) and ``text_pos`` (B, T)
+        (each question's own positions 0, 1, ...): each question then sees the
+        image and itself only, at the positions it would have alone. The one
+        approximation: packed image tokens see no prompt (they would see
+        several), where an unpacked prefix lets them see theirs.
+        """
+        x, ar_all, valid_all = self.embed_sequence(image, tokens, ar, valid)
+        B, N = ar_all.shape
+        P = N - tokens.shape[1]
+        pos = torch.arange(N, device=x.device).expand(B, -1)
+        seg = None
+        if segment is not None:
+            seg = torch.cat([torch.zeros(B, P, dtype=torch.long, device=x.device), segment.long()], 1)
+            pos = torch.cat([pos[:, :P], P + text_pos.long()], 1)
+        rope = self.rotary(pos)
+        mask = attention_mask(ar_all, valid_all, seg)
+        for blk in self.blocks:
+            (x,), _ = mot_layer([blk], [x], [rope], mask)
+        x = self.final_norm(x[:, -tokens.shape[1]:])
+        return x @ self.embed.weight.T                        # tied LM head (B, T, V)
+

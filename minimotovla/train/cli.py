@@ -1,0 +1,54 @@
+"""``python -m minimotovla train --stage N``: the command line of the training stages.
+
+Stage 0 (this version): pretrain the tiny VLM on toy vision-language tasks
+over rendered scenes (``train/stage0.py``), the stand-in for PaliGemma's
+web pretraining. Stages 1 (dynamics) and 2 (actions) are added by later issues
+as further entries of ``STAGES``. Checkpoints: ``train/checkpoint.py``.
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from .stage0 import train_stage0
+
+
+def _main_stage0(args) -> int:
+    out = train_stage0(args.preset, args.steps, args.batch, args.lr, args.seed, args.device,
+                       progress=not args.no_progress)
+    m, s = out["metrics"], out["settings"]
+    print(f"stage 0 ({s['preset']}): {s['steps']} steps x {s['batch']} images x {s['per_image']} questions "
+          f"in {s['train_seconds']:.0f} s, "
+          f"final loss {np.mean(out['history']['loss'][-20:]):.3f}")
+    if m:
+        print(f"held-out scenes (seeds {s['heldout_seeds'][0]}..{s['heldout_seeds'][1] - 1}, n={m['n_scenes']}): "
+              f"detection centre error {m['detect_centre_err_px']:.2f} px of the "
+              f"{out['config'].vlm.vision.image_size}-px input (median {m['detect_centre_err_median_px']:.2f}), "
+              f"IoU {m['detect_iou']:.2f} (IoU>0.5: {m['detect_iou50']:.0%}); yes/no accuracy {m['exists_acc']:.1%}; "
+              f"object list exact {m['list_exact']:.1%}, F1 {m['list_f1']:.2f}")
+    print(f"checkpoint: {out['path']}")
+    return 0
+
+
+STAGES = {0: _main_stage0}  # later issues add 1 (dynamics) and 2 (actions)
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("--stage", type=int, required=True, choices=[0, 1, 2], help="which stage to train")
+    parser.add_argument("--preset", default=None, help="tiny / smoke / classroom (default: the current preset)")
+    parser.add_argument("--steps", type=int, default=None, help="optimiser steps (default: the preset's)")
+    parser.add_argument("--batch", type=int, default=None, help="images per batch (default: the preset's)")
+    parser.add_argument("--lr", type=float, default=None, help="peak learning rate (default: the preset's)")
+    parser.add_argument("--seed", type=int, default=0, help="training seed")
+    parser.add_argument("--device", default=None, help="cpu (default), cuda, auto")
+    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+def main(args) -> int:
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    if args.stage not in STAGES:
+        print(f"error: stage {args.stage} is not implemented in this version (only: {sorted(STAGES)})")
+        return 2
+    return STAGES[args.stage](args)

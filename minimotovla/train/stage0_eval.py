@@ -1,0 +1,114 @@
+"""Stage 0's held-out accuracy: greedy decoding of answers, boxes, and the metrics.
+
+For every held-out scene (``stage0_data.HELDOUT_SEED_START`` upwards, never
+trained on) each question of :func:`stage0_data.questions` is answered greedily with the
+exact prefix-LM mask and scored: detection box-centre error (pixels of the
+VLM input) and IoU, yes/no accuracy, object-list exact match and F1.
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from ..model.vlm import images_from_uint8
+from .stage0_data import questions
+
+
+@torch.no_grad()
+def greedy_answers(vlm, tok, images, prompts: list[str], max_new: int, batch: int = 64) -> list[list[int]]:
+    """Greedy decoding of answers (ids, without ``<eos>``) for ``prompts`` about ``images`` (B, 3, S, S)."""
+    out = []
+    for s in range(0, len(prompts), batch):
+        out += _greedy(vlm, tok, images[s:s + batch], prompts[s:s + batch], max_new)
+    return out
+
+
+def _greedy(vlm, tok, images, prompts, max_new):
+    tokens, valid = tok.encode_prefix(prompts)
+    ar = torch.zeros_like(tokens)
+    B = len(prompts)
+    lengths, answers, done = valid.sum(1), [[] for _ in range(B)], torch.zeros(B, dtype=torch.bool)
+    for _ in range(max_new):
+        logits = vlm(images, tokens, ar, valid)                        # (B, T, V)
+        nxt = logits[torch.arange(B), lengths - 1].argmax(-1)          # (B,)
+        for b in range(B):
+            if not done[b]:
+                done[b] = bool(nxt[b] == tok.eos_id)
+                if not done[b]:
+                    answers[b].append(int(nxt[b]))
+        if done.all():
+            break
+        tokens = torch.cat([tokens, torch.full((B, 1), tok.pad_id)], 1)
+        valid = torch.cat([valid, torch.zeros(B, 1, dtype=torch.bool)], 1)
+        ar = torch.cat([ar, torch.ones(B, 1, dtype=torch.long)], 1)
+        tokens[torch.arange(B), lengths], valid[torch.arange(B), lengths], ar[torch.arange(B), lengths] = nxt, True, 1
+        lengths = lengths + 1
+    return answers
+
+
+def parse_box(ids, tok):
+    """The first four location tokens of an answer -> box (y0, x0, y1, x1) in [0, 1] (bin centres), or None."""
+    locs = [int(i) - tok.loc0 for i in ids if tok.is_loc(i)][:4]
+    return None if len(locs) < 4 else (np.asarray(locs, np.float64) + 0.5) / tok.n_loc
+
+
+def box_iou(a, b) -> float:
+    ih = max(0.0, min(a[2], b[2]) - max(a[0], b[0]))
+    iw = max(0.0, min(a[3], b[3]) - max(a[1], b[1]))
+    inter = ih * iw
+    union = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter
+    return inter / union if union > 0 else 0.0
+
+
+def evaluate(vlm, tok, scenes: dict, max_list_len: int = 32) -> dict:
+    """Accuracy on ``scenes`` (held-out): detection centre error (pixels of the VLM input and
+    of the render), box IoU, yes/no accuracy, object-list exact match and F1."""
+    was_training = vlm.training
+    vlm.eval()
+    qs = [(i, *q) for i in range(len(scenes["seeds"])) for q in questions(scenes, i, tok.n_loc)]
+    images = images_from_uint8(scenes["rgb"])
+    res = {}
+    for kind, max_new in (("detect", 8), ("exists", 2), ("list", max_list_len)):
+        sub = [q for q in qs if q[1] == kind]
+        preds = greedy_answers(vlm, tok, images[[q[0] for q in sub]], [q[2] for q in sub], max_new)
+        res[kind] = (sub, preds)
+    vlm.train(was_training)
+    return {**_detect_metrics(*res["detect"], tok, scenes), **_exists_metrics(*res["exists"], tok),
+            **_list_metrics(*res["list"], tok), "n_scenes": int(len(scenes["seeds"]))}
+
+
+def _detect_metrics(sub, preds, tok, scenes):
+    S, R = scenes["rgb"].shape[1], int(scenes["render_size"][0])
+    errs, ious, missing = [], [], 0
+    for (i, _, _, _, j), ids in zip(sub, preds):
+        box = parse_box(ids, tok)
+        if box is None:
+            missing += 1
+            continue
+        true = scenes["boxes"][i, j]
+        centre_err = np.hypot((box[0] + box[2] - true[0] - true[2]) / 2, (box[1] + box[3] - true[1] - true[3]) / 2)
+        errs.append(centre_err)
+        ious.append(box_iou(box, true))
+    errs = np.asarray(errs) if errs else np.full(1, np.nan)
+    return {"detect_n": len(sub), "detect_no_box": missing,
+            "detect_centre_err_px": float(np.mean(errs) * S), "detect_centre_err_median_px": float(np.median(errs) * S),
+            "detect_centre_err_render_px": float(np.mean(errs) * R),
+            "detect_iou": float(np.mean(ious)) if ious else float("nan"),
+            "detect_iou50": float(np.mean(np.asarray(ious) > 0.5)) if ious else float("nan")}
+
+
+def _exists_metrics(sub, preds, tok):
+    ok = [tok.decode(ids) == ans for (_, _, _, ans, _), ids in zip(sub, preds)]
+    return {"exists_n": len(sub), "exists_acc": float(np.mean(ok)) if ok else float("nan")}
+
+
+def _list_metrics(sub, preds, tok):
+    exact, f1s = [], []
+    for (_, _, _, ans, _), ids in zip(sub, preds):
+        true = set(s.strip() for s in ans.split(";") if s.strip())
+        got = set(s.strip() for s in tok.decode(ids).split(";") if s.strip())
+        exact.append(true == got)
+        tp = len(true & got)
+        f1s.append(1.0 if not true and not got else 2 * tp / max(1, len(true) + len(got)))
+    return {"list_n": len(sub), "list_exact": float(np.mean(exact)) if exact else float("nan"),
+            "list_f1": float(np.mean(f1s)) if f1s else float("nan")}

@@ -1,0 +1,187 @@
+"""What the viewer draws for one episode: a :class:`Recording` of named :class:`Layer` s.
+
+A :class:`Recording` holds everything for one episode as plain numpy arrays in
+the **world** frame: the scene's geoms (posed per frame by their bodies), the
+camera with its RGB frames, the end-effector frame, and named *layers*:
+
+- points  ``(T, n, 3)``     a dynamic point cloud (ground truth, lifted, ...)
+                             with a fading trail of its past positions;
+- chunk   ``(S, c, n, 3)``  a predicted future point-cloud chunk made at
+                             frame ``steps[s]`` (shown until the next one);
+- path    ``(S, c, 4, 4)``  a predicted chunk of end-effector poses.
+
+Point clouds live in the camera frame (OpenCV axes, as in the paper);
+``add_points(..., frame="camera")`` maps them to the world with ``T_world_cam``::
+
+    p_world = R_wc p_cam + t_wc          (T_world_cam = [[R_wc, t_wc], [0, 1]])
+
+How a Recording is drawn into viser is ``scene.py``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..datasets.episode import Episode
+from ..datasets.pointcloud import DynamicPointCloud
+from ..geometry import transform_points
+from .meshes import ViewerError, pose_from_q
+
+# Colours of the standard layers (RGB 0-255), also used by the screenshot test.
+COLORS = {
+    "ground truth": (0, 170, 60),
+    "lifted metric": (255, 0, 200),
+    "lifted mono": (255, 140, 0),
+    "predicted points": (0, 90, 255),
+    "predicted actions": (220, 20, 20),
+}
+TRAIL_FRAMES = 6       # frames of past trajectory shown behind each point cloud
+TRAIL_MAX_POINTS = 48  # trails are drawn for at most this many points (decimation)
+POINT_SIZE = 0.006     # metres
+FRUSTUM_DEPTH = 0.06   # distance (m) from the camera centre to the image drawn on its frustum
+
+
+# ------------------------------------------------------------ the Recording
+@dataclass
+class Layer:
+    """One named, toggleable thing drawn over time (see the module docstring)."""
+
+    name: str                 # shown in the layer toggles, e.g. "lifted metric"
+    kind: str                 # "points" (T, n, 3), "chunk" (S, c, n, 3) or "path" (S, c, 4, 4)
+    data: np.ndarray          # world frame, shapes as in `kind`
+    color: tuple              # RGB 0-255
+    valid: np.ndarray | None = None  # (T, n) bool, points only: False hides a lost point
+    steps: np.ndarray | None = None  # (S,) int frames at which each chunk was predicted (chunk/path)
+    trail: int = TRAIL_FRAMES        # points only: frames of fading trail (0: none)
+
+    def index_at(self, t: int) -> int:
+        """Row of ``data`` to show at frame ``t`` (-1: nothing yet)."""
+        if self.kind == "points":
+            return t
+        return int(np.searchsorted(self.steps, t, side="right")) - 1
+
+
+@dataclass
+class Recording:
+    """What the viewer shows for one episode; every array in the world frame."""
+
+    T: int                          # frames
+    fps: float                      # playback rate of the recording (Hz)
+    K: np.ndarray                   # (3, 3) intrinsics of the dataset camera
+    T_world_cam: np.ndarray         # (4, 4) camera-to-world, OpenCV camera axes
+    image_size: tuple               # (H, W) of the camera images
+    T_world_base: np.ndarray = field(default_factory=lambda: np.eye(4))  # (4, 4) robot base frame (frame="base")
+    rgb: np.ndarray | None = None   # (T, H, W, 3) uint8 camera frames (None: frustum without image)
+    body_names: list = field(default_factory=list)         # B body names
+    body_pos: np.ndarray | None = None                     # (T, B, 3) world positions
+    body_quat: np.ndarray | None = None                    # (T, B, 4) world orientations (w, x, y, z)
+    geoms: list = field(default_factory=list)              # [(body index, type, size (3,), pos, quat, rgba)]
+    ee: np.ndarray | None = None    # (T, 4, 4) end-effector (pinch) poses, or None (human episodes)
+    layers: dict = field(default_factory=dict)             # name -> Layer, in drawing order
+    title: str = ""                 # one line: episode, task, model
+    info: dict = field(default_factory=dict)               # instruction, embodiment, seed, success, ...
+    notes: list = field(default_factory=list)              # what is missing, said in the viewer
+
+    @classmethod
+    def from_episode(cls, ep: Episode, title: str = "") -> Recording:
+        """The scene of an episode: geoms posed per frame, camera + RGB, end-effector."""
+        ep.validate()
+        geoms = [(int(b), str(t), np.asarray(s, float), np.asarray(p, float), np.asarray(q, float),
+                  np.asarray(c, float)) for b, t, s, p, q, c in zip(ep.geom_body, ep.geom_type, ep.geom_size,
+                                                                     ep.geom_pos, ep.geom_quat, ep.geom_rgba)]
+        rec = cls(T=ep.T, fps=float(ep.fps), K=np.asarray(ep.K, float), T_world_cam=np.asarray(ep.T_world_cam, float),
+                  image_size=ep.image_size, T_world_base=np.asarray(ep.T_world_base, float), rgb=ep.rgb,
+                  body_names=list(ep.body_names),
+                  body_pos=np.asarray(ep.body_pos, float), body_quat=np.asarray(ep.body_quat, float), geoms=geoms,
+                  title=title or f"{ep.task} (seed {ep.seed}, {ep.embodiment})",
+                  info={"instruction": ep.instruction, "task": ep.task, "embodiment": ep.embodiment,
+                        "seed": int(ep.seed), "success": bool(ep.success)})
+        if ep.q is not None:
+            rec.ee = pose_from_q(ep.q, ep.T_world_base)  # (T, 4, 4)
+        else:
+            rec.notes.append("no proprioception in this episode (video only): no end-effector frame")
+        return rec
+
+    @classmethod
+    def camera_only(cls, T: int, K, T_world_cam, image_size, fps: float = 5.0, title: str = "") -> Recording:
+        """A recording without a scene (e.g. point clouds whose source episode is missing)."""
+        return cls(T=int(T), fps=float(fps), K=np.asarray(K, float), T_world_cam=np.asarray(T_world_cam, float),
+                   image_size=tuple(image_size), title=title)
+
+    # --------------------------------------------------------------- layers
+    def _to_world(self, x: np.ndarray, frame: str) -> np.ndarray:
+        if frame == "world":
+            return x
+        if frame == "camera":
+            return transform_points(self.T_world_cam, x)
+        if frame == "base":
+            return transform_points(self.T_world_base, x)
+        raise ViewerError(f"frame must be 'camera', 'world' or 'base', got {frame!r}")
+
+    def add_points(self, name: str, points, color=None, frame: str = "camera", valid=None,
+                   steps=None, trail: int = TRAIL_FRAMES) -> Layer:
+        """Add a dynamic point cloud ``(T, n, 3)`` or a predicted chunk ``(S, c, n, 3)``
+        (made at frames ``steps``, default ``0..S-1``), given in ``frame``."""
+        p = np.asarray(points, dtype=np.float64)
+        if p.ndim not in (3, 4) or p.shape[-1] != 3:
+            raise ViewerError(f"layer {name!r}: points must be (T, n, 3) or (S, c, n, 3), got {p.shape}")
+        if not np.all(np.isfinite(p)):
+            raise ViewerError(f"layer {name!r}: points contain NaN or inf")
+        if p.ndim == 3:
+            if p.shape[0] != self.T:
+                raise ViewerError(f"layer {name!r}: points have {p.shape[0]} frames, the episode has {self.T}")
+            v = np.ones(p.shape[:2], bool) if valid is None else np.asarray(valid, bool)
+            if v.shape != p.shape[:2]:
+                raise ViewerError(f"layer {name!r}: valid has shape {v.shape}, expected {p.shape[:2]}")
+            layer = Layer(name, "points", self._to_world(p, frame), _color(name, color), valid=v, trail=trail)
+        else:
+            layer = Layer(name, "chunk", self._to_world(p, frame), _color(name, color),
+                          steps=self._steps(name, steps, p.shape[0]))
+        self.layers[name] = layer
+        return layer
+
+    def add_path(self, name: str, poses, color=None, frame: str = "world", steps=None) -> Layer:
+        """Add a predicted chunk of end-effector poses: ``(S, c, 4, 4)`` transforms or
+        ``(S, c, 7)`` proprio vectors (q's convention, ``frame="base"``), made at ``steps``."""
+        x = np.asarray(poses, dtype=np.float64)
+        if x.ndim == 3 and x.shape[-1] == 7:
+            x, frame = pose_from_q(x, self.T_world_base), "world"
+        if x.ndim != 4 or x.shape[-2:] != (4, 4) or not np.all(np.isfinite(x)):
+            raise ViewerError(f"layer {name!r}: poses must be finite (S, c, 4, 4) or (S, c, 7), got {x.shape}")
+        if frame != "world":
+            M = self.T_world_cam if frame == "camera" else self.T_world_base
+            x = M @ x
+        layer = Layer(name, "path", x, _color(name, color), steps=self._steps(name, steps, x.shape[0]))
+        self.layers[name] = layer
+        return layer
+
+    def _steps(self, name: str, steps, S: int) -> np.ndarray:
+        steps = np.arange(S) if steps is None else np.asarray(steps, dtype=np.int64)
+        if steps.shape != (S,) or (S and (steps.min() < 0 or steps.max() >= self.T or np.any(np.diff(steps) <= 0))):
+            raise ViewerError(f"layer {name!r}: steps must be {S} increasing frame indices in 0..{self.T - 1}")
+        return steps
+
+    def add_pointcloud(self, pc: DynamicPointCloud, name: str | None = None) -> Layer:
+        """Add a lifted dynamic point cloud (and its ground truth, once) as layers."""
+        pc.validate()
+        if pc.T != self.T:
+            raise ViewerError(f"point cloud of {pc.episode or 'an episode'} has {pc.T} frames, the recording {self.T}")
+        if not np.allclose(pc.T_world_cam, self.T_world_cam, atol=1e-6):
+            self.notes.append(f"{name or pc.depth_source}: its T_world_cam differs from the episode's; drawn with its own")
+        name = name or f"lifted {pc.depth_source}"
+        if pc.points_gt is not None and "ground truth" not in self.layers:
+            gt = transform_points(pc.T_world_cam, pc.points_gt.astype(np.float64))
+            self.add_points("ground truth", gt, frame="world")
+        return self.add_points(name, transform_points(pc.T_world_cam, pc.points.astype(np.float64)),
+                               frame="world", valid=pc.valid)
+
+
+def _color(name: str, color) -> tuple:
+    if color is None:
+        base = name.split(" (")[0]
+        color = COLORS.get(base, (30, 30, 30))
+    c = tuple(int(v) for v in np.asarray(color).reshape(-1))
+    if len(c) != 3 or min(c) < 0 or max(c) > 255:
+        raise ViewerError(f"layer {name!r}: color must be 3 integers in 0..255, got {color!r}")
+    return c
