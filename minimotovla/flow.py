@@ -95,7 +95,7 @@ def _broadcast_tau(tau, like: torch.Tensor) -> torch.Tensor:
 
 # ----------------------------------------------------------------------------- the flow
 
-def noisy_sample(x: torch.Tensor, eps: torch.Tensor, tau) -> torch.Tensor:
+def noisy_sample(x: torch.Tensor, eps: torch.Tensor, tau: float | torch.Tensor) -> torch.Tensor:
     """x_tau = (1 - (1 - sigma_min) tau) eps + tau x.   tau = 0: eps;  tau = 1: x + sigma_min eps."""
     _check_pair(x, eps)
     tau = _broadcast_tau(tau, x)  # (B, 1, ..., 1)
@@ -108,7 +108,7 @@ def target_velocity(x: torch.Tensor, eps: torch.Tensor) -> torch.Tensor:
     return x - (1 - SIGMA_MIN) * eps
 
 
-def tau_cdf(t, dist: str = "beta") -> torch.Tensor:
+def tau_cdf(t: float | torch.Tensor, dist: str = "beta") -> torch.Tensor:
     """Analytic CDF P(tau <= t) of :func:`sample_tau` (for tests and plots).
 
     tau = (1 - sigma_min)(1 - z):  P(tau <= t) = 1 - (1 - t / (1 - sigma_min))^a,
@@ -126,7 +126,7 @@ def _alpha(dist: str) -> float:
 
 
 def sample_tau(batch: int, generator: torch.Generator | None = None, dist: str = "beta",
-               device=None, dtype=torch.float32) -> torch.Tensor:
+               device: torch.device | str | None = None, dtype: torch.dtype = torch.float32) -> torch.Tensor:
     """tau = (1 - sigma_min)(1 - z), shape (batch,).
 
     dist="beta":    z ~ Beta(1.5, 1) (pi0), drawn by inverting its CDF z^1.5: z = U^(1/1.5).
@@ -194,7 +194,7 @@ def _check_velocity(v, x: torch.Tensor, where: str) -> None:
 # ----------------------------------------------------------------------------- sampling
 
 def euler_sample(velocity_fn: VelocityFn, eps: torch.Tensor, num_steps: int = 10,
-                 return_path: bool = False):
+                 return_path: bool = False) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
     """Integrate dx/dtau = v(x, tau) from tau = 0 (x = eps) to tau = 1 with Euler steps.
 
         dt = 1 / num_steps,   tau_k = k dt,   x_{k+1} = x_k + dt v(x_k, tau_k)

@@ -100,7 +100,7 @@ def transform_points(T: np.ndarray, p: np.ndarray) -> np.ndarray:
 
 
 # ------------------------------------------------------------- pinhole camera
-def check_intrinsics(K) -> np.ndarray:
+def check_intrinsics(K: np.ndarray) -> np.ndarray:
     """K as a float (3, 3) array of a pinhole camera, or a ValueError saying what is wrong."""
     if K is None:
         raise ValueError("intrinsics K are missing (expected a (3, 3) matrix)")
@@ -120,7 +120,7 @@ def unproject(uv: np.ndarray, z: np.ndarray, K: np.ndarray) -> np.ndarray:
     return rays * np.asarray(z)[..., None]
 
 
-def project(X: np.ndarray, K: np.ndarray):
+def project(X: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Camera-frame points X (..., 3) -> pixels (..., 2) and depth z (...):  [u, v, 1] z = K X."""
     K = check_intrinsics(K)
     z = X[..., 2]
@@ -129,6 +129,6 @@ def project(X: np.ndarray, K: np.ndarray):
     return uv, z
 
 
-def project_world(points_world: np.ndarray, K: np.ndarray, T_world_cam: np.ndarray):
+def project_world(points_world: np.ndarray, K: np.ndarray, T_world_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """World points (..., 3) -> pixels (..., 2) and camera depth (...) of the camera T_world_cam."""
     return project(transform_points(invert_transform(T_world_cam), points_world), K)

@@ -149,11 +149,14 @@ def test_loss_draws_eps_and_tau_reproducibly():
 
 
 def test_loss_backpropagates():
-    w = torch.zeros(2, requires_grad=True)
-    loss = flow_matching_loss(lambda x_tau, tau: x_tau * w, torch.randn(32, 2),
-                              generator=torch.Generator().manual_seed(0))
-    loss.backward()
-    assert w.grad is not None and torch.isfinite(w.grad).all() and w.grad.abs().sum() > 0
+    # v = w * x_tau, L = mean((w x_tau - u)^2): dL/dw_d = 2 / (B D) sum_b (w_d x_tau - u)[b, d] x_tau[b, d]
+    x, eps = _pair((32, 2), seed=5, dtype=torch.float64)
+    tau = torch.linspace(0.05, 0.95, 32, dtype=torch.float64)
+    w = torch.tensor([0.3, -0.7], dtype=torch.float64, requires_grad=True)
+    flow_matching_loss(lambda x_tau, t: x_tau * w, x, eps=eps, tau=tau).backward()
+    x_tau, u = noisy_sample(x, eps, tau), target_velocity(x, eps)
+    expected = 2 / x.numel() * ((w.detach() * x_tau - u) * x_tau).sum(0)
+    torch.testing.assert_close(w.grad, expected)
 
 
 # ----------------------------------------------------------------------------- time sampler

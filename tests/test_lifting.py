@@ -129,7 +129,7 @@ def test_forward_backward_check_rejects_corrupted_track():
     assert list(alive) == [False, False, True, True]
     assert np.all(fb[:2] > 0.5) and np.all(fb[2:] < 0.1)
     _, alive_nocheck, _ = track_step(f0, f1, p, np.ones(4, bool), fb_threshold=np.inf)
-    assert alive_nocheck[2:].all() and alive_nocheck.sum() > alive.sum() - 0  # without the check nothing is caught
+    assert alive_nocheck.all()  # without the check nothing is caught, the corrupted points included
 
 
 def test_points_leaving_the_image_are_flagged():

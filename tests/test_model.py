@@ -17,6 +17,7 @@ from minimotovla.model import (
 torch.set_num_threads(1)  # tiny models: threads only add contention on a shared CPU
 VOCAB = 40
 TOL = 1e-5  # cached vs uncached: float32 rounding of the same computation
+OVERFIT_STEPS = 200
 
 
 def _model(io=IO_KINDS, seed=0):
@@ -29,7 +30,7 @@ def _inputs(m, kind="points", B=3, seed=1):
     T = 6
     tokens = torch.randint(5, VOCAB, (B, T), generator=g)
     valid = torch.ones(B, T, dtype=torch.bool)
-    valid[B // 2, 4:] = B == 1 or False                    # (B > 1) a shorter, right-padded prompt
+    valid[B // 2, 4:] = B == 1                             # (B > 1) a shorter, right-padded prompt
     image = torch.rand(B, 3, 40, 48, generator=g)          # resized inside to the ViT's input
     s_shape, e_shape = io_shapes(kind, m.cfg.predictor)
     state = torch.randn(B, *s_shape, generator=g)
@@ -87,12 +88,11 @@ def test_noise_tokens_see_the_state_and_the_prefix():
     assert (p3[:, 1:] - p1[:, 1:]).abs().max() > 1e-3
 
 
-def test_mask_matches_the_design_page():
+def test_mask_matches_the_table_in_docs_method():
     # 2 image, 2 prompt tokens (second one padding), then state and c = 2 noise tokens
     ar = torch.tensor([[0, 0, 0, 1]])
     ar = torch.cat([ar, predictor_ar(2, 1)], 1)
     valid = torch.tensor([[1, 1, 1, 0, 1, 1, 1]], dtype=torch.bool)
-    V, P, S, N = 1, 0, 1, 1          # V: VLM key, P: padding key, S: state key, N: noise key
     expected = torch.tensor([
         # keys: img img txt pad state n1 n2
         [1, 1, 1, 0, 0, 0, 0],      # image
@@ -103,8 +103,26 @@ def test_mask_matches_the_design_page():
         [1, 1, 1, 0, 1, 1, 1],      # noise: everything valid
         [1, 1, 1, 0, 1, 1, 1],
     ], dtype=torch.bool)
-    assert (V, P, S, N) == (1, 0, 1, 1)
     assert torch.equal(attention_mask(ar, valid)[0], expected)
+    assert torch.equal(expected, _mask_by_the_rule(ar[0], valid[0]))
+
+
+def _mask_by_the_rule(ar, valid):
+    """The rule of docs/method.md, one pair at a time: query i sees key j iff g_j <= g_i and j is
+    valid (g = cumsum(ar)); every query sees itself (so a padding row is never empty)."""
+    g, n = torch.cumsum(ar, 0), len(ar)
+    return torch.tensor([[bool((g[j] <= g[i] and valid[j]) or i == j) for j in range(n)] for i in range(n)])
+
+
+def test_mask_follows_the_rule_on_random_layouts():
+    g = torch.Generator().manual_seed(0)
+    for _ in range(20):
+        n_vlm, n_pad, c = (int(v) for v in torch.randint(1, 6, (3,), generator=g))
+        ar = torch.cat([torch.zeros(1, n_vlm + n_pad, dtype=torch.long), predictor_ar(c, 1)], 1)
+        valid = torch.cat([torch.rand(1, n_vlm, generator=g) < 0.8, torch.zeros(1, n_pad, dtype=torch.bool),
+                           torch.ones(1, 1 + c, dtype=torch.bool)], 1)
+        valid[0, 0] = True
+        assert torch.equal(attention_mask(ar, valid)[0], _mask_by_the_rule(ar[0], valid[0])), (n_vlm, n_pad, c)
 
 
 def test_padding_does_not_change_the_prediction():
@@ -265,3 +283,72 @@ def test_conv_stem_keeps_the_token_grid():
         assert enc(torch.rand(2, 3, 48, 48)).shape == (2, 16, 32)
     with pytest.raises(ValueError, match="stem"):
         VisionEncoder(VisionConfig(image_size=48, patch_size=12, stem="fancy"))
+
+
+# ------------------------------------------------------------------ training on the masked flow-matching loss
+def _masked_batch(m, seed=2):
+    """One fixed points batch: inputs, data chunk x, noise eps, times tau and a mask losing some points."""
+    image, tokens, valid, state, x, _ = _inputs(m, "points", B=2, seed=seed)
+    g = torch.Generator().manual_seed(seed + 1)
+    eps, tau = torch.randn(x.shape, generator=g), torch.tensor([0.3, 0.7])
+    mask = torch.ones(x.shape[:3], dtype=torch.bool)      # (B, c, n)
+    mask[0, :, 10:] = False                               # sample 0 lost its last 6 points
+    mask[1, 2:, :4] = False                               # sample 1 lost 4 points half-way through the chunk
+    return (image, tokens, valid, state), x, eps, tau, mask
+
+
+def _masked_loss(m, inputs, x, eps, tau, mask):
+    from minimotovla.flow import flow_matching_loss
+
+    image, tokens, valid, state = inputs
+    velocity = lambda x_tau, t: m.velocity_joint(image, tokens, valid, state, x_tau, t, io="points")  # noqa: E731
+    return flow_matching_loss(velocity, x, eps=eps, tau=tau, mask=mask)
+
+
+def test_tiny_model_overfits_one_batch_with_the_masked_loss():
+    m = _model(io=("points",)).train()
+    batch = _masked_batch(m)
+    opt = torch.optim.AdamW(m.parameters(), lr=3e-3, weight_decay=0.0)
+    losses = []
+    for _ in range(OVERFIT_STEPS):
+        loss = _masked_loss(m, *batch)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    assert losses[0] > 1.0                               # ~ E|u|^2 = 2 per element at the start
+    assert losses[-1] < losses[0] / 100, (losses[0], losses[-1])
+
+
+def _loss_and_grads(m, batch):
+    m.zero_grad()
+    loss = _masked_loss(m, *batch)
+    loss.backward()
+    return loss.detach(), {k: p.grad.clone() for k, p in m.named_parameters() if p.grad is not None}
+
+
+def _retarget(x, eps, tau, where, d=5.0):
+    """Move the target u = x - (1 - s) eps by about d where ``where`` holds, leaving x_tau (the model's input) as it was."""
+    from minimotovla.flow import SIGMA_MIN
+
+    t = tau[:, None, None, None]
+    shift = torch.where(where[..., None], torch.full_like(x, d), torch.zeros_like(x))
+    return x + shift, eps - t * shift / (1 - (1 - SIGMA_MIN) * t)
+
+
+def test_masked_out_targets_do_not_affect_the_loss_or_its_gradient():
+    from minimotovla.flow import noisy_sample
+
+    m = _model(io=("points",)).train()
+    inputs, x, eps, tau, mask = _masked_batch(m)
+    ref_loss, ref_grads = _loss_and_grads(m, (inputs, x, eps, tau, mask))
+    x2, eps2 = _retarget(x, eps, tau, ~mask)
+    torch.testing.assert_close(noisy_sample(x2, eps2, tau), noisy_sample(x, eps, tau), atol=1e-5, rtol=0)
+    loss, grads = _loss_and_grads(m, (inputs, x2, eps2, tau, mask))
+    torch.testing.assert_close(loss, ref_loss, atol=1e-5, rtol=1e-5)
+    assert grads.keys() == ref_grads.keys()
+    for k in ref_grads:
+        torch.testing.assert_close(grads[k], ref_grads[k], atol=1e-5, rtol=1e-4, msg=k)
+    x3, eps3 = _retarget(x, eps, tau, mask)               # the same change where the mask holds: it counts
+    loss3, _ = _loss_and_grads(m, (inputs, x3, eps3, tau, mask))
+    assert loss3 > ref_loss + 1.0

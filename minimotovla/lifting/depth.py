@@ -8,11 +8,16 @@ on a few pixels of known depth ("points") or on the known table plane ("table").
 """
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 
 from ..geometry import unproject
 from .config import LiftConfig, LiftingError
 from .tracking import inside_image, nearest_pixel
+
+if TYPE_CHECKING:
+    from ..datasets.episode import Episode
 
 
 # ------------------------------------------------------- 5. lifting to 3D
@@ -41,7 +46,7 @@ def hold_fill(x: np.ndarray, valid: np.ndarray) -> np.ndarray:
     return out
 
 
-def lift_tracks(tracks: np.ndarray, valid: np.ndarray, depth: np.ndarray, K: np.ndarray):
+def lift_tracks(tracks: np.ndarray, valid: np.ndarray, depth: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Lift tracks (T, n, 2) with a depth video (T, H, W) to camera-frame points (T, n, 3).
 
     A point is valid only if it was valid before and its depth is finite and positive."""
@@ -52,8 +57,8 @@ def lift_tracks(tracks: np.ndarray, valid: np.ndarray, depth: np.ndarray, K: np.
     return hold_fill(points, valid).astype(np.float32), valid
 
 
-def mono_depth(depth: np.ndarray, rng: np.random.Generator, scale=(0.5, 2.0), shift=(-0.3, 0.3),
-               noise: float = 0.01):
+def mono_depth(depth: np.ndarray, rng: np.random.Generator, scale: tuple[float, float] = (0.5, 2.0),
+               shift: tuple[float, float] = (-0.3, 0.3), noise: float = 0.01) -> tuple[np.ndarray, float, float]:
     """The 'monocular' stand-in for MoGe: d_mono = s (d + noise d eps) + b, eps ~ N(0, 1),
     with one unknown scale s ~ U(scale) and shift b ~ U(shift) per video.
 
@@ -63,7 +68,7 @@ def mono_depth(depth: np.ndarray, rng: np.random.Generator, scale=(0.5, 2.0), sh
     return (s * depth * (1 + noise * eps) + b).astype(np.float32), float(s), float(b)
 
 
-def fit_affine(m: np.ndarray, d: np.ndarray):
+def fit_affine(m: np.ndarray, d: np.ndarray) -> tuple[float, float]:
     """Least squares (a, c) minimising sum_i (a m_i + c - d_i)^2 over the finite pairs."""
     m, d = np.ravel(m).astype(np.float64), np.ravel(d).astype(np.float64)
     ok = np.isfinite(m) & np.isfinite(d)
@@ -75,7 +80,7 @@ def fit_affine(m: np.ndarray, d: np.ndarray):
     return float(a), float(c)
 
 
-def align_to_points(m: np.ndarray, d: np.ndarray, k: int, rng: np.random.Generator):
+def align_to_points(m: np.ndarray, d: np.ndarray, k: int, rng: np.random.Generator) -> tuple[float, float]:
     """Align a mono depth frame m (H, W) using k random pixels whose metric depth d (H, W) is known."""
     ok = np.flatnonzero(np.isfinite(d.ravel()) & (d.ravel() > 0))
     if len(ok) < k:
@@ -84,7 +89,7 @@ def align_to_points(m: np.ndarray, d: np.ndarray, k: int, rng: np.random.Generat
     return fit_affine(m.ravel()[pick], d.ravel()[pick])
 
 
-def align_to_plane(m: np.ndarray, uv: np.ndarray, K: np.ndarray, normal: np.ndarray, offset: float):
+def align_to_plane(m: np.ndarray, uv: np.ndarray, K: np.ndarray, normal: np.ndarray, offset: float) -> tuple[float, float]:
     """Align mono depths m (k,) at pixels uv (k, 2) known to lie on the plane normal . X = offset (camera frame).
 
     With the ray r = K^-1 [u, v, 1] the point is X = (a m + c) r, so each pixel
@@ -98,7 +103,7 @@ def align_to_plane(m: np.ndarray, uv: np.ndarray, K: np.ndarray, normal: np.ndar
     return float(a), float(c)
 
 
-def episode_depth(ep, cfg: LiftConfig, t: int, rng: np.random.Generator):
+def episode_depth(ep: Episode, cfg: LiftConfig, t: int, rng: np.random.Generator) -> tuple[np.ndarray, dict]:
     """The depth video used for lifting, and what was done to it (JSON-able dict).
 
     "metric": the rendered z-depth. "mono": :func:`mono_depth`, then aligned
@@ -118,7 +123,7 @@ def episode_depth(ep, cfg: LiftConfig, t: int, rng: np.random.Generator):
     return a * m + c, info
 
 
-def table_reference(ep, t: int, margin: float = 0.02):
+def table_reference(ep: Episode, t: int, margin: float = 0.02) -> tuple[np.ndarray, np.ndarray, float]:
     """Pixels of the table top at frame t, and the table plane  normal . X = offset  in the camera frame.
 
     The known reference is the scene's table: its top is the world plane z = 0

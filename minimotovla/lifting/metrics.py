@@ -22,6 +22,9 @@ the query frame and by the ground-truth image speed of the point.
 """
 from __future__ import annotations
 
+from collections.abc import Iterable
+from typing import TYPE_CHECKING
+
 import numpy as np
 
 from ..datasets.pointcloud import DynamicPointCloud
@@ -38,12 +41,15 @@ from .pipeline import (
     sample_depth,
 )
 
+if TYPE_CHECKING:
+    from ..datasets.episode import Episode
+
 VISIBLE_TOL = 0.01                              # m; depth disagreement that counts as occluded
 DT_BINS = (1, 3, 6, 11, 21, 10**9)              # |k - t| bins: 1-2, 3-5, 6-10, 11-20, 21+
 SPEED_BINS = (0.0, 1.0, 3.0, 6.0, 12.0, np.inf)  # px/frame bins of the ground-truth image speed
 
 
-def ground_truth(ep, uv: np.ndarray, t: int):
+def ground_truth(ep: Episode, uv: np.ndarray, t: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """True tracks (T, n, 2), camera-frame trajectories (T, n, 3) and visibility (T, n)
     of the pixels uv (n, 2) sampled at frame t of episode ``ep``."""
     K = check_intrinsics(ep.K)
@@ -66,7 +72,7 @@ def ground_truth(ep, uv: np.ndarray, t: int):
     return tracks_gt.astype(np.float32), points_gt.astype(np.float32), visible
 
 
-def lift_with_truth(ep, cfg: LiftConfig | None = None, name: str = "") -> DynamicPointCloud:
+def lift_with_truth(ep: Episode, cfg: LiftConfig | None = None, name: str = "") -> DynamicPointCloud:
     """``lift_episode`` plus the simulator's truth: ``points_gt``, ``tracks_gt`` and, in
     ``extra``, the visible fraction, valid-but-hidden share and the colour detector's mask IoU
     against the renderer's segmentation. For scoring and viewing, never model input."""
@@ -91,7 +97,7 @@ def visible_gt(tracks_gt: np.ndarray, z: np.ndarray, depth: np.ndarray) -> np.nd
 
 
 # -------------------------------------------------------------- metrics
-def point_errors(pc) -> dict:
+def point_errors(pc: DynamicPointCloud) -> dict:
     """Per (frame, point) arrays of a lifted cloud with ground truth: err_2d (px), err_3d (mm),
     dt = |k - t|, speed (px/frame of the true track on the step into frame k), valid."""
     if pc.points_gt is None or pc.tracks_gt is None:
@@ -124,7 +130,7 @@ def _binned(errs: dict, key: str, edges) -> list:
     return rows
 
 
-def summarize(clouds) -> dict:
+def summarize(clouds: Iterable[DynamicPointCloud]) -> dict:
     """Pooled metrics over clouds (with ground truth): 2D px and 3D mm (median, p90), valid fraction,
     and the same binned by distance from the query frame and by true image speed."""
     errs = [point_errors(pc) for pc in clouds]

@@ -37,6 +37,7 @@ point's nearest valid value in time (so arrays never contain NaN).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
@@ -57,6 +58,9 @@ from .depth import (
 )
 from .tracking import in_masks, inside_image, nearest_pixel, to_gray, track_points, track_step
 
+if TYPE_CHECKING:
+    from ..datasets.episode import Episode
+
 # Every step in one namespace (``from minimotovla.lifting import pipeline as L; L.track_points(...)``).
 __all__ = ["ALIGNMENTS", "DEPTH_SOURCES", "MASK_SOURCES", "SAMPLINGS", "LiftConfig", "LiftingError",
            "check_intrinsics", "check_video", "sample_query_frame", "choose_query_frame", "background", "color_mask",
@@ -66,7 +70,7 @@ __all__ = ["ALIGNMENTS", "DEPTH_SOURCES", "MASK_SOURCES", "SAMPLINGS", "LiftConf
            "lift_steps", "package", "lift_episode"]
 
 # ------------------------------------------------------------ input checks
-def check_intrinsics(K) -> np.ndarray:
+def check_intrinsics(K: np.ndarray) -> np.ndarray:
     """Return K as a float (3, 3) pinhole matrix, or raise a clear LiftingError."""
     try:
         return geometry.check_intrinsics(K)
@@ -74,7 +78,7 @@ def check_intrinsics(K) -> np.ndarray:
         raise LiftingError(str(exc)) from None
 
 
-def check_video(rgb, depth=None) -> None:
+def check_video(rgb: np.ndarray, depth: np.ndarray | None = None) -> None:
     """rgb must be (T, H, W, 3) uint8 and depth (T, H, W) of the same size."""
     rgb = np.asarray(rgb)
     if rgb.ndim != 4 or rgb.shape[-1] != 3 or rgb.dtype != np.uint8:
@@ -158,7 +162,7 @@ def color_mask(rgb: np.ndarray, embodiment: str, bg: np.ndarray | None = None, m
     return np.isin(labels, keep[keep > 0])
 
 
-def detect_masks(ep, source: str) -> np.ndarray:
+def detect_masks(ep: Episode, source: str) -> np.ndarray:
     """(T, H, W) bool masks of the hand/gripper in every frame of an episode."""
     if source == "render":
         return np.asarray(ep.mask, dtype=bool)
@@ -218,7 +222,7 @@ class Lifted:
     depth_info: dict       # how the depth was made (mono scale/shift fit, ...)
 
 
-def lift_steps(ep, cfg: LiftConfig | None = None) -> Lifted:
+def lift_steps(ep: Episode, cfg: LiftConfig | None = None) -> Lifted:
     """Steps 1-5 on one episode.
 
     Raises LiftingError (with the reason) for an episode that cannot be lifted:
@@ -245,7 +249,7 @@ def lift_steps(ep, cfg: LiftConfig | None = None) -> Lifted:
     return Lifted(t, uv, masks, tracks, points, valid, alive, depth_info)
 
 
-def package(ep, cfg: LiftConfig, r: Lifted, name: str = "") -> DynamicPointCloud:
+def package(ep: Episode, cfg: LiftConfig, r: Lifted, name: str = "") -> DynamicPointCloud:
     """The DynamicPointCloud of one lifted episode (no ground truth)."""
     off = np.arange(ep.T) != r.t
     extra = {"config": cfg.to_dict(), "dataset": ep.extra.get("dataset", ""),
@@ -259,7 +263,7 @@ def package(ep, cfg: LiftConfig, r: Lifted, name: str = "") -> DynamicPointCloud
         extra=extra).validate()
 
 
-def lift_episode(ep, cfg: LiftConfig | None = None, name: str = "") -> DynamicPointCloud:
+def lift_episode(ep: Episode, cfg: LiftConfig | None = None, name: str = "") -> DynamicPointCloud:
     """Steps 1-6: one episode -> its DynamicPointCloud, from pixels and depth only.
     (``lifting.metrics.lift_with_truth`` adds the simulator's ground truth for scoring.)"""
     cfg = (cfg or LiftConfig()).validate()

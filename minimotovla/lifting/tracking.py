@@ -15,7 +15,7 @@ from .config import LiftingError
 
 
 # ------------------------------------------------------------ 4. tracking
-def to_gray(frames) -> np.ndarray:
+def to_gray(frames: np.ndarray) -> np.ndarray:
     """(T, H, W) uint8 grey frames from (T, H, W, 3) RGB or (T, H, W) grey; clear error on ragged sizes."""
     if isinstance(frames, (list, tuple)):
         shapes = {np.shape(f) for f in frames}
@@ -43,7 +43,8 @@ def _lk(img0, img1, p, window, levels):
     return q.reshape(-1, 2), status.reshape(-1).astype(bool)
 
 
-def track_step(img0, img1, p, alive, window=9, levels=2, fb_threshold=0.5):
+def track_step(img0: np.ndarray, img1: np.ndarray, p: np.ndarray, alive: np.ndarray, window: int = 9, levels: int = 2,
+               fb_threshold: float = 0.5) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Track the alive points p (n, 2) from img0 to img1 with the forward-backward check.
 
     Forward q = LK(img0 -> img1, p), backward r = LK(img1 -> img0, q); the step
@@ -63,7 +64,8 @@ def track_step(img0, img1, p, alive, window=9, levels=2, fb_threshold=0.5):
     return p_new, alive_new, fb
 
 
-def track_points(frames, uv, t: int, window: int = 9, levels: int = 2, fb_threshold: float = 0.5):
+def track_points(frames: np.ndarray, uv: np.ndarray, t: int, window: int = 9, levels: int = 2, fb_threshold: float = 0.5
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Track the pixels uv (n, 2) of frame t forward to T-1 and backward to 0.
 
     Returns tracks (T, n, 2) float32, alive (T, n) bool and the per-step
@@ -88,7 +90,7 @@ def track_points(frames, uv, t: int, window: int = 9, levels: int = 2, fb_thresh
     return tracks, alive, fb
 
 
-def nearest_pixel(tracks: np.ndarray, H: int, W: int):
+def nearest_pixel(tracks: np.ndarray, H: int, W: int) -> tuple[np.ndarray, np.ndarray]:
     """Integer (u, v) of the pixel nearest to each position (T, n, 2), clipped to the image."""
     u = np.clip(np.rint(np.nan_to_num(tracks[..., 0])), 0, W - 1).astype(int)
     v = np.clip(np.rint(np.nan_to_num(tracks[..., 1])), 0, H - 1).astype(int)

@@ -46,7 +46,7 @@ def attention_mask(ar: torch.Tensor, valid: torch.Tensor, segment: torch.Tensor 
     return mask | eye                                        # padding queries see themselves: no empty rows
 
 
-def predictor_ar(c: int, batch: int, device=None) -> torch.Tensor:
+def predictor_ar(c: int, batch: int, device: torch.device | str | None = None) -> torch.Tensor:
     """``ar`` of the predictor tokens [state, noise_1..noise_c]: (B, 1 + c)."""
     ar = torch.zeros(batch, 1 + c, dtype=torch.long, device=device)
     ar[:, :2] = 1                                            # state opens a block, noise opens the next
@@ -61,14 +61,14 @@ class Rotary(nn.Module):
         inv = 1.0 / base ** (torch.arange(0, head_dim, 2, dtype=torch.float32) / head_dim)
         self.register_buffer("inv_freq", inv, persistent=False)
 
-    def forward(self, pos: torch.Tensor):
+    def forward(self, pos: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """pos (B, N) -> cos, sin each (B, N, 1, head_dim) (broadcast over heads)."""
         ang = pos.float()[..., None] * self.inv_freq         # (B, N, hd/2)
         ang = torch.cat([ang, ang], dim=-1)[:, :, None]      # (B, N, 1, hd)
         return ang.cos(), ang.sin()
 
 
-def apply_rotary(x, cos, sin):
+def apply_rotary(x: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
     """x (B, N, H, hd) rotated by its position: x cos + rotate_half(x) sin."""
     x1, x2 = x.chunk(2, dim=-1)
     return x * cos + torch.cat([-x2, x1], dim=-1) * sin
@@ -82,7 +82,7 @@ class RMSNorm(nn.Module):
         super().__init__()
         self.eps, self.weight = eps, nn.Parameter(torch.zeros(dim))
 
-    def forward(self, x):
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
         if x.dtype != torch.float32:                          # compute the statistics in float32
             return self(x.float()).type_as(x)
         return x * torch.rsqrt(x.pow(2).mean(-1, keepdim=True) + self.eps) * (1.0 + self.weight)
@@ -97,7 +97,7 @@ class GatedGELU(nn.Module):
         self.gate_up = nn.Linear(width, 2 * hidden, bias=False)
         self.down = nn.Linear(hidden, width, bias=False)
 
-    def forward(self, x):
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
         gate, up = self.gate_up(x).chunk(2, dim=-1)
         return self.down(F.gelu(gate, approximate="tanh") * up)
 
@@ -106,7 +106,7 @@ class Block(nn.Module):
     """One Gemma-like decoder block, split in two halves around the attention so
     that two towers can attend *jointly* (:func:`mot_layer`)."""
 
-    def __init__(self, width, n_heads, n_kv_heads, head_dim, mlp_dim, eps):
+    def __init__(self, width: int, n_heads: int, n_kv_heads: int, head_dim: int, mlp_dim: int, eps: float):
         super().__init__()
         self.n_heads, self.n_kv, self.hd = n_heads, n_kv_heads, head_dim
         self.attn_norm, self.mlp_norm = RMSNorm(width, eps), RMSNorm(width, eps)
@@ -114,7 +114,7 @@ class Block(nn.Module):
         self.o = nn.Linear(n_heads * head_dim, width, bias=False)
         self.mlp = GatedGELU(width, mlp_dim)
 
-    def qkv(self, x, cos, sin):
+    def qkv(self, x: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """x (B, N, D) -> q (B, H, N, hd), k and v (B, Hkv, N, hd), rotary applied to q and k."""
         B, N, _ = x.shape
         H, Hkv = self.n_heads, self.n_kv
@@ -123,14 +123,16 @@ class Block(nn.Module):
         q, k, v = qk[:, :, :H], qk[:, :, H:], qkv[:, :, H + Hkv:]
         return q.transpose(1, 2), k.transpose(1, 2), v.transpose(1, 2)        # (B, heads, N, hd)
 
-    def finish(self, x, y):
+    def finish(self, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
         """Residual after attention (y: (B, H, N, hd)) then the gated-GELU MLP."""
         B, N, _ = x.shape
         x = x + self.o(y.transpose(1, 2).reshape(B, N, self.n_heads * self.hd))
         return x + self.mlp(self.mlp_norm(x))
 
 
-def mot_layer(blocks, xs, ropes, mask, past=None):
+def mot_layer(blocks: list[Block], xs: list[torch.Tensor], ropes: list[tuple[torch.Tensor, torch.Tensor]],
+              mask: torch.Tensor, past: tuple[torch.Tensor, torch.Tensor] | None = None
+              ) -> tuple[list[torch.Tensor], tuple[torch.Tensor, torch.Tensor]]:
     """One Mixture-of-Transformers layer.
 
     ``blocks[i]`` is tower i's block, ``xs[i]`` its tokens (B, N_i, D_i) or None

@@ -18,15 +18,17 @@ import torch.nn as nn
 from .. import flow
 from .attention import KVCache, attention_mask, mot_layer, predictor_ar
 from .config import ModelConfig, check_towers
-from .predictor import Predictor
+from .predictor import IOSet, Predictor
 from .vlm import VLM
+
+Tensor = torch.Tensor
 
 
 class MotoVLA(nn.Module):
     """VLM + Predictor. ``velocity_joint`` is the one-pass (uncached) forward used
     for training; ``encode_prefix`` + ``velocity`` is the cached inference path."""
 
-    def __init__(self, cfg: ModelConfig, io=("points",)):
+    def __init__(self, cfg: ModelConfig, io: tuple[str, ...] | list[str] = ("points",)):
         super().__init__()
         check_towers(cfg.vlm, cfg.predictor)
         self.cfg = cfg
@@ -41,7 +43,8 @@ class MotoVLA(nn.Module):
             raise ValueError(f"tau must be a scalar or (B,) = ({state.shape[0]},), got {tuple(tau.shape)}")
         return io_set, io_set.encode(state, x_tau, tau)                   # tokens (B, 1 + c, Dp)
 
-    def hidden_joint(self, image, tokens, valid, state, x_tau, tau, io=None):
+    def hidden_joint(self, image: Tensor, tokens: Tensor, valid: Tensor, state: Tensor, x_tau: Tensor, tau: Tensor,
+                     io: str | None = None) -> tuple[Tensor, Tensor, IOSet]:
         """Uncached: both towers in one forward. Returns final hidden states
         (VLM (B, L, Dv), predictor (B, 1 + c, Dp)) and the io set used."""
         xv, ar_v, valid_v = self.vlm.embed_sequence(image, tokens, None, valid)
@@ -57,12 +60,13 @@ class MotoVLA(nn.Module):
             xs, _ = mot_layer([bv, bp], xs, ropes, mask)
         return xs[0], self.predictor.final_norm(xs[1]), io_set
 
-    def velocity_joint(self, image, tokens, valid, state, x_tau, tau, io=None):
+    def velocity_joint(self, image: Tensor, tokens: Tensor, valid: Tensor, state: Tensor, x_tau: Tensor, tau: Tensor,
+                       io: str | None = None) -> Tensor:
         """v_theta(x_tau, o) without a cache: (B, c, *elem_shape)."""
         _, hp, io_set = self.hidden_joint(image, tokens, valid, state, x_tau, tau, io)
         return io_set.decode(hp[:, 1:])
 
-    def encode_prefix(self, image, tokens, valid=None) -> KVCache:
+    def encode_prefix(self, image: Tensor, tokens: Tensor, valid: Tensor | None = None) -> KVCache:
         """Run the VLM once over image + prompt; return its per-layer KV cache h."""
         x, ar, valid = self.vlm.embed_sequence(image, tokens, None, valid)
         pos = torch.arange(x.shape[1], device=x.device).expand(x.shape[0], -1)
@@ -83,7 +87,8 @@ class MotoVLA(nn.Module):
             h.context = (n_pred, mask, self.vlm.rotary(pos))
         return h.context[1], h.context[2]
 
-    def hidden_cached(self, h: KVCache, state, x_tau, tau, io=None):
+    def hidden_cached(self, h: KVCache, state: Tensor, x_tau: Tensor, tau: Tensor,
+                      io: str | None = None) -> tuple[Tensor, IOSet]:
         """Predictor tokens attend over [h_l ; own k, v] at every layer: (B, 1 + c, Dp)."""
         io_set, xp = self._pred_inputs(state, x_tau, tau, io)
         mask, rope = self._cached_context(h, xp.shape[1])
@@ -91,13 +96,14 @@ class MotoVLA(nn.Module):
             (xp,), _ = mot_layer([blk], [xp], [rope], mask, past=past)
         return self.predictor.final_norm(xp), io_set
 
-    def velocity(self, h: KVCache, state, x_tau, tau, io=None):
+    def velocity(self, h: KVCache, state: Tensor, x_tau: Tensor, tau: Tensor, io: str | None = None) -> Tensor:
         """v_theta(x_tau, o) from the cache h: (B, c, *elem_shape)."""
         hp, io_set = self.hidden_cached(h, state, x_tau, tau, io)
         return io_set.decode(hp[:, 1:])
 
     @torch.no_grad()
-    def sample(self, image, tokens, valid, state, io=None, steps: int = 10, noise=None, use_cache=True):
+    def sample(self, image: Tensor, tokens: Tensor, valid: Tensor, state: Tensor, io: str | None = None, steps: int = 10,
+               noise: Tensor | None = None, use_cache: bool = True) -> Tensor:
         """A chunk by Euler integration of dx/dtau = v from tau = 0 (noise) to 1 (data).
 
         With ``use_cache`` the VLM runs once and its cache h is reused at every
@@ -119,7 +125,7 @@ def count_parameters(module: nn.Module) -> int:
     return sum(p.numel() for p in module.parameters())
 
 
-def parameter_table(cfg: ModelConfig, io=("points",)) -> dict:
+def parameter_table(cfg: ModelConfig, io: tuple[str, ...] | list[str] = ("points",)) -> dict[str, int]:
     """Parameter counts per part, built on the meta device (no memory allocated)."""
     with torch.device("meta"):
         m = MotoVLA(cfg, io)

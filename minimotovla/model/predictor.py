@@ -19,7 +19,7 @@ from .attention import Block, RMSNorm
 from .config import IO_KINDS, PredictorConfig
 
 
-def io_shapes(kind: str, cfg: PredictorConfig):
+def io_shapes(kind: str, cfg: PredictorConfig) -> tuple[tuple[int, ...], tuple[int, ...]]:
     """(state shape, chunk-element shape) of an encoder/decoder set, batch excluded."""
     if kind == "points":
         return (cfg.n_points, 3), (cfg.n_points, 3)           # p_{t-1}; changes of p_{t..t+c-1}
@@ -48,7 +48,7 @@ class IOSet(nn.Module):
         self.time_mlp = nn.Sequential(nn.Linear(2 * D, D), nn.SiLU(), nn.Linear(D, D))
         self.out = nn.Linear(D, e_dim)
 
-    def check(self, state, x_tau):
+    def check(self, state: torch.Tensor, x_tau: torch.Tensor) -> None:
         B, c = state.shape[0], self.cfg.chunk
         if tuple(state.shape[1:]) != self.state_shape:
             raise ValueError(f"state for io set {self.kind!r} must be (B, {', '.join(map(str, self.state_shape))}), "
@@ -58,7 +58,7 @@ class IOSet(nn.Module):
                              f"{', '.join(map(str, self.elem_shape))}) (chunk length from the config), "
                              f"got {tuple(x_tau.shape)}")
 
-    def encode(self, state, x_tau, tau):
+    def encode(self, state: torch.Tensor, x_tau: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
         """state (B, *state_shape), x_tau (B, c, *elem_shape), tau (B,) -> tokens (B, 1 + c, D)."""
         self.check(state, x_tau)
         B, c, D = x_tau.shape[0], x_tau.shape[1], self.cfg.width
@@ -68,7 +68,7 @@ class IOSet(nn.Module):
         n = self.time_mlp(torch.cat([e, t[:, None].expand(B, c, D)], -1))  # (B, c, D)
         return torch.cat([s, n], 1)
 
-    def decode(self, hidden):
+    def decode(self, hidden: torch.Tensor) -> torch.Tensor:
         """hidden of the noise tokens (B, c, D) -> velocity (B, c, *elem_shape)."""
         B, c, _ = hidden.shape
         return self.out(hidden).view(B, c, *self.elem_shape)
@@ -77,7 +77,7 @@ class IOSet(nn.Module):
 class Predictor(nn.Module):
     """The Mixture-of-Transformers tower: own blocks, shared depth/heads/head_dim."""
 
-    def __init__(self, cfg: PredictorConfig, io=("points",)):
+    def __init__(self, cfg: PredictorConfig, io: tuple[str, ...] | list[str] = ("points",)):
         super().__init__()
         self.cfg = cfg
         self.blocks = nn.ModuleList([Block(cfg.width, cfg.n_heads, cfg.n_kv_heads, cfg.head_dim,
@@ -95,7 +95,7 @@ class Predictor(nn.Module):
     def remove_io(self, kind: str) -> None:
         del self.io[self._io_name(kind)]
 
-    def transformer_parameters(self):
+    def transformer_parameters(self) -> dict[str, nn.Parameter]:
         """The weights stage 2 keeps from stage 1 (everything except the io sets)."""
         return {n: p for n, p in self.named_parameters() if not n.startswith("io.")}
 

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import re
 import warnings
+from collections.abc import Iterable
 
 import torch
 
@@ -49,7 +50,7 @@ class Tokenizer:
         self.loc0 = self.ids[loc_token(0)] if n_loc else -1   # loc tokens are contiguous
 
     @staticmethod
-    def build(texts, n_loc: int = N_LOC_BINS) -> Tokenizer:
+    def build(texts: Iterable[str], n_loc: int = N_LOC_BINS) -> Tokenizer:
         """Vocabulary of every word in ``texts`` (sorted, deterministic) plus loc tokens."""
         words = sorted({w for t in texts for w in split_words(t)} - set(SPECIALS)
                        - {loc_token(b) for b in range(n_loc)})
@@ -67,7 +68,7 @@ class Tokenizer:
             warnings.warn(f"unknown words mapped to {UNK}: {sorted(set(unknown))} in {text!r}", stacklevel=2)
         return [self.ids.get(w, self.unk_id) for w in words]
 
-    def decode(self, ids, skip_special: bool = True) -> str:
+    def decode(self, ids: Iterable[int] | torch.Tensor, skip_special: bool = True) -> str:
         words = [self.vocab[int(i)] for i in ids]
         if skip_special:
             words = [w for w in words if w not in SPECIALS]
@@ -82,12 +83,12 @@ class Tokenizer:
         return self.loc0 <= int(i) < self.loc0 + self.n_loc
 
     # ------------------------------------------------------------ batches
-    def encode_prefix(self, prompts: list[str], max_len: int | None = None):
+    def encode_prefix(self, prompts: list[str], max_len: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """``<bos> prompt <sep>`` for a batch, right-padded: tokens (B, T) long, valid (B, T) bool."""
         seqs = [[self.bos_id, *self.encode(p), self.sep_id] for p in prompts]
         return self._pad(seqs, max_len)[:2]
 
-    def encode_qa(self, prompts: list[str], answers: list[str]):
+    def encode_qa(self, prompts: list[str], answers: list[str]) -> tuple[torch.Tensor, ...]:
         """Stage-0 sequences ``<bos> prompt <sep> answer <eos>``, one per row.
 
         Returns tokens (B, T), ar (B, T) (0 prefix, 1 answer), valid (B, T) and
@@ -98,7 +99,7 @@ class Tokenizer:
             raise ValueError(f"{len(prompts)} prompts but {len(answers)} answers")
         return self.encode_packed([[(p, a)] for p, a in zip(prompts, answers)])[:4]
 
-    def encode_packed(self, rows: list[list[tuple[str, str]]]):
+    def encode_packed(self, rows: list[list[tuple[str, str]]]) -> tuple[torch.Tensor, ...]:
         """Several (prompt, answer) pairs about the same image packed in one row.
 
         Returns tokens, ar, valid, targets as :meth:`encode_qa`, plus segment

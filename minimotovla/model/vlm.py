@@ -11,6 +11,7 @@
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
 import torch
 import torch.nn as nn
@@ -18,6 +19,9 @@ import torch.nn.functional as F
 
 from .attention import Block, RMSNorm, Rotary, attention_mask, mot_layer
 from .config import VisionConfig, VLMConfig
+
+if TYPE_CHECKING:
+    import numpy as np
 
 
 def preprocess_image(image: torch.Tensor, size: int) -> torch.Tensor:
@@ -38,7 +42,7 @@ def preprocess_image(image: torch.Tensor, size: int) -> torch.Tensor:
     return image * 2.0 - 1.0
 
 
-def images_from_uint8(rgb) -> torch.Tensor:
+def images_from_uint8(rgb: torch.Tensor | np.ndarray) -> torch.Tensor:
     """(B, H, W, 3) uint8 renders (numpy or torch) -> (B, 3, H, W) float in [0, 1]."""
     rgb = torch.as_tensor(rgb)
     if rgb.ndim != 4 or rgb.shape[-1] != 3 or rgb.dtype != torch.uint8:
@@ -56,7 +60,7 @@ class ViTBlock(nn.Module):
         self.qkv, self.proj = nn.Linear(width, 3 * width), nn.Linear(width, width)
         self.fc1, self.fc2 = nn.Linear(width, mlp_dim), nn.Linear(mlp_dim, width)
 
-    def forward(self, x):
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
         B, N, D = x.shape
         q, k, v = self.qkv(self.norm1(x)).view(B, N, 3, self.n_heads, D // self.n_heads).permute(2, 0, 3, 1, 4)
         y = F.scaled_dot_product_attention(q, k, v)                          # (B, H, N, D/H)
@@ -93,7 +97,7 @@ class VisionEncoder(nn.Module):
         self.blocks = nn.ModuleList([ViTBlock(cfg.width, cfg.n_heads, cfg.mlp_dim) for _ in range(cfg.depth)])
         self.norm = nn.LayerNorm(cfg.width, eps=1e-6)
 
-    def forward(self, x):
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
         x = self.patch(x).flatten(2).transpose(1, 2) + self.pos              # (B, P, Dv)
         for blk in self.blocks:
             x = blk(x)
@@ -122,7 +126,8 @@ class VLM(nn.Module):
         for p in self.vision.parameters():
             p.requires_grad_(not frozen)
 
-    def embed_sequence(self, image, tokens, ar=None, valid=None):
+    def embed_sequence(self, image: torch.Tensor, tokens: torch.Tensor, ar: torch.Tensor | None = None,
+                       valid: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Image tokens followed by text tokens.
 
         image (B, 3, H, W) in [0, 1]; tokens (B, T) ids; ar, valid (B, T) (default:
@@ -142,7 +147,9 @@ class VLM(nn.Module):
         return (torch.cat([img, txt], 1), torch.cat([torch.zeros_like(ones, dtype=ar.dtype), ar], 1),
                 torch.cat([ones, valid], 1))
 
-    def forward(self, image, tokens, ar=None, valid=None, segment=None, text_pos=None):
+    def forward(self, image: torch.Tensor, tokens: torch.Tensor, ar: torch.Tensor | None = None,
+                valid: torch.Tensor | None = None, segment: torch.Tensor | None = None,
+                text_pos: torch.Tensor | None = None) -> torch.Tensor:
         """Stage-0 language model: logits (B, T, vocab) at the text positions.
 
         Packed batches (several questions about one image in one row) pass

@@ -1,7 +1,7 @@
 """The WidowX 250 S arm, built from primitive shapes with MjSpec.
 
 Numbers (offsets, joint axes and ranges, masses, servo gains) come from
-``shared/widowx250s.md`` (the Menagerie ``trossen_wx250s`` model). Every body
+``docs/widowx250s.md`` (the Menagerie ``trossen_wx250s`` model). Every body
 frame is unrotated at q = 0, where the arm points straight forward (+x) at
 shoulder height; the links are drawn as capsules/boxes/cylinders between the
 frame origins, so the kinematics are exact and only the looks are simplified.
@@ -33,7 +33,7 @@ from .textures import add_speckle_material
 
 MENAGERIE_ENV = "MENAGERIE_ROOT"  # optional path to a mujoco_menagerie checkout
 
-# body, parent, offset from parent, joint, axis, range, mass (kg)  -- widowx250s.md
+# body, parent, offset from parent, joint, axis, range, mass (kg)  -- docs/widowx250s.md
 LINKS = [
     ("base_link", None, (0, 0, 0), None, None, None, 0.539),
     ("shoulder_link", "base_link", (0, 0, 0.072), "waist", (0, 0, 1), (-3.14158, 3.14158), 0.481),
@@ -149,7 +149,7 @@ def _volume(geom) -> float:
 
 
 def _set_mass(body, mass: float) -> None:
-    """Split the link's mass (widowx250s.md) over its geoms by volume; MuJoCo
+    """Split the link's mass (docs/widowx250s.md) over its geoms by volume; MuJoCo
     then computes the inertia from the shapes."""
     geoms = list(body.geoms)
     volumes = np.array([_volume(g) for g in geoms])

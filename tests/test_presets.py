@@ -1,0 +1,100 @@
+"""The smoke switch and the presets (minimotovla/presets.py)."""
+import pytest
+
+from minimotovla import presets
+from minimotovla.presets import PRESET_ENV, PRESETS, SMOKE_ENV, check_preset, current_preset, is_smoke, pick
+
+TABLE = {"tiny": 1, "smoke": 10, "classroom": 100}
+
+
+@pytest.fixture(autouse=True)
+def clean_env(monkeypatch):
+    """Every test starts with neither variable set (the suite itself runs under MINIMOTOVLA_SMOKE=1)."""
+    monkeypatch.delenv(SMOKE_ENV, raising=False)
+    monkeypatch.delenv(PRESET_ENV, raising=False)
+
+
+def test_the_three_presets():
+    assert PRESETS == ("tiny", "smoke", "classroom")
+    assert (SMOKE_ENV, PRESET_ENV) == ("MINIMOTOVLA_SMOKE", "MINIMOTOVLA_PRESET")  # named in README and Makefile
+
+
+@pytest.mark.parametrize("value, expected", [
+    ("1", True), ("true", True), ("TRUE", True), ("yes", True), ("on", True), (" 1 ", True),
+    ("0", False), ("", False), ("false", False), ("no", False), ("off", False), ("2", False),
+])
+def test_is_smoke_values(monkeypatch, value, expected):
+    monkeypatch.setenv(SMOKE_ENV, value)
+    assert is_smoke() is expected
+
+
+def test_is_smoke_is_off_when_unset():
+    assert is_smoke() is False
+
+
+def test_current_preset_follows_the_smoke_switch(monkeypatch):
+    assert current_preset() == "classroom"
+    monkeypatch.setenv(SMOKE_ENV, "1")
+    assert current_preset() == "smoke"
+    monkeypatch.setenv(SMOKE_ENV, "0")
+    assert current_preset() == "classroom"
+
+
+@pytest.mark.parametrize("smoke", ["1", "0", None])
+@pytest.mark.parametrize("name", PRESETS)
+def test_an_explicit_preset_overrides_the_smoke_switch(monkeypatch, name, smoke):
+    if smoke is not None:
+        monkeypatch.setenv(SMOKE_ENV, smoke)
+    monkeypatch.setenv(PRESET_ENV, f" {name} ")
+    assert current_preset() == name
+
+
+def test_a_blank_explicit_preset_is_ignored(monkeypatch):
+    monkeypatch.setenv(PRESET_ENV, "  ")
+    monkeypatch.setenv(SMOKE_ENV, "1")
+    assert current_preset() == "smoke"
+
+
+def test_an_unknown_explicit_preset_is_a_clear_error(monkeypatch):
+    monkeypatch.setenv(PRESET_ENV, "huge")
+    with pytest.raises(ValueError, match=r"^unknown preset 'huge'; expected one of tiny, smoke, classroom$"):
+        current_preset()
+
+
+@pytest.mark.parametrize("name", PRESETS)
+def test_check_preset_returns_a_known_name(name):
+    assert check_preset(name) == name
+
+
+@pytest.mark.parametrize("bad", ["Tiny", "paper", "", "smoke "])
+def test_check_preset_error_message(bad):
+    with pytest.raises(ValueError) as info:
+        check_preset(bad)
+    assert str(info.value) == f"unknown preset {bad!r}; expected one of tiny, smoke, classroom"
+
+
+def test_pick_uses_the_given_or_the_current_preset(monkeypatch):
+    assert pick(TABLE, "tiny") == 1
+    assert pick(TABLE) == 100
+    monkeypatch.setenv(SMOKE_ENV, "1")
+    assert pick(TABLE) == 10
+    assert pick(TABLE, "classroom") == 100
+
+
+def test_pick_with_a_missing_preset(monkeypatch):
+    with pytest.raises(ValueError, match=r"^preset 'smoke' not defined here; available: tiny, classroom$"):
+        pick({"tiny": 1, "classroom": 100}, "smoke")
+    monkeypatch.setenv(SMOKE_ENV, "1")
+    with pytest.raises(ValueError, match=r"^preset 'smoke' not defined here; available: tiny$"):
+        pick({"tiny": 1})
+
+
+def test_pick_with_an_unknown_preset():
+    with pytest.raises(ValueError, match="unknown preset 'paper'"):
+        pick({**TABLE, "paper": 1000}, "paper")
+
+
+def test_the_package_exports_the_same_functions():
+    import minimotovla
+
+    assert minimotovla.current_preset is presets.current_preset and minimotovla.is_smoke is presets.is_smoke
