@@ -32,11 +32,15 @@ test: install lint browser  ## lint, then unit tests + every notebook, in the sm
 demo: install  ## the project's main job; prints where its outputs went
 	$(PY) -m minimotovla demo
 
-lab: install  ## JupyterLab on 127.0.0.1 (with its token)
-	$(PY) -m jupyter lab --ServerApp.ip=127.0.0.1 --notebook-dir=notebooks
+# JupyterLab refuses root (containers, many classroom machines) unless told --allow-root.
+LAB_UID ?= $(shell id -u)
+LAB_ROOT_FLAG := $(if $(filter 0,$(LAB_UID)),--allow-root)
 
-exercises: install  ## student copies of the notebooks (solutions replaced by stubs) in student/
-	$(PY) -m minimotovla exercises --out student
+lab: install  ## JupyterLab on 127.0.0.1 (with its token; --allow-root when run as root)
+	$(PY) -m jupyter lab --ServerApp.ip=127.0.0.1 --notebook-dir=notebooks $(LAB_ROOT_FLAG)
+
+exercises: install  ## student copies of the notebooks (solutions replaced by stubs) in student/ (never overwritten: FORCE=1 to redo)
+	$(PY) -m minimotovla exercises --out student $(if $(FORCE),--force)
 
 bench: install  ## speed figures (JSON + table)
 	$(PY) -m minimotovla bench

@@ -2,9 +2,12 @@
 
 Each command lives in its own module, which provides two functions:
 ``add_arguments(parser)`` and ``main(args) -> int``. A module is imported
-only when its command runs, so ``--help`` is instant. Bad input (a
-ValueError, KeyError or FileNotFoundError raised by a command) is printed as
-one ``error: ...`` line with exit status 2.
+only when its command runs, so ``--help`` is instant.
+
+Bad input gets one behaviour, here and only here: a usage error of argparse,
+or a ValueError (``utils.BadInput`` and every project error type subclass it),
+KeyError, FileNotFoundError or a permission / not-a-folder error raised by a
+command, is printed as one ``error: ...`` line on stderr with exit status 2.
 """
 from __future__ import annotations
 
@@ -36,9 +39,20 @@ def _load(module_name: str):
         raise
 
 
+BAD_INPUT = (ValueError, KeyError, FileNotFoundError, PermissionError, IsADirectoryError, NotADirectoryError,
+             FileExistsError)
+
+
+class Parser(argparse.ArgumentParser):
+    """argparse whose usage errors are one ``error:`` line and exit 2, like every other bad input."""
+
+    def error(self, message: str):
+        self.exit(2, f"error: {self.prog}: {message}  (see --help)\n")
+
+
 def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     """The parser; only ``command``'s module is imported to add its options."""
-    parser = argparse.ArgumentParser(prog="python -m minimotovla",
+    parser = Parser(prog="python -m minimotovla",
                                      description="minimotovla: MotoVLA, small and readable.")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, (module_name, help_text) in COMMANDS.items():
@@ -56,13 +70,15 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if not args.command:
         parser.print_help()
-        return 1
+        print(f"error: no COMMAND given; one of {', '.join(COMMANDS)}", file=sys.stderr)
+        return 2
     try:
         return int(_load(args._module).main(args) or 0)
-    except (ValueError, KeyError, FileNotFoundError) as exc:  # bad input: one clear line, no traceback
+    except BAD_INPUT as exc:  # bad input: one clear line, no traceback
         if os.environ.get(DEBUG_ENV):
             raise
         message = exc.args[0] if isinstance(exc, KeyError) and exc.args else exc
+        message = " ".join(str(message).split())  # one line, whatever the message held
         print(f"error: {message}  (set {DEBUG_ENV}=1 for the traceback)", file=sys.stderr)
         return 2
 

@@ -28,7 +28,10 @@ import torch
 
 from . import flow
 from .model import MotoVLA, io_shapes, model_config, parameter_table
-from .utils import atomic_write_text
+from .utils import BadInput, atomic_write_text, check_int, check_writable_file
+
+TIMED_PRESETS = ("tiny", "smoke", "classroom")  # the paper preset is counted, not timed (~13 GB)
+MAX_THREADS, MAX_REPEATS, MAX_BATCH = 256, 10_000, 512
 
 PROMPT = "put the red cube on the plate"
 RENDER_HW = (192, 192)  # image size handed to the model (resized inside to the ViT's input)
@@ -169,9 +172,21 @@ def add_arguments(parser) -> None:
     parser.add_argument("--json", default=None, help="also write the JSON here")
 
 
-def main(args) -> int:
+def check_args(args) -> None:
+    """Every bench setting, before any timing starts."""
     if args.preset == "paper":
-        raise SystemExit("error: the paper preset is counted, not timed (it needs ~13 GB); use classroom")
+        raise BadInput("the paper preset is counted, not timed (it needs ~13 GB); use classroom")
+    if args.preset not in TIMED_PRESETS:
+        raise BadInput(f"--preset must be one of {', '.join(TIMED_PRESETS)}, got {args.preset!r}")
+    check_int("--threads", args.threads, 1, MAX_THREADS)
+    check_int("--repeats", args.repeats, 1, MAX_REPEATS)
+    check_int("--batch", args.batch, 1, MAX_BATCH)
+    if args.json:
+        check_writable_file(args.json, "--json")
+
+
+def main(args) -> int:
+    check_args(args)
     r = run_bench(args.preset, args.threads, args.repeats, args.batch)
     print(format_table(r))
     print()

@@ -21,7 +21,7 @@ from pathlib import Path
 import torch
 
 from .presets import current_preset, pick
-from .utils import atomic_path, atomic_write_text, git_revision, outputs_root, set_seed
+from .utils import BadInput, atomic_path, atomic_write_text, check_int, check_writable_dir, git_revision, outputs_root, set_seed
 
 DEMO_SEED = 3000  # training seed of the demo; evaluation draws use DEMO_SEED + 100 and up
 
@@ -214,12 +214,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=DEMO_SEED, help=f"base seed (default {DEMO_SEED})")
 
 
+def check_args(args: argparse.Namespace, out: Path) -> None:
+    """Every demo setting before any step runs (``run`` checks --only the same way)."""
+    names = [name for name, _ in STEPS]
+    unknown = sorted(set(args.only or []) - set(names))
+    if unknown:
+        raise BadInput(f"unknown demo step(s) {unknown}; available: {', '.join(names)}")
+    check_int("--seed", args.seed, 0, 2**31 - 1000)
+    check_writable_dir(out, "--out")
+
+
 def main(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else outputs_root() / "demo"
-    try:
-        written = run(out, only=args.only, seed=args.seed)
-    except ValueError as exc:
-        raise SystemExit(f"error: {exc}") from exc
+    check_args(args, out)
+    written = run(out, only=args.only, seed=args.seed)
     print(f"\ndemo outputs are in {out.resolve()}:")
     for p in written:
         print(f"  {p}")

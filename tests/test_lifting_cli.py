@@ -73,12 +73,10 @@ def test_changed_or_corrupt_sources_are_not_served_from_the_cache(tmp_path):
     assert "corrupt or truncated" in reasons["ep_00001.npz"] and not (out / "ep_00001.npz").exists()
 
 
-def test_cli_bad_input_gives_a_clear_message(tmp_path):
-    import pytest
-
+def test_cli_bad_input_gives_a_clear_message(tmp_path, capsys):
     from minimotovla.__main__ import main
 
-    with pytest.raises(SystemExit, match="n_points >= 1"):
-        main(["lift", "--src", str(tmp_path), "--out", str(tmp_path / "o"), "--n-points", "0"])
-    with pytest.raises(SystemExit, match="dataset directory not found"):
-        main(["lift", "--src", str(tmp_path / "nope"), "--out", str(tmp_path / "o")])
+    assert main(["lift", "--src", str(tmp_path / "s"), "--out", str(tmp_path / "o"), "--n-points", "0"]) == 2
+    assert "--n-points must be an integer in 1..10,000" in capsys.readouterr().err
+    assert main(["lift", "--src", str(tmp_path / "nope"), "--out", str(tmp_path / "o")]) == 2
+    assert "dataset directory not found" in capsys.readouterr().err

@@ -142,4 +142,4 @@ def test_cli_refuses_stages_not_built_yet(capsys):
     from minimotovla.__main__ import main
 
     assert main(["train", "--stage", "2", "--preset", "tiny"]) == 2
-    assert "not implemented" in capsys.readouterr().out
+    assert "not implemented" in capsys.readouterr().err

@@ -216,9 +216,9 @@ def test_bad_paths_give_clear_errors(toy_tree, tmp_path, capsys):
         open_path(tmp_path / "empty")
     with pytest.raises(ViewerError, match="no model 'gpt'"):
         open_path(toy_tree / "results").recording(group="gpt")
-    args = type("A", (), {"path": str(tmp_path / "nope"), "host": "127.0.0.1", "port": 0, "episode": None,
-                          "model": None, "export": None})
-    assert main(args) == 2 and "path not found" in capsys.readouterr().err
+    from minimotovla.__main__ import main as cli
+
+    assert cli(["view", str(tmp_path / "nope")]) == 2 and "path not found" in capsys.readouterr().err
 
 
 # ------------------------------------------------------------------ live server

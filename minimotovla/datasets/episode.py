@@ -40,7 +40,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..utils import atomic_write_text, load_npz, save_npz
+from ..utils import BadInput, atomic_write_text, load_npz, read_json, safe_child, save_npz
 
 EMBODIMENTS = ("robot", "human")
 FORMAT_VERSION = 1
@@ -164,7 +164,16 @@ def load_episode(path: str | Path) -> Episode:
                if f.name not in data and f.name not in meta and f.name not in _OPTIONAL_ARRAYS]
     if missing:
         raise EpisodeError(f"episode file {path} lacks fields {missing}")
-    return Episode(**data, **meta).validate()
+    known = {f.name for f in fields(Episode)}
+    unknown = sorted((set(data) | set(meta)) - known) + sorted(set(data) & set(meta))
+    if unknown:
+        raise EpisodeError(f"episode file {path} has unexpected or duplicated fields {unknown}")
+    try:
+        return Episode(**data, **meta).validate()
+    except EpisodeError as exc:
+        raise EpisodeError(f"episode file {path}: {exc}") from exc
+    except (TypeError, ValueError, AttributeError, IndexError) as exc:  # wrong types inside the file
+        raise EpisodeError(f"episode file {path} holds a field of the wrong type ({exc})") from exc
 
 
 # ----------------------------------------------------------------- manifests
@@ -181,13 +190,28 @@ def write_manifest(folder: str | Path, rows: list[dict]) -> Path:
 
 
 def read_manifest(folder: str | Path) -> list[dict]:
-    """Rows of ``folder/manifest.json``; clear errors for a missing folder or file."""
+    """Rows of ``folder/manifest.json``, checked: every row a JSON object whose ``file`` is a
+    plain name inside ``folder`` (no absolute path, ``..`` or symlink out), no file twice.
+    Clear EpisodeErrors for a missing folder or file and for any bad row."""
     folder = Path(folder)
     if not folder.is_dir():
         raise EpisodeError(f"dataset directory not found: {folder} (run `python -m minimotovla generate`)")
     if not (folder / MANIFEST).is_file():
         raise EpisodeError(f"no {MANIFEST} in {folder}: not a dataset, or generation did not finish")
-    try:
-        return json.loads((folder / MANIFEST).read_text())["episodes"]
-    except (json.JSONDecodeError, KeyError) as exc:
-        raise EpisodeError(f"{folder / MANIFEST} is corrupt ({exc})") from exc
+    path = folder / MANIFEST
+    data = read_json(path, EpisodeError, "manifest")
+    rows = data.get("episodes") if isinstance(data, dict) else None
+    if not isinstance(rows, list):
+        raise EpisodeError(f"{path} is corrupt (no list of \"episodes\")")
+    seen = set()
+    for i, row in enumerate(rows):
+        if not isinstance(row, dict) or "file" not in row:
+            raise EpisodeError(f"{path} is corrupt (row {i} is not an object with a \"file\")")
+        try:
+            safe_child(folder, row["file"], f"{path} row {i}: file")
+        except BadInput as exc:
+            raise EpisodeError(str(exc)) from exc
+        if row["file"] in seen:
+            raise EpisodeError(f"{path} lists {row['file']!r} twice")
+        seen.add(row["file"])
+    return rows

@@ -49,4 +49,25 @@ def load_predictions(path) -> dict:
     out["model"] = str(meta.get("model", ""))
     if "pred_points" not in out and "pred_q" not in out:
         raise ResultsError(f"predictions file {path} holds neither pred_points nor pred_q")
+    _check_predictions(path, out)
     return out
+
+
+def _check_predictions(path, out: dict) -> None:
+    """Shapes (S, c, n, 3) / (S, c, 7) / (S,), numeric and finite; else ResultsError naming the file."""
+    extra = sorted(set(out) - {"steps", "pred_points", "pred_q", "model"})
+    if extra or "steps" not in out:
+        raise ResultsError(f"predictions file {path} has unexpected fields {extra} or no steps")
+    S = len(out["steps"]) if np.ndim(out["steps"]) == 1 else None
+    rules = {"pred_points": (4, 3), "pred_q": (3, 7)}
+    for name, (ndim, last) in rules.items():
+        a = out.get(name)
+        if a is None:
+            continue
+        if a.dtype.kind not in "fiu" or a.ndim != ndim or a.shape[-1] != last or len(a) != S:
+            raise ResultsError(f"predictions file {path}: {name} has shape {a.shape} {a.dtype}, expected "
+                               f"{ndim} axes ending in {last} with one row per step (S={S})")
+        if not np.all(np.isfinite(a)):
+            raise ResultsError(f"predictions file {path}: {name} contains NaN or inf")
+    if out["steps"].dtype.kind not in "iu":
+        raise ResultsError(f"predictions file {path}: steps must be integers, got {out['steps'].dtype}")

@@ -19,6 +19,7 @@ From Python: :func:`lift_dataset` (folder -> folder) and :func:`ensure_lifted`
 from __future__ import annotations
 
 import json
+import sys
 import time
 from pathlib import Path
 
@@ -26,13 +27,31 @@ import numpy as np
 
 from ..datasets.episode import EpisodeError, load_episode, read_manifest, write_manifest
 from ..datasets.pointcloud import PointCloudError, load_pointcloud, save_pointcloud
-from ..presets import current_preset
-from ..utils import atomic_write_text, git_revision, outputs_root
+from ..presets import check_preset, current_preset
+from ..utils import (
+    BadInput,
+    atomic_write_text,
+    check_float,
+    check_int,
+    check_memory,
+    check_separate,
+    check_writable_dir,
+    git_revision,
+    outputs_root,
+    read_json,
+    safe_child,
+)
+from .config import MAX_POINTS
 from .metrics import lift_with_truth, summarize
 from .pipeline import ALIGNMENTS, DEPTH_SOURCES, MASK_SOURCES, SAMPLINGS, LiftConfig, LiftingError
 
 DATASETS = ("labeled", "unlabeled", "human")
 REPORT = "report.json"
+# Memory estimate of one lifting run: every kept cloud stays in memory for the report, and each
+# point of each frame holds points, ground truth, 2D tracks, their truth, validity and float64
+# intermediates of tracking and lifting (~40 float32/int32 values); plus one episode being lifted.
+BYTES_PER_POINT_FRAME = 160
+DEFAULT_T = 100  # frames assumed for a manifest row that does not say its T
 
 
 def _source_stamp(path: Path) -> list:
@@ -57,12 +76,34 @@ def _cached(path: Path, cfg: LiftConfig, stamp: list):
 
 
 def _old_report(out_dir: Path, cfg: LiftConfig) -> dict:
-    """The report of a previous run with the same settings, or {}."""
+    """The report of a previous run with the same settings, or {}. The report is this
+    command's own cache: a damaged one is ignored (and rebuilt) with a note."""
+    if not (out_dir / REPORT).is_file():
+        return {}
     try:
-        old = json.loads((out_dir / REPORT).read_text())
-    except (OSError, json.JSONDecodeError):
+        old = read_json(out_dir / REPORT, BadInput, "report")
+        if not isinstance(old, dict) or not all(isinstance(d, dict) and isinstance(d.get("file"), str)
+                                                and isinstance(d.get("reason"), str) for d in old.get("dropped", [])):
+            raise BadInput(f"report file {out_dir / REPORT} has an unexpected layout")
+    except BadInput as exc:
+        print(f"note: {exc}; it is rebuilt", file=sys.stderr)
         return {}
     return old if old.get("config") == cfg.to_dict() else {}
+
+
+def _is_our_cloud(path: Path) -> bool:
+    """True if ``path`` is a point cloud that lifting wrote (the only kind of file it deletes)."""
+    try:
+        return "source_stamp" in load_pointcloud(path).extra
+    except PointCloudError:
+        return False
+
+
+def check_lift_memory(rows: list, cfg: LiftConfig) -> None:
+    """Refuse a run whose estimated working set is above the memory budget (utils.check_memory)."""
+    frames = [r.get("T") if isinstance(r.get("T"), int) and r.get("T") > 0 else DEFAULT_T for r in rows]
+    estimate = (sum(frames) + max(frames, default=0)) * cfg.n_points * BYTES_PER_POINT_FRAME
+    check_memory(f"lifting {len(rows)} episodes ({sum(frames)} frames) x {cfg.n_points} points", estimate)
 
 
 def _lift_one(src_dir: Path, row: dict, cfg: LiftConfig):
@@ -90,12 +131,15 @@ def lift_dataset(src_dir, out_dir, cfg: LiftConfig | None = None, force: bool = 
 
     cfg = (cfg or LiftConfig()).validate()
     src_dir, out_dir = Path(src_dir), Path(out_dir)
-    rows = read_manifest(src_dir)
+    check_separate(src_dir, out_dir, "source folder", "output folder")
+    check_writable_dir(out_dir)
+    rows = read_manifest(src_dir)  # every row's file is checked to stay inside src_dir
+    check_lift_memory(rows, cfg)
+    outs = [safe_child(out_dir, row["file"]) for row in rows]  # ... and inside out_dir
     old = {} if force else _old_report(out_dir, cfg)
     drops = {(d["file"], tuple(d.get("source_stamp", ()))): d["reason"] for d in old.get("dropped", [])}
     kept, dropped, clouds, frames, seconds = [], [], [], 0, 0.0
-    for row in tqdm(rows, desc=f"lift {src_dir.name}", disable=not progress, leave=False):
-        out = out_dir / row["file"]
+    for row, out in tqdm(list(zip(rows, outs)), desc=f"lift {src_dir.name}", disable=not progress, leave=False):
         stamp = _source_stamp(src_dir / row["file"])
         pc = None if force else _cached(out, cfg, stamp)
         reason = drops.get((row["file"], tuple(stamp))) if pc is None else None
@@ -106,7 +150,8 @@ def lift_dataset(src_dir, out_dir, cfg: LiftConfig | None = None, force: bool = 
             if pc is not None:
                 save_pointcloud(pc, out)
         if pc is None:
-            out.unlink(missing_ok=True)  # a stale cloud from other settings must not look kept
+            if _is_our_cloud(out):
+                out.unlink()  # a stale cloud (ours) from other settings must not look kept
             dropped.append({"file": row["file"], "reason": reason, "source_stamp": stamp})
             continue
         clouds.append(pc)
@@ -184,18 +229,33 @@ def format_report(name: str, r: dict) -> str:
             f"{f(e3.get('median')):>7} {f(e3.get('p90')):>7} {f(r['throughput']['frames_per_second']):>8}")
 
 
+def check_args(args) -> None:
+    """Every lift setting, before any work: bounded counts, finite numbers, --src/--out together."""
+    check_int("--n-points", args.n_points, 1, MAX_POINTS)
+    check_float("--fb-threshold", args.fb_threshold, 0, 1000, allow_inf=True)
+    check_int("--seed", args.seed, 0, 2**32 - 1)
+    if args.src and not args.out:
+        raise BadInput("--src needs --out")
+    if args.out and not args.src:
+        raise BadInput("--out needs --src (without --src, clouds go to the outputs folder)")
+    if args.src:
+        check_separate(args.src, args.out)
+        check_writable_dir(args.out, "--out")
+    if args.preset is not None:
+        check_preset(args.preset)
+
+
 def main(args) -> int:
+    check_args(args)
     try:
         return _run(args)
     except (LiftingError, EpisodeError) as exc:  # bad settings or a bad dataset folder: a clear message
-        raise SystemExit(f"error: {exc}") from exc
+        raise BadInput(str(exc)) from exc
 
 
 def _run(args) -> int:
     cfg = _config(args)
     if args.src:
-        if not args.out:
-            raise SystemExit("error: --src needs --out")
         jobs = [(Path(args.src).name, Path(args.src), Path(args.out))]
     else:
         from ..sim.generate import ensure_datasets

@@ -7,6 +7,7 @@ SAMPLINGS = ("mask", "grid")
 MASK_SOURCES = ("render", "color")
 DEPTH_SOURCES = ("metric", "mono")
 ALIGNMENTS = ("points", "table", "none")
+MAX_POINTS = 10_000  # points per cloud: 50x the paper's 200 (and the memory estimate of lifting/cli.py still applies)
 
 
 class LiftingError(ValueError):
@@ -21,8 +22,8 @@ class LiftConfig:
     depth_source: str = "metric"     # "metric": rendered z-depth; "mono": affine-ambiguous estimate (for MoGe), aligned
     align: str = "points"            # mono only: "points" (least squares on a few metric pixels), "table" (plane), "none"
     n_align_points: int = 10         # "points" alignment: number of pixels of the query frame whose metric depth is known
-    lk_window: int = 9               # Lucas-Kanade window side in pixels (DESIGN.md measurement: 9x9)
-    lk_levels: int = 2               # pyramid levels above full resolution (DESIGN.md: 2)
+    lk_window: int = 9               # Lucas-Kanade window side in pixels (measured choice, docs/toy-world.md: 9x9)
+    lk_levels: int = 2               # pyramid levels above full resolution (docs/toy-world.md: 2)
     fb_threshold: float = 0.5        # px; a forward-backward error above this ends the track (inf disables the check)
     min_valid_fraction: float = 0.1  # drop an episode whose mean valid fraction (frames other than t) is below this
     query_draws: int = 10            # draws of t until the mask at t holds >= n_points pixels; else the episode is dropped
@@ -38,6 +39,8 @@ class LiftConfig:
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
                 raise LiftingError(f"LiftConfig.{name} must be one of {allowed}, got {getattr(self, name)!r}")
+        if not 1 <= self.n_points <= MAX_POINTS:
+            raise LiftingError(f"n_points must be in 1..{MAX_POINTS:,} (LiftConfig.n_points), got {self.n_points}")
         if self.n_points < 1 or self.n_align_points < 2 or self.query_draws < 1:
             raise LiftingError(f"LiftConfig needs n_points >= 1, n_align_points >= 2 and query_draws >= 1, got "
                                f"{self.n_points}, {self.n_align_points}, {self.query_draws}")

@@ -14,8 +14,8 @@
 them. For every task the generator tries seeds until ``n`` runs succeeded or
 ``2 n + 2`` were tried.
 
-Image size: 160 x 160 in the classroom preset. DESIGN.md section 2 measured
-LK tracking at 0.8 px / 4.9 mm (128 px) and 0.5 px / 2.0 mm (224 px); the
+Image size: 160 x 160 in the classroom preset. docs/toy-world.md quotes LK
+tracking measured at 0.8 px / 4.9 mm (128 px) and 0.5 px / 2.0 mm (224 px); the
 videos are rendered larger than the model's input (which downsamples), and
 160 px keeps a classroom episode near 2 MB on disk (depth is most of it)
 and its generation under 5 minutes on two cores.
@@ -44,10 +44,11 @@ import numpy as np
 
 from ..datasets.episode import MANIFEST, save_episode
 from ..presets import check_preset, current_preset, pick
-from ..utils import atomic_write_text, outputs_root
+from ..utils import BadInput, atomic_write_text, check_int, check_writable_dir, outputs_root, read_json, safe_child
 from .tasks import DATASETS, TASKS, get_task, tasks_for
 
 DEFAULT_WORKERS = min(2, os.cpu_count() or 1)  # parallel generation processes (the classroom laptop has 2 cores)
+MAX_WORKERS = 64
 SEED_BASE = {"labeled": 0, "unlabeled": 100_000, "human": 200_000}  # + 1000 * task index + attempt
 
 
@@ -152,15 +153,26 @@ def _load_state(folder: Path, cfg_json: dict, force: bool) -> list[dict]:
     path = folder / MANIFEST
     if force or not path.is_file():
         return []
-    try:
-        data = json.loads(path.read_text())
-        old = data.get("config", {})
-    except json.JSONDecodeError:
+    try:  # the manifest is this command's own cache: a damaged one is rebuilt, with a note
+        data = read_json(path, BadInput, "manifest")
+        old = data.get("config", {}) if isinstance(data, dict) else None
+        rows = data.get("episodes", []) + data.get("failed", []) if isinstance(old, dict) else None
+        if rows is None or not all(_row_ok(folder, r) for r in rows):
+            raise BadInput(f"manifest {path} has an unexpected layout")
+    except (BadInput, TypeError) as exc:
+        print(f"note: {exc}; the dataset is regenerated")
         return []
     if any(old.get(k) != cfg_json[k] for k in ("image_size", "max_steps", "embodiment", "world")):
         return []
-    rows = data.get("episodes", []) + data.get("failed", [])
     return [r for r in rows if (folder / r["file"]).is_file()]
+
+
+def _row_ok(folder: Path, row) -> bool:
+    """A manifest row as this module writes it, whose file stays inside ``folder``."""
+    if not isinstance(row, dict) or not {"file", "task", "seed", "success"} <= set(row):
+        return False
+    safe_child(folder, row["file"], "manifest file")  # BadInput if it leads outside the folder
+    return isinstance(row["seed"], int) and isinstance(row["success"], bool) and isinstance(row["task"], str)
 
 
 def _write_manifest(folder: Path, rows: list[dict], cfg_json: dict) -> None:
@@ -276,8 +288,22 @@ def summary(folder: Path, datasets) -> str:
     return "\n".join(lines)
 
 
-def main(args) -> int:
+def check_args(args) -> list[str]:
+    """Every generate setting before any work; returns the dataset names."""
+    preset = check_preset(args.preset or current_preset())
     datasets = [d.strip() for d in args.datasets.split(",") if d.strip()]
+    unknown = sorted(set(datasets) - set(DATASETS))
+    if not datasets or unknown:
+        raise BadInput(f"--datasets must be a comma-separated subset of {','.join(DATASETS)}, got {args.datasets!r}")
+    if len(set(datasets)) != len(datasets):
+        raise BadInput(f"--datasets names a dataset twice: {args.datasets!r}")
+    check_int("--workers", args.workers, 1, MAX_WORKERS)
+    check_writable_dir(dataset_dir(preset, args.out), "--out" if args.out else "outputs folder")
+    return datasets
+
+
+def main(args) -> int:
+    datasets = check_args(args)
     t0 = time.perf_counter()
     out = ensure_datasets(args.preset, args.out, datasets, force=args.force, workers=args.workers, show_progress=True)
     seconds = time.perf_counter() - t0

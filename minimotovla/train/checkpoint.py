@@ -15,10 +15,10 @@ from pathlib import Path
 
 import torch
 
-from ..model import VLM, ModelConfig, MotoVLA
+from ..model import VLM, ModelConfig, MotoVLA, model_config
 from ..model.tokenizer import Tokenizer
 from ..presets import current_preset
-from ..utils import atomic_path, git_revision, outputs_root
+from ..utils import BadInput, atomic_path, git_revision, outputs_root
 
 CHECKPOINT_KEYS = ("stage", "model", "config", "tokenizer", "git_revision")
 
@@ -44,19 +44,66 @@ def load_checkpoint(path) -> dict:
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # noqa: BLE001 -- any unpickling failure means a corrupt file
-        raise ValueError(f"checkpoint {path} is corrupt or not a minimotovla checkpoint: {exc}") from exc
+        raise BadInput(f"checkpoint {path} is corrupt or not a minimotovla checkpoint: {exc}") from exc
+    if not isinstance(ckpt, dict):
+        raise BadInput(f"checkpoint {path} is not a minimotovla checkpoint (holds a {type(ckpt).__name__})")
     missing = [k for k in CHECKPOINT_KEYS if k not in ckpt]
     if missing:
-        raise ValueError(f"checkpoint {path} lacks {missing}")
+        raise BadInput(f"checkpoint {path} lacks {missing}")
+    weights = ckpt["model"]
+    if not isinstance(weights, dict) or not all(isinstance(v, torch.Tensor) for v in weights.values()):
+        raise BadInput(f"checkpoint {path}: 'model' is not a state dict of tensors")
+    bad = [k for k, v in weights.items() if v.is_floating_point() and not torch.isfinite(v).all()]
+    if bad:
+        raise BadInput(f"checkpoint {path}: weights {bad[:3]} hold NaN or inf")
+    if not isinstance(ckpt["config"], dict) or not isinstance(ckpt["tokenizer"], dict):
+        raise BadInput(f"checkpoint {path}: 'config' and 'tokenizer' must be dicts")
     return ckpt
 
 
+def _flat(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        out.update(_flat(v, f"{prefix}{k}.") if isinstance(v, dict) else {f"{prefix}{k}": v})
+    return out
+
+
+def config_differences(saved: dict, expected: dict) -> list[str]:
+    """``"name: saved X, expected Y"`` for every setting that differs between two config dicts."""
+    a, b = _flat(saved), _flat(expected)
+    return [f"{k}: checkpoint {a.get(k, '-')!r}, expected {b.get(k, '-')!r}"
+            for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)]
+
+
+def _load_weights(module: torch.nn.Module, weights: dict, path) -> None:
+    """``load_state_dict`` with a message naming the differing parameters instead of a raw RuntimeError."""
+    own = module.state_dict()
+    missing, extra = sorted(set(own) - set(weights)), sorted(set(weights) - set(own))
+    shapes = [f"{k} {tuple(weights[k].shape)} vs {tuple(own[k].shape)}" for k in own
+              if k in weights and weights[k].shape != own[k].shape]
+    if missing or extra or shapes:
+        raise BadInput(f"checkpoint {path} does not fit this model: missing {missing[:3]}, unexpected {extra[:3]}, "
+                       f"shapes (checkpoint vs model) {shapes[:3]}")
+    module.load_state_dict(weights)
+
+
 def load_stage0(path=None, preset: str | None = None):
-    """(VLM with the stage-0 weights, Tokenizer, ModelConfig, checkpoint dict)."""
-    ckpt = load_checkpoint(path or checkpoint_path(preset or current_preset(), 0))
-    cfg, tok = ModelConfig.from_dict(ckpt["config"]), Tokenizer.from_dict(ckpt["tokenizer"])
+    """(VLM with the stage-0 weights, Tokenizer, ModelConfig, checkpoint dict). With ``preset``,
+    a checkpoint of another preset or config is refused with the settings that differ."""
+    path = path or checkpoint_path(preset or current_preset(), 0)
+    ckpt = load_checkpoint(path)
+    if ckpt["stage"] != 0:
+        raise BadInput(f"checkpoint {path} is from stage {ckpt['stage']}, not stage 0")
+    try:
+        cfg, tok = ModelConfig.from_dict(ckpt["config"]), Tokenizer.from_dict(ckpt["tokenizer"])
+    except (TypeError, KeyError, ValueError, AttributeError) as exc:
+        raise BadInput(f"checkpoint {path} has a damaged config or vocabulary ({exc})") from exc
+    if preset is not None:
+        diff = config_differences(ckpt["config"], model_config(preset, vocab_size=len(tok)).to_dict())
+        if diff:
+            raise BadInput(f"checkpoint {path} is not a {preset!r} stage-0 model; settings differ: " + "; ".join(diff[:5]))
     vlm = VLM(cfg.vlm)
-    vlm.load_state_dict(ckpt["model"])
+    _load_weights(vlm, ckpt["model"], path)
     return vlm, tok, cfg, ckpt
 
 

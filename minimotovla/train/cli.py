@@ -8,12 +8,18 @@ as further entries of ``STAGES``. Checkpoints: ``train/checkpoint.py``.
 from __future__ import annotations
 
 import numpy as np
-import torch
 
-from .stage0 import train_stage0
+from ..presets import check_preset, current_preset
+from ..utils import BadInput, check_float, check_int, check_writable_dir, get_device, outputs_root
+
+MAX_STEPS = 1_000_000  # optimiser steps (the classroom preset uses a few thousand)
+MAX_BATCH = 512        # images per batch (the classroom stage 0 uses 8, each with 8 questions)
+MAX_THREADS = 256
 
 
 def _main_stage0(args) -> int:
+    from .stage0 import train_stage0
+
     out = train_stage0(args.preset, args.steps, args.batch, args.lr, args.seed, args.device,
                        progress=not args.no_progress)
     m, s = out["metrics"], out["settings"]
@@ -45,10 +51,29 @@ def add_arguments(parser) -> None:
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
-def main(args) -> int:
-    if args.threads:
-        torch.set_num_threads(args.threads)
+def check_args(args) -> None:
+    """Every setting before any work (so a bad one never replaces a good checkpoint)."""
     if args.stage not in STAGES:
-        print(f"error: stage {args.stage} is not implemented in this version (only: {sorted(STAGES)})")
-        return 2
+        raise BadInput(f"--stage {args.stage} is not implemented in this version (only: {sorted(STAGES)})")
+    args.preset = check_preset(args.preset or current_preset())
+    if args.steps is not None:
+        check_int("--steps", args.steps, 1, MAX_STEPS)
+    if args.batch is not None:
+        check_int("--batch", args.batch, 1, MAX_BATCH)
+    if args.lr is not None:
+        check_float("--lr", args.lr, 0, 1)
+    check_int("--seed", args.seed, 0, 2**32 - 1)
+    if args.threads is not None:
+        check_int("--threads", args.threads, 1, MAX_THREADS)
+    check_writable_dir(outputs_root() / "checkpoints" / args.preset, "checkpoint folder")
+    if args.device not in (None, "", "cpu"):
+        get_device(args.device)  # a device that does not exist is refused here, not mid-run
+
+
+def main(args) -> int:
+    check_args(args)
+    if args.threads:
+        import torch
+
+        torch.set_num_threads(args.threads)
     return STAGES[args.stage](args)

@@ -24,6 +24,7 @@ import numpy as np
 from ..datasets.episode import load_episode
 from ..datasets.pointcloud import PointCloudError, load_pointcloud
 from ..datasets.results import PRED_SUFFIX, load_predictions
+from ..utils import BadInput, safe_child
 from .meshes import ViewerError
 from .recording import Recording
 
@@ -125,16 +126,14 @@ def _add_predictions(rec: Recording, entry: Entry, group: str) -> None:
 
 
 def _source_episode(pc_path: Path) -> Path | None:
-    """The episode a lifted cloud came from: ``extra["episode_path"]``, else the
-    ``datasets/`` twin of its ``lifted/<preset>/<dataset>/<variant>/`` folder."""
+    """The episode a lifted cloud came from: the ``datasets/`` twin of its
+    ``lifted/<preset>/<dataset>/<variant>/`` folder. (The absolute ``extra["episode_path"]``
+    that ``lift`` records is not followed: no path read from a file's content is trusted.)"""
     try:
         pc = load_pointcloud(pc_path)
-    except PointCloudError:
+        name = safe_child(pc_path.parent, pc.episode or pc_path.name, "episode name").name
+    except (PointCloudError, BadInput):
         return None
-    given = pc.extra.get("episode_path") if isinstance(pc.extra, dict) else None
-    if given and Path(given).is_file():
-        return Path(given)
-    name = pc.episode or pc_path.name
     parts = pc_path.resolve().parent.parts
     for i in range(len(parts) - 1, -1, -1):
         if parts[i] == "lifted":

@@ -28,14 +28,14 @@ Quick use::
 """
 from __future__ import annotations
 
+import ipaddress
 import signal
 import socket
 import threading
 from pathlib import Path
 
-from ..datasets.episode import EpisodeError
-from ..datasets.pointcloud import PointCloudError
 from ..datasets.results import ResultsError, load_predictions, save_predictions  # noqa: F401 (public API)
+from ..utils import check_writable_file
 from .files import Catalog, open_path
 from .meshes import ViewerError
 from .recording import COLORS, Layer, Recording  # noqa: F401 (public API)
@@ -44,13 +44,24 @@ from .scene import SceneView, quiet
 SPEEDS = ("0.25x", "0.5x", "1x", "2x", "4x")
 
 
+def check_host(host: str) -> str:
+    """``host`` if it is an IP address or ``localhost`` (no name lookup, so a bad one cannot hang)."""
+    if host == "localhost":
+        return host
+    try:
+        ipaddress.ip_address(host)
+    except ValueError:
+        raise ViewerError(f"--host must be an IP address (127.0.0.1, ::1, 0.0.0.0) or localhost, got {host!r}") from None
+    return host
+
+
 def check_port(host: str, port: int) -> None:
     """Raise a clear ViewerError if ``port`` cannot be bound on ``host`` (0: any free port)."""
-    if not 0 <= int(port) <= 65535:
+    check_host(host)
+    if isinstance(port, bool) or not isinstance(port, int) or not 0 <= port <= 65535:
         raise ViewerError(f"--port must be in 0..65535 (0: a free port), got {port}")
-    if port == 0:
-        return
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    with socket.socket(family, socket.SOCK_STREAM) as s:  # port 0 too: is the address ours?
         try:
             s.bind((host, int(port)))
         except OSError as exc:
@@ -258,20 +269,19 @@ def add_arguments(parser) -> None:
 
 
 def main(args) -> int:
-    import sys
+    """Bad input (ViewerError, EpisodeError, ... all ValueErrors) is reported by ``__main__``."""
+    if args.export:
+        check_writable_file(args.export, "--export")
+    else:
+        check_port(args.host, args.port)  # before loading anything
+    cat = open_path(args.path)
+    if args.export:
+        from .export import save_html
 
-    try:
-        cat = open_path(args.path)
-        if args.export:
-            from .export import save_html
-
-            out = save_html(cat.recording(args.episode, args.model), args.export)
-            print(f"wrote {out} ({out.stat().st_size / 1e6:.2f} MB)")
-            return 0
-        viewer = ViewerServer(cat, host=args.host, port=args.port, episode=args.episode, group=args.model)
-    except (ViewerError, EpisodeError, PointCloudError, ResultsError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+        out = save_html(cat.recording(args.episode, args.model), args.export)
+        print(f"wrote {out} ({out.stat().st_size / 1e6:.2f} MB)")
+        return 0
+    viewer = ViewerServer(cat, host=args.host, port=args.port, episode=args.episode, group=args.model)
     if args.host not in ("127.0.0.1", "localhost", "::1"):
         print(f"note: bound to {args.host}: anyone on your network can open the viewer")
     print(f"minimotovla viewer ({cat.kind}: {cat.root}) at {viewer.url}  (Ctrl-C to stop)")
