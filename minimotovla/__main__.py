@@ -23,6 +23,7 @@ COMMANDS = {
     "demo": ("minimotovla.demo", "run the project's main job and say where its outputs went"),
     "generate": ("minimotovla.sim.generate", "generate the labeled robot, unlabeled robot and human datasets"),
     "lift": ("minimotovla.lifting.cli", "turn episodes into dynamic point clouds"),
+    "data-report": ("minimotovla.data_report", "how many stage-1/2 samples the datasets give, valid point-steps, hand share"),
     "view": ("minimotovla.viewer.server", "open an episode / lifted dataset / result folder in the 3D viewer"),
     "train": ("minimotovla.train.cli", "train a stage (0: VLM pretraining, 1: dynamics, 2: actions)"),
     "bench": ("minimotovla.bench", "speed figures: parameters, sampling latency, throughput"),

@@ -149,9 +149,9 @@ def _film_strips(png: Path, episodes, n_frames: int = 6) -> None:
 def step_lift(ctx: DemoContext) -> list[Path]:
     """Lift every dataset to dynamic point clouds (cached); report the errors against ground truth."""
     from .lifting.cli import REPORT, ensure_lifted, format_report
-    from .lifting.pipeline import LiftConfig
+    from .lifting.config import preset_config
 
-    cfg, rows = LiftConfig(), {}
+    cfg, rows = preset_config(ctx.preset), {}
     print(f"  {'dataset':<10} {'kept':>9} {'IoU':>6} {'valid':>6} {'2D med':>6} {'2D p90':>6}"
           f" {'3D med':>7} {'3D p90':>7} {'frames/s':>8}   (px, mm)")
     for name in ("labeled", "unlabeled", "human"):
@@ -168,11 +168,11 @@ def step_lift(ctx: DemoContext) -> list[Path]:
 def step_viewer(ctx: DemoContext) -> list[Path]:
     """A static, self-contained 3D scene of one lifted robot episode (open it in a browser)."""
     from .lifting.cli import ensure_lifted
-    from .lifting.pipeline import LiftConfig
+    from .lifting.config import preset_config
     from .viewer.export import save_html
     from .viewer.server import open_path
 
-    folder = ensure_lifted(ctx.preset, "labeled", LiftConfig())
+    folder = ensure_lifted(ctx.preset, "labeled", preset_config(ctx.preset))
     html = save_html(open_path(folder).recording(), ctx.out / "viewer_episode.html")
     print(f"  3D scene: {html} ({html.stat().st_size / 1e6:.1f} MB)")
     return [html]

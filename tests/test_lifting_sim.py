@@ -50,7 +50,9 @@ def test_lift_real_episode(episodes, emb):
     t = pc.query_frame
     assert pc.points.shape == (ep.T, 100, 3) and pc.valid[t].all() and pc.embodiment == emb
     np.testing.assert_allclose(pc.points[t], pc.points_gt[t], atol=1e-5)  # metric depth: exact at t
-    assert summarize([pc])["valid_fraction"] > 0 and 0.3 < pc.extra["mask_iou_mean"] <= 1
+    # the colour detector finds skin, forearm included, while the human mask is the hand only (palm and
+    # fingers, about half the skin pixels): its IoU against the hand mask is lower for the human
+    assert summarize([pc])["valid_fraction"] > 0 and (0.3 if emb == "robot" else 0.2) < pc.extra["mask_iou_mean"] <= 1
     for align in ("points", "table"):
         mono = lift_with_truth(ep, LiftConfig(n_points=100, depth_source="mono", align=align))
         np.testing.assert_allclose(mono.extra["align_a"], mono.extra["exact_a"], rtol=0.05)

@@ -76,7 +76,8 @@ def test_hand_compiles_with_textured_visual_bodies():
     spec = _small_scene()
     bodies = hand_lib.add_hand(spec, "hand")
     model = spec.compile()
-    expected = ["hand", "hand_forearm"] + [f"hand_{f}_{k}" for f in hand_lib.FINGERS for k in (1, 2)]
+    expected = ["hand", "hand_wrist_link", "hand_forearm"] + [f"hand_{f}_{k}" for f in hand_lib.FINGERS for k in (1, 2)]
+    assert hand_lib.mask_bodies(bodies) == ["hand"] + expected[3:]  # palm and fingers: what a "hand" detector sees
     assert bodies == expected
     assert all(mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, b) >= 0 for b in bodies)
     assert model.body_mocapid[model.body("hand").id] >= 0

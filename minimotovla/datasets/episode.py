@@ -215,3 +215,25 @@ def read_manifest(folder: str | Path) -> list[dict]:
             raise EpisodeError(f"{path} lists {row['file']!r} twice")
         seen.add(row["file"])
     return rows
+
+
+def load_frames(path: str | Path, seed: int | None = None) -> np.ndarray:
+    """Only the RGB frames (T, H, W, 3) uint8 of an episode file (the other arrays are not
+    decompressed), for batch functions. ``seed``: the episode must have this seed (a cloud
+    and its episode are matched by file name; this catches a regenerated folder)."""
+    import zipfile
+
+    path = Path(path)
+    if not path.is_file():
+        raise EpisodeError(f"episode file not found: {path}")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            rgb, meta = z["rgb"], json.loads(str(z["meta_json"]))
+    except (zipfile.BadZipFile, OSError, ValueError, EOFError, KeyError) as exc:
+        raise EpisodeError(f"episode file {path} is corrupt or truncated ({exc})") from exc
+    if rgb.ndim != 4 or rgb.shape[-1] != 3 or rgb.dtype != np.uint8:
+        raise EpisodeError(f"episode file {path}: rgb must be (T, H, W, 3) uint8, got {rgb.shape} {rgb.dtype}")
+    if seed is not None and (not isinstance(meta, dict) or meta.get("seed") != int(seed)):
+        raise EpisodeError(f"episode file {path} has seed {meta.get('seed') if isinstance(meta, dict) else None}, "
+                           f"expected {seed} (regenerated since it was lifted? lift again)")
+    return rgb

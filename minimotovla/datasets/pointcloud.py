@@ -15,6 +15,10 @@ Arrays::
     points_gt  (T, n, 3) | None    simulator ground truth (scoring and viewing only,
     tracks_gt  (T, n, 2) | None    never model input)
     K (3, 3), T_world_cam (4, 4)   the camera of the source episode
+
+Several query frames (``LiftConfig.n_queries`` = k > 1): the n points are k
+blocks of n / k, block j sampled at frame ``extra["query_frames"][j]``
+(``query_frame`` is the first); :meth:`DynamicPointCloud.point_query_frames`.
 """
 from __future__ import annotations
 
@@ -58,6 +62,16 @@ class DynamicPointCloud:
     def n(self) -> int:
         return int(self.points.shape[1])
 
+    def point_query_frames(self) -> np.ndarray:
+        """(n,) the query frame of every point: ``extra["query_frames"]`` holds one per block of
+        points (lifting with several query frames), else every point has ``query_frame``."""
+        frames = self.extra.get("query_frames") or [self.query_frame]
+        if not isinstance(frames, list) or self.n % len(frames) or \
+                not all(isinstance(t, int) and 0 <= t < self.T for t in frames):
+            raise PointCloudError(f"point cloud {self.episode!r}: extra['query_frames'] = {frames!r} "
+                                  f"does not fit {self.n} points and {self.T} frames")
+        return np.repeat(np.asarray(frames), self.n // len(frames))
+
     def validate(self) -> DynamicPointCloud:
         T, n = self.points.shape[:2] if self.points.ndim == 3 else (None, None)
         if self.points.ndim != 3 or self.points.shape[2] != 3:
@@ -71,6 +85,7 @@ class DynamicPointCloud:
                 raise PointCloudError(f"{name} has shape {np.shape(getattr(self, name))}, expected {shape}")
         if not 0 <= self.query_frame < T:
             raise PointCloudError(f"query_frame {self.query_frame} outside 0..{T - 1}")
+        self.point_query_frames()
         if not np.all(np.isfinite(self.points[self.valid])):
             raise PointCloudError("valid points contain NaN or inf")
         return self

@@ -41,7 +41,7 @@ from ..utils import (
     read_json,
     safe_child,
 )
-from .config import MAX_POINTS
+from .config import MAX_POINTS, MAX_QUERIES, PRESET_QUERIES, preset_config
 from .metrics import lift_with_truth, summarize
 from .pipeline import ALIGNMENTS, DEPTH_SOURCES, MASK_SOURCES, SAMPLINGS, LiftConfig, LiftingError
 
@@ -102,8 +102,8 @@ def _is_our_cloud(path: Path) -> bool:
 def check_lift_memory(rows: list, cfg: LiftConfig) -> None:
     """Refuse a run whose estimated working set is above the memory budget (utils.check_memory)."""
     frames = [r.get("T") if isinstance(r.get("T"), int) and r.get("T") > 0 else DEFAULT_T for r in rows]
-    estimate = (sum(frames) + max(frames, default=0)) * cfg.n_points * BYTES_PER_POINT_FRAME
-    check_memory(f"lifting {len(rows)} episodes ({sum(frames)} frames) x {cfg.n_points} points", estimate)
+    estimate = (sum(frames) + max(frames, default=0)) * cfg.n_points * cfg.n_queries * BYTES_PER_POINT_FRAME
+    check_memory(f"lifting {len(rows)} episodes ({sum(frames)} frames) x {cfg.n_points * cfg.n_queries} points", estimate)
 
 
 def _lift_one(src_dir: Path, row: dict, cfg: LiftConfig):
@@ -189,7 +189,8 @@ def ensure_lifted(preset: str | None = None, dataset: str = "human", cfg: LiftCo
 
     if dataset not in DATASETS:
         raise LiftingError(f"dataset must be one of {DATASETS}, got {dataset!r}")
-    preset, cfg = preset or current_preset(), (cfg or LiftConfig()).validate()
+    preset = preset or current_preset()
+    cfg = (cfg or preset_config(preset)).validate()
     src = Path(ensure_datasets(preset=preset, root=root)) / dataset
     out = lifted_dir(preset, dataset, cfg, root)
     lift_dataset(src, out, cfg, force=force, progress=progress)
@@ -208,6 +209,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--mask-source", default=d.mask_source, choices=MASK_SOURCES)
     parser.add_argument("--depth-source", default=d.depth_source, choices=DEPTH_SOURCES)
     parser.add_argument("--align", default=d.align, choices=ALIGNMENTS, help="mono depth alignment")
+    parser.add_argument("--n-queries", type=int, default=None,
+                        help=f"query frames per episode, n points each (paper: 1; 1..{MAX_QUERIES}; "
+                             f"default: the preset's, {PRESET_QUERIES})")
     parser.add_argument("--fb-threshold", type=float, default=d.fb_threshold, help="forward-backward check (px)")
     parser.add_argument("--seed", type=int, default=d.seed)
     parser.add_argument("--force", action="store_true", help="lift again even if cached")
@@ -215,9 +219,11 @@ def add_arguments(parser) -> None:
 
 
 def _config(args) -> LiftConfig:
+    """The settings; --n-queries defaults to the preset's (``PRESET_QUERIES``; 1 for --src)."""
+    n_queries = args.n_queries or (1 if args.src else PRESET_QUERIES.get(args.preset or current_preset(), 1))
     return LiftConfig(n_points=args.n_points, sampling=args.sampling, mask_source=args.mask_source,
                       depth_source=args.depth_source, align=args.align, fb_threshold=args.fb_threshold,
-                      seed=args.seed).validate()
+                      n_queries=n_queries, seed=args.seed).validate()
 
 
 def format_report(name: str, r: dict) -> str:
@@ -232,6 +238,8 @@ def format_report(name: str, r: dict) -> str:
 def check_args(args) -> None:
     """Every lift setting, before any work: bounded counts, finite numbers, --src/--out together."""
     check_int("--n-points", args.n_points, 1, MAX_POINTS)
+    if args.n_queries is not None:
+        check_int("--n-queries", args.n_queries, 1, MAX_QUERIES)
     check_float("--fb-threshold", args.fb_threshold, 0, 1000, allow_inf=True)
     check_int("--seed", args.seed, 0, 2**32 - 1)
     if args.src and not args.out:
@@ -264,6 +272,8 @@ def _run(args) -> int:
         root = Path(ensure_datasets(preset=preset))
         names = DATASETS if args.dataset == "all" else (args.dataset,)
         jobs = [(n, root / n, lifted_dir(preset, n, cfg)) for n in names]
+    for _, src, _ in jobs:
+        read_manifest(src)                                   # every manifest checked before any output
     print(f"lift: variant {cfg.variant()}, seed {cfg.seed}")
     print(f"{'dataset':<10} {'kept':>9} {'IoU':>6} {'valid':>6} {'2D med':>6} {'2D p90':>6} "
           f"{'3D med':>7} {'3D p90':>7} {'frames/s':>8}   (px, mm; IoU: colour detector vs render)")

@@ -7,7 +7,19 @@ SAMPLINGS = ("mask", "grid")
 MASK_SOURCES = ("render", "color")
 DEPTH_SOURCES = ("metric", "mono")
 ALIGNMENTS = ("points", "table", "none")
+MAX_QUERIES = 16  # query frames per episode (LiftConfig.n_queries)
 MAX_POINTS = 10_000  # points per cloud: 50x the paper's 200 (and the memory estimate of lifting/cli.py still applies)
+
+
+# LiftConfig.n_queries per preset when none is given (lift CLI, ensure_lifted, data-report). The classroom
+# lifts 4 query frames per episode: with the paper's one, fewer than half of the point-steps inside the
+# stage-1 targets were valid (docs/deviations.md, "Query frame", has the measured yields)
+PRESET_QUERIES = {"tiny": 1, "smoke": 1, "classroom": 4}
+
+
+def preset_config(preset: str, **fields) -> LiftConfig:
+    """The LiftConfig a preset lifts with by default (``PRESET_QUERIES``), other fields as given."""
+    return LiftConfig(**{"n_queries": PRESET_QUERIES.get(preset, 1), **fields}).validate()
 
 
 class LiftingError(ValueError):
@@ -31,6 +43,9 @@ class LiftConfig:
     mono_shift: tuple = (-0.3, 0.3)  # range of the unknown per-video shift b (metres)
     mono_noise: float = 0.01         # std of the per-pixel noise of d_mono, as a fraction of the true depth
     query_std: float = 0.4           # std of the query frame as a fraction of T (paper: t ~ N(T/2, 0.4 T))
+    n_queries: int = 1               # query frames per episode (paper: 1); k > 1: one per k-th of the video, n points
+    #                                  each, stacked to (T, k n) clouds (docs/deviations.md; stage 1 reads each block
+    #                                  near its own query frame, where tracks are good)
     seed: int = 0                    # base seed; each episode mixes it with its own seed
 
     def validate(self) -> LiftConfig:
@@ -44,6 +59,8 @@ class LiftConfig:
         if self.n_points < 1 or self.n_align_points < 2 or self.query_draws < 1:
             raise LiftingError(f"LiftConfig needs n_points >= 1, n_align_points >= 2 and query_draws >= 1, got "
                                f"{self.n_points}, {self.n_align_points}, {self.query_draws}")
+        if not 1 <= self.n_queries <= MAX_QUERIES:
+            raise LiftingError(f"n_queries must be in 1..{MAX_QUERIES} (LiftConfig.n_queries), got {self.n_queries}")
         if self.lk_window < 3 or self.lk_levels < 0 or not self.fb_threshold > 0:
             raise LiftingError("LiftConfig needs lk_window >= 3, lk_levels >= 0 and fb_threshold > 0")
         return self

@@ -79,10 +79,12 @@ def lift_with_truth(ep: Episode, cfg: LiftConfig | None = None, name: str = "") 
     cfg = (cfg or LiftConfig()).validate()
     r = lift_steps(ep, cfg)
     pc = package(ep, cfg, r, name)
-    pc.tracks_gt, pc.points_gt, vis = ground_truth(ep, r.uv, r.t)
+    n = len(r.uv) // len(r.query_frames)                                # points per query frame
+    truth = [ground_truth(ep, r.uv[j * n:(j + 1) * n], t) for j, t in enumerate(r.query_frames)]
+    pc.tracks_gt, pc.points_gt, vis = (np.concatenate(parts, axis=1) for parts in zip(*truth))  # (T, k n, ...)
     color = r.masks if cfg.mask_source == "color" else detect_masks(ep, "color")
     ious = [mask_iou(c, g) for c, g in zip(color, ep.mask)]
-    off = np.arange(ep.T) != r.t
+    off = np.arange(ep.T)[:, None] != r.point_query_frames()[None]      # (T, k n)
     pc.extra.update({"visible_gt_fraction": float(vis[off].mean()) if off.any() else 1.0,
                      "valid_but_hidden": float((r.valid & ~vis)[off].sum() / max(r.valid[off].sum(), 1)),
                      "mask_iou_query": ious[r.t], "mask_iou_mean": float(np.mean(ious))})
@@ -102,13 +104,15 @@ def point_errors(pc: DynamicPointCloud) -> dict:
     dt = |k - t|, speed (px/frame of the true track on the step into frame k), valid."""
     if pc.points_gt is None or pc.tracks_gt is None:
         raise LiftingError("this point cloud has no ground truth (points_gt / tracks_gt)")
-    T, t = pc.T, pc.query_frame
+    T, qf = pc.T, pc.point_query_frames()                                    # qf: (n,) each point's query frame
     err_2d = np.linalg.norm(pc.tracks_2d - pc.tracks_gt, axis=-1)              # (T, n)
     err_3d = 1000 * np.linalg.norm(pc.points - pc.points_gt, axis=-1)         # (T, n) mm
-    step = np.zeros_like(err_2d)
     d = np.linalg.norm(np.diff(pc.tracks_gt, axis=0), axis=-1)                # (T-1, n): |uv(k+1) - uv(k)|
-    step[t + 1:], step[:t] = d[t:], d[:t]                                     # forward: k-1 -> k; backward: k+1 -> k
-    dt = np.broadcast_to(np.abs(np.arange(T) - t)[:, None], err_2d.shape)
+    k = np.arange(T)[:, None]                                                 # (T, 1) frame index
+    fwd = np.concatenate([np.zeros_like(d[:1]), d])                           # (T, n): step k-1 -> k
+    bwd = np.concatenate([d, np.zeros_like(d[:1])])                           # (T, n): step k+1 -> k
+    step = np.where(k > qf, fwd, np.where(k < qf, bwd, 0.0))                  # forward after t, backward before
+    dt = np.abs(k - qf)                                                       # (T, n)
     return {"err_2d": err_2d, "err_3d": err_3d, "dt": dt, "speed": step, "valid": pc.valid}
 
 

@@ -63,9 +63,10 @@ if TYPE_CHECKING:
 
 # Every step in one namespace (``from minimotovla.lifting import pipeline as L; L.track_points(...)``).
 __all__ = ["ALIGNMENTS", "DEPTH_SOURCES", "MASK_SOURCES", "SAMPLINGS", "LiftConfig", "LiftingError",
-           "check_intrinsics", "check_video", "sample_query_frame", "choose_query_frame", "background", "color_mask",
-           "detect_masks", "mask_iou", "sample_pixels", "grid_pixels", "to_gray", "inside_image", "track_step",
-           "track_points", "nearest_pixel", "in_masks", "sample_depth", "hold_fill", "lift_tracks", "mono_depth",
+           "check_intrinsics", "check_video", "sample_query_frame", "choose_query_frame", "choose_query_frames",
+           "background", "color_mask", "detect_masks", "mask_iou", "sample_pixels", "grid_pixels", "to_gray",
+           "inside_image", "track_step", "track_points", "nearest_pixel", "in_masks", "sample_depth", "hold_fill",
+           "lift_tracks", "mono_depth",
            "fit_affine", "align_to_points", "align_to_plane", "episode_depth", "table_reference", "Lifted",
            "lift_steps", "package", "lift_episode"]
 
@@ -107,6 +108,26 @@ def choose_query_frame(masks: np.ndarray, n: int, rng: np.random.Generator, std:
             return t
     raise LiftingError(f"the mask is empty or smaller than {n} pixels at {draws} drawn query frames "
                        f"(largest mask in the video: {int(masks.sum((1, 2)).max())} pixels)")
+
+
+def choose_query_frames(masks: np.ndarray, n: int, k: int, rng: np.random.Generator, std: float = 0.4,
+                        draws: int = 10) -> list[int]:
+    """k query frames. k = 1: the paper's single draw (:func:`choose_query_frame`). k > 1 (this
+    project's option, ``LiftConfig.n_queries``): one frame drawn uniformly inside each k-th of the
+    video whose mask has >= n pixels (``draws`` tries); a k-th without one falls back to the paper's draw."""
+    if k == 1:
+        return [choose_query_frame(masks, n, rng, std, draws)]
+    T, frames = len(masks), []
+    for j in range(k):
+        lo, hi = (j * T) // k, max((j + 1) * T // k, (j * T) // k + 1)   # the j-th slice of 0..T-1
+        for _ in range(draws):
+            t = int(rng.integers(lo, hi))
+            if masks[t].sum() >= n:
+                break
+        else:
+            t = choose_query_frame(masks, n, rng, std, draws)
+        frames.append(t)
+    return frames
 
 
 # -------------------------------------------------------- 2. segmentation
@@ -212,14 +233,19 @@ def grid_pixels(H: int, W: int, n: int) -> np.ndarray:
 @dataclass
 class Lifted:
     """What steps 1-5 computed for one episode, before packaging."""
-    t: int                 # query frame
-    uv: np.ndarray         # (n, 2) pixels sampled at frame t
+    t: int                 # query frame (the first one when LiftConfig.n_queries > 1)
+    uv: np.ndarray         # (k n, 2) pixels sampled at the query frames (block j of n at query_frames[j])
     masks: np.ndarray      # (T, H, W) detected hand/gripper masks
     tracks: np.ndarray     # (T, n, 2) pixel tracks
     points: np.ndarray     # (T, n, 3) lifted points, camera frame
     valid: np.ndarray      # (T, n) bool
     alive: np.ndarray      # (T, n) bool: the tracker kept the point
     depth_info: dict       # how the depth was made (mono scale/shift fit, ...)
+    query_frames: list = None  # the k query frames, one per block of n points (k = LiftConfig.n_queries)
+
+    def point_query_frames(self) -> np.ndarray:
+        """(k n,) the query frame of every point."""
+        return np.repeat(np.asarray(self.query_frames or [self.t]), len(self.uv) // len(self.query_frames or [self.t]))
 
 
 def lift_steps(ep: Episode, cfg: LiftConfig | None = None) -> Lifted:
@@ -237,22 +263,25 @@ def lift_steps(ep: Episode, cfg: LiftConfig | None = None) -> Lifted:
     T, H, W = ep.depth.shape
     masks = detect_masks(ep, cfg.mask_source)                              # (T, H, W)
     if cfg.sampling == "mask":
-        t = choose_query_frame(masks, cfg.n_points, rng, cfg.query_std, cfg.query_draws)
-        uv = sample_pixels(masks[t], cfg.n_points, rng)                    # (n, 2)
+        ts = choose_query_frames(masks, cfg.n_points, cfg.n_queries, rng, cfg.query_std, cfg.query_draws)
+        uvs = [sample_pixels(masks[t], cfg.n_points, rng) for t in ts]   # k x (n, 2)
     else:
-        t = sample_query_frame(T, rng, cfg.query_std)
-        uv = grid_pixels(H, W, cfg.n_points)
-    tracks, alive, fb = track_points(ep.rgb, uv, t, cfg.lk_window, cfg.lk_levels, cfg.fb_threshold)
+        ts = [sample_query_frame(T, rng, cfg.query_std) for _ in range(cfg.n_queries)]
+        uvs = [grid_pixels(H, W, cfg.n_points)] * cfg.n_queries
+    blocks = [track_points(ep.rgb, uv, t, cfg.lk_window, cfg.lk_levels, cfg.fb_threshold) for uv, t in zip(uvs, ts)]
+    uv = np.concatenate(uvs)                                               # (k n, 2)
+    tracks = np.concatenate([b[0] for b in blocks], axis=1)                # (T, k n, 2)
+    alive = np.concatenate([b[1] for b in blocks], axis=1)                 # (T, k n)
     valid = alive & in_masks(masks, tracks) if cfg.sampling == "mask" else alive
-    depth, depth_info = episode_depth(ep, cfg, t, rng)
+    depth, depth_info = episode_depth(ep, cfg, ts[0], rng)
     points, valid = lift_tracks(tracks, valid, depth, K)
-    return Lifted(t, uv, masks, tracks, points, valid, alive, depth_info)
+    return Lifted(ts[0], uv, masks, tracks, points, valid, alive, depth_info, list(ts))
 
 
 def package(ep: Episode, cfg: LiftConfig, r: Lifted, name: str = "") -> DynamicPointCloud:
     """The DynamicPointCloud of one lifted episode (no ground truth)."""
-    off = np.arange(ep.T) != r.t
-    extra = {"config": cfg.to_dict(), "dataset": ep.extra.get("dataset", ""),
+    off = np.arange(ep.T)[:, None] != r.point_query_frames()[None]       # (T, k n): not the point's query frame
+    extra = {"config": cfg.to_dict(), "dataset": ep.extra.get("dataset", ""), "query_frames": list(r.query_frames),
              "valid_fraction": float(r.valid[off].mean()) if off.any() else 1.0,
              "alive_fraction": float(r.alive[off].mean()) if off.any() else 1.0, **r.depth_info}
     return DynamicPointCloud(

@@ -17,8 +17,9 @@ them. For every task the generator tries seeds until ``n`` runs succeeded or
 Image size: 160 x 160 in the classroom preset. docs/toy-world.md quotes LK
 tracking measured at 0.8 px / 4.9 mm (128 px) and 0.5 px / 2.0 mm (224 px); the
 videos are rendered larger than the model's input (which downsamples), and
-160 px keeps a classroom episode near 2 MB on disk (depth is most of it)
-and its generation under 5 minutes on two cores.
+160 px keeps a classroom episode near 2 MB on disk (depth is most of it).
+The classroom preset (50 successful episodes per task and dataset, 700 in all)
+took 385 s with 2 workers on a shared 2-core machine and about 1.5 GB.
 
 Seeds: dataset episode seeds are ``SEED_BASE[dataset] + 1000 * task_index + k``,
 all below ``sim.EVAL_SEED_START`` (evaluation uses seeds from there up).
@@ -69,8 +70,10 @@ PRESETS = {
                              "human": ["push_button", "red_cube_on_plate"]}),
     # CI notebooks (~30 s)
     "smoke": GenConfig(image_size=(128, 128), per_task={"labeled": 2, "unlabeled": 1, "human": 1}),
-    # the default: what a student trains on (< 5 min on a 2-core CPU)
-    "classroom": GenConfig(image_size=(160, 160), per_task={"labeled": 12, "unlabeled": 6, "human": 8}),
+    # the default: what a student trains on. 50 labeled demos per task: behaviour cloning in this world
+    # reached 5 % closed-loop success with 12 and 58 % with 50 (docs/toy-world.md, "Why 50"); the video
+    # datasets get as many per task, so the tasks only they show are not starved
+    "classroom": GenConfig(image_size=(160, 160), per_task={"labeled": 50, "unlabeled": 50, "human": 50}),
 }
 
 

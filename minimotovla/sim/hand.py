@@ -8,7 +8,8 @@ program writes directly; physics never moves it)::
     <name>                  mocap body, frame at the palm centre:
                             x towards the fingertips, y towards the thumb,
                             z out of the back of the hand (the palm faces -z)
-      palm  (ellipsoid) and wrist (capsule)
+      palm  (ellipsoid)
+      <name>_wrist_link     the wrist (capsule), welded to the palm (no joint)
       <name>_forearm        short capsules going back along -x (the arm enters the
                             picture from off the table), hinge <name>_wrist about y
       <name>_<finger>_1     proximal phalanx, hinge <name>_<finger>_1 at the knuckle
@@ -22,6 +23,13 @@ shoulder). No joint has an actuator: the demonstrator writes their ``qpos``
 directly (:func:`set_fingers`, :func:`set_wrist`) once per control step, and
 because every hand body is gravity-compensated and, with one exception,
 touches nothing, the joints hold that pose while physics runs.
+
+The mask. :func:`add_hand` returns every body (all of them are drawn), but
+the *embodiment* whose mask lifting samples is the hand only, palm and
+fingers (:func:`mask_bodies`), as an open-vocabulary detector prompted with
+"hand" would segment it: the wrist and forearm (``ARM_PARTS``, about 60 % of
+the pixels) are arm, not hand. The wrist capsule has its own welded body for
+this reason only: the segmentation is per body.
 
 Contacts. The hand is *visual*: its geoms have ``contype = conaffinity = 0``,
 so it never shoves objects around (carried objects are attached kinematically
@@ -44,6 +52,7 @@ import mujoco
 import numpy as np
 
 FINGERS = ("index", "middle", "ring", "little", "thumb")
+ARM_PARTS = ("wrist_link", "forearm")  # bodies <name>_<part> behind the hand: drawn, but not in the "hand" mask
 
 
 @dataclass(frozen=True)
@@ -111,7 +120,7 @@ def add_hand(spec: mujoco.MjSpec, name: str = "hand", seed: int = 0,
         raise TypeError(f"spec must be a mujoco.MjSpec, got {type(spec).__name__}")
     skin = _Skin(spec, np.random.default_rng(seed))
     root = spec.worldbody.add_body(name=name, mocap=True, pos=[0, 0, 1.0])
-    bodies = [name, _add_palm_and_arm(root, name, skin, cfg)]
+    bodies = [name, *_add_palm_and_arm(root, name, skin, cfg)]
     for i, finger in enumerate(FINGERS[:4]):
         bodies += _add_finger(root, name, finger, skin, cfg,
                               base=(cfg.knuckle_x, cfg.finger_y[i], 0.0), quat=[1, 0, 0, 0],
@@ -149,12 +158,15 @@ def _visual(body, skin: _Skin, name: str, **kw):
     return body.add_geom(name=name, material=skin(name), contype=0, conaffinity=0, density=300.0, **kw)
 
 
-def _add_palm_and_arm(root, name: str, skin: _Skin, cfg: HandConfig) -> str:
-    """Palm and wrist on the mocap body; the forearm on its own body, hinged at the wrist."""
+def _add_palm_and_arm(root, name: str, skin: _Skin, cfg: HandConfig) -> list[str]:
+    """Palm on the mocap body; the wrist on a welded body of its own (so the segmentation
+    tells it from the palm); the forearm on its own body, hinged at the wrist. Returns
+    the names of the wrist and forearm bodies."""
     root.gravcomp = 1.0
     _visual(root, skin, name=f"{name}_palm", type=mujoco.mjtGeom.mjGEOM_ELLIPSOID, size=list(cfg.palm_half))
     x0 = -0.6 * cfg.palm_half[0]
-    _visual(root, skin, name=f"{name}_wrist", type=mujoco.mjtGeom.mjGEOM_CAPSULE,
+    wrist = root.add_body(name=f"{name}_wrist_link", gravcomp=1.0)  # no joint: moves with the palm
+    _visual(wrist, skin, name=f"{name}_wrist", type=mujoco.mjtGeom.mjGEOM_CAPSULE,
             fromto=[x0, 0, 0.002, x0 - 0.03, 0, 0.003], size=[0.024, 0, 0])
     forearm = root.add_body(name=f"{name}_forearm", pos=[x0 - 0.03, 0, 0.003], gravcomp=1.0)
     forearm.add_joint(name=f"{name}_wrist", type=mujoco.mjtJoint.mjJNT_HINGE, axis=[0, 1, 0],
@@ -168,7 +180,14 @@ def _add_palm_and_arm(root, name: str, skin: _Skin, cfg: HandConfig) -> str:
         r = cfg.forearm_radius * (1.0 + 0.12 * k / max(n - 1, 1))  # a little thicker towards the elbow
         _visual(forearm, skin, name=f"{name}_forearm_{k}", type=mujoco.mjtGeom.mjGEOM_CAPSULE,
                 fromto=[x[k], 0, z[k], x[k + 1], 0, z[k + 1]], size=[r, 0, 0])
-    return forearm.name
+    return [wrist.name, forearm.name]
+
+
+def mask_bodies(bodies: list[str], name: str = "hand") -> list[str]:
+    """The hand bodies a detector prompted with "hand" segments: palm and fingers, without
+    the wrist and forearm (``ARM_PARTS``). ``bodies`` as returned by :func:`add_hand`."""
+    arm = {f"{name}_{part}" for part in ARM_PARTS}
+    return [b for b in bodies if b not in arm]
 
 
 def thumb_frame(cfg: HandConfig = HandConfig()) -> tuple[list, float]:

@@ -32,7 +32,7 @@ GEOM_TYPES = {int(mujoco.mjtGeom.mjGEOM_PLANE): "plane", int(mujoco.mjtGeom.mjGE
 def geom_table(world) -> dict:
     """Geometry rows for the viewer: visible geoms of the table, present objects and the embodiment."""
     m = world.model
-    present = {m.body(n).id for n in world.objects} | {m.body(n).id for n in world.embodiment_bodies}
+    present = {m.body(n).id for n in world.objects} | {m.body(n).id for n in world.drawn_bodies}
     present |= {m.body("button_cap").id} if "button" in world.objects else set()
     rows = [g for g in range(m.ngeom) if int(m.geom_type[g]) in GEOM_TYPES
             and (m.geom_bodyid[g] == 0 or m.geom_bodyid[g] in present)]

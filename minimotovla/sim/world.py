@@ -103,13 +103,20 @@ def build_world(seed: int, task: str | None = None, embodiment: str = "robot",
     return World(model, bodies, int(seed), get_task(task) if task else None, embodiment, (H, W), p_optional)
 
 
+def _hand_mask_bodies(bodies: list[str]) -> list[str]:
+    from .hand import mask_bodies
+    return mask_bodies(bodies)
+
+
 class World:
     """One scene: MjModel (shared), MjData (own), layout, camera, renderer."""
 
     def __init__(self, model, embodiment_bodies, seed, task, embodiment, image_size, p_optional):
         self.model, self.data = model, mujoco.MjData(model)
         self.seed, self.task, self.embodiment, self.image_size = seed, task, embodiment, image_size
-        self.embodiment_bodies = list(embodiment_bodies)
+        self.drawn_bodies = list(embodiment_bodies)  # every body of the arm or hand (the viewer draws them)
+        # the bodies of the mask: the whole arm + gripper, or the hand's palm and fingers only (hand.py)
+        self.embodiment_bodies = self.drawn_bodies if self.is_robot else _hand_mask_bodies(self.drawn_bodies)
         self.rng = np.random.default_rng(seed)
         self.body_names = [model.body(i).name or "world" for i in range(model.nbody)]
         self.T_world_base = np.eye(4)
@@ -276,7 +283,7 @@ class World:
         return _renderer(self.embodiment, self.model, *self.image_size).render(self.data)
 
     def embodiment_mask(self, seg_body) -> np.ndarray:
-        """(H, W) bool: pixels that show the arm+gripper or the hand."""
+        """(H, W) bool: pixels that show the arm+gripper, or the hand (palm and fingers, not the forearm)."""
         ids = [self.model.body(n).id for n in self.embodiment_bodies]
         return np.isin(seg_body, ids)
 

@@ -1,0 +1,219 @@
+"""Stage-1 samples: (image, instruction, current cloud, the next c clouds as changes, mask).
+
+A sample of the 3D Dynamics Predictor (docs/method.md, section 7), in the paper's names::
+
+    image I_t            (3, H, W) float in [0, 1]     the frame f of the episode
+    instruction l        str
+    p_{t-1}              (n, 3) camera frame, metres   the cloud at frame f (the state seen with I_t)
+    target               (c, n, 3)                     p_{t+k} - p_{t-1}, k = 0..c-1: frames f+1..f+c minus frame f
+    mask                 (c, n) bool                   valid at frame f AND at frame f+1+k
+
+**Alignment.** The paper's p_{t-1} is the state observed together with the image I_t
+(its index counts the last completed step), so both come from the same frame f; the c
+targets are the next c frames. Stage 2 (``datasets/stage2.py``) uses the same alignment
+with q_{t-1} and the actions. Frames f run over 0..T-1-c (every target frame exists).
+
+**Where samples come from.** A lifted dataset folder (``lifting/cli.py``:
+``lifted/<preset>/<dataset>/<variant>``, its ``manifest.json`` rows) and the episode
+folder it was lifted from (``datasets/<preset>/<dataset>``). The episode of a cloud is
+``episode_dir / row["file"]`` (the name lifting used, checked by ``read_manifest``), never a
+path stored inside a file (``extra["episode_path"]`` is ignored). A cloud lifted with
+several query frames (``LiftConfig.n_queries`` = k) holds k blocks of n points; a sample at
+frame f uses the block whose query frame is nearest to the middle of its window, f + c/2
+(ties: the earlier), so every sample is read near a query frame, where tracks are good.
+
+**Skipped samples.** A sample whose current cloud has fewer than ``min_valid * n`` valid
+points (default a quarter) is not in the index: with most points lost, the state token is
+mostly hold-filled coordinates and the targets mostly masked.
+
+**io.** ``"points"`` gives 3D clouds (n, 3) and changes in metres; ``"tracks2d"`` gives the
+pixel tracks ``DynamicPointCloud.tracks_2d`` (n, 2) and their changes in pixels (the 2D
+ablation). The lifted variants of the other ablations (``points-32``: n = 32, ``grid``)
+are simply other lifted folders.
+
+**Normalisation** (:func:`stage1_stats`): per-axis mean and std of the target changes
+(over mask-True entries) and of the current cloud (over its valid points), on the
+training split only; ``Stage1Stats.to_dict`` stores them with a checkpoint.
+
+**Mixing R and R+H** (:class:`Stage1Sampler`): each batch element first draws a dataset
+with probability weight / sum of weights (1:1 by default), then a sample of that dataset
+uniformly.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..utils import BadInput, check_float, check_int
+from .episode import read_manifest
+from .pointcloud import load_pointcloud
+from .split import AxisStats, FrameCache, Moments, check_split, episode_split
+
+IOS = ("points", "tracks2d")
+
+
+@dataclass(frozen=True)
+class Stage1Config:
+    """How stage-1 samples are cut from lifted clouds."""
+
+    c: int = 4                     # chunk length: future clouds per sample (paper: 4)
+    io: str = "points"             # "points": 3D clouds (n, 3) in metres; "tracks2d": pixel tracks (n, 2) (ablation)
+    min_valid: float = 0.25        # skip a sample whose current cloud has fewer valid points than this fraction of n
+    val_fraction: float = 0.1      # share of each task's episodes held out for validation (whole episodes)
+    split_seed: int = 0            # seed of the episode split (datasets/split.py)
+    cache_episodes: int = 64       # RGB videos of this many episodes kept in memory by the batch function
+
+    def validate(self) -> Stage1Config:
+        check_int("c", self.c, 1, 64)
+        if self.io not in IOS:
+            raise BadInput(f"io must be one of {IOS}, got {self.io!r}")
+        check_float("min_valid", self.min_valid, -1e-12, 1.0)
+        check_float("val_fraction", self.val_fraction, -1e-12, 0.9)
+        check_int("split_seed", self.split_seed, 0, 2**32 - 1)
+        check_int("cache_episodes", self.cache_episodes, 1, 100_000)
+        return self
+
+
+@dataclass
+class Stage1Dataset:
+    """Every valid sample of one lifted dataset folder."""
+
+    name: str                 # dataset name (e.g. "unlabeled", "human")
+    cfg: Stage1Config         # the settings the index was cut with
+    clouds: list              # DynamicPointCloud per kept episode
+    episode_paths: list       # Path of each cloud's source episode
+    val_episode: np.ndarray   # (E,) bool: the episode is in the validation split
+    index: np.ndarray         # (S, 3) int: (episode, frame f, block) of every valid sample
+    frames: FrameCache = field(repr=False, default=None)
+
+    def split_index(self, split: str) -> np.ndarray:
+        """(S_split, 3) the samples of the train or val episodes."""
+        val = self.val_episode[self.index[:, 0]] if len(self.index) else np.zeros(0, bool)
+        return self.index[val if check_split(split) == "val" else ~val]
+
+
+def load_stage1(lifted_dir, episode_dir, cfg: Stage1Config | None = None, name: str | None = None) -> Stage1Dataset:
+    """The stage-1 dataset of a lifted folder and the episode folder it was lifted from."""
+    cfg = (cfg or Stage1Config()).validate()
+    lifted_dir, episode_dir = Path(lifted_dir), Path(episode_dir)
+    rows = read_manifest(lifted_dir)                        # every row's file stays inside lifted_dir
+    read_manifest(episode_dir)                              # the episode folder is a dataset too
+    clouds, paths = [], []
+    for row in rows:
+        clouds.append(load_pointcloud(lifted_dir / row["file"]))
+        paths.append(episode_dir / row["file"])             # same plain name, checked by read_manifest above
+    val = episode_split([pc.seed for pc in clouds], [pc.task for pc in clouds], cfg.val_fraction, cfg.split_seed)
+    index = [sample_index(pc, cfg, e) for e, pc in enumerate(clouds)]
+    index = np.concatenate(index) if index else np.zeros((0, 3), int)
+    return Stage1Dataset(name or lifted_dir.parent.name, cfg, clouds, paths, val, index, FrameCache(cfg.cache_episodes))
+
+
+def blocks(pc) -> tuple[np.ndarray, int]:
+    """(query frame of each block (k,), points per block n) of a lifted cloud."""
+    qf = pc.point_query_frames()                            # (k n,)
+    k = len(pc.extra.get("query_frames") or [pc.query_frame])
+    return qf[:: pc.n // k], pc.n // k
+
+
+def sample_index(pc, cfg: Stage1Config, episode: int = 0) -> np.ndarray:
+    """(S, 3) int rows (episode, f, block) of the valid samples of one cloud (module docstring)."""
+    qf, n = blocks(pc)
+    f = np.arange(max(pc.T - cfg.c, 0))                     # (F,) frames with c future frames
+    block = np.argmin(np.abs(qf[None, :] - (f[:, None] + cfg.c / 2)), axis=1)  # (F,) nearest query frame
+    valid = pc.valid.reshape(pc.T, len(qf), n)              # (T, k, n)
+    n_valid = valid[f, block].sum(-1) if len(f) else np.zeros(0)  # (F,) valid points of the current cloud
+    keep = n_valid >= cfg.min_valid * n
+    return np.stack([np.full(keep.sum(), episode), f[keep], block[keep]], axis=1).astype(int)
+
+
+def sample_arrays(ds: Stage1Dataset, e: int, f: int, b: int) -> dict:
+    """One sample as numpy arrays: p_prev (n, D), target (c, n, D), mask (c, n), valid_prev (n,)."""
+    pc, c = ds.clouds[e], ds.cfg.c
+    _, n = blocks(pc)
+    p = pc.points if ds.cfg.io == "points" else pc.tracks_2d  # (T, k n, D)
+    p = p[:, b * n:(b + 1) * n].astype(np.float32)           # (T, n, D): this block
+    v = pc.valid[:, b * n:(b + 1) * n]                       # (T, n)
+    mask = v[f][None] & v[f + 1:f + 1 + c]                   # (c, n): valid at f and at f+1+k
+    target = (p[f + 1:f + 1 + c] - p[f][None]) * mask[..., None]  # (c, n, D); masked entries are 0
+    return {"p_prev": p[f], "target": target, "mask": mask, "valid_prev": v[f]}
+
+
+@dataclass
+class Stage1Stats:
+    """Normalisation of stage 1, from the training split."""
+
+    changes: AxisStats  # per-axis mean/std of the target changes p_{t+k} - p_{t-1} (mask-True entries)
+    p_prev: AxisStats   # per-axis mean/std of the current cloud p_{t-1} (its valid points)
+    io: str = "points"  # which io they were computed for
+
+    def to_dict(self) -> dict:
+        return {"changes": self.changes.to_dict(), "p_prev": self.p_prev.to_dict(), "io": self.io}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> Stage1Stats:
+        return cls(AxisStats.from_dict(d["changes"]), AxisStats.from_dict(d["p_prev"]), d["io"])
+
+
+def stage1_stats(datasets) -> Stage1Stats:
+    """Statistics over the training samples of one or several Stage1Datasets."""
+    datasets = [datasets] if isinstance(datasets, Stage1Dataset) else list(datasets)
+    D = 3 if datasets[0].cfg.io == "points" else 2
+    changes, prev = Moments(D), Moments(D)
+    for ds in datasets:
+        for e, f, b in ds.split_index("train"):
+            s = sample_arrays(ds, e, f, b)
+            changes.add(s["target"][s["mask"]])              # (N, D)
+            prev.add(s["p_prev"][s["valid_prev"]])           # (N', D)
+    return Stage1Stats(changes.stats("target change"), prev.stats("current cloud"), datasets[0].cfg.io)
+
+
+def make_batch(ds: Stage1Dataset, rows) -> dict:
+    """Torch batch of the samples ``rows`` ((B, 3) episode, f, block) of ``ds``::
+
+        image (B, 3, H, W) float [0, 1]; instruction list[str]; p_prev (B, n, D);
+        target (B, c, n, D); mask (B, c, n) bool; valid_prev (B, n) bool; D = 3 (points) or 2 (tracks2d)
+    """
+    import torch
+
+    from ..model.vlm import images_from_uint8
+
+    rows = np.asarray(rows, int).reshape(-1, 3)               # (B, 3)
+    samples = [sample_arrays(ds, e, f, b) for e, f, b in rows]
+    rgb = np.stack([ds.frames.get(ds.episode_paths[e], ds.clouds[e].seed)[f] for e, f, _ in rows])  # (B, H, W, 3)
+    out = {k: torch.from_numpy(np.stack([s[k] for s in samples])) for k in samples[0]} if samples else {}
+    out["image"] = images_from_uint8(rgb)                      # (B, 3, H, W)
+    out["instruction"] = [ds.clouds[e].instruction for e, _, _ in rows]
+    out["dataset"] = [ds.name] * len(rows)
+    return out
+
+
+class Stage1Sampler:
+    """Random batches over several stage-1 datasets, each element's dataset drawn by weight."""
+
+    def __init__(self, datasets: list, weights=None, split: str = "train"):
+        self.datasets, self.split = list(datasets), check_split(split)
+        w = np.ones(len(self.datasets)) if weights is None else np.asarray(weights, float)
+        if len(w) != len(self.datasets) or not np.all(np.isfinite(w)) or w.min() < 0 or w.sum() <= 0:
+            raise BadInput(f"weights must be one non-negative number per dataset with a positive sum, got {weights}")
+        self.p = w / w.sum()                                        # (N,) probability of each dataset
+        self.rows = [ds.split_index(split) for ds in self.datasets]
+        empty = [ds.name for ds, r, p in zip(self.datasets, self.rows, self.p) if len(r) == 0 and p > 0]
+        if empty:
+            raise BadInput(f"no {split} samples in datasets {empty}")
+
+    def draw(self, B: int, rng: np.random.Generator) -> list:
+        """(dataset index, sample row) for B elements."""
+        which = rng.choice(len(self.datasets), size=B, p=self.p)   # (B,)
+        return [(int(d), self.rows[d][rng.integers(len(self.rows[d]))]) for d in which]
+
+    def batch(self, B: int, rng: np.random.Generator) -> dict:
+        """One batch of B samples (as :func:`make_batch`, datasets mixed by weight)."""
+        import torch
+
+        parts = [make_batch(self.datasets[d], [row]) for d, row in self.draw(B, rng)]
+        out = {k: torch.cat([p[k] for p in parts]) for k in parts[0] if k not in ("instruction", "dataset")}
+        out["instruction"] = [s for p in parts for s in p["instruction"]]
+        out["dataset"] = [s for p in parts for s in p["dataset"]]
+        return out

@@ -1,0 +1,189 @@
+"""Stage-1 and stage-2 samples (datasets/stage1.py, stage2.py, split.py), the hand-only mask,
+several query frames in lifting, and the data-report command."""
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from minimotovla.datasets.episode import write_manifest
+from minimotovla.datasets.pointcloud import DynamicPointCloud, save_pointcloud
+from minimotovla.datasets.split import episode_split, split_key
+from minimotovla.datasets.stage1 import Stage1Config, Stage1Sampler, load_stage1, make_batch, sample_arrays, stage1_stats
+from minimotovla.datasets.stage2 import GRIPPER, load_stage2, stage2_stats
+from minimotovla.datasets.stage2 import make_batch as make_batch2
+from minimotovla.lifting.cli import lift_dataset
+from minimotovla.lifting.config import LiftConfig
+
+
+def _synthetic(folder, name, n_eps=4, T=12, n=6, seed0=0, task="red_cube_on_plate", rng=None):
+    """A lifted folder and an episode folder (manifest only) of random clouds with random validity."""
+    rng = rng or np.random.default_rng(seed0)
+    lifted, episodes = folder / name / "variant", folder / f"{name}_episodes"
+    lifted.mkdir(parents=True)
+    episodes.mkdir(parents=True)
+    rows = []
+    for e in range(n_eps):
+        pts = rng.normal(size=(T, n, 3)).astype(np.float32)
+        valid = rng.random((T, n)) < 0.7
+        pc = DynamicPointCloud(points=pts, valid=valid, tracks_2d=(pts[..., :2] * 10).astype(np.float32),
+                               query_frame=T // 2, K=np.eye(3), T_world_cam=np.eye(4), episode=f"ep_{e}.npz",
+                               task=task, instruction="put the red cube on the plate", embodiment="robot",
+                               seed=seed0 + e)
+        save_pointcloud(pc, lifted / f"ep_{e}.npz")
+        rows.append({"file": f"ep_{e}.npz"})
+    write_manifest(lifted, rows)
+    write_manifest(episodes, rows)
+    return lifted, episodes
+
+
+def test_stage1_targets_and_mask_match_the_cloud_arrays(tmp_path):
+    lifted, episodes = _synthetic(tmp_path, "unlabeled")
+    ds = load_stage1(lifted, episodes, Stage1Config(c=3, min_valid=0.5, val_fraction=0.25))
+    assert len(ds.index) > 0
+    for e, pc in enumerate(ds.clouds):                       # the index: every frame with c future frames
+        for f in range(pc.T - 3):                            # ... whose current cloud is valid enough
+            assert ([e, f, 0] in ds.index.tolist()) == (pc.valid[f].sum() >= 0.5 * pc.n)
+    for e, f, b in ds.index:
+        s, pc = sample_arrays(ds, e, f, b), ds.clouds[e]
+        for k in range(3):                                   # a second way: loops over points
+            for i in range(pc.n):
+                ok = bool(pc.valid[f, i] and pc.valid[f + 1 + k, i])
+                assert s["mask"][k, i] == ok
+                want = pc.points[f + 1 + k, i] - pc.points[f, i] if ok else np.zeros(3)
+                np.testing.assert_allclose(s["target"][k, i], want, atol=1e-6)
+        np.testing.assert_array_equal(s["p_prev"], pc.points[f])
+
+
+def test_stage1_stats_equal_numpy_on_the_training_split(tmp_path):
+    lifted, episodes = _synthetic(tmp_path, "unlabeled", n_eps=6)
+    ds = load_stage1(lifted, episodes, Stage1Config(c=4, val_fraction=0.34))
+    st = stage1_stats(ds)
+    train = [e for e in range(len(ds.clouds)) if not ds.val_episode[e]]
+    changes, prev = [], []
+    for e in train:
+        pc = ds.clouds[e]
+        for f in ds.index[ds.index[:, 0] == e][:, 1]:
+            prev.append(pc.points[f][pc.valid[f]])
+            for k in range(4):
+                m = pc.valid[f] & pc.valid[f + 1 + k]
+                changes.append((pc.points[f + 1 + k] - pc.points[f])[m])
+    changes, prev = np.concatenate(changes), np.concatenate(prev)
+    np.testing.assert_allclose(st.changes.mean, changes.mean(0), atol=1e-6)
+    np.testing.assert_allclose(st.changes.std, changes.std(0), atol=1e-6)
+    np.testing.assert_allclose(st.p_prev.mean, prev.mean(0), atol=1e-6)
+    np.testing.assert_allclose(st.p_prev.std, prev.std(0), atol=1e-6)
+    assert type(st).from_dict(st.to_dict()).to_dict() == st.to_dict()
+
+
+def test_split_is_by_episode_disjoint_and_stable():
+    seeds, tasks = list(range(100, 140)), ["a"] * 20 + ["b"] * 20
+    val = episode_split(seeds, tasks, 0.1, split_seed=3)
+    assert val.sum() == 4 and val[:20].sum() == 2 and val[20:].sum() == 2   # 10 % of each task
+    assert set(np.flatnonzero(val)).isdisjoint(np.flatnonzero(~val))
+    again = episode_split(seeds[5:], tasks[5:], 0.1, split_seed=3)          # one episode fewer: same keys
+    assert split_key(117, 3) == split_key(117, 3) and val[5:].sum() >= again.sum() - 1
+    assert episode_split([1, 2], ["a", "a"], 0.1).sum() == 1                # tiny sets still get one
+
+
+def test_sampler_draws_datasets_by_weight(tmp_path):
+    a = load_stage1(*_synthetic(tmp_path, "unlabeled", seed0=0), Stage1Config(val_fraction=0))
+    b = load_stage1(*_synthetic(tmp_path, "human", seed0=50), Stage1Config(val_fraction=0))
+    rng = np.random.default_rng(0)
+    draws = np.array([d for d, _ in Stage1Sampler([a, b], weights=[3, 1]).draw(4000, rng)])
+    assert abs((draws == 0).mean() - 0.75) < 0.03
+    assert abs((np.array([d for d, _ in Stage1Sampler([a, b]).draw(4000, rng)]) == 0).mean() - 0.5) < 0.03
+    assert not np.any(np.array([d for d, _ in Stage1Sampler([a, b], weights=[0, 1]).draw(500, rng)]) == 0)
+    with pytest.raises(ValueError, match="weights"):
+        Stage1Sampler([a, b], weights=[1, -1])
+
+
+@pytest.fixture(scope="module")
+def lifted_tiny(tiny_datasets, tmp_path_factory):
+    out = tmp_path_factory.mktemp("lifted")
+    for name in ("labeled", "human"):
+        lift_dataset(tiny_datasets / name, out / name / "v", LiftConfig(n_queries=2), progress=False)
+    return out
+
+
+def test_stage1_batch_from_lifted_tiny_data(tiny_datasets, lifted_tiny):
+    for io, D in (("points", 3), ("tracks2d", 2)):
+        ds = load_stage1(lifted_tiny / "labeled" / "v", tiny_datasets / "labeled", Stage1Config(io=io, val_fraction=0))
+        assert len(ds.index) > 0 and set(ds.index[:, 2]) <= {0, 1}
+        batch = make_batch(ds, ds.index[:3])
+        B = len(ds.index[:3])
+        assert batch["image"].shape[:2] == (B, 3) and 0 <= batch["image"].min() and batch["image"].max() <= 1
+        assert batch["p_prev"].shape == (B, 200, D) and batch["target"].shape == (B, 4, 200, D)
+        assert batch["mask"].shape == (B, 4, 200) and str(batch["mask"].dtype) == "torch.bool"
+        assert len(batch["instruction"]) == B
+        pc = ds.clouds[ds.index[0, 0]]
+        qf = pc.extra["query_frames"]                         # the block read is the nearest query frame
+        f, b = ds.index[0, 1:]
+        assert abs(qf[b] - (f + 2)) <= abs(qf[1 - b] - (f + 2))
+
+
+def test_several_query_frames_one_per_slice(tiny_datasets, lifted_tiny):
+    from minimotovla.datasets.pointcloud import load_pointcloud
+
+    pc = load_pointcloud(next((lifted_tiny / "labeled" / "v").glob("ep_*.npz")))
+    t0, t1 = pc.extra["query_frames"]
+    assert pc.n == 400 and 0 <= t0 < pc.T / 2 + 1 and pc.T / 2 - 1 <= t1 < pc.T and pc.query_frame == t0
+    assert np.all(pc.valid[t0, :200]) and np.all(pc.valid[t1, 200:])   # each block valid at its own frame
+    assert "n_queries_2" in LiftConfig(n_queries=2).variant() and "n_queries" not in LiftConfig().variant()
+    from minimotovla.lifting.config import preset_config
+    assert preset_config("tiny").n_queries == 1 and preset_config("classroom").n_queries == 4
+
+
+def test_stage2_actions_reproduce_q_through_the_simulator(tiny_datasets):
+    from minimotovla.datasets.episode import load_episode
+    from minimotovla.sim import build_world
+
+    ds = load_stage2(tiny_datasets / "labeled")
+    ep = load_episode(ds.paths[0])
+    world = build_world(ep.seed, ep.task, embodiment="robot", image_size=ep.image_size)
+    np.testing.assert_allclose(world.ee_pose(), ep.q[0], atol=1e-9)
+    for f in range(ep.T - 1):                                # actions[f] takes q[f] to q[f+1]
+        world.step(ep.actions[f])
+        np.testing.assert_allclose(world.ee_pose(), ep.q[f + 1], atol=1e-9)
+    s = make_batch2(ds, [[0, 2]])
+    np.testing.assert_allclose(s["q_prev"][0].numpy(), ep.q[2], atol=1e-6)
+    np.testing.assert_allclose(s["actions"][0].numpy(), ep.actions[2:6], atol=1e-6)
+
+
+def test_stage2_stats_equal_numpy_and_gripper_is_fixed(tiny_datasets):
+    ds = load_stage2(tiny_datasets / "labeled")
+    st = stage2_stats(ds)
+    rows = ds.split_index("train")
+    q = np.stack([ds.q[e][f] for e, f in rows])
+    a = np.concatenate([ds.actions[e][f:f + 4] for e, f in rows])
+    np.testing.assert_allclose(st.q.mean[:6], q.mean(0)[:6], atol=1e-5)
+    np.testing.assert_allclose(st.actions.std[:6], a.std(0)[:6], rtol=1e-4)
+    assert st.q.mean[GRIPPER] == st.actions.std[GRIPPER] == 0.5
+    assert set(ds.split_index("train")[:, 0]).isdisjoint(ds.split_index("val")[:, 0])
+    z = st.actions.normalize(a)
+    assert z[:, GRIPPER].min() >= -1 and z[:, GRIPPER].max() <= 1
+    np.testing.assert_allclose(st.decode_actions(z), a, atol=1e-5)
+
+
+def test_hand_mask_is_palm_and_fingers_only(tiny_datasets):
+    from minimotovla.datasets.episode import load_episode, read_manifest
+
+    folder = tiny_datasets / "human"
+    for row in read_manifest(folder):
+        ep = load_episode(folder / row["file"])
+        arm = [ep.body_names.index(b) for b in ("hand_wrist_link", "hand_forearm")]
+        hand = [ep.body_names.index(b) for b in ep.embodiment_bodies]
+        assert not set(ep.embodiment_bodies) & {"hand_wrist_link", "hand_forearm"} and "hand_index_2" in ep.embodiment_bodies
+        assert np.isin(ep.seg_body, arm).any()                # the forearm is in the picture ...
+        assert not (ep.mask & np.isin(ep.seg_body, arm)).any()  # ... but never in the mask
+        np.testing.assert_array_equal(ep.mask, np.isin(ep.seg_body, hand))
+
+
+@pytest.mark.parametrize("argv", [["data-report", "--n-queries", "0"], ["data-report", "--min-valid", "nan"],
+                                  ["data-report", "--preset", "huge"], ["lift", "--n-queries", "99"]])
+def test_bad_settings_one_error_line(argv, tmp_path):
+    env = {**os.environ, "MINIMOTOVLA_HOME": str(tmp_path)}
+    r = subprocess.run([sys.executable, "-m", "minimotovla", *argv], capture_output=True, text=True, env=env)
+    assert r.returncode == 2 and r.stderr.count("error:") == 1 and len(r.stderr.strip().splitlines()) == 1
+    assert not any(tmp_path.iterdir())                        # nothing written
