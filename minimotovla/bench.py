@@ -5,8 +5,10 @@
 - latency of one full action-chunk sample (VLM + 10 Euler steps) with and
   without the KV cache, and their ratio; the VLM pass and one predictor step;
 - training throughput (samples/s) of a stage-1 step (flow-matching loss on
-  point-cloud chunks, the whole VLA, AdamW) and of a stage-0 step, and the
-  fraction of the machine's measured float32 matmul FLOP rate they reach
+  point-cloud chunks, the whole VLA, AdamW) and of a stage-0 step (the VLM with
+  its segmentation head: one question per row, four rows per image sharing one
+  encoder pass, answer cross-entropy + per-patch segmentation loss; a sample is
+  a row), and the fraction of the machine's measured float32 matmul FLOP rate they reach
   (FLOPs counted by ``torch.utils.flop_counter``).
 
 Timings are medians after a warm-up, with ``torch.set_num_threads(--threads)``.
@@ -87,34 +89,45 @@ def _stage1_step(model, opt, batch):
     opt.step()
 
 
-def _stage0_step(model, opt, batch):
-    from .train.stage0 import stage0_loss
+def _stage0_step(vlm, opt, batch):
+    from .train.stage0 import stage0_losses
 
-    loss = stage0_loss(model.vlm, *batch)
+    loss = stage0_losses(vlm, batch, aux_weight=1.0)["total"]
     opt.zero_grad(set_to_none=True)
     loss.backward()
     opt.step()
 
 
-def _stage0_batch(tok, B):
+QUESTIONS_PER_IMAGE = 4  # stage 0 rows per image (the classroom preset's per_image)
+
+
+def _stage0_batch(tok, B, vision_cfg):
+    """B rows (questions) about B / 4 images, with random segmentation cell labels, as ``sample_rows`` gives."""
+    from .train.stage0_data import aux_grid
+
     prompts = ["detect red cube", "is there a cup", "list objects", "detect button"] * (B // 4 + 1)
     answers = ["<loc0010><loc0020><loc0014><loc0024> red cube", "no", "red cube ; plate ; button",
                "<loc0030><loc0010><loc0036><loc0018> button"] * (B // 4 + 1)
-    return (torch.rand(B, 3, 96, 96), *tok.encode_qa(prompts[:B], answers[:B]))
+    n_img, G, S = -(-B // QUESTIONS_PER_IMAGE), aux_grid(vision_cfg), vision_cfg.image_size
+    tokens, ar, valid, targets = tok.encode_qa(prompts[:B], answers[:B])
+    return dict(images=torch.rand(n_img, 3, S, S), tokens=tokens, ar=ar, valid=valid, targets=targets,
+                image_index=torch.arange(B) // QUESTIONS_PER_IMAGE,
+                aux=torch.randint(0, vision_cfg.aux_classes, (n_img, G, G)))
 
 
-def training_throughput(model, tok, B: int, repeats: int, peak: float) -> dict:
+def training_throughput(model, vlm0, tok, B: int, repeats: int, peak: float) -> dict:
+    """Stage 1 on ``model`` (the VLA); stage 0 on ``vlm0`` (a VLM with the stage-0 segmentation head)."""
     from torch.utils.flop_counter import FlopCounterMode
 
     image, tokens, valid, state, e_shape = _inputs(model, tok, B)
     s1 = (image, tokens, valid, state, torch.randn(B, model.cfg.predictor.chunk, *e_shape))
-    s0 = _stage0_batch(tok, B)
+    s0 = _stage0_batch(tok, B, vlm0.cfg.vision)
     out = {}
-    for name, step, batch in (("stage1", _stage1_step, s1), ("stage0", _stage0_step, s0)):
-        opt = torch.optim.AdamW(model.parameters(), lr=1e-5)
+    for name, step, net, batch in (("stage1", _stage1_step, model, s1), ("stage0", _stage0_step, vlm0, s0)):
+        opt = torch.optim.AdamW(net.parameters(), lr=1e-5)
         with FlopCounterMode(display=False) as fc:
-            step(model, opt, batch)
-        t = _median_ms(lambda: step(model, opt, batch), repeats, warmup=2)
+            step(net, opt, batch)
+        t = _median_ms(lambda: step(net, opt, batch), repeats, warmup=2)
         flops = fc.get_total_flops()
         out[name] = {"batch": B, "samples_per_s": B / (t["median_ms"] / 1e3), "step_ms": t["median_ms"],
                      "gflop_per_step": flops / 1e9, "fraction_of_matmul_peak": flops / (t["median_ms"] / 1e3) / peak}
@@ -122,7 +135,8 @@ def training_throughput(model, tok, B: int, repeats: int, peak: float) -> dict:
 
 
 def run_bench(preset: str = "classroom", threads: int = 1, repeats: int = 20, batch: int = 16) -> dict:
-    from .train.stage0_data import build_tokenizer
+    from .model import VLM
+    from .train.stage0_data import build_tokenizer, stage0_config
 
     torch.set_num_threads(threads)
     torch.manual_seed(0)
@@ -133,7 +147,8 @@ def run_bench(preset: str = "classroom", threads: int = 1, repeats: int = 20, ba
     peak = matmul_flops()
     latency = sampling_latency(model, tok, repeats)
     model.train()
-    throughput = training_throughput(model, tok, batch, max(5, repeats // 4), peak)
+    vlm0 = VLM(stage0_config(preset, len(tok)).vlm).train()
+    throughput = training_throughput(model, vlm0, tok, batch, max(5, repeats // 4), peak)
     return {"preset": preset, "threads": threads, "machine": f"{platform.machine()} {platform.processor()}".strip(),
             "torch": torch.__version__, "parameters": params, "matmul_gflops": peak / 1e9,
             "sampling": latency, "training": throughput,

@@ -172,6 +172,12 @@ CASES = [
     ("train-zero-threads", "train --stage 0 --threads 0", "--threads", None, {}),
     ("train-unknown-preset", "train --stage 0 --preset huge", "unknown preset", None, {}),
     ("train-home-is-a-file", "train --stage 0", "is not a folder", None, {"MINIMOTOVLA_HOME": "afile"}),
+    ("train-negative-loc-sigma", "train --stage 0 --loc-sigma -1", "--loc-sigma must be a finite number", None, {}),
+    ("train-pack-with-aux-loss", "train --stage 0 --pack", "--pack needs --aux-weight 0", None, {}),
+    # vlm-report: the checkpoint must exist and be a stage-0 checkpoint
+    ("vlm-report-missing-checkpoint", "vlm-report nope.pt", "not found", None, {}),
+    ("vlm-report-corrupt-checkpoint", "vlm-report home/checkpoints/tiny/stage0.pt --json out.json", "corrupt",
+     None, {}),
     # generate
     ("generate-zero-workers", "generate --workers 0", "--workers must be an integer in 1..64", None, {}),
     ("generate-unknown-dataset", "generate --datasets labeled,robots", "--datasets must be", None, {}),
@@ -232,7 +238,7 @@ def results(tmp_path_factory):
 def test_the_table_is_large_and_covers_every_command():
     commands = {line.split()[0] for _, line, *_ in CASES if line}
     assert len(CASES) >= 40
-    assert commands >= {"generate", "lift", "view", "train", "bench", "demo", "exercises"}
+    assert commands >= {"generate", "lift", "view", "train", "vlm-report", "bench", "demo", "exercises"}
 
 
 @pytest.mark.parametrize("case", CASES, ids=[c[0] for c in CASES])

@@ -140,7 +140,7 @@ def test_student_copy_clears_outputs_and_blanks_answer_cells():
 def test_committed_notebooks_have_marked_exercises():
     assert NOTEBOOKS, "no notebooks committed"
     blocks = {p.name: student_copy(nbformat.read(p, as_version=4), p.name)[1] for p in NOTEBOOKS}
-    assert blocks["01_flow_matching.ipynb"] == 4 and blocks["04_model.ipynb"] == 2, blocks  # 01: 3 blocks, 1 answer
+    assert blocks["01_flow_matching.ipynb"] == 4 and blocks["04_model.ipynb"] == 4, blocks  # 01: 3 blocks, 1 answer; 04: 2 + 2
 
 
 def test_student_copies_are_valid_and_line_up(student):

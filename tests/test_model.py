@@ -277,7 +277,7 @@ def _packed(tok, rows):
 def test_conv_stem_keeps_the_token_grid():
     from minimotovla.model import VisionConfig, VisionEncoder
 
-    for stem in ("patch", "conv"):
+    for stem in ("patch", "conv", "resnet"):
         enc = VisionEncoder(VisionConfig(image_size=48, patch_size=12, width=32, depth=1, n_heads=2, mlp_dim=64,
                                          stem=stem))
         assert enc(torch.rand(2, 3, 48, 48)).shape == (2, 16, 32)

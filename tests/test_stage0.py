@@ -1,4 +1,6 @@
-"""Stage 0: scenes against the simulator, questions, answer parsing, metrics, training, checkpoints."""
+"""Stage 0: scenes against the simulator, questions, answer parsing, metrics, settings, training, checkpoints."""
+from dataclasses import FrozenInstanceError, fields
+
 import numpy as np
 import pytest
 import torch
@@ -121,12 +123,43 @@ def test_train_stage0_writes_a_checkpoint_later_stages_can_load(tmp_path, tok):
     assert ckpt["stage"] == 0 and ckpt["tokenizer"]["vocab"] == tok.vocab
     for key in ("detect_centre_err_px", "exists_acc", "list_f1"):
         assert key in ckpt["metrics"]
-    vlm, tok2, cfg, _ = load_stage0(path)
+    vlm, tok2, cfg, _ = load_stage0(path, preset="tiny")     # the preset's config + stage 0's segmentation head
     assert tok2.vocab == tok.vocab and cfg.vlm.vocab_size == len(tok)
+    assert cfg.vlm.vision.aux_classes == s0.aux_classes() and vlm.vision.aux_head is not None
+    assert {"aux_weight", "pack", "loc_init", "loc_sigma"} <= set(ckpt["settings"])
+    assert set(ckpt["metrics"]["per_object"]) == set(s0.object_names())
     model, _ = motovla_from_stage0(path, io=("actions",))
     for k, v in vlm.state_dict().items():
         assert torch.equal(model.vlm.state_dict()[k], v)
     assert (tmp_path / "stage0" / "tiny" / "heldout_32px.npz").exists()   # scenes cached for reruns
+
+
+def test_stage0_settings_are_one_dataclass_per_preset():
+    names = {f.name for f in fields(s0.Stage0Settings)}
+    assert {"aux_weight", "pack", "loc_init", "loc_sigma"} <= names
+    for preset in ("tiny", "smoke", "classroom"):
+        st = s0.stage0_settings(preset)
+        assert set(st) == names and st["steps"] >= 1 and st["aux_weight"] > 0 and not st["pack"]
+        st["steps"] = -1                                      # a copy: the table is untouched
+        assert s0.stage0_settings(preset)["steps"] >= 1
+    with pytest.raises(FrozenInstanceError):
+        s0.STAGE0["tiny"].steps = 5                           # frozen
+
+
+@pytest.mark.parametrize("flags, message", [
+    (["--loc-sigma", "-1"], "--loc-sigma must be a finite number in [0, 64]"),
+    (["--loc-sigma", "nan"], "--loc-sigma"),
+    (["--aux-weight", "-0.5"], "--aux-weight must be"),
+    (["--pack"], "--pack needs --aux-weight 0"),
+])
+def test_cli_refuses_bad_stage0_options(flags, message, capsys, monkeypatch, tmp_path):
+    from minimotovla.__main__ import main
+
+    monkeypatch.setenv("MINIMOTOVLA_HOME", str(tmp_path))
+    assert main(["train", "--stage", "0", "--preset", "tiny", *flags]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and message in err
+    assert not any(tmp_path.iterdir())                        # refused before any work
 
 
 def test_missing_and_corrupt_checkpoints_are_clear_errors(tmp_path):

@@ -21,7 +21,9 @@ class VisionConfig:
     depth: int = 2           # number of ViT blocks
     n_heads: int = 4         # ViT attention heads
     mlp_dim: int = 256       # ViT MLP hidden width (GELU)
-    stem: str = "patch"      # "patch": one linear patch embedding (SigLIP); "conv": small conv stem, same grid
+    stem: str = "patch"      # "patch": linear patch embedding (SigLIP); "conv": small conv stem; "resnet": residual conv stem
+    aux_cells: int = 3       # the per-patch segmentation head splits each patch into aux_cells x aux_cells cells
+    aux_classes: int = 0     # classes of that head (objects + background; stage 0 sets it); 0 = no head
 
     @property
     def n_patches(self) -> int:
@@ -83,9 +85,9 @@ def _tiny() -> ModelConfig:
 
 
 def _classroom() -> ModelConfig:
-    # a small conv stem (early convolutions help small from-scratch ViTs); the paper preset keeps linear patches;
-    # 16 image tokens (patch 24): with 64 (patch 12), 1200 stage-0 steps left the VLM blind (yes/no at chance)
-    return ModelConfig(VLMConfig(vision=VisionConfig(patch_size=24, stem="conv")), PredictorConfig())
+    # a small residual conv stem and an 8x8 token grid (patch 12); it learns to see only together with
+    # stage 0's per-patch segmentation loss (without it the VLM stayed at blind accuracy whatever the stem)
+    return ModelConfig(VLMConfig(vision=VisionConfig(patch_size=12, stem="resnet")), PredictorConfig())
 
 
 def _paper() -> ModelConfig:

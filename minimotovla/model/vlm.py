@@ -1,7 +1,9 @@
 """The tiny PaliGemma-like VLM: a SigLIP-like vision encoder + a Gemma-like decoder.
 
-- :class:`VisionEncoder` -- SigLIP-like ViT: patches -> learned absolute
-  positions -> pre-LayerNorm blocks (GELU MLP) -> final LayerNorm.
+- :class:`VisionEncoder` -- SigLIP-like ViT: patches (a linear map, or a small
+  conv / residual conv stem, :class:`ResNetStem`) -> learned absolute positions ->
+  pre-LayerNorm blocks (GELU MLP) -> final LayerNorm; optionally a per-patch
+  segmentation head (:meth:`VisionEncoder.aux_logits`, stage 0's auxiliary loss).
 - :class:`VLM` -- PaliGemma-like: a linear projector maps the patch features
   to the Gemma-like decoder (RMSNorm, rotary positions, gated-GELU MLP,
   embeddings scaled by sqrt(width), LM head tied to the embedding). Image and
@@ -71,15 +73,58 @@ class ViTBlock(nn.Module):
 def _stem(cfg: VisionConfig) -> nn.Module:
     """Image -> (B, width, S/patch, S/patch). "patch": SigLIP's linear patch embedding;
     "conv": two stride-2 3x3 convolutions then a patch/4 patchify (early convolutions help
-    small ViTs trained from scratch; Xiao et al. 2021), the same token grid."""
+    small ViTs trained from scratch; Xiao et al. 2021), the same token grid; "resnet": the
+    same downsampling with a pre-activation residual block at each resolution (:class:`ResNetStem`)."""
     if cfg.stem == "patch":
         return nn.Conv2d(3, cfg.width, cfg.patch_size, stride=cfg.patch_size)
-    if cfg.stem != "conv" or cfg.patch_size % 4:
-        raise ValueError(f"stem must be 'patch' or 'conv' (conv needs patch_size % 4 == 0), got {cfg.stem!r}, "
-                         f"patch_size {cfg.patch_size}")
+    if cfg.stem not in ("conv", "resnet") or cfg.patch_size % 4:
+        raise ValueError(f"stem must be 'patch', 'conv' or 'resnet' (conv/resnet need patch_size % 4 == 0), "
+                         f"got {cfg.stem!r}, patch_size {cfg.patch_size}")
+    if cfg.stem == "resnet":
+        return ResNetStem(cfg.width, cfg.patch_size)
     w, k = cfg.width, cfg.patch_size // 4
     return nn.Sequential(nn.Conv2d(3, w // 4, 3, 2, 1), nn.GELU(), nn.Conv2d(w // 4, w // 2, 3, 2, 1), nn.GELU(),
                          nn.Conv2d(w // 2, w, k, stride=k))
+
+
+def _norm(channels: int) -> nn.GroupNorm:
+    return nn.GroupNorm(min(8, channels // 4), channels)     # batch-independent: train and eval agree
+
+
+class ResBlock(nn.Module):
+    """Pre-activation residual block: x + conv(gelu(norm(conv(gelu(norm(x))))))."""
+
+    def __init__(self, ch: int):
+        super().__init__()
+        self.body = nn.Sequential(_norm(ch), nn.GELU(), nn.Conv2d(ch, ch, 3, 1, 1),
+                                  _norm(ch), nn.GELU(), nn.Conv2d(ch, ch, 3, 1, 1))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x + self.body(x)
+
+
+class ResNetStem(nn.Module):
+    """(B, 3, S, S) -> (B, width, S/patch, S/patch): conv stride 2 + residual block (width/4 channels),
+    conv stride 2 + residual block (width/2), then a (patch/4)-stride patchify to ``width``.
+
+    Initialisation: PyTorch's default (uniform, variance 1/(3 fan_in)) shrinks the signal at every
+    layer, so the stem's tokens arrive washed out next to the position embedding; Kaiming-normal
+    convolutions keep unit scale, and a final GroupNorm sets the token scale explicitly.
+    """
+
+    def __init__(self, width: int, patch: int):
+        super().__init__()
+        c1, c2, k = width // 4, width // 2, patch // 4
+        self.net = nn.Sequential(nn.Conv2d(3, c1, 3, 2, 1), ResBlock(c1), _norm(c1), nn.GELU(),
+                                 nn.Conv2d(c1, c2, 3, 2, 1), ResBlock(c2), _norm(c2), nn.GELU(),
+                                 nn.Conv2d(c2, width, k, stride=k), _norm(width))
+        for m in self.modules():
+            if isinstance(m, nn.Conv2d):
+                nn.init.kaiming_normal_(m.weight, nonlinearity="relu")
+                nn.init.zeros_(m.bias)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.net(x)
 
 
 class VisionEncoder(nn.Module):
@@ -96,13 +141,23 @@ class VisionEncoder(nn.Module):
         self.pos = nn.Parameter(torch.randn(1, cfg.n_patches, cfg.width) * 0.02)
         self.blocks = nn.ModuleList([ViTBlock(cfg.width, cfg.n_heads, cfg.mlp_dim) for _ in range(cfg.depth)])
         self.norm = nn.LayerNorm(cfg.width, eps=1e-6)
+        k, c = cfg.aux_classes, cfg.aux_cells
+        self.aux_head = nn.Linear(cfg.width, c * c * k) if k else None     # per-patch segmentation (stage 0)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        x = self.patch(x).flatten(2).transpose(1, 2) + self.pos              # (B, P, Dv)
+        x = self.patch(x).flatten(2).transpose(1, 2) + self.pos              # (B, P, Dv), row-major grid
         for blk in self.blocks:
             x = blk(x)
         return self.norm(x)
 
+    def aux_logits(self, tokens: torch.Tensor) -> torch.Tensor:
+        """Per-cell class logits of the segmentation head: tokens (B, P, Dv) -> (B, G, G, K),
+        G = grid * aux_cells (row = image y), K = aux_classes."""
+        if self.aux_head is None:
+            raise ValueError("this VisionEncoder has no aux head (VisionConfig.aux_classes = 0)")
+        B, g, c, k = tokens.shape[0], self.cfg.image_size // self.cfg.patch_size, self.cfg.aux_cells, self.cfg.aux_classes
+        out = self.aux_head(tokens).view(B, g, g, c, c, k)                 # (B, gy, gx, cy, cx, K)
+        return out.permute(0, 1, 3, 2, 4, 5).reshape(B, g * c, g * c, k)  # (B, gy cy, gx cx, K)
 
 
 class VLM(nn.Module):
@@ -126,40 +181,58 @@ class VLM(nn.Module):
         for p in self.vision.parameters():
             p.requires_grad_(not frozen)
 
+    def encode_image(self, image: torch.Tensor) -> torch.Tensor:
+        """The SigLIP-like encoder's tokens (before the projector): (B, 3, H, W) in [0, 1] -> (B, P, Dv)."""
+        return self.vision(preprocess_image(image, self.cfg.vision.image_size))
+
     def embed_sequence(self, image: torch.Tensor, tokens: torch.Tensor, ar: torch.Tensor | None = None,
-                       valid: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+                       valid: torch.Tensor | None = None, image_index: torch.Tensor | None = None,
+                       vision: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Image tokens followed by text tokens.
 
-        image (B, 3, H, W) in [0, 1]; tokens (B, T) ids; ar, valid (B, T) (default:
-        all-prefix, all valid). Returns x (B, P + T, D), ar and valid (B, P + T).
+        image (B_img, 3, H, W) in [0, 1]; tokens (B, T) ids; ar, valid (B, T) (default:
+        all-prefix, all valid). Row b shows image ``image_index[b]`` (default: image b), so
+        several questions about one image share one pass of the encoder; ``vision`` (B_img, P, Dv)
+        passes that pass's output in when the caller has it already.
+        Returns x (B, P + T, D), ar and valid (B, P + T).
         """
         B, T = tokens.shape
-        if image.shape[0] != B:
-            raise ValueError(f"image batch {image.shape[0]} != tokens batch {B}")
+        n_img = image.shape[0] if vision is None else vision.shape[0]
+        if image_index is None and n_img != B:
+            raise ValueError(f"image batch {n_img} != tokens batch {B}")
+        if image_index is not None:
+            if image_index.shape != (B,):
+                raise ValueError(f"image_index must be ({B},), got {tuple(image_index.shape)}")
+            if int(image_index.min()) < 0 or int(image_index.max()) >= n_img:
+                raise ValueError(f"image_index must be in [0, {n_img}), "
+                                 f"got {int(image_index.min())}..{int(image_index.max())}")
         if int(tokens.max()) >= self.cfg.vocab_size or int(tokens.min()) < 0:
             raise ValueError(f"token ids must be in [0, {self.cfg.vocab_size}), got {int(tokens.min())}..{int(tokens.max())}")
         ar = torch.zeros_like(tokens) if ar is None else ar
         valid = torch.ones_like(tokens, dtype=torch.bool) if valid is None else valid.bool()
-        img = self.projector(self.vision(preprocess_image(image, self.cfg.vision.image_size)))  # (B, P, D)
+        feats = self.encode_image(image) if vision is None else vision          # (B_img, P, Dv)
+        img = self.projector(feats if image_index is None else feats[image_index])  # (B, P, D)
         txt = self.embed(tokens) * math.sqrt(self.cfg.width)   # Gemma scales embeddings
         P = img.shape[1]
         ones = torch.ones(B, P, dtype=torch.bool, device=tokens.device)
         return (torch.cat([img, txt], 1), torch.cat([torch.zeros_like(ones, dtype=ar.dtype), ar], 1),
                 torch.cat([ones, valid], 1))
 
-    def forward(self, image: torch.Tensor, tokens: torch.Tensor, ar: torch.Tensor | None = None,
-                valid: torch.Tensor | None = None, segment: torch.Tensor | None = None,
-                text_pos: torch.Tensor | None = None) -> torch.Tensor:
-        """Stage-0 language model: logits (B, T, vocab) at the text positions.
+    def hidden(self, image: torch.Tensor, tokens: torch.Tensor, ar: torch.Tensor | None = None,
+               valid: torch.Tensor | None = None, segment: torch.Tensor | None = None,
+               text_pos: torch.Tensor | None = None, image_index: torch.Tensor | None = None,
+               vision: torch.Tensor | None = None) -> torch.Tensor:
+        """Final (normed) hidden states of every token, image tokens first: (B, P + T, D).
 
-        Packed batches (several questions about one image in one row) pass
-        ``segment`` (B, T) >= 1 (one id per question) and ``text_pos`` (B, T)
-        (each question's own positions 0, 1, ...): each question then sees the
-        image and itself only, at the positions it would have alone. The one
-        approximation: packed image tokens see no prompt (they would see
-        several), where an unpacked prefix lets them see theirs.
+        Unpacked rows (one question each, ``segment`` None) use PaliGemma's prefix-LM: image
+        and prompt attend to each other, the answer causally -- the pattern of inference.
+        Packed batches (several questions about one image in one row) pass ``segment`` (B, T)
+        >= 1 (one id per question) and ``text_pos`` (B, T) (each question's own positions
+        0, 1, ...): each question then sees the image and itself only, at the positions it
+        would have alone. The approximation: packed image tokens see no prompt (they would
+        see several), where inference lets them see theirs.
         """
-        x, ar_all, valid_all = self.embed_sequence(image, tokens, ar, valid)
+        x, ar_all, valid_all = self.embed_sequence(image, tokens, ar, valid, image_index, vision)
         B, N = ar_all.shape
         P = N - tokens.shape[1]
         pos = torch.arange(N, device=x.device).expand(B, -1)
@@ -171,6 +244,12 @@ class VLM(nn.Module):
         mask = attention_mask(ar_all, valid_all, seg)
         for blk in self.blocks:
             (x,), _ = mot_layer([blk], [x], [rope], mask)
-        x = self.final_norm(x[:, -tokens.shape[1]:])
-        return x @ self.embed.weight.T                        # tied LM head (B, T, V)
+        return self.final_norm(x)
 
+    def forward(self, image: torch.Tensor, tokens: torch.Tensor, ar: torch.Tensor | None = None,
+                valid: torch.Tensor | None = None, segment: torch.Tensor | None = None,
+                text_pos: torch.Tensor | None = None, image_index: torch.Tensor | None = None,
+                vision: torch.Tensor | None = None) -> torch.Tensor:
+        """Stage-0 language model: logits (B, T, vocab) at the text positions (see :meth:`hidden`)."""
+        x = self.hidden(image, tokens, ar, valid, segment, text_pos, image_index, vision)
+        return x[:, -tokens.shape[1]:] @ self.embed.weight.T          # tied LM head (B, T, V)

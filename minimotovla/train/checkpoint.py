@@ -15,16 +15,32 @@ from pathlib import Path
 
 import torch
 
-from ..model import VLM, ModelConfig, MotoVLA, model_config
+from ..model import VLM, ModelConfig, MotoVLA
 from ..model.tokenizer import Tokenizer
 from ..presets import current_preset
-from ..utils import BadInput, atomic_path, git_revision, outputs_root
+from ..utils import BadInput, atomic_path, git_revision, outputs_root, repo_root
+from .stage0_data import stage0_config
 
 CHECKPOINT_KEYS = ("stage", "model", "config", "tokenizer", "git_revision")
 
 
 def checkpoint_path(preset: str, stage: int, root=None) -> Path:
     return Path(root or outputs_root()) / "checkpoints" / preset / f"stage{stage}.pt"
+
+
+def shipped_stage0_path(preset: str) -> Path | None:
+    """``data/stage0_<preset>.pt`` of the checkout (a stage-0 backbone shipped with the repository), if any."""
+    root = repo_root()
+    return None if root is None else root / "data" / f"stage0_{preset}.pt"
+
+
+def find_stage0(preset: str, root=None) -> Path | None:
+    """The stage-0 backbone to use for ``preset``: the shipped one if present, else the one trained
+    here (``checkpoint_path(preset, 0)``), else None (train it)."""
+    for path in (shipped_stage0_path(preset), checkpoint_path(preset, 0, root)):
+        if path is not None and path.exists():
+            return path
+    return None
 
 
 def save_checkpoint(path, stage: int, model: torch.nn.Module, cfg: ModelConfig, tok: Tokenizer, **extra) -> Path:
@@ -99,7 +115,7 @@ def load_stage0(path=None, preset: str | None = None):
     except (TypeError, KeyError, ValueError, AttributeError) as exc:
         raise BadInput(f"checkpoint {path} has a damaged config or vocabulary ({exc})") from exc
     if preset is not None:
-        diff = config_differences(ckpt["config"], model_config(preset, vocab_size=len(tok)).to_dict())
+        diff = config_differences(ckpt["config"], stage0_config(preset, len(tok)).to_dict())
         if diff:
             raise BadInput(f"checkpoint {path} is not a {preset!r} stage-0 model; settings differ: " + "; ".join(diff[:5]))
     vlm = VLM(cfg.vlm)
@@ -108,7 +124,8 @@ def load_stage0(path=None, preset: str | None = None):
 
 
 def motovla_from_stage0(path=None, preset: str | None = None, io=("points",)):
-    """A MotoVLA whose VLM comes from stage 0 and whose Predictor is fresh: (model, tokenizer)."""
+    """A MotoVLA whose VLM comes from stage 0 and whose Predictor is fresh: (model, tokenizer).
+    (The VLM keeps stage 0's segmentation head; later stages do not use it.)"""
     vlm, tok, cfg, _ = load_stage0(path, preset)
     model = MotoVLA(cfg, io)
     model.vlm.load_state_dict(vlm.state_dict())

@@ -2,10 +2,23 @@
 web pretraining, which the paper downloads).
 
 The data (scenes, questions, vocabulary) is ``stage0_data.py``, the held-out
-metrics ``stage0_eval.py``. The loss is the cross-entropy of the answer tokens
-only (prefix-LM: the prompt is given, not predicted)::
+metrics ``stage0_eval.py``. Two losses:
 
-    L = - sum_{answer tokens k} log p(y_k | image, prompt, y_<k)
+- the cross-entropy of the answer tokens only (prefix-LM: the prompt is given, not predicted)::
+
+    L_lm = - sum_{answer tokens k} log p(y_k | image, prompt, y_<k)
+
+- a per-patch segmentation loss (weight ``aux_weight``; 0 = off): a linear head on every
+  vision token classifies the small cells of its patch into the world's objects or
+  background (labels from the renderer, :func:`stage0_data.aux_labels`). PaliGemma itself
+  was pretrained with dense tasks (segmentation, detection) besides captioning; this is
+  their stand-in, and without it the classroom VLM stayed blind.
+
+Each question is its own row with the prefix-LM of inference (image tokens see their
+prompt); the image encoder runs once per image and its tokens are shared by its rows.
+Two options of :class:`stage0_data.Stage0Settings`: ``loc_init`` (smooth location-token
+embeddings, :func:`init_location_embeddings`) and ``loc_sigma`` (Gaussian soft targets
+over the location bins, :func:`answer_loss`).
 """
 from __future__ import annotations
 
@@ -17,16 +30,21 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from ..model import VLM, model_config
+from ..model import VLM, ModelConfig
+from ..model.tokenizer import Tokenizer
 from ..presets import check_preset, current_preset
-from ..utils import atomic_write_text, get_device, set_seed
+from ..utils import BadInput, atomic_write_text, get_device, set_seed
 from .checkpoint import checkpoint_path, save_checkpoint
 from .stage0_data import (
     HELDOUT_SEED_START,
     TRAIN_SEED_START,
+    aux_grid,
+    aux_labels,
     build_tokenizer,
     load_scenes,
     sample_packed,
+    sample_rows,
+    stage0_config,
     stage0_settings,
 )
 from .stage0_eval import evaluate as evaluate_vlm
@@ -46,46 +64,143 @@ def stage0_loss(vlm, images, tokens, ar, valid, targets, segment=None, text_pos=
     return F.cross_entropy(logits.reshape(-1, logits.shape[-1]), targets.reshape(-1), ignore_index=-100)
 
 
+def aux_loss(vlm, vision, labels):
+    """Per-patch segmentation loss: cross-entropy of every cell of every image token's patch
+    (``vision`` (B, P, Dv) the encoder's tokens, ``labels`` (B, G, G) from :func:`stage0_data.aux_labels`)."""
+    logits = vlm.vision.aux_logits(vision)                     # (B, G, G, K)
+    return F.cross_entropy(logits.reshape(-1, logits.shape[-1]), labels.reshape(-1))
+
+
+def init_location_embeddings(vlm, tok) -> None:
+    """Give the K location tokens smooth embeddings: bin b -> sinusoids of b / K at low
+    frequencies (0.25..8 cycles over the axis), scaled like the other embeddings, so that
+    neighbouring bins start similar (the LM head is tied: their logits move together)."""
+    K, D = tok.n_loc, vlm.cfg.width
+    x = torch.arange(K, dtype=torch.float32)[:, None] / K                       # (K, 1)
+    f = torch.logspace(-2, 3, D // 2, base=2.0)[None]                           # (1, D/2) cycles
+    emb = torch.cat([torch.sin(2 * torch.pi * f * x), torch.cos(2 * torch.pi * f * x)], 1)  # (K, D)
+    with torch.no_grad():
+        emb = emb / emb.std() * vlm.embed.weight.std()
+        vlm.embed.weight[tok.loc0:tok.loc0 + K] = emb.to(vlm.embed.weight)
+
+
+def soft_location_targets(bins: torch.Tensor, n_loc: int, sigma: float) -> torch.Tensor:
+    """Target bins (m,) -> (m, n_loc) Gaussians over the bins (std ``sigma`` bins), each summing to 1."""
+    grid = torch.arange(n_loc, dtype=torch.float32, device=bins.device)[None]   # (1, K)
+    g = torch.exp(-0.5 * ((grid - bins.float()[:, None]) / sigma) ** 2)
+    return g / g.sum(1, keepdim=True)
+
+
+def answer_loss(logits, targets, tok, loc_sigma: float = 0.0) -> torch.Tensor:
+    """Cross-entropy of the answer tokens; with ``loc_sigma`` > 0 a location target is a
+    Gaussian over neighbouring bins (std ``loc_sigma`` bins) instead of one bin."""
+    V = logits.shape[-1]
+    flat, tgt = logits.reshape(-1, V), targets.reshape(-1)
+    if loc_sigma <= 0:
+        return F.cross_entropy(flat, tgt, ignore_index=-100)
+    keep = tgt != -100
+    flat, tgt = flat[keep], tgt[keep]
+    q = F.one_hot(tgt, V).to(flat.dtype)                                        # (M, V)
+    is_loc = (tgt >= tok.loc0) & (tgt < tok.loc0 + tok.n_loc)
+    soft = torch.zeros(int(is_loc.sum()), V, dtype=flat.dtype, device=flat.device)
+    soft[:, tok.loc0:tok.loc0 + tok.n_loc] = soft_location_targets(tgt[is_loc] - tok.loc0, tok.n_loc, loc_sigma)
+    q[is_loc] = soft
+    return -(q * F.log_softmax(flat, -1)).sum(-1).mean()
+
+
+def stage0_losses(vlm, batch: dict, aux_weight: float, tok=None, loc_sigma: float = 0.0) -> dict:
+    """lm (answer tokens), aux (segmentation cells) and total = lm + aux_weight * aux of a
+    :func:`stage0_data.sample_rows` batch (``aux`` ignored when the weight is 0)."""
+    vision = vlm.encode_image(batch["images"])                # (B_img, P, Dv): one pass per image
+    logits = vlm(batch["images"], batch["tokens"], batch["ar"], batch["valid"], batch.get("segment"),
+                 batch.get("text_pos"), batch.get("image_index"), vision)              # (B, T, V)
+    if tok is not None:
+        lm = answer_loss(logits, batch["targets"], tok, loc_sigma)
+    else:
+        lm = F.cross_entropy(logits.reshape(-1, logits.shape[-1]), batch["targets"].reshape(-1), ignore_index=-100)
+    aux = aux_loss(vlm, vision, batch["aux"]) if aux_weight > 0 else torch.zeros((), device=lm.device)
+    return {"lm": lm, "aux": aux, "total": lm + aux_weight * aux}
+
+
+def stage0_model(preset: str, tok: Tokenizer) -> ModelConfig:
+    """The preset's model config with the stage-0 segmentation head (objects + background)."""
+    return stage0_config(preset, len(tok))
+
+
+def _stage0_batch(train, aux, tok, st, batch, rng, device) -> dict:
+    """One training batch: unpacked rows (prefix-LM as at inference) or, with ``st['pack']``, packed."""
+    if st["pack"]:
+        keys = ("images", "tokens", "ar", "valid", "targets", "segment", "text_pos")
+        out = dict(zip(keys, sample_packed(train, tok, batch, st["per_image"], rng)))
+    else:
+        out = sample_rows(train, tok, batch, st["per_image"], rng, aux=aux)
+    return {k: v.to(device) for k, v in out.items()}
+
+
+def resolve_settings(preset: str, **overrides) -> dict:
+    """The preset's stage-0 settings with every override that is not None; checked together."""
+    st = stage0_settings(preset)
+    unknown = set(overrides) - set(st)
+    if unknown:
+        raise TypeError(f"unknown stage-0 settings {sorted(unknown)}")
+    st.update({k: v for k, v in overrides.items() if v is not None})
+    if st["pack"] and st["aux_weight"] > 0:
+        raise BadInput("stage 0 with pack=True needs aux_weight=0 (packed batches carry no cell labels)")
+    if st["loc_sigma"] < 0 or not math.isfinite(st["loc_sigma"]):
+        raise BadInput(f"loc_sigma must be a finite number >= 0, got {st['loc_sigma']}")
+    return st
+
+
 def train_stage0(preset: str | None = None, steps: int | None = None, batch: int | None = None,
                  lr: float | None = None, seed: int = 0, device=None, progress: bool = True,
-                 evaluate: bool = True, save: bool = True, root=None) -> dict:
-    """Pretrain the VLM on stage-0 questions; evaluate on held-out scenes; save stage0.pt.
+                 evaluate: bool = True, save: bool = True, root=None, aux_weight: float | None = None,
+                 pack: bool | None = None, loc_init: bool | None = None, loc_sigma: float | None = None) -> dict:
+    """Pretrain the VLM on stage-0 questions plus the per-patch segmentation loss; evaluate
+    on held-out scenes; save stage0.pt. Every setting left None is the preset's
+    (:class:`stage0_data.Stage0Settings`).
 
-    Returns dict(vlm, tokenizer, config, metrics, history, path).
+    Returns dict(vlm, tokenizer, config, metrics, history, settings, path).
     """
     from tqdm import tqdm
 
-    preset = check_preset(preset or current_preset())
-    st = stage0_settings(preset)
-    steps, batch, lr = steps or st["steps"], batch or st["batch"], lr or st["lr"]
+    preset = check_preset(current_preset() if preset is None else preset)
+    st = resolve_settings(preset, steps=steps, batch=batch, lr=lr, aux_weight=aux_weight, pack=pack,
+                          loc_init=loc_init, loc_sigma=loc_sigma)
+    steps, batch, lr = st["steps"], st["batch"], st["lr"]
     set_seed(seed)
     device = get_device(device)
     tok = build_tokenizer()
-    cfg = model_config(preset, vocab_size=len(tok))
+    cfg = stage0_model(preset, tok)
     vlm = VLM(cfg.vlm).to(device)
+    if st["loc_init"]:
+        init_location_embeddings(vlm, tok)
     train = load_scenes("train", preset, cfg.vlm.vision.image_size, root=root, progress=progress)
+    aux = aux_labels(train["labels"], aux_grid(cfg.vlm.vision)) if st["aux_weight"] > 0 else None  # (N, G, G)
     opt = torch.optim.AdamW(vlm.parameters(), lr=lr, betas=(0.9, 0.95), weight_decay=0.01)
-    rng, history, t0 = np.random.default_rng(seed), {"step": [], "loss": []}, time.perf_counter()
+    rng, t0 = np.random.default_rng(seed), time.perf_counter()
+    history = {"step": [], "loss": [], "lm": [], "aux": []}
     bar = tqdm(range(steps), desc="stage 0", disable=not progress)
     for step in bar:
         for g in opt.param_groups:
             g["lr"] = lr_at(step, steps, lr, warmup=min(100, max(1, steps // 10)))
-        b = [t.to(device) for t in sample_packed(train, tok, batch, st["per_image"], rng)]
-        loss = stage0_loss(vlm, *b)
+        losses = stage0_losses(vlm, _stage0_batch(train, aux, tok, st, batch, rng, device), st["aux_weight"], tok,
+                               st["loc_sigma"])
         opt.zero_grad(set_to_none=True)
-        loss.backward()
+        losses["total"].backward()
         torch.nn.utils.clip_grad_norm_(vlm.parameters(), 1.0)
         opt.step()
-        history["step"].append(step), history["loss"].append(loss.item())
-        bar.set_postfix(loss=f"{history['loss'][-1]:.3f}")
+        history["step"].append(step), history["loss"].append(losses["total"].item())
+        history["lm"].append(losses["lm"].item()), history["aux"].append(losses["aux"].item())
+        bar.set_postfix(lm=f"{history['lm'][-1]:.3f}", aux=f"{history['aux'][-1]:.3f}")
     train_s = time.perf_counter() - t0
     metrics = {}
     if evaluate:
         held = load_scenes("heldout", preset, cfg.vlm.vision.image_size, root=root, progress=progress)
         metrics = evaluate_vlm(vlm.cpu(), tok, held)
         vlm.to(device)
-    settings = {"preset": preset, "steps": steps, "batch": batch, "per_image": st["per_image"], "lr": lr, "seed": seed,
-                "train_seconds": train_s,
+    settings = {"preset": preset, **{k: st[k] for k in ("steps", "batch", "per_image", "lr", "aux_weight", "pack",
+                                                        "loc_init", "loc_sigma")},
+                "seed": seed, "train_seconds": train_s,
                 "train_seeds": [TRAIN_SEED_START, TRAIN_SEED_START + st["n_train"]],
                 "heldout_seeds": [HELDOUT_SEED_START, HELDOUT_SEED_START + st["n_heldout"]]}
     path = None

@@ -23,14 +23,25 @@ Seeds: training scenes ``TRAIN_SEED_START + i``, held-out scenes
 ``sim.EVAL_SEED_START`` = 1e6) and from the evaluation seeds (1e6 upwards,
 a few thousand at most).
 
-Rendered scenes are cached in ``outputs_root()/stage0/<preset>/<split>_<S>px.npz``.
+Every scene also keeps the renderer's segmentation as object labels (0 background, j + 1
+object j) at the render size: stage 0's per-patch auxiliary loss (:func:`aux_labels`)
+classifies small cells of each image patch into these classes. Without that dense
+signal the question answering alone left the VLM close to blind on held-out scenes.
+
+Rendered scenes are cached in ``outputs_root()/stage0/<preset>/<split>_<S>px.npz``; a
+damaged cache is rendered again (with a ``note:`` on stderr), a stale one silently.
 """
 from __future__ import annotations
+
+import sys
+import zipfile
+from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 
+from ..model.config import ModelConfig, model_config
 from ..model.tokenizer import N_LOC_BINS, Tokenizer, loc_token
 from ..model.vlm import images_from_uint8
 from ..presets import pick
@@ -40,18 +51,45 @@ TRAIN_SEED_START = 3_000_000    # stage-0 training scenes
 HELDOUT_SEED_START = 3_500_000  # stage-0 held-out scenes (accuracy report)
 MIN_PIXELS = 12                 # visible pixels (at the render size) for an object to count as present
 KINDS = ("detect", "exists", "list")
-KIND_WEIGHTS = (0.5, 0.3, 0.2)  # how often each question kind is drawn in training
+KIND_WEIGHTS = (0.4, 0.3, 0.3)  # how often each question kind is drawn in training
 
-# preset -> scenes, steps, images per batch, questions packed per image, learning rate
+
+@dataclass(frozen=True)
+class Stage0Settings:
+    n_train: int             # training scenes
+    n_heldout: int           # held-out scenes (the accuracy report)
+    steps: int               # optimiser steps
+    batch: int               # images per batch
+    per_image: int           # questions asked about each image of a batch
+    lr: float                # peak learning rate (warm-up, cosine decay)
+    aux_weight: float = 1.0  # weight of the per-patch segmentation loss beside the answers' (0 = off: ablation)
+    pack: bool = False       # True: the old packed rows (image tokens see no prompt in training only)
+    loc_init: bool = True    # location tokens start with smooth embeddings (neighbouring bins alike); False: random
+    loc_sigma: float = 1.0   # soft location targets: std (in bins) of a Gaussian over the bins; 0 = one-hot
+
+
 STAGE0 = {
-    "tiny": dict(n_train=6, n_heldout=4, steps=3, batch=4, per_image=4, lr=1e-3),
-    "smoke": dict(n_train=16, n_heldout=6, steps=10, batch=8, per_image=4, lr=1e-3),
-    "classroom": dict(n_train=1000, n_heldout=100, steps=6000, batch=8, per_image=8, lr=1e-3),
+    "tiny": Stage0Settings(n_train=6, n_heldout=4, steps=3, batch=2, per_image=3, lr=1e-3),
+    "smoke": Stage0Settings(n_train=16, n_heldout=6, steps=6, batch=4, per_image=3, lr=1e-3),
+    "classroom": Stage0Settings(n_train=1000, n_heldout=100, steps=1800, batch=8, per_image=4, lr=2e-3),
 }
 
 
 def stage0_settings(preset: str | None = None) -> dict:
-    return dict(pick(STAGE0, preset))
+    """The preset's :class:`Stage0Settings` as a plain dict (a copy: safe to update)."""
+    return asdict(pick(STAGE0, preset))
+
+
+def aux_classes() -> int:
+    """Classes of the per-patch segmentation head: every object of the world + background."""
+    return len(object_names()) + 1
+
+
+def stage0_config(preset: str, vocab_size: int) -> ModelConfig:
+    """The preset's model config with stage 0's segmentation head (objects + background)."""
+    cfg = model_config(preset, vocab_size=vocab_size)
+    cfg.vlm = replace(cfg.vlm, vision=replace(cfg.vlm.vision, aux_classes=aux_classes()))
+    return cfg
 
 
 def object_names() -> list[str]:
@@ -82,8 +120,9 @@ def _object_masks(world, seg_body) -> dict[str, np.ndarray]:
 
 
 def render_scene(seed: int, render_size=(192, 192)) -> dict:
-    """One scene: rgb (H, W, 3) uint8; per object: on the table, visible pixels, box (y0, x0, y1, x1)
-    and projected centre (y, x), both in [0, 1] of the image."""
+    """One scene: rgb (H, W, 3) uint8; labels (H, W) int8 (0 background, j + 1 object j);
+    per object: on the table, visible pixels, box (y0, x0, y1, x1) and projected centre (y, x),
+    both in [0, 1] of the image."""
     from ..sim import build_world
 
     world = build_world(seed, image_size=render_size)
@@ -91,7 +130,9 @@ def render_scene(seed: int, render_size=(192, 192)) -> dict:
     H, W = render_size
     names = object_names()
     boxes, pixels = np.zeros((len(names), 4), np.float32), np.zeros(len(names), np.int32)
+    labels = np.zeros((H, W), np.int8)
     for i, mask in enumerate(_object_masks(world, obs["seg_body"]).values()):
+        labels[mask] = i + 1
         ys, xs = np.nonzero(mask)
         pixels[i] = len(ys)
         if len(ys):
@@ -100,14 +141,15 @@ def render_scene(seed: int, render_size=(192, 192)) -> dict:
     uv, _ = world.project(np.stack([world.body_pose(o)[0] for o in names]))      # (O, 2) pixels (u, v)
     centres = np.stack([uv[:, 1] / H, uv[:, 0] / W], 1).astype(np.float32)      # (O, 2) (y, x) in [0, 1]
     world.close()
-    return {"rgb": obs["rgb"], "on_table": on_table, "pixels": pixels, "boxes": boxes, "centres": centres}
+    return {"rgb": obs["rgb"], "labels": labels, "on_table": on_table, "pixels": pixels, "boxes": boxes,
+            "centres": centres}
 
 
 def render_scenes(seeds, image_size: int, render_size=(192, 192), progress: bool = True) -> dict:
     """Render ``seeds`` and resize the images to the VLM input (as :func:`model.preprocess_image` does)."""
     from tqdm import tqdm
 
-    out = {k: [] for k in ("rgb", "on_table", "pixels", "boxes", "centres")}
+    out = {k: [] for k in ("rgb", "labels", "on_table", "pixels", "boxes", "centres")}
     for s in tqdm(list(seeds), desc="stage-0 scenes", disable=not progress, leave=False):
         scene = render_scene(int(s), render_size)
         for k in out:
@@ -119,6 +161,9 @@ def render_scenes(seeds, image_size: int, render_size=(192, 192), progress: bool
     out["seeds"] = np.asarray(list(seeds), np.int64)
     out["render_size"] = np.asarray(render_size, np.int64)
     return out
+
+
+CACHE_KEYS = {"rgb", "labels", "on_table", "pixels", "boxes", "centres", "seeds", "render_size"}
 
 
 def load_scenes(split: str, preset: str | None = None, image_size: int = 96, root=None,
@@ -133,16 +178,36 @@ def load_scenes(split: str, preset: str | None = None, image_size: int = 96, roo
     path = (root or outputs_root()) / "stage0" / (preset or "default") / f"{split}_{image_size}px.npz"
     if path.exists():
         try:
-            with np.load(path) as f:
+            with np.load(path, allow_pickle=False) as f:
                 cached = {k: f[k] for k in f.files}
-            if np.array_equal(cached["seeds"], seeds) and cached["rgb"].shape[1] == image_size:
-                return cached
-        except (OSError, ValueError, KeyError, EOFError):
-            pass                                                  # corrupt or stale: render again
+            if CACHE_KEYS <= set(cached) and np.array_equal(cached["seeds"], seeds) \
+                    and cached["rgb"].shape[1] == image_size:
+                return cached                                     # else stale (other seeds, size, no labels)
+        except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:   # damaged: render again, say so
+            print(f"note: stage-0 scene cache {path} is damaged ({type(exc).__name__}); rendering it again",
+                  file=sys.stderr)
     scenes = render_scenes(seeds, image_size, progress=progress)
     with atomic_path(path) as tmp:
         np.savez_compressed(tmp, **scenes)
     return scenes
+
+
+def aux_labels(labels: np.ndarray, grid: int) -> np.ndarray:
+    """Segmentation (N, H, W) -> (N, grid, grid) int64 cell labels: the class covering most
+    of each cell's pixels (ties go to the lower id, background first). ``grid`` = tokens per
+    side x cells per token side; H and W must be multiples of it."""
+    N, H, W = labels.shape
+    if H % grid or W % grid:
+        raise ValueError(f"render size {H}x{W} is not a multiple of the aux grid {grid}")
+    sy, sx = H // grid, W // grid
+    cells = labels.reshape(N, grid, sy, grid, sx).transpose(0, 1, 3, 2, 4).reshape(N, grid, grid, sy * sx)
+    counts = np.stack([(cells == k).sum(-1) for k in range(aux_classes())], -1)  # (N, G, G, K)
+    return counts.argmax(-1)
+
+
+def aux_grid(vision_cfg) -> int:
+    """Cells per side of the aux labels: token grid x cells per token."""
+    return vision_cfg.image_size // vision_cfg.patch_size * vision_cfg.aux_cells
 
 
 # ----------------------------------------------------------------------------- questions
@@ -193,6 +258,42 @@ def sample_batch(scenes: dict, tok, batch: int, rng: np.random.Generator, augmen
     return (images, *tok.encode_qa(prompts, answers))
 
 
+def _pick_questions(scenes, i, tok, per_image, rng, flip):
+    """``per_image`` distinct (prompt, answer) of scene i, drawn so each kind gets its ``KIND_WEIGHTS`` share."""
+    qs = questions(scenes, i, tok.n_loc, flip)
+    w = np.array([KIND_WEIGHTS[KINDS.index(q[0])] / sum(q2[0] == q[0] for q2 in qs) for q in qs])
+    pick_ = rng.choice(len(qs), size=min(per_image, int((w > 0).sum())), replace=False, p=w / w.sum())
+    return [(qs[k][1], qs[k][2]) for k in pick_]
+
+
+def sample_rows(scenes: dict, tok, n_images: int, per_image: int, rng: np.random.Generator,
+                augment: bool = True, aux: np.ndarray | None = None) -> dict:
+    """A training batch of ``n_images`` images and ``per_image`` questions about each, one
+    question per row with the true prefix-LM (image tokens see their prompt, as at inference).
+
+    Returns dict(images (B_img, 3, S, S) in [0, 1]; tokens, ar, valid, targets (B, T);
+    image_index (B,) the image of each row; aux (B_img, G, G) cell labels if ``aux`` (N, G, G) given).
+    Mirrored images (``augment``) get mirrored boxes and labels.
+    """
+    rows, idx, flips, index = [], [], [], []
+    for b in range(n_images):
+        i, flip = int(rng.integers(len(scenes["seeds"]))), bool(augment and rng.random() < 0.5)
+        qa = _pick_questions(scenes, i, tok, per_image, rng, flip)
+        rows += qa
+        index += [b] * len(qa)
+        idx.append(i), flips.append(flip)
+    images = images_from_uint8(scenes["rgb"][idx])                         # (B_img, 3, S, S)
+    flips = torch.tensor(flips)
+    images[flips] = images[flips].flip(-1)
+    tokens, ar, valid, targets = tok.encode_qa([p for p, _ in rows], [a for _, a in rows])
+    out = dict(images=images, tokens=tokens, ar=ar, valid=valid, targets=targets, image_index=torch.tensor(index))
+    if aux is not None:
+        lab = torch.from_numpy(aux[idx])                                   # (B_img, G, G)
+        lab[flips] = lab[flips].flip(-1)
+        out["aux"] = lab
+    return out
+
+
 def sample_packed(scenes: dict, tok, n_images: int, per_image: int, rng: np.random.Generator,
                   augment: bool = True):
     """A packed training batch: ``per_image`` questions about each of ``n_images`` images in one
@@ -203,10 +304,7 @@ def sample_packed(scenes: dict, tok, n_images: int, per_image: int, rng: np.rand
     rows, idx, flips = [], [], []
     for _ in range(n_images):
         i, flip = int(rng.integers(len(scenes["seeds"]))), bool(augment and rng.random() < 0.5)
-        qs = questions(scenes, i, tok.n_loc, flip)
-        w = np.array([KIND_WEIGHTS[KINDS.index(q[0])] / sum(q2[0] == q[0] for q2 in qs) for q in qs])
-        pick_ = rng.choice(len(qs), size=min(per_image, int((w > 0).sum())), replace=False, p=w / w.sum())
-        rows.append([(qs[k][1], qs[k][2]) for k in pick_]), idx.append(i), flips.append(flip)
+        rows.append(_pick_questions(scenes, i, tok, per_image, rng, flip)), idx.append(i), flips.append(flip)
     images = images_from_uint8(scenes["rgb"][idx])  # (B, 3, S, S)
     flips = torch.tensor(flips)
     images[flips] = images[flips].flip(-1)

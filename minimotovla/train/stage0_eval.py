@@ -3,7 +3,10 @@
 For every held-out scene (``stage0_data.HELDOUT_SEED_START`` upwards, never
 trained on) each question of :func:`stage0_data.questions` is answered greedily with the
 exact prefix-LM mask and scored: detection box-centre error (pixels of the
-VLM input) and IoU, yes/no accuracy, object-list exact match and F1.
+VLM input) and IoU, yes/no accuracy, object-list exact match and F1, overall
+and per object (:func:`evaluate`). Beside it, the *blind baseline*
+(:func:`evaluate_blind`): the best answer to each prompt that ignores the image,
+from the training scenes -- what a model that does not see reaches at best.
 """
 from __future__ import annotations
 
@@ -11,7 +14,7 @@ import numpy as np
 import torch
 
 from ..model.vlm import images_from_uint8
-from .stage0_data import questions
+from .stage0_data import KINDS, MIN_PIXELS, box_to_answer, object_names, questions, words
 
 
 @torch.no_grad()
@@ -24,12 +27,13 @@ def greedy_answers(vlm, tok, images, prompts: list[str], max_new: int, batch: in
 
 
 def _greedy(vlm, tok, images, prompts, max_new):
+    vision = vlm.encode_image(images)                                  # (B, P, Dv): once, not per step
     tokens, valid = tok.encode_prefix(prompts)
     ar = torch.zeros_like(tokens)
     B = len(prompts)
     lengths, answers, done = valid.sum(1), [[] for _ in range(B)], torch.zeros(B, dtype=torch.bool)
     for _ in range(max_new):
-        logits = vlm(images, tokens, ar, valid)                        # (B, T, V)
+        logits = vlm(images, tokens, ar, valid, vision=vision)         # (B, T, V)
         nxt = logits[torch.arange(B), lengths - 1].argmax(-1)          # (B,)
         for b in range(B):
             if not done[b]:
@@ -62,21 +66,86 @@ def box_iou(a, b) -> float:
 
 def evaluate(vlm, tok, scenes: dict, max_list_len: int = 32) -> dict:
     """Accuracy on ``scenes`` (held-out): detection centre error (pixels of the VLM input and
-    of the render), box IoU, yes/no accuracy, object-list exact match and F1."""
+    of the render), box IoU, yes/no accuracy, object-list exact match and F1; ``per_object``."""
     was_training = vlm.training
     vlm.eval()
-    qs = [(i, *q) for i in range(len(scenes["seeds"])) for q in questions(scenes, i, tok.n_loc)]
     images = images_from_uint8(scenes["rgb"])
     res = {}
     for kind, max_new in (("detect", 8), ("exists", 2), ("list", max_list_len)):
-        sub = [q for q in qs if q[1] == kind]
+        sub = _all_questions(scenes, tok, kind)
         preds = greedy_answers(vlm, tok, images[[q[0] for q in sub]], [q[2] for q in sub], max_new)
         res[kind] = (sub, preds)
     vlm.train(was_training)
+    return score(res, tok, scenes)
+
+
+def _all_questions(scenes, tok, kind):
+    """Every question of ``kind`` about ``scenes``: (scene, kind, prompt, answer, object index)."""
+    return [(i, *q) for i in range(len(scenes["seeds"])) for q in questions(scenes, i, tok.n_loc) if q[0] == kind]
+
+
+def score(res: dict, tok, scenes: dict) -> dict:
+    """The metrics of answers ``res`` = {kind: (questions, predicted ids)} (see :func:`evaluate`)."""
     return {**_detect_metrics(*res["detect"], tok, scenes), **_exists_metrics(*res["exists"], tok),
-            **_list_metrics(*res["list"], tok), "n_scenes": int(len(scenes["seeds"]))}
+            **_list_metrics(*res["list"], tok), "n_scenes": int(len(scenes["seeds"])),
+            "per_object": _per_object(res, tok, scenes)}
 
 
+def _per_object(res, tok, scenes) -> dict:
+    """Detection (n, centre error mean/median px, IoU>0.5) and yes/no accuracy of each object."""
+    out = {}
+    for j, name in enumerate(object_names()):
+        det = [(q, p) for q, p in zip(*res["detect"]) if q[4] == j]
+        ex = [(q, p) for q, p in zip(*res["exists"]) if q[4] == j]
+        m = _detect_metrics([q for q, _ in det], [p for _, p in det], tok, scenes) if det else {}
+        out[name] = {"detect_n": len(det), "centre_err_px": m.get("detect_centre_err_px", float("nan")),
+                     "centre_err_median_px": m.get("detect_centre_err_median_px", float("nan")),
+                     "iou50": m.get("detect_iou50", float("nan")),
+                     "exists_acc": _exists_metrics([q for q, _ in ex], [p for _, p in ex], tok)["exists_acc"]}
+    return out
+
+
+# ----------------------------------------------------------------------------- the blind baseline
+def blind_answers(train: dict, n_loc: int) -> dict:
+    """The best image-blind answer to every prompt, from the training scenes: the majority
+    yes/no per object, the per-coordinate median box per object, and the constant object
+    list with the best training F1. What a model that ignores the image can reach at best."""
+    names, ans = object_names(), {}
+    qs = [q for i in range(len(train["seeds"])) for q in questions(train, i, n_loc)]
+    for j, name in enumerate(names):
+        yes = [q[2] == "yes" for q in qs if q[0] == "exists" and q[3] == j]
+        ans[f"is there a {words(name)}"] = "yes" if yes and np.mean(yes) > 0.5 else "no"
+        vis = train["pixels"][:, j] >= MIN_PIXELS
+        box = np.median(train["boxes"][vis, j], 0) if vis.any() else np.array([0.4, 0.4, 0.6, 0.6])
+        ans[f"detect {words(name)}"] = f"{box_to_answer(box, n_loc)} {words(name)}"
+    ans["list objects"] = _best_constant_list([q[2] for q in qs if q[0] == "list"])
+    return ans
+
+
+def _best_constant_list(answers: list[str]) -> str:
+    """The object list (most frequent objects first, cut where F1 peaks) best on ``answers``."""
+    sets = [set(s.strip() for s in a.split(";") if s.strip()) for a in answers]
+    order = [words(o) for o in object_names()]
+    freq = sorted(order, key=lambda n: -sum(n in s for s in sets))
+    best = max(range(len(freq) + 1), key=lambda k: np.mean([_f1(set(freq[:k]), s) for s in sets]))
+    return " ; ".join(n for n in order if n in freq[:best])
+
+
+def _f1(got: set, true: set) -> float:
+    return 1.0 if not true and not got else 2 * len(true & got) / max(1, len(true) + len(got))
+
+
+def evaluate_blind(train: dict, scenes: dict, tok) -> dict:
+    """:func:`evaluate`'s metrics for the blind answers of :func:`blind_answers`."""
+    ans = blind_answers(train, tok.n_loc)
+    res = {}
+    for kind in KINDS:
+        sub = _all_questions(scenes, tok, kind)
+        res[kind] = (sub, [tok.encode(ans[q[2]]) for q in sub])
+    return score(res, tok, scenes)
+
+
+# ----------------------------------------------------------------------------- metrics
 def _detect_metrics(sub, preds, tok, scenes):
     S, R = scenes["rgb"].shape[1], int(scenes["render_size"][0])
     errs, ious, missing = [], [], 0
@@ -108,7 +177,6 @@ def _list_metrics(sub, preds, tok):
         true = set(s.strip() for s in ans.split(";") if s.strip())
         got = set(s.strip() for s in tok.decode(ids).split(";") if s.strip())
         exact.append(true == got)
-        tp = len(true & got)
-        f1s.append(1.0 if not true and not got else 2 * tp / max(1, len(true) + len(got)))
+        f1s.append(_f1(got, true))
     return {"list_n": len(sub), "list_exact": float(np.mean(exact)) if exact else float("nan"),
             "list_f1": float(np.mean(f1s)) if f1s else float("nan")}
