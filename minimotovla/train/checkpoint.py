@@ -104,9 +104,11 @@ def _load_weights(module: torch.nn.Module, weights: dict, path) -> None:
 
 
 def load_stage0(path=None, preset: str | None = None):
-    """(VLM with the stage-0 weights, Tokenizer, ModelConfig, checkpoint dict). With ``preset``,
-    a checkpoint of another preset or config is refused with the settings that differ."""
-    path = path or checkpoint_path(preset or current_preset(), 0)
+    """(VLM with the stage-0 weights, Tokenizer, ModelConfig, checkpoint dict). Without ``path``:
+    the shipped backbone ``data/stage0_<preset>.pt`` if present, else the one trained here. With
+    ``preset``, a checkpoint of another preset or config is refused with the settings that differ."""
+    name = preset or current_preset()
+    path = path or find_stage0(name) or checkpoint_path(name, 0)
     ckpt = load_checkpoint(path)
     if ckpt["stage"] != 0:
         raise BadInput(f"checkpoint {path} is from stage {ckpt['stage']}, not stage 0")
