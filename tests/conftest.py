@@ -4,6 +4,9 @@
 unlabeled robot, human), generated once per test session into a temporary
 folder; the fixture is that ``datasets/tiny`` folder, with ``labeled/``,
 ``unlabeled/`` and ``human/`` inside (see ``minimotovla.sim.generate``).
+
+``tok`` (the project's tokenizer) and ``scenes`` (four rendered stage-0 training
+scenes at 32 px) for the stage-0 tests.
 """
 import os
 
@@ -17,3 +20,19 @@ def tiny_datasets(tmp_path_factory):
     from minimotovla.sim.generate import ensure_datasets
 
     return ensure_datasets(preset="tiny", root=tmp_path_factory.mktemp("minimotovla_home"))
+
+
+@pytest.fixture(scope="session")
+def tok():
+    from minimotovla.train.stage0_data import build_tokenizer
+
+    return build_tokenizer()
+
+
+@pytest.fixture(scope="session")
+def scenes():
+    import numpy as np
+
+    from minimotovla.train import stage0_data as s0
+
+    return s0.render_scenes(np.arange(s0.TRAIN_SEED_START, s0.TRAIN_SEED_START + 4), image_size=32, progress=False)

@@ -9,19 +9,8 @@ from minimotovla.train import stage0_data as s0
 from minimotovla.train import stage0_eval as ev
 from minimotovla.train.checkpoint import checkpoint_path, load_checkpoint, load_stage0, motovla_from_stage0
 from minimotovla.train.stage0 import stage0_loss, train_stage0
-from minimotovla.train.stage0_data import build_tokenizer
 
 torch.set_num_threads(1)  # tiny models: threads only add contention on a shared CPU
-
-
-@pytest.fixture(scope="module")
-def tok():
-    return build_tokenizer()
-
-
-@pytest.fixture(scope="module")
-def scenes():
-    return s0.render_scenes(np.arange(s0.TRAIN_SEED_START, s0.TRAIN_SEED_START + 4), image_size=32, progress=False)
 
 
 def test_boxes_contain_the_projected_object_centres(scenes):

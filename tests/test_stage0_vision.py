@@ -20,19 +20,8 @@ from minimotovla.train.stage0 import (
     stage0_model,
     train_stage0,
 )
-from minimotovla.train.stage0_data import build_tokenizer
 
 torch.set_num_threads(1)
-
-
-@pytest.fixture(scope="module")
-def tok():
-    return build_tokenizer()
-
-
-@pytest.fixture(scope="module")
-def scenes():
-    return s0.render_scenes(np.arange(s0.TRAIN_SEED_START, s0.TRAIN_SEED_START + 4), image_size=32, progress=False)
 
 
 def test_segmentation_labels_match_the_object_pixels(scenes):
