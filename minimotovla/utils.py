@@ -4,6 +4,7 @@ settings, the memory budget)."""
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import math
 import os
@@ -262,3 +263,18 @@ def load_npz(path: str | os.PathLike, error: type[Exception], what: str) -> tupl
     if not isinstance(meta, dict):
         raise error(f"{what} file {path} has corrupt metadata (not a JSON object)")
     return data, meta
+
+
+def build_checked(cls, data: dict, meta: dict, error: type[Exception], what: str, path):
+    """``cls(**data, **meta).validate()`` for a file read by :func:`load_npz`: unexpected or
+    duplicated fields, wrong types and failed validation all raise ``error`` naming the file."""
+    known = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted((set(data) | set(meta)) - known) + sorted(set(data) & set(meta))
+    if unknown:
+        raise error(f"{what} file {path} has unexpected or duplicated fields {unknown}")
+    try:
+        return cls(**data, **meta).validate()
+    except error as exc:
+        raise error(f"{what} file {path}: {exc}") from exc
+    except (TypeError, ValueError, AttributeError, IndexError) as exc:  # missing fields, wrong types inside the file
+        raise error(f"{what} file {path} holds a missing field or one of the wrong type ({exc})") from exc

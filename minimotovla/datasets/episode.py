@@ -40,7 +40,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..utils import BadInput, atomic_write_text, load_npz, read_json, safe_child, save_npz
+from ..utils import BadInput, atomic_write_text, build_checked, load_npz, read_json, safe_child, save_npz
 
 EMBODIMENTS = ("robot", "human")
 FORMAT_VERSION = 1
@@ -164,16 +164,7 @@ def load_episode(path: str | Path) -> Episode:
                if f.name not in data and f.name not in meta and f.name not in _OPTIONAL_ARRAYS]
     if missing:
         raise EpisodeError(f"episode file {path} lacks fields {missing}")
-    known = {f.name for f in fields(Episode)}
-    unknown = sorted((set(data) | set(meta)) - known) + sorted(set(data) & set(meta))
-    if unknown:
-        raise EpisodeError(f"episode file {path} has unexpected or duplicated fields {unknown}")
-    try:
-        return Episode(**data, **meta).validate()
-    except EpisodeError as exc:
-        raise EpisodeError(f"episode file {path}: {exc}") from exc
-    except (TypeError, ValueError, AttributeError, IndexError) as exc:  # wrong types inside the file
-        raise EpisodeError(f"episode file {path} holds a field of the wrong type ({exc})") from exc
+    return build_checked(Episode, data, meta, EpisodeError, "episode", path)
 
 
 # ----------------------------------------------------------------- manifests

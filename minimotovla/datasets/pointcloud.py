@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..utils import load_npz, save_npz
+from ..utils import build_checked, load_npz, save_npz
 
 
 class PointCloudError(ValueError):
@@ -106,13 +106,4 @@ def save_pointcloud(pc: DynamicPointCloud, path: str | Path) -> Path:
 def load_pointcloud(path: str | Path) -> DynamicPointCloud:
     """Read and validate a dynamic point cloud; clear PointCloudError if bad."""
     data, meta = load_npz(path, PointCloudError, "point-cloud")
-    known = set(DynamicPointCloud.__dataclass_fields__)
-    unknown = sorted((set(data) | set(meta)) - known) + sorted(set(data) & set(meta))
-    if unknown:
-        raise PointCloudError(f"point-cloud file {path} has unexpected or duplicated fields {unknown}")
-    try:
-        return DynamicPointCloud(**data, **meta).validate()
-    except PointCloudError as exc:
-        raise PointCloudError(f"point-cloud file {path}: {exc}") from exc
-    except (TypeError, ValueError, AttributeError, IndexError) as exc:  # missing fields, wrong types
-        raise PointCloudError(f"point-cloud file {path} is not a valid point cloud ({exc})") from exc
+    return build_checked(DynamicPointCloud, data, meta, PointCloudError, "point-cloud", path)
