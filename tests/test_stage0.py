@@ -160,8 +160,8 @@ def test_missing_and_corrupt_checkpoints_are_clear_errors(tmp_path):
         load_checkpoint(bad)
 
 
-def test_cli_refuses_stages_not_built_yet(capsys):
+def test_cli_refuses_a_stage_the_variant_lacks(capsys):
     from minimotovla.__main__ import main
 
-    assert main(["train", "--stage", "2", "--preset", "tiny"]) == 2
-    assert "not implemented" in capsys.readouterr().err
+    assert main(["train", "--stage", "1", "--preset", "tiny", "--variant", "pi0"]) == 2
+    assert "has no stage 1" in capsys.readouterr().err

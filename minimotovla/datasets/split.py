@@ -98,18 +98,33 @@ class Moments:
 
 
 class FrameCache:
-    """The RGB frames (T, H, W, 3) of recently used episodes, least recently used dropped first."""
+    """The RGB frames (T, H, W, 3) of recently used episodes, least recently used dropped first.
+    With ``image_size`` S the frames are kept resized to (T, S, S, 3) (the VLM's input size, by
+    the VLM's own resize), so a whole classroom dataset fits in memory for training."""
 
-    def __init__(self, size: int):
-        self.size, self.frames = int(size), OrderedDict()
+    def __init__(self, size: int, image_size: int | None = None):
+        self.size, self.frames, self.image_size = int(size), OrderedDict(), image_size
 
     def get(self, path: Path, seed: int) -> np.ndarray:
         from .episode import load_frames
 
         key = str(path)
         if key not in self.frames:
-            self.frames[key] = load_frames(path, seed)
+            rgb = load_frames(path, seed)
+            self.frames[key] = rgb if self.image_size is None else resize_frames(rgb, self.image_size)
             while len(self.frames) > self.size:
                 self.frames.popitem(last=False)
         self.frames.move_to_end(key)
         return self.frames[key]
+
+
+def resize_frames(rgb: np.ndarray, size: int) -> np.ndarray:
+    """(T, H, W, 3) uint8 -> (T, size, size, 3) uint8, bilinear with antialiasing (as ``model/vlm.py``)."""
+    import torch
+    import torch.nn.functional as F
+
+    if rgb.shape[1:3] == (size, size):
+        return rgb
+    x = torch.from_numpy(rgb).permute(0, 3, 1, 2).float()                       # (T, 3, H, W)
+    x = F.interpolate(x, size=(size, size), mode="bilinear", antialias=True, align_corners=False)
+    return x.round().clamp(0, 255).to(torch.uint8).permute(0, 2, 3, 1).numpy()  # (T, S, S, 3)

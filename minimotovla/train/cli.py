@@ -1,11 +1,14 @@
 """``python -m minimotovla train --stage N``: the command line of the training stages.
 
-Stage 0 (this version): pretrain the tiny VLM on toy vision-language tasks
-over rendered scenes (``train/stage0.py``), the stand-in for PaliGemma's
-web pretraining: the answers' cross-entropy plus a per-patch segmentation loss
-(``--aux-weight``), with two options for the location tokens (``--loc-init``,
-``--loc-sigma``). Stages 1 (dynamics) and 2 (actions) are added by later issues
-as further entries of ``STAGES``. Checkpoints: ``train/checkpoint.py``.
+- Stage 0: pretrain the tiny VLM on toy vision-language tasks over rendered scenes
+  (``train/stage0.py``), the stand-in for PaliGemma's web pretraining: the answers'
+  cross-entropy plus a per-patch segmentation loss (``--aux-weight``).
+- Stage 1: the dynamics Predictor on lifted video (``train/stage1.py``).
+- Stage 2: actions from the labeled demos (``train/stage2.py``).
+
+Stages 1 and 2 take ``--variant`` (``train/variants.py``: pi0 (B), MotoVLA (R), MotoVLA (R + H)
+and the ablations), ``--resume``, and run under ``torchrun --nproc_per_node N`` (DDP).
+Checkpoints: ``train/checkpoint.py`` (stage 0), ``train/runs.py`` (stages 1, 2).
 """
 from __future__ import annotations
 
@@ -16,6 +19,7 @@ import numpy as np
 
 from ..presets import check_preset, current_preset
 from ..utils import BadInput, check_float, check_int, check_writable_dir, get_device, outputs_root
+from .variants import variant_help
 
 MAX_STEPS = 1_000_000  # optimiser steps (the classroom preset uses a few thousand)
 MAX_BATCH = 512        # images per batch (the classroom stage 0 uses 8, each with 8 questions)
@@ -29,13 +33,14 @@ def _main_stage0(args) -> int:
 
     out = train_stage0(args.preset, args.steps, args.batch, args.lr, args.seed, args.device,
                        progress=not args.no_progress, aux_weight=args.aux_weight, pack=True if args.pack else None,
-                       loc_init=args.loc_init, loc_sigma=args.loc_sigma)
+                       loc_init=args.loc_init, loc_sigma=args.loc_sigma, schedule=args.schedule,
+                       eval_split=args.eval_split)
     m, s = out["metrics"], out["settings"]
     print(f"stage 0 ({s['preset']}): {s['steps']} steps x {s['batch']} images x {s['per_image']} questions "
           f"in {s['train_seconds']:.0f} s, "
           f"final loss {np.mean(out['history']['loss'][-20:]):.3f}")
     if m:
-        print(f"held-out scenes (seeds {s['heldout_seeds'][0]}..{s['heldout_seeds'][1] - 1}, n={m['n_scenes']}): "
+        print(f"{s['eval_split']} scenes (n={m['n_scenes']}): "
               f"detection centre error {m['detect_centre_err_px']:.2f} px of the "
               f"{out['config'].vlm.vision.image_size}-px input (median {m['detect_centre_err_median_px']:.2f}), "
               f"IoU {m['detect_iou']:.2f} (IoU>0.5: {m['detect_iou50']:.0%}); yes/no accuracy {m['exists_acc']:.1%}; "
@@ -44,11 +49,33 @@ def _main_stage0(args) -> int:
     return 0
 
 
-STAGES = {0: _main_stage0}  # later issues add 1 (dynamics) and 2 (actions)
+def _main_stage12(args) -> int:
+    from .stage1 import train_stage1
+    from .stage2 import train_stage2
+
+    kw = dict(preset=args.preset, variant=args.variant, seed=args.seed, steps=args.steps, batch=args.batch,
+              lr=args.lr, device=args.device, resume=args.resume, progress=not args.no_progress)
+    if args.stage == 1:
+        out = train_stage1(**kw, weights=args.weights)
+    else:
+        out = train_stage2(**kw, freeze_vision=args.freeze_vision, labeled_fraction=args.labeled_fraction)
+    if not out["dist"].main:
+        return 0
+    s, h = out["state"], out["state"].history
+    B = out["settings"].loop.batch
+    print(f"stage {args.stage} ({args.variant}, {args.preset}, seed {args.seed}): {s.step} steps x {B} samples in "
+          f"{s.seconds:.0f} s ({s.step * B / max(s.seconds, 1e-9):.1f} samples/s); final loss "
+          f"{np.mean(h['loss'][-20:]):.4f}; best validation loss {s.best_val:.4f} at step {s.best_step}")
+    print(f"checkpoint: {out['path']}  (loss curve: {out['path'].with_name(out['path'].stem + '_loss.png')})")
+    return 0
+
+
+STAGES = {0: _main_stage0, 1: _main_stage12, 2: _main_stage12}
 
 
 def add_arguments(parser) -> None:
-    parser.add_argument("--stage", type=int, required=True, choices=[0, 1, 2], help="which stage to train")
+    parser.add_argument("--stage", type=int, required=True, choices=[0, 1, 2],
+                        help="0: VLM pretraining; 1: dynamics from videos; 2: actions from labeled demos")
     parser.add_argument("--preset", default=None, help="tiny / smoke / classroom (default: the current preset)")
     parser.add_argument("--steps", type=int, default=None, help="optimiser steps (default: the preset's)")
     parser.add_argument("--batch", type=int, default=None, help="images per batch (default: the preset's)")
@@ -62,6 +89,18 @@ def add_arguments(parser) -> None:
                         help="stage 0: smooth initial embeddings of the location tokens (default: the preset's)")
     parser.add_argument("--loc-sigma", type=float, default=None,
                         help="stage 0: soft location targets, std in bins (0 = one-hot; default: the preset's)")
+    parser.add_argument("--schedule", default=None, choices=["cosine", "wsd"],
+                        help="stage 0: learning rate after warm-up (default: the preset's)")
+    parser.add_argument("--eval-split", default="heldout", choices=["heldout", "val"],
+                        help="stage 0: scenes of the report printed after training (val: choosing settings)")
+    parser.add_argument("--variant", default="motovla-rh", help="stages 1, 2: " + variant_help())
+    parser.add_argument("--resume", action="store_true", help="stages 1, 2: continue the run's checkpoint exactly")
+    parser.add_argument("--weights", default=None,
+                        help="stage 1: mixture weights of the variant's video datasets, e.g. 1,1 (robot, human)")
+    parser.add_argument("--freeze-vision", action=argparse.BooleanOptionalAction, default=None,
+                        help="stage 2: keep the vision encoder fixed (default: the preset's; the paper trains it)")
+    parser.add_argument("--labeled-fraction", type=float, default=1.0,
+                        help="stage 2: share of each task's labeled training episodes (data-efficiency runs)")
     parser.add_argument("--device", default=None, help="cpu (default), cuda, auto")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -79,6 +118,8 @@ def check_args(args) -> None:
     if args.lr is not None:
         check_float("--lr", args.lr, 0, 1)
     check_int("--seed", args.seed, 0, 2**32 - 1)
+    if args.stage in (1, 2):
+        _check_stage12(args)
     for name, value, hi in (("--aux-weight", args.aux_weight, MAX_AUX_WEIGHT), ("--loc-sigma", args.loc_sigma, MAX_LOC_SIGMA)):
         if value is not None and not (math.isfinite(value) and 0 <= value <= hi):
             raise BadInput(f"{name} must be a finite number in [0, {hi:g}], got {value!r}")
@@ -91,6 +132,28 @@ def check_args(args) -> None:
     check_writable_dir(outputs_root() / "checkpoints" / args.preset, "checkpoint folder")
     if args.device not in (None, "", "cpu"):
         get_device(args.device)  # a device that does not exist is refused here, not mid-run
+
+
+def _check_stage12(args) -> None:
+    from .variants import get_variant
+
+    var = get_variant(args.variant)
+    if args.stage == 1 and not var.has_stage1:
+        raise BadInput(f"variant {args.variant!r} has no stage 1 (pi0 (B) trains stage 2 only)")
+    if args.weights is not None:
+        try:
+            w = [float(x) for x in str(args.weights).split(",")]
+        except ValueError:
+            raise BadInput(f"--weights must be numbers separated by commas, got {args.weights!r}") from None
+        if len(w) != len(var.stage1) or not all(math.isfinite(x) and x >= 0 for x in w) or sum(w) <= 0:
+            raise BadInput(f"--weights needs {len(var.stage1)} non-negative numbers with a positive sum "
+                           f"(one per dataset of {args.variant}: {', '.join(var.stage1)}), got {args.weights!r}")
+        args.weights = w
+    if not (math.isfinite(args.labeled_fraction) and 0 < args.labeled_fraction <= 1):
+        raise BadInput(f"--labeled-fraction must be in (0, 1], got {args.labeled_fraction!r}")
+    for flag, stage in (("weights", 1), ("freeze_vision", 2)):
+        if getattr(args, flag) is not None and args.stage != stage:
+            raise BadInput(f"--{flag.replace('_', '-')} applies to stage {stage} only")
 
 
 def main(args) -> int:

@@ -38,6 +38,7 @@ from .checkpoint import checkpoint_path, save_checkpoint
 from .stage0_data import (
     HELDOUT_SEED_START,
     TRAIN_SEED_START,
+    VAL_SEED_START,
     aux_grid,
     aux_labels,
     build_tokenizer,
@@ -49,11 +50,17 @@ from .stage0_data import (
 )
 from .stage0_eval import evaluate as evaluate_vlm
 
+SCHEDULES = ("cosine", "wsd")
 
-def lr_at(step: int, total: int, lr: float, warmup: int) -> float:
-    """Linear warm-up, then cosine decay to 10 % of ``lr``."""
+
+def lr_at(step: int, total: int, lr: float, warmup: int, schedule: str = "cosine") -> float:
+    """Linear warm-up, then ``cosine`` decay to 10 % of ``lr``, or ``wsd`` (warm-up, stable,
+    decay): constant ``lr`` until the last 20 % of the steps, then linear decay to 10 %."""
     if step < warmup:
         return lr * (step + 1) / warmup
+    if schedule == "wsd":
+        start = max(warmup, int(0.8 * total))
+        return lr * (1.0 - 0.9 * max(0, step - start) / max(1, total - start))
     frac = (step - warmup) / max(1, total - warmup)
     return lr * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * frac)))
 
@@ -146,6 +153,8 @@ def resolve_settings(preset: str, **overrides) -> dict:
     st.update({k: v for k, v in overrides.items() if v is not None})
     if st["pack"] and st["aux_weight"] > 0:
         raise BadInput("stage 0 with pack=True needs aux_weight=0 (packed batches carry no cell labels)")
+    if st["schedule"] not in SCHEDULES:
+        raise BadInput(f"schedule must be one of {', '.join(SCHEDULES)}, got {st['schedule']!r}")
     if st["loc_sigma"] < 0 or not math.isfinite(st["loc_sigma"]):
         raise BadInput(f"loc_sigma must be a finite number >= 0, got {st['loc_sigma']}")
     return st
@@ -154,7 +163,8 @@ def resolve_settings(preset: str, **overrides) -> dict:
 def train_stage0(preset: str | None = None, steps: int | None = None, batch: int | None = None,
                  lr: float | None = None, seed: int = 0, device=None, progress: bool = True,
                  evaluate: bool = True, save: bool = True, root=None, aux_weight: float | None = None,
-                 pack: bool | None = None, loc_init: bool | None = None, loc_sigma: float | None = None) -> dict:
+                 pack: bool | None = None, loc_init: bool | None = None, loc_sigma: float | None = None,
+                 schedule: str | None = None, eval_split: str = "heldout") -> dict:
     """Pretrain the VLM on stage-0 questions plus the per-patch segmentation loss; evaluate
     on held-out scenes; save stage0.pt. Every setting left None is the preset's
     (:class:`stage0_data.Stage0Settings`).
@@ -165,7 +175,7 @@ def train_stage0(preset: str | None = None, steps: int | None = None, batch: int
 
     preset = check_preset(current_preset() if preset is None else preset)
     st = resolve_settings(preset, steps=steps, batch=batch, lr=lr, aux_weight=aux_weight, pack=pack,
-                          loc_init=loc_init, loc_sigma=loc_sigma)
+                          loc_init=loc_init, loc_sigma=loc_sigma, schedule=schedule)
     steps, batch, lr = st["steps"], st["batch"], st["lr"]
     set_seed(seed)
     device = get_device(device)
@@ -182,7 +192,7 @@ def train_stage0(preset: str | None = None, steps: int | None = None, batch: int
     bar = tqdm(range(steps), desc="stage 0", disable=not progress)
     for step in bar:
         for g in opt.param_groups:
-            g["lr"] = lr_at(step, steps, lr, warmup=min(100, max(1, steps // 10)))
+            g["lr"] = lr_at(step, steps, lr, min(100, max(1, steps // 10)), st["schedule"])
         losses = stage0_losses(vlm, _stage0_batch(train, aux, tok, st, batch, rng, device), st["aux_weight"], tok,
                                st["loc_sigma"])
         opt.zero_grad(set_to_none=True)
@@ -195,14 +205,16 @@ def train_stage0(preset: str | None = None, steps: int | None = None, batch: int
     train_s = time.perf_counter() - t0
     metrics = {}
     if evaluate:
-        held = load_scenes("heldout", preset, cfg.vlm.vision.image_size, root=root, progress=progress)
+        held = load_scenes(eval_split, preset, cfg.vlm.vision.image_size, root=root, progress=progress)
         metrics = evaluate_vlm(vlm.cpu(), tok, held)
         vlm.to(device)
     settings = {"preset": preset, **{k: st[k] for k in ("steps", "batch", "per_image", "lr", "aux_weight", "pack",
-                                                        "loc_init", "loc_sigma")},
+                                                        "loc_init", "loc_sigma", "schedule")},
+                "eval_split": eval_split,
                 "seed": seed, "train_seconds": train_s,
                 "train_seeds": [TRAIN_SEED_START, TRAIN_SEED_START + st["n_train"]],
-                "heldout_seeds": [HELDOUT_SEED_START, HELDOUT_SEED_START + st["n_heldout"]]}
+                "heldout_seeds": [HELDOUT_SEED_START, HELDOUT_SEED_START + st["n_heldout"]],
+                "val_seeds": [VAL_SEED_START, VAL_SEED_START + st["n_val"]]}
     path = None
     if save:
         path = save_checkpoint(checkpoint_path(preset, 0, root), 0, vlm, cfg, tok, metrics=metrics,

@@ -18,8 +18,9 @@ segmentation, so "visible" means at least ``MIN_PIXELS`` pixels of the
 render; objects on the table but hidden (e.g. behind the arm) are left out
 of the questions rather than answered wrongly.
 
-Seeds: training scenes ``TRAIN_SEED_START + i``, held-out scenes
-``HELDOUT_SEED_START + i``; both far from the dataset seeds (below
+Seeds: training scenes ``TRAIN_SEED_START + i``, validation scenes ``VAL_SEED_START + i``
+(settings are chosen on these), held-out scenes ``HELDOUT_SEED_START + i`` (the reported
+table only); all far from the dataset seeds (below
 ``sim.EVAL_SEED_START`` = 1e6) and from the evaluation seeds (1e6 upwards,
 a few thousand at most).
 
@@ -45,9 +46,10 @@ from ..model.config import ModelConfig, model_config
 from ..model.tokenizer import N_LOC_BINS, Tokenizer, loc_token
 from ..model.vlm import images_from_uint8
 from ..presets import pick
-from ..utils import atomic_path, outputs_root
+from ..utils import BadInput, atomic_path, outputs_root
 
 TRAIN_SEED_START = 3_000_000    # stage-0 training scenes
+VAL_SEED_START = 3_250_000      # stage-0 validation scenes (settings are chosen here, never on held-out)
 HELDOUT_SEED_START = 3_500_000  # stage-0 held-out scenes (accuracy report)
 MIN_PIXELS = 12                 # visible pixels (at the render size) for an object to count as present
 KINDS = ("detect", "exists", "list")
@@ -66,12 +68,15 @@ class Stage0Settings:
     pack: bool = False       # True: the old packed rows (image tokens see no prompt in training only)
     loc_init: bool = True    # location tokens start with smooth embeddings (neighbouring bins alike); False: random
     loc_sigma: float = 1.0   # soft location targets: std (in bins) of a Gaussian over the bins; 0 = one-hot
+    schedule: str = "cosine"  # learning rate after warm-up: "cosine" decay to 10 %, or "wsd" (constant, then a
+                              # linear decay to 10 % over the last 20 % of the steps)
+    n_val: int = 0           # validation scenes (choosing settings; 0 = none)
 
 
 STAGE0 = {
     "tiny": Stage0Settings(n_train=6, n_heldout=4, steps=3, batch=2, per_image=3, lr=1e-3),
     "smoke": Stage0Settings(n_train=16, n_heldout=6, steps=6, batch=4, per_image=3, lr=1e-3),
-    "classroom": Stage0Settings(n_train=1000, n_heldout=100, steps=2200, batch=8, per_image=4, lr=2e-3),
+    "classroom": Stage0Settings(n_train=1000, n_heldout=100, steps=2200, batch=8, per_image=4, lr=2e-3, n_val=100),
 }
 
 
@@ -163,17 +168,20 @@ def render_scenes(seeds, image_size: int, render_size=(192, 192), progress: bool
     return out
 
 
+SCENE_SPLITS = ("train", "val", "heldout")  # training, choosing settings, the reported table
 CACHE_KEYS = {"rgb", "labels", "on_table", "pixels", "boxes", "centres", "seeds", "render_size"}
 
 
 def load_scenes(split: str, preset: str | None = None, image_size: int = 96, root=None,
                 progress: bool = True) -> dict:
-    """The cached scenes of ``split`` (``train`` or ``heldout``) for ``preset``, rendered if missing."""
-    if split not in ("train", "heldout"):
-        raise ValueError(f"split must be 'train' or 'heldout', got {split!r}")
+    """The cached scenes of ``split`` (``train``, ``val`` or ``heldout``) for ``preset``, rendered if missing."""
+    if split not in SCENE_SPLITS:
+        raise ValueError(f"split must be one of {', '.join(SCENE_SPLITS)}, got {split!r}")
     settings = stage0_settings(preset)
-    n, start = (settings["n_train"], TRAIN_SEED_START) if split == "train" else \
-        (settings["n_heldout"], HELDOUT_SEED_START)
+    n, start = {"train": (settings["n_train"], TRAIN_SEED_START), "val": (settings["n_val"], VAL_SEED_START),
+                "heldout": (settings["n_heldout"], HELDOUT_SEED_START)}[split]
+    if n == 0:
+        raise BadInput(f"the {preset!r} preset has no stage-0 {split} scenes")
     seeds = np.arange(start, start + n)
     path = (root or outputs_root()) / "stage0" / (preset or "default") / f"{split}_{image_size}px.npz"
     if path.exists():

@@ -146,15 +146,16 @@ def report_from(vlm, tok, train: dict, held: dict, probe_scenes: int = 300, prob
             "vlm_parameters": count_parameters(vlm), "image_tokens": vlm.cfg.vision.n_patches}
 
 
-def vlm_report(path, probe_scenes: int = 300, probe_steps: int = 400, root=None) -> dict:
-    """The held-out table of a stage-0 checkpoint (see the module docstring)."""
+def vlm_report(path, probe_scenes: int = 300, probe_steps: int = 400, root=None, split: str = "heldout") -> dict:
+    """The held-out table of a stage-0 checkpoint (see the module docstring); ``split="val"``: the
+    same table on the validation scenes, where settings are chosen."""
     vlm, tok, cfg, ckpt = load_stage0(path)
     preset = _preset_of(ckpt, path)
     S = cfg.vlm.vision.image_size
     train = s0.load_scenes("train", preset, S, root=root, progress=False)
-    held = s0.load_scenes("heldout", preset, S, root=root, progress=False)
+    held = s0.load_scenes(split, preset, S, root=root, progress=False)
     r = report_from(vlm, tok, train, held, probe_scenes, probe_steps)
-    return {**r, "checkpoint": str(path), "preset": preset, "settings": ckpt.get("settings", {}),
+    return {**r, "checkpoint": str(path), "preset": preset, "split": split, "settings": ckpt.get("settings", {}),
             "git_revision": ckpt.get("git_revision")}
 
 
@@ -235,6 +236,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--probe-scenes", type=int, default=300, help="training scenes for the frozen-feature probe")
     parser.add_argument("--probe-steps", type=int, default=400, help="optimiser steps of the probe")
     parser.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+    parser.add_argument("--split", default="heldout", choices=["heldout", "val"],
+                        help="scenes of the table: heldout (reported) or val (where settings are chosen)")
 
 
 def check_args(args) -> list:
@@ -261,7 +264,8 @@ def check_args(args) -> list:
 def main(args) -> int:
     items = check_args(args)
     torch.set_num_threads(args.threads)
-    reports = [it if isinstance(it, dict) else vlm_report(it, args.probe_scenes, args.probe_steps) for it in items]
+    reports = [it if isinstance(it, dict) else vlm_report(it, args.probe_scenes, args.probe_steps, split=args.split)
+               for it in items]
     for r in reports:
         print(format_table(r), end="\n\n")
     r = reports[0] if len(reports) == 1 else {"reports": reports, "spread": spread(reports)}

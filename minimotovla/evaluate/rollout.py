@@ -1,0 +1,191 @@
+"""One closed-loop episode: a policy in a fresh world until success or the step limit.
+
+    res = rollout_episode(PolicySpec("random"), "red_cube_on_plate", seed=1_000_000)
+    res.success, res.steps, res.reached, res.reason
+
+Loop (5 Hz, as the datasets): render the observation -> ``policy.act`` gives a
+chunk (k, 7) -> execute every action of it, one per control step
+(``world.step``), checking the task's success after each; stop at the first
+success or at the step limit. The whole chunk is executed, as in the paper.
+
+Step limits (``MAX_STEPS``): SIMPLER gives Bridge tasks 60 control steps. The
+scripted expert needs 25-40 steps for pick/place and stack here (the longest
+seen over 50 seeds), so those get 60, one and a half times the longest; it
+presses the button or knocks the can over within 6-17 steps, so those get 40.
+
+Nothing a policy or the physics does crashes a run: an action chunk of the
+wrong shape, NaN or inf, an exception in ``act``, NaN in the state, MuJoCo's
+instability warnings (it resets the state itself on a bad qpos/qvel/qacc) or
+an exception in ``world.step`` ends the episode as a failure whose ``reason``
+says why ("policy: ...", "physics: ..."). Otherwise ``reason`` is "success" or
+"time limit". The same (policy, task, seed) always gives the same result.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import mujoco
+import numpy as np
+
+from ..datasets.episode import EpisodeError
+from ..geometry import matrix_to_rpy, rpy_to_matrix
+from ..sim import TASKS, build_world, get_task
+from ..sim.ik import clip_action
+from ..sim.record import _episode, _Frames  # the recorder's own frame buffers, so rollouts are Episode files too
+from ..sim.world import DEFAULT_IMAGE_SIZE
+from .metrics import FLAGS, Progress
+from .policy import PolicySpec
+
+STEPS_BY_KIND = {"pick_place": 60, "stack": 60, "knock_over": 40, "push_button": 40}  # see the module docstring
+MAX_STEPS = {name: STEPS_BY_KIND[t.kind] for name, t in TASKS.items()}  # task -> control steps
+_UNSTABLE = [int(w) for w in (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL,
+                              mujoco.mjtWarning.mjWARN_BADQACC)]
+
+
+@dataclass
+class EpisodeResult:
+    """Outcome of one rollout (and, when recorded, everything needed to replay it)."""
+
+    task: str  # task name
+    seed: int  # scene seed
+    success: bool  # the task's success check held after some action
+    steps: int  # control steps taken
+    reached: bool  # see metrics.py for the five partial flags
+    touched: bool
+    grasped: bool
+    moved_right: bool
+    moved_wrong: bool
+    reason: str  # "success", "time limit", or "policy: ..." / "physics: ..." for a broken episode
+    seconds: float  # wall-clock time of the rollout
+    frames: np.ndarray | None = None  # recorded: (T, H, W, 3) uint8, T = frames kept (steps + 1 if not broken)
+    q: np.ndarray | None = None  # recorded: (T, 7) proprioception per frame
+    actions: np.ndarray | None = None  # recorded: (T - 1, 7) executed (clipped) actions
+    chunks: list = field(default_factory=list)  # recorded: predicted chunks, each (k, 7) as returned
+    chunk_steps: list = field(default_factory=list)  # recorded: the control step each chunk was predicted at
+    episode: object = None  # recorded: the rollout as a datasets.episode.Episode (None if under 2 frames)
+
+    def outcome(self) -> dict:
+        """The JSON-able row of this episode (no arrays)."""
+        return {"task": self.task, "seed": self.seed, "success": self.success, "steps": self.steps,
+                **{k: getattr(self, k) for k in FLAGS}, "reason": self.reason, "seconds": round(self.seconds, 3)}
+
+    def strip(self) -> EpisodeResult:
+        """This result without its recorded arrays (what crosses process boundaries)."""
+        return EpisodeResult(**self.outcome())
+
+
+def chunk_poses(q, chunk) -> np.ndarray:
+    """(k, 7) poses the chunk's (clipped) actions lead to from ``q``, in q's convention:
+    positions and Euler angles integrated as ``ik.action_target`` applies them, gripper as commanded."""
+    a = np.stack([clip_action(x) for x in chunk])  # (k, 7)
+    out = np.empty_like(a)
+    out[:, :3] = np.asarray(q[:3]) + np.cumsum(a[:, :3], axis=0)
+    rpy = np.asarray(q[3:6]) + np.cumsum(a[:, 3:6], axis=0)
+    out[:, 3:6] = [matrix_to_rpy(rpy_to_matrix(r)) for r in rpy]  # wrapped like world.ee_pose
+    out[:, 6] = a[:, 6]
+    return out
+
+
+def check_chunk(chunk) -> tuple[np.ndarray | None, str]:
+    """``(chunk as a float (k, 7) array, "")`` or ``(None, reason)`` for a broken one."""
+    try:
+        c = np.asarray(chunk, dtype=float)
+    except (TypeError, ValueError) as exc:
+        return None, f"policy: action chunk is not numeric ({exc})"
+    if c.ndim != 2 or c.shape[1] != 7 or len(c) < 1:
+        return None, f"policy: action chunk has shape {c.shape}, expected (k, 7) with k >= 1"
+    if not np.all(np.isfinite(c)):
+        return None, "policy: action chunk contains NaN or inf"
+    return c, ""
+
+
+def _physics_problem(world, warnings_before: list) -> str:
+    d = world.data
+    for name in ("qpos", "qvel"):
+        if not np.all(np.isfinite(getattr(d, name))):
+            return f"physics: NaN or inf in {name}"
+    for w, before in zip(_UNSTABLE, warnings_before):
+        if d.warning[w].number > before:
+            return f"physics: MuJoCo {mujoco.mjtWarning(w).name[7:]} warning (unstable, state reset)"
+    return ""
+
+
+def _step(world, action) -> str:
+    """Execute one action; "" or the reason the physics broke."""
+    before = [world.data.warning[w].number for w in _UNSTABLE]
+    try:
+        world.step(action)
+    except Exception as exc:  # noqa: BLE001 -- a broken simulation ends the episode, never the run
+        return f"physics: {type(exc).__name__} in world.step ({exc})"
+    return _physics_problem(world, before)
+
+
+def _observe(world, frames) -> dict:
+    image = frames.rgb[-1] if frames is not None else world.render()["rgb"]
+    return {"image": image, "q": world.ee_pose(), "instruction": world.task.instruction, "t": world.t, "world": world}
+
+
+def _ask(policy, obs) -> tuple[np.ndarray | None, str]:
+    try:
+        chunk = policy.act(obs)
+    except Exception as exc:  # noqa: BLE001 -- a failing policy fails its episode, never the run
+        return None, f"policy: act raised {type(exc).__name__} ({exc})"
+    return check_chunk(chunk)
+
+
+def rollout_episode(policy, task, seed: int, max_steps: int | None = None, record: bool = False,
+                    image_size=DEFAULT_IMAGE_SIZE) -> EpisodeResult:
+    """Run ``policy`` (a Policy, or a PolicySpec to build) on ``task`` in scene ``seed``.
+
+    ``max_steps`` defaults to ``MAX_STEPS[task]``; ``record`` keeps frames, q, actions,
+    the predicted chunks and an Episode; ``image_size`` (H, W) of the observations."""
+    policy = policy.build() if isinstance(policy, PolicySpec) else policy
+    task = get_task(task) if isinstance(task, str) else task
+    max_steps = MAX_STEPS[task.name] if max_steps is None else int(max_steps)
+    t0 = time.perf_counter()
+    world = build_world(seed, task.name, image_size=image_size)
+    policy.reset(world, int(seed))
+    progress, frames = Progress(world, task), _Frames() if record else None
+    if record:
+        frames.add(world)
+    chunks, chunk_steps, actions, success, reason = [], [], [], False, "time limit"
+    while world.t < max_steps and not success and reason == "time limit":
+        obs = _observe(world, frames)
+        chunk, problem = _ask(policy, obs)
+        if problem:
+            reason = problem
+            break
+        chunks.append(chunk)
+        chunk_steps.append(world.t)
+        for a in chunk[: max_steps - world.t]:
+            problem = _step(world, a)
+            if problem:
+                reason = problem
+                break
+            actions.append(clip_action(a))
+            progress.update(world)
+            success = bool(task.success(world))
+            if record:
+                frames.add(world)
+            if success:
+                reason = "success"
+                break
+    res = EpisodeResult(task.name, int(seed), success, world.t, **progress.flags, reason=reason,
+                        seconds=time.perf_counter() - t0)
+    if record:
+        _keep_recording(res, world, frames, actions, chunks, chunk_steps, policy)
+    world.close()
+    return res
+
+
+def _keep_recording(res, world, frames, actions, chunks, chunk_steps, policy) -> None:
+    res.frames, res.q = np.stack(frames.rgb), np.stack(frames.q)
+    res.actions = np.stack(actions) if actions else np.zeros((0, 7))
+    res.chunks, res.chunk_steps = chunks, chunk_steps
+    if len(frames.rgb) >= 2:
+        extra = {"policy": getattr(policy, "name", type(policy).__name__), "reason": res.reason, **res.outcome()}
+        try:
+            res.episode = _episode(world, frames, actions, res.success, extra)
+        except EpisodeError:  # a broken state that the Episode format refuses: keep the outcome, skip the file
+            res.episode = None

@@ -1,0 +1,228 @@
+"""The training loop stages 1 and 2 share: schedule, seeded batches, validation, checkpoints,
+resume, DistributedDataParallel and the loss-curve picture.
+
+**Hyperparameters from the paper** (pi0's recipe): AdamW with weight decay 0, linear warm-up
+then a constant learning rate, gradient clipping at 1.0, flow-matching time tau ~ Beta
+(``flow.sample_tau``). Sizes and step counts are scaled to a 2-core CPU (docs/deviations.md).
+
+**Everything random is a function of (seed, step, sample)**: the samples of step s are drawn
+by ``np.random.default_rng([seed, s])``, and the noise eps and time tau of global sample i
+of step s by a torch generator seeded with ``[seed, s, i]`` (:func:`sample_noise`). So
+
+- ``--resume`` continues exactly: the weights after stopping at step k and resuming equal
+  the weights of a run that never stopped (``tests/test_train.py``);
+- under ``torchrun --nproc_per_node N`` every rank draws the same global batch, keeps its
+  own slice of it (:meth:`Dist.shard`) and reads only those samples' images; each sample
+  weighs 1/B in the loss, so DDP's gradient average equals the one-process gradient of the
+  same global batch (up to float summation order).
+
+**Validation** (memorisation of training scenes is the failure to fight here): every
+``val_every`` steps the loss on fixed samples of the validation episodes (fixed noise) is
+computed; the weights with the lowest validation loss are kept as ``best`` in the
+checkpoint, and policies use them (early stopping by selection).
+"""
+from __future__ import annotations
+
+import copy
+import os
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..utils import BadInput, atomic_path
+
+CKPT_EVERY = 200  # optimiser steps between resumable checkpoints (and at the end)
+
+
+@dataclass(frozen=True)
+class LoopSettings:
+    steps: int            # optimiser steps
+    batch: int            # global batch (split over DDP ranks)
+    lr: float             # peak (constant after warm-up) learning rate
+    warmup: int           # linear warm-up steps
+    val_every: int        # steps between validation losses (and at the last step)
+    val_samples: int      # validation samples (fixed, with fixed noise) per validation
+    clip: float = 1.0     # gradient-norm clip (paper: 1.0)
+    weight_decay: float = 0.0  # AdamW weight decay (paper: 0)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def lr_at(step: int, lr: float, warmup: int) -> float:
+    """Linear warm-up over ``warmup`` steps, then constant (the paper's schedule)."""
+    return lr * min(1.0, (step + 1) / max(1, warmup))
+
+
+def step_rng(seed: int, step: int) -> np.random.Generator:
+    """The sample-drawing generator of one step (the same on every rank)."""
+    return np.random.default_rng([int(seed), int(step)])
+
+
+def sample_noise(ids, elem_shape, seed: int, step: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """eps (B, *elem_shape) ~ N(0, I) and tau (B,) ~ the pi0 Beta, one generator per global sample id."""
+    from .. import flow
+
+    eps, tau = [], []
+    for i in ids:
+        g = torch.Generator().manual_seed(int(np.random.SeedSequence([int(seed), int(step), int(i)]).generate_state(1)[0]))
+        eps.append(torch.randn(tuple(elem_shape), generator=g))
+        tau.append(flow.sample_tau(1, g))
+    return torch.stack(eps), torch.cat(tau)
+
+
+# ----------------------------------------------------------------------------- distributed
+@dataclass
+class Dist:
+    """This process's place under ``torchrun`` (rank 0 of 1 without it)."""
+
+    rank: int = 0
+    world: int = 1
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+    def shard(self, B: int) -> range:
+        """The global sample ids of a batch of B that this rank computes (B must divide evenly)."""
+        if B % self.world:
+            raise BadInput(f"the batch ({B}) must be a multiple of the number of processes ({self.world})")
+        k = B // self.world
+        return range(self.rank * k, (self.rank + 1) * k)
+
+
+def init_dist(device: torch.device) -> Dist:
+    """Join the process group when launched by torchrun (gloo on CPU, NCCL on GPUs)."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return Dist()
+    import torch.distributed as dist
+
+    if not dist.is_initialized():
+        dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
+    return Dist(dist.get_rank(), dist.get_world_size())
+
+
+class LossModule(torch.nn.Module):
+    """``forward(batch) = loss_fn(model, batch)``, so DistributedDataParallel can hook the model's gradients."""
+
+    def __init__(self, model: torch.nn.Module, loss_fn):
+        super().__init__()
+        self.model, self.loss_fn = model, loss_fn
+
+    def forward(self, batch):
+        return self.loss_fn(self.model, batch)
+
+
+# ----------------------------------------------------------------------------- the loop
+@dataclass
+class State:
+    """What a resumable checkpoint holds besides the weights."""
+
+    step: int = 0                         # optimiser steps done
+    history: dict = None                  # step, loss, lr, val_step, val_loss lists
+    best: dict = None                     # state dict of the lowest validation loss so far
+    best_step: int = -1                   # its step
+    best_val: float = float("inf")        # its validation loss
+    seconds: float = 0.0                  # training wall time so far
+
+    def __post_init__(self):
+        self.history = self.history or {"step": [], "loss": [], "lr": [], "val_step": [], "val_loss": []}
+
+
+def trainable(model: torch.nn.Module) -> list:
+    return [p for p in model.parameters() if p.requires_grad]
+
+
+def fit(model, make_batch, loss_fn, val_loss, st: LoopSettings, seed: int, save, state: State | None = None,
+        optimizer_state: dict | None = None, dist: Dist | None = None, progress: bool = True, desc: str = "train"):
+    """Train ``model`` for ``st.steps`` steps.
+
+    make_batch(step, ids) -> the batch of global sample ids ``ids`` of step ``step``;
+    loss_fn(model, batch) -> scalar (mean over the batch's samples, each weighing 1/len);
+    val_loss(model) -> float on fixed validation samples; save(model, opt, state) writes
+    a resumable checkpoint (called every ``CKPT_EVERY`` steps and at the end, rank 0 only).
+    Returns the final State.
+    """
+    from tqdm import tqdm
+
+    dist, state = dist or Dist(), state or State()
+    params = trainable(model)
+    opt = torch.optim.AdamW(params, lr=st.lr, betas=(0.9, 0.95), weight_decay=st.weight_decay)
+    if optimizer_state is not None:
+        opt.load_state_dict(optimizer_state)
+    net = LossModule(model, loss_fn)
+    if dist.world > 1:
+        net = torch.nn.parallel.DistributedDataParallel(net, find_unused_parameters=True)
+    ids = dist.shard(st.batch)
+    bar = tqdm(range(state.step, st.steps), desc=desc, disable=not (progress and dist.main),
+               initial=state.step, total=st.steps)
+    t0 = time.perf_counter() - state.seconds
+    for step in bar:
+        for g in opt.param_groups:
+            g["lr"] = lr_at(step, st.lr, st.warmup)
+        model.train()
+        loss = net(make_batch(step, ids))   # mean over this rank's B / N samples; DDP averages the N ranks
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(params, st.clip)
+        opt.step()
+        h = state.history
+        h["step"].append(step), h["loss"].append(float(loss.detach())), h["lr"].append(opt.param_groups[0]["lr"])
+        state.step = step + 1
+        if state.step % st.val_every == 0 or state.step == st.steps:
+            _validate(model, val_loss, state)
+            bar.set_postfix(loss=f"{np.mean(h['loss'][-20:]):.3f}", val=f"{h['val_loss'][-1]:.3f}")
+        if dist.main and (state.step % CKPT_EVERY == 0 or state.step == st.steps):
+            state.seconds = time.perf_counter() - t0
+            save(model, opt, state)
+    state.seconds = time.perf_counter() - t0
+    return state
+
+
+def _validate(model, val_loss, state: State) -> None:
+    model.eval()
+    with torch.no_grad():
+        v = float(val_loss(model))
+    state.history["val_step"].append(state.step)
+    state.history["val_loss"].append(v)
+    if v < state.best_val:
+        state.best_val, state.best_step = v, state.step
+        state.best = {k: t.detach().cpu().clone() for k, t in model.state_dict().items()}
+
+
+def state_to_dict(state: State) -> dict:
+    return {"step": state.step, "history": copy.deepcopy(state.history), "best": state.best,
+            "best_step": state.best_step, "best_val": state.best_val, "seconds": state.seconds}
+
+
+def state_from_dict(d: dict) -> State:
+    return State(int(d["step"]), d["history"], d["best"], int(d["best_step"]), float(d["best_val"]),
+                 float(d.get("seconds", 0.0)))
+
+
+def save_loss_curve(history: dict, path, title: str) -> Path:
+    """Training loss (running mean) and validation loss against the step, as a PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    loss = np.asarray(history["loss"], float)
+    k = max(1, min(50, len(loss) // 10))
+    smooth = np.convolve(loss, np.ones(k) / k, mode="valid") if len(loss) else loss
+    fig, ax = plt.subplots(figsize=(6, 3.5), dpi=100)
+    ax.plot(history["step"], loss, color="0.8", lw=0.8, label="training loss")
+    ax.plot(np.asarray(history["step"][k - 1:]), smooth, color="C0", lw=1.5, label=f"training (mean of {k})")
+    if history["val_step"]:
+        ax.plot(history["val_step"], history["val_loss"], "o-", color="C3", ms=3, label="validation")
+    ax.set(xlabel="step", ylabel="flow-matching loss", title=title, yscale="log")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png")
+    plt.close(fig)
+    return Path(path)

@@ -1,0 +1,107 @@
+"""Runs of stages 1 and 2: where they live, what their checkpoints hold, how they resume.
+
+A run is one (preset, variant, training seed)::
+
+    outputs/checkpoints/<preset>/<variant>/seed<k>/stage1.pt   (+ stage1_loss.png, stage1.json)
+                                                   stage2.pt   (+ stage2_loss.png, stage2.json)
+
+A stage-1/2 checkpoint is a stage-0 style dict (``train/checkpoint.py``) plus::
+
+    variant, display, io (the Predictor's io sets), seed, stats (normalisation, training split),
+    settings, data (episodes, samples, validation seeds, manifest hash per dataset),
+    optimizer (AdamW state), step, history, best (weights of the lowest validation loss),
+    best_step, best_val, seconds
+
+written atomically (temp name, then rename) and read with ``torch.load(weights_only=True)``.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+import torch
+
+from ..model import ModelConfig, MotoVLA
+from ..model.tokenizer import Tokenizer
+from ..utils import BadInput, atomic_write_text, outputs_root
+from .checkpoint import _load_weights, load_checkpoint, save_checkpoint
+from .loop import State, save_loss_curve, state_from_dict, state_to_dict
+
+RUN_KEYS = ("variant", "io", "seed", "stats", "settings", "data", "step", "history", "best")
+
+
+def run_dir(preset: str, variant: str, seed: int, root=None) -> Path:
+    return Path(root or outputs_root()) / "checkpoints" / preset / variant / f"seed{int(seed)}"
+
+
+def lifted_config(preset: str, variant, n_points: int):
+    """The LiftConfig of a variant's videos (the preset's query frames; n points, sampling)."""
+    from ..lifting.config import preset_config
+
+    return preset_config(preset, n_points=n_points, sampling=variant.sampling)
+
+
+def tokens_for(tok: Tokenizer, instructions: list) -> tuple[torch.Tensor, torch.Tensor]:
+    """``<bos> instruction <sep>`` for a batch: tokens (B, T), valid (B, T); unknown words refused."""
+    from ..model.tokenizer import split_words
+
+    unknown = sorted({w for s in instructions for w in split_words(s) if w not in tok.ids})
+    if unknown:
+        raise BadInput(f"instruction words {unknown} are not in the VLM's vocabulary")
+    return tok.encode_prefix(list(instructions))
+
+
+def manifest_hash(items) -> str:
+    """A short hash of a dataset's (seed, task) list: which episodes a run saw."""
+    return hashlib.sha256(json.dumps(sorted([int(s), str(t)] for s, t in items)).encode()).hexdigest()[:16]
+
+
+def save_run(path, model: MotoVLA, tok: Tokenizer, meta: dict, opt, state: State, title: str) -> Path:
+    """The resumable checkpoint, its loss curve (PNG) and a JSON summary, each written atomically."""
+    path = Path(path)
+    save_checkpoint(path, meta["stage"], model, model.cfg, tok, **{k: v for k, v in meta.items() if k != "stage"},
+                    optimizer=opt.state_dict(), **state_to_dict(state))
+    save_loss_curve(state.history, path.with_name(path.stem + "_loss.png"), title)
+    summary = {k: meta[k] for k in ("variant", "display", "seed", "settings", "data") if k in meta}
+    summary.update(step=state.step, best_step=state.best_step, best_val=state.best_val, seconds=state.seconds,
+                   final_loss=state.history["loss"][-1] if state.history["loss"] else None)
+    atomic_write_text(path.with_suffix(".json"), json.dumps(summary, indent=1))
+    return path
+
+
+def load_run(path, stage: int | None = None, variant: str | None = None) -> dict:
+    """A stage-1/2 checkpoint, checked: loads, is that stage / variant, has every run field."""
+    ckpt = load_checkpoint(path)
+    if stage is not None and ckpt["stage"] != stage:
+        raise BadInput(f"checkpoint {path} is from stage {ckpt['stage']}, expected stage {stage}")
+    missing = [k for k in RUN_KEYS if k not in ckpt]
+    if missing:
+        raise BadInput(f"checkpoint {path} is not a stage-1/2 run (lacks {missing})")
+    if variant is not None and ckpt["variant"] != variant:
+        raise BadInput(f"checkpoint {path} is variant {ckpt['variant']!r}, expected {variant!r}")
+    return ckpt
+
+
+def model_from_run(ckpt: dict, path, weights: str = "best") -> tuple[MotoVLA, Tokenizer]:
+    """(MotoVLA with the run's weights -- ``best`` (lowest validation loss) or ``final`` --, tokenizer)."""
+    try:
+        cfg, tok = ModelConfig.from_dict(ckpt["config"]), Tokenizer.from_dict(ckpt["tokenizer"])
+        model = MotoVLA(cfg, tuple(ckpt["io"]))
+    except (TypeError, KeyError, ValueError, AttributeError) as exc:
+        raise BadInput(f"checkpoint {path} has a damaged config ({exc})") from exc
+    sd = ckpt["best"] if weights == "best" and ckpt.get("best") else ckpt["model"]
+    _load_weights(model, sd, path)
+    return model, tok
+
+
+def resume_state(path, resume: bool, model: MotoVLA, stage: int, variant: str):
+    """(State, optimizer state) to continue from ``path`` with ``--resume``; fresh ones otherwise."""
+    path = Path(path)
+    if not resume:
+        return State(), None
+    if not path.exists():
+        raise BadInput(f"--resume: no checkpoint {path} to resume from")
+    ckpt = load_run(path, stage, variant)
+    _load_weights(model, ckpt["model"], path)
+    return state_from_dict(ckpt), ckpt["optimizer"]

@@ -1,0 +1,189 @@
+"""Stage 1: the 3D Dynamics Predictor learns motion from unlabeled robot and human video.
+
+The stage-0 VLM and a fresh Predictor (``points`` encoders/decoders) are trained with masked
+flow matching on chunks of future point-cloud changes (docs/method.md, section 7)::
+
+    x   = normalise(p_{t+k} - p_{t-1}),  k = 0..c-1          (B, c, n, 3)
+    x_tau = tau x + (1 - tau) eps,  u = x - eps,  tau ~ Beta   (flow.py)
+    L_points = mean_b [ sum_{k,i} m_{b,k,i} || v_theta(x_tau, tau | I_t, l, p_{t-1})_{k,i} - u_{k,i} ||^2
+                        / (3 sum_{k,i} m_{b,k,i}) ]
+
+m is the validity mask (a point counts at step k only where it is tracked at t-1 and there);
+each sample weighs the same (a sample whose mask is empty adds 0). The vision encoder is
+frozen (the paper's choice); the VLM decoder, the projector and the Predictor train. The
+data is a mixture of datasets, drawn per sample by weight (R: unlabeled robot video;
+R + H: plus human video, 1:1), with image augmentation (``train/augment.py``).
+
+``python -m minimotovla train --stage 1 --variant motovla-rh`` (``train/cli.py``).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+import torch
+
+from ..datasets.split import FrameCache
+from ..datasets.stage1 import Stage1Config, Stage1Sampler, Stage1Stats, load_stage1, make_batch, stage1_stats
+from ..model import MotoVLA
+from ..presets import check_preset, current_preset, pick
+from ..utils import BadInput, get_device, set_seed
+from .augment import AugmentConfig, augment
+from .checkpoint import load_stage0
+from .loop import LoopSettings, fit, init_dist, sample_noise, step_rng
+from .runs import lifted_config, resume_state, run_dir, save_run, tokens_for
+from .variants import Variant, get_variant
+
+
+@dataclass(frozen=True)
+class Stage1Settings:
+    loop: LoopSettings                                          # steps, batch, lr, warm-up, validation
+    augment: AugmentConfig = field(default_factory=AugmentConfig)  # image augmentation
+    val_fraction: float = 0.1                                   # episodes held out per task for validation
+
+
+STAGE1 = {
+    "tiny": Stage1Settings(LoopSettings(steps=4, batch=4, lr=1e-3, warmup=2, val_every=2, val_samples=4)),
+    "smoke": Stage1Settings(LoopSettings(steps=6, batch=4, lr=1e-3, warmup=2, val_every=3, val_samples=8)),
+    "classroom": Stage1Settings(LoopSettings(steps=1200, batch=32, lr=1e-3, warmup=100, val_every=100,
+                                             val_samples=128)),
+}
+
+
+def stage1_settings(preset: str, **loop) -> Stage1Settings:
+    """The preset's settings with loop fields (steps, batch, lr) overridden where not None."""
+    st = pick(STAGE1, preset)
+    return replace(st, loop=replace(st.loop, **{k: v for k, v in loop.items() if v is not None}))
+
+
+def load_video_data(preset: str, variant: Variant, image_size: int, n_points: int, root=None,
+                    val_fraction: float = 0.1, progress: bool = False) -> list:
+    """The stage-1 datasets of a variant (lifted as the variant needs; lifted now if missing)."""
+    from ..lifting.cli import ensure_lifted
+    from ..sim.generate import dataset_dir
+
+    cfg = Stage1Config(io=variant.io, val_fraction=val_fraction)
+    out = []
+    for name in variant.stage1:
+        lifted = ensure_lifted(preset, name, lifted_config(preset, variant, n_points), root=root, progress=progress)
+        ds = load_stage1(lifted, dataset_dir(preset, root) / name, cfg, name=name)
+        ds.frames = FrameCache(10**6, image_size)                   # whole videos, at the VLM's size
+        kept = len(ds.split_index("train"))
+        if kept == 0:
+            raise BadInput(f"stage 1: dataset {name!r} ({lifted}) has no training samples: {len(ds.clouds)} lifted "
+                           f"episodes, {len(ds.index)} samples with enough valid points (lifting dropped the rest; "
+                           f"see its report.json)")
+        out.append(ds)
+    return out
+
+
+def build_stage1_model(variant: Variant, stage0=None, preset: str | None = None):
+    """(MotoVLA with the stage-0 VLM and a fresh ``variant.io`` Predictor, tokenizer, stage-0 checkpoint path)."""
+    vlm, tok, cfg, ckpt = load_stage0(stage0, preset)
+    cfg = replace(cfg, predictor=replace(cfg.predictor, n_points=variant.n_points or cfg.predictor.n_points))
+    model = MotoVLA(cfg, (variant.io,))
+    model.vlm.load_state_dict(vlm.state_dict())
+    return model, tok
+
+
+def freeze_for_stage1(model: MotoVLA) -> None:
+    """The vision encoder is frozen in stage 1 (the paper); so is the unused segmentation head."""
+    model.vlm.freeze_vision(True)
+
+
+def points_batch(sampler: Stage1Sampler, tok, stats: Stage1Stats, step: int, ids, seed: int, aug: AugmentConfig,
+                 device, train: bool = True) -> dict:
+    """The normalised stage-1 batch of global sample ids ``ids`` of ``step`` (drawn from the step's rng)."""
+    B = max(ids) + 1 if len(ids) else 0
+    rows = sampler.draw(B, step_rng(seed, step))                            # the same global draw on every rank
+    return _assemble([sampler.datasets[d] for d, _ in rows], [r for _, r in rows], ids, tok, stats, seed, step,
+                     aug if train else replace(aug, enabled=False), device)
+
+
+def _assemble(datasets, rows, ids, tok, stats: Stage1Stats, seed, step, aug, device) -> dict:
+    parts = [make_batch(datasets[i], [rows[i]]) for i in ids]
+    b = {k: torch.cat([p[k] for p in parts]) for k in ("image", "p_prev", "target", "mask", "valid_prev")}
+    b["instruction"] = [p["instruction"][0] for p in parts]
+    rngs = [np.random.default_rng([seed, step, i, 1]) for i in ids]
+    b["image"] = augment(b["image"], rngs, aug)
+    b["tokens"], b["valid"] = tokens_for(tok, b["instruction"])
+    b["state"] = stats.p_prev.normalize(b["p_prev"]) * b["valid_prev"][..., None]   # (B, n, D); lost points at 0
+    b["x"] = stats.changes.normalize(b["target"]) * b["mask"][..., None]             # (B, c, n, D)
+    b["eps"], b["tau"] = sample_noise(ids, b["x"].shape[1:], seed, step)
+    return {k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in b.items()}
+
+
+def masked_points_loss(model: MotoVLA, b: dict, io: str = "points") -> torch.Tensor:
+    """L_points of the module docstring: per-sample masked mean of the squared velocity error, then the batch mean."""
+    tau = b["tau"].view(-1, *([1] * (b["x"].ndim - 1)))                      # (B, 1, 1, 1)
+    x_tau = tau * b["x"] + (1 - tau) * b["eps"]                               # (B, c, n, D)
+    v = model.velocity_joint(b["image"], b["tokens"], b["valid"], b["state"], x_tau, b["tau"], io)
+    err = ((v - (b["x"] - b["eps"])) ** 2).mean(-1)                           # (B, c, n)
+    m = b["mask"].float()
+    return ((err * m).flatten(1).sum(1) / m.flatten(1).sum(1).clamp(min=1)).mean()
+
+
+def val_sampler(data, weights) -> Stage1Sampler:
+    """The validation mixture (a dataset without validation episodes, as in tiny sets, is left out)."""
+    w = [wi if len(ds.split_index("val")) else 0.0 for ds, wi in zip(data, weights)]
+    if sum(w) <= 0:
+        raise BadInput(f"stage 1: no validation episodes in {[ds.name for ds in data]} (too few episodes per task)")
+    return Stage1Sampler(data, w, "val")
+
+
+def fixed_val_batch(sampler_val: Stage1Sampler, n: int, tok, stats, aug, device) -> dict:
+    """The same ``n`` validation samples (and noise) at every validation."""
+    rows = sampler_val.draw(n, np.random.default_rng([12345]))
+    return _assemble([sampler_val.datasets[d] for d, _ in rows], [r for _, r in rows], range(n), tok, stats,
+                     12345, 0, replace(aug, enabled=False), device)
+
+
+def train_stage1(preset: str | None = None, variant: str = "motovla-rh", seed: int = 0, steps=None, batch=None,
+                 lr=None, device=None, resume: bool = False, progress: bool = True, root=None, weights=None,
+                 stage0=None) -> dict:
+    """Train stage 1 of ``variant``; save ``<run>/stage1.pt`` (+ loss curve). Returns the run summary."""
+    preset = check_preset(preset or current_preset())
+    var = get_variant(variant)
+    if not var.has_stage1:
+        raise BadInput(f"variant {variant!r} has no stage 1 (pi0 (B) trains stage 2 only from the stage-0 VLM)")
+    if weights is not None:
+        var = replace(var, weights=tuple(float(w) for w in weights))
+    st = stage1_settings(preset, steps=steps, batch=batch, lr=lr)
+    set_seed(seed)
+    device = get_device(device)
+    dist = init_dist(device)
+    model, tok = build_stage1_model(var, stage0, preset)
+    freeze_for_stage1(model)
+    data = load_video_data(preset, var, model.cfg.vlm.vision.image_size, model.cfg.predictor.n_points, root,
+                           st.val_fraction, progress)
+    stats = stage1_stats(data)
+    train_s, val_s = Stage1Sampler(data, var.weights, "train"), val_sampler(data, var.weights)
+    model.to(device)
+    path = run_dir(preset, var.name, seed, root) / "stage1.pt"
+    state, opt_state = resume_state(path, resume, model, stage=1, variant=var.name)
+    val = fixed_val_batch(val_s, st.loop.val_samples, tok, stats, st.augment, device)
+    meta = {"stage": 1, "variant": var.name, "display": var.display, "io": [var.io], "seed": seed,
+            "stats": stats.to_dict(), "settings": {"preset": preset, "loop": st.loop.to_dict(),
+                                                   "augment": st.augment.to_dict(), "weights": list(var.weights)},
+            "data": _data_meta(data)}
+
+    def save(m, opt, s):
+        save_run(path, m, tok, meta, opt, s, f"stage 1, {var.display}, seed {seed}")
+
+    state = fit(model, lambda step, ids: points_batch(train_s, tok, stats, step, ids, seed, st.augment, device),
+                lambda m, b: masked_points_loss(m, b, var.io), lambda m: float(masked_points_loss(m, val, var.io)),
+                st.loop, seed, save, state, opt_state, dist, progress, f"stage 1 {var.name}")
+    return {"path": path, "state": state, "model": model, "tokenizer": tok, "stats": stats, "data": data,
+            "settings": st, "dist": dist}
+
+
+def _data_meta(data) -> dict:
+    """Per dataset: episodes, train/val samples and a hash of the episode seeds (the data manifest)."""
+    from .runs import manifest_hash
+
+    return {ds.name: {"episodes": len(ds.clouds), "train_samples": len(ds.split_index("train")),
+                      "val_samples": len(ds.split_index("val")),
+                      "val_seeds": [int(pc.seed) for pc, v in zip(ds.clouds, ds.val_episode) if v],
+                      "seeds": [int(pc.seed) for pc in ds.clouds],
+                      "manifest_hash": manifest_hash([(pc.seed, pc.task) for pc in ds.clouds])} for ds in data}
+

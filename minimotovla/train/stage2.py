@@ -1,0 +1,204 @@
+"""Stage 2: action alignment. The Predictor learns robot actions from the labeled demos.
+
+The VLM and the Predictor *transformer* come from stage 1 (for pi0 (B): the stage-0 VLM and a
+fresh Predictor); the ``actions`` encoders/decoders are *fresh* (docs/method.md, section 8)::
+
+    x = normalise(a_t .. a_{t+c-1})                               (B, c, 7)
+    L_action = mean_b mean_{k,d} || v_theta(x_tau, tau | I_t, l, q_{t-1}) - (x - eps) ||^2
+
+Everything trains (the paper's choice; ``freeze_vision`` measures the frozen encoder). The
+``cotrain`` variant adds stage 1's loss on the video data, L = L_points + L_action; the
+``separate`` variant trains a fresh Predictor tower for the actions (``train/variants.py``).
+Action and state normalisation (training split) is stored in the checkpoint.
+
+``python -m minimotovla train --stage 2 --variant motovla-rh`` (``train/cli.py``).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+import torch
+
+from ..datasets.split import FrameCache
+from ..datasets.stage1 import Stage1Stats
+from ..datasets.stage2 import Stage2Config, Stage2Stats, load_stage2, make_batch, stage2_stats
+from ..model import MotoVLA
+from ..presets import check_preset, current_preset, pick
+from ..utils import BadInput, get_device, set_seed
+from .augment import AugmentConfig, augment
+from .checkpoint import load_stage0
+from .loop import LoopSettings, fit, init_dist, sample_noise, step_rng
+from .runs import load_run, manifest_hash, resume_state, run_dir, save_run, tokens_for
+from .variants import Variant, get_variant
+
+
+@dataclass(frozen=True)
+class Stage2Settings:
+    loop: LoopSettings                                          # steps, batch, lr, warm-up, validation
+    augment: AugmentConfig = field(default_factory=AugmentConfig)  # image augmentation
+    freeze_vision: bool = False                                 # keep the vision encoder fixed (paper: trains)
+    val_fraction: float = 0.1                                   # labeled episodes held out per task
+
+
+STAGE2 = {
+    "tiny": Stage2Settings(LoopSettings(steps=4, batch=4, lr=1e-3, warmup=2, val_every=2, val_samples=4)),
+    "smoke": Stage2Settings(LoopSettings(steps=6, batch=4, lr=1e-3, warmup=2, val_every=3, val_samples=8)),
+    "classroom": Stage2Settings(LoopSettings(steps=1200, batch=32, lr=1e-3, warmup=100, val_every=100,
+                                             val_samples=128)),
+}
+
+
+def stage2_settings(preset: str, freeze_vision: bool | None = None, **loop) -> Stage2Settings:
+    st = pick(STAGE2, preset)
+    st = replace(st, loop=replace(st.loop, **{k: v for k, v in loop.items() if v is not None}))
+    return st if freeze_vision is None else replace(st, freeze_vision=bool(freeze_vision))
+
+
+def build_stage2_model(var: Variant, stage1_ckpt: dict | None, stage0=None, preset=None):
+    """(MotoVLA for actions, tokenizer): the VLM and Predictor transformer of stage 1 (pi0: stage 0
+    and fresh), *fresh* action encoders/decoders; ``cotrain`` also keeps stage 1's point io set."""
+    from .runs import model_from_run
+
+    io = ("actions", var.io) if var.cotrain else ("actions",)
+    if stage1_ckpt is None:                                               # pi0 (B)
+        vlm, tok, cfg, _ = load_stage0(stage0, preset)
+        model = MotoVLA(cfg, io)
+        model.vlm.load_state_dict(vlm.state_dict())
+        return model, tok
+    s1, tok = model_from_run(stage1_ckpt, "stage 1", weights="best")
+    model = MotoVLA(s1.cfg, io)
+    model.vlm.load_state_dict(s1.vlm.state_dict())
+    if not var.separate:                                                  # separate: a fresh tower
+        own = {k: v for k, v in s1.predictor.state_dict().items() if not k.startswith("io.")}
+        model.predictor.load_state_dict({**model.predictor.state_dict(), **own})
+    if var.cotrain:
+        model.predictor.io[var.io].load_state_dict(s1.predictor.io[var.io].state_dict())
+    return model, tok
+
+
+def load_labeled(preset: str, image_size: int, val_fraction: float, root=None):
+    from ..sim.generate import dataset_dir, ensure_datasets
+
+    ensure_datasets(preset=preset, root=root, datasets=("labeled",))
+    ds = load_stage2(dataset_dir(preset, root) / "labeled", Stage2Config(val_fraction=val_fraction))
+    ds.frames = FrameCache(10**6, image_size)
+    if not len(ds.split_index("train")) or not len(ds.split_index("val")):
+        raise BadInput(f"stage 2: the labeled set gives {len(ds.split_index('train'))} training and "
+                       f"{len(ds.split_index('val'))} validation samples from {len(ds.paths)} episodes; need both")
+    return ds
+
+
+def action_batch(ds, tok, stats: Stage2Stats, rows, ids, seed, step, aug: AugmentConfig, device) -> dict:
+    """The normalised stage-2 batch of global sample ids ``ids`` (rows: the step's global draw)."""
+    b = make_batch(ds, [rows[i] for i in ids])
+    b["image"] = augment(b["image"], [np.random.default_rng([seed, step, i, 1]) for i in ids], aug)
+    b["tokens"], b["valid"] = tokens_for(tok, b["instruction"])
+    b["state"] = stats.q.normalize(b["q_prev"])                              # (B, 7)
+    b["x"] = stats.actions.normalize(b["actions"])                           # (B, c, 7)
+    b["eps"], b["tau"] = sample_noise(ids, b["x"].shape[1:], seed, step)
+    return {k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in b.items()}
+
+
+def action_loss(model: MotoVLA, b: dict) -> torch.Tensor:
+    """L_action of the module docstring (each sample weighs the same)."""
+    tau = b["tau"].view(-1, 1, 1)                                            # (B, 1, 1)
+    x_tau = tau * b["x"] + (1 - tau) * b["eps"]                              # (B, c, 7)
+    v = model.velocity_joint(b["image"], b["tokens"], b["valid"], b["state"], x_tau, b["tau"], "actions")
+    return ((v - (b["x"] - b["eps"])) ** 2).flatten(1).mean(1).mean()
+
+
+def train_stage2(preset: str | None = None, variant: str = "motovla-rh", seed: int = 0, steps=None, batch=None,
+                 lr=None, device=None, resume: bool = False, progress: bool = True, root=None,
+                 freeze_vision: bool | None = None, stage0=None, labeled_fraction: float = 1.0) -> dict:
+    """Train stage 2 of ``variant`` (from its stage-1 run; pi0: from stage 0); save ``<run>/stage2.pt``.
+    ``labeled_fraction`` < 1 keeps that share of each task's training episodes (data-efficiency runs)."""
+    preset = check_preset(preset or current_preset())
+    var = get_variant(variant)
+    st = stage2_settings(preset, freeze_vision, steps=steps, batch=batch, lr=lr)
+    set_seed(seed)
+    device = get_device(device)
+    dist = init_dist(device)
+    s1_path = run_dir(preset, var.name, seed, root) / "stage1.pt"
+    if var.has_stage1 and not s1_path.exists():
+        raise BadInput(f"stage 2 of {var.name!r} starts from stage 1: {s1_path} not found "
+                       f"(python -m minimotovla train --stage 1 --variant {var.name} --seed {seed})")
+    s1 = load_run(s1_path, stage=1, variant=var.name) if var.has_stage1 else None
+    model, tok = build_stage2_model(var, s1, stage0, preset)
+    model.vlm.vision.requires_grad_(not st.freeze_vision)
+    S = model.cfg.vlm.vision.image_size
+    ds = load_labeled(preset, S, st.val_fraction, root)
+    keep_fraction(ds, labeled_fraction)
+    stats = stage2_stats(ds)
+    video = _cotrain_data(var, s1, preset, model, root, progress) if var.cotrain else None
+    model.to(device)
+    tag = "" if labeled_fraction >= 1 else f"_labeled{labeled_fraction:g}"
+    path = run_dir(preset, var.name, seed, root) / f"stage2{tag}.pt"
+    state, opt_state = resume_state(path, resume, model, stage=2, variant=var.name)
+    val_rows = ds.split_index("val")[np.random.default_rng([54321]).permutation(len(ds.split_index("val")))]
+    val = action_batch(ds, tok, stats, val_rows, range(min(st.loop.val_samples, len(val_rows))), 54321, 0,
+                       replace(st.augment, enabled=False), device)
+    meta = {"stage": 2, "variant": var.name, "display": var.display, "io": list(model.predictor.io), "seed": seed,
+            "stats": stats.to_dict(), "points_stats": s1["stats"] if var.cotrain else None,
+            "settings": {"preset": preset, "loop": st.loop.to_dict(), "augment": st.augment.to_dict(),
+                         "freeze_vision": st.freeze_vision, "labeled_fraction": labeled_fraction},
+            "data": {"labeled": _labeled_meta(ds), **(s1["data"] if s1 else {})}}
+    train_rows = ds.split_index("train")
+
+    def make(step, ids):
+        rng = step_rng(seed, step)
+        b = action_batch(ds, tok, stats, train_rows[rng.integers(len(train_rows), size=st.loop.batch)], ids,
+                         seed, step, st.augment, device)
+        if video is not None:
+            from .stage1 import points_batch
+
+            b["points"] = points_batch(video[0], tok, video[1], step, ids, seed + 1, st.augment, device)
+        return b
+
+    def loss(m, b):
+        out = action_loss(m, b)
+        if "points" in b:
+            from .stage1 import masked_points_loss
+
+            out = out + masked_points_loss(m, b["points"], var.io)
+        return out
+
+    def save(m, opt, s):
+        save_run(path, m, tok, meta, opt, s, f"stage 2, {var.display}, seed {seed}")
+
+    state = fit(model, make, loss, lambda m: float(action_loss(m, val)), st.loop, seed, save, state, opt_state,
+                dist, progress, f"stage 2 {var.name}")
+    return {"path": path, "state": state, "model": model, "tokenizer": tok, "stats": stats, "data": ds,
+            "settings": st, "dist": dist}
+
+
+def keep_fraction(ds, fraction: float) -> None:
+    """Keep ``fraction`` of each task's *training* episodes (the first by seed); validation stays whole."""
+    if not 0 < fraction <= 1:
+        raise BadInput(f"labeled_fraction must be in (0, 1], got {fraction}")
+    if fraction >= 1:
+        return
+    drop = np.zeros(len(ds.paths), bool)
+    for instr in sorted(set(ds.instructions)):
+        train = [e for e in np.argsort(ds.seeds) if ds.instructions[e] == instr and not ds.val_episode[e]]
+        drop[train[max(1, int(round(fraction * len(train)))):]] = True
+    ds.index = ds.index[~drop[ds.index[:, 0]]]
+
+
+def _cotrain_data(var, s1, preset, model, root, progress):
+    from .stage1 import load_video_data
+
+    data = load_video_data(preset, var, model.cfg.vlm.vision.image_size, model.cfg.predictor.n_points, root,
+                           progress=progress)
+    from ..datasets.stage1 import Stage1Sampler
+
+    return Stage1Sampler(data, var.weights, "train"), Stage1Stats.from_dict(s1["stats"])
+
+
+def _labeled_meta(ds) -> dict:
+    tasks = [str(i) for i in ds.instructions]
+    return {"episodes": len(ds.paths), "train_samples": len(ds.split_index("train")),
+            "val_samples": len(ds.split_index("val")), "seeds": [int(s) for s in ds.seeds],
+            "val_seeds": [int(s) for s, v in zip(ds.seeds, ds.val_episode) if v],
+            "manifest_hash": manifest_hash(zip(ds.seeds, tasks))}
+

@@ -1,0 +1,69 @@
+"""The eight trained configurations of the paper's tables, as named settings of one code path.
+
+Every variant runs the same two loops (``train/stage1.py``, ``train/stage2.py``); a
+:class:`Variant` only says which data stage 1 sees, how that data is lifted, and what
+stage 2 keeps. Display names match the rows of the paper's SIMPLER table (its Table 1
+and the ablation table; docs/method.md)::
+
+    pi0            pi0 (B)            stage 2 only: stage-0 VLM + a fresh Predictor
+    motovla-r      MotoVLA (R)        stage 1 on unlabeled robot video
+    motovla-rh     MotoVLA (R + H)    stage 1 on robot and human video (1:1)
+    tracks-2d      2D tracks          stage 1 predicts pixel tracks instead of 3D points
+    points-32      32 points          n = 32 points per cloud instead of 200
+    grid           grid               points on a grid over the whole image, not on the hand/gripper
+    cotrain        co-training        stage 2 keeps the point loss on the videos: L = L_points + L_action
+    separate       separation         stage 2: a fresh action Predictor beside the frozen dynamics one
+
+**separate**, in this version: the stage-1 VLM (which learned from the videos) is kept and
+a *fresh* Predictor tower learns the actions; the stage-1 dynamics Predictor is kept frozen
+in the checkpoint but is not attended to (the paper's separated predictors share only the
+VLM, too); docs/deviations.md.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from ..utils import BadInput
+
+
+@dataclass(frozen=True)
+class Variant:
+    name: str                           # the --variant value
+    display: str                        # the row name of the paper's table
+    stage1: tuple = ("unlabeled", "human")  # datasets of stage 1 (empty: no stage 1, as pi0 (B))
+    weights: tuple = (1.0, 1.0)         # mixture weight of each stage-1 dataset (paper: 1:1)
+    io: str = "points"                  # stage-1 prediction: "points" (3D, metres) or "tracks2d" (pixels)
+    n_points: int | None = None         # points per cloud; None: the model preset's (classroom: 200, as the paper)
+    sampling: str = "mask"              # where the points are: "mask" (hand/gripper) or "grid" (whole image)
+    cotrain: bool = False               # stage 2 adds the stage-1 point loss on the videos
+    separate: bool = False              # stage 2 trains a fresh Predictor tower (the stage-1 one is kept aside)
+
+    @property
+    def has_stage1(self) -> bool:
+        return bool(self.stage1)
+
+
+VARIANTS = {v.name: v for v in [
+    Variant("pi0", "pi0 (B)", stage1=(), weights=()),
+    Variant("motovla-r", "MotoVLA (R)", stage1=("unlabeled",), weights=(1.0,)),
+    Variant("motovla-rh", "MotoVLA (R + H)"),
+    Variant("tracks-2d", "2D tracks", io="tracks2d"),
+    Variant("points-32", "32 points", n_points=32),
+    Variant("grid", "grid", sampling="grid"),
+    Variant("cotrain", "co-training", cotrain=True),
+    Variant("separate", "separation", separate=True),
+]}
+
+MAIN_ROWS = ("pi0", "motovla-r", "motovla-rh")  # the paper's Table 1 rows; the rest are the ablations
+
+
+def get_variant(name: str) -> Variant:
+    """The variant called ``name``, or one clear error listing them."""
+    if name not in VARIANTS:
+        raise BadInput(f"unknown variant {name!r}; expected one of {', '.join(VARIANTS)}")
+    return VARIANTS[name]
+
+
+def variant_help() -> str:
+    """The ``--variant`` help text: every name with its display name."""
+    return "; ".join(f"{v.name} = {v.display}" for v in VARIANTS.values())
