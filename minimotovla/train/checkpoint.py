@@ -43,6 +43,12 @@ def find_stage0(preset: str, root=None) -> Path | None:
     return None
 
 
+def stage0_path(preset: str | None, path=None, root=None) -> Path:
+    """``path`` if given, else the stage-0 backbone :func:`find_stage0` picks (or where it would be trained)."""
+    name = preset or current_preset()
+    return Path(path) if path else (find_stage0(name, root) or checkpoint_path(name, 0, root))
+
+
 def save_checkpoint(path, stage: int, model: torch.nn.Module, cfg: ModelConfig, tok: Tokenizer, **extra) -> Path:
     """Write a checkpoint atomically (config, vocabulary and git revision beside the weights)."""
     ckpt = {"stage": int(stage), "model": {k: v.detach().cpu() for k, v in model.state_dict().items()},

@@ -171,7 +171,7 @@ def fit(model, make_batch, loss_fn, val_loss, st: LoopSettings, seed: int, save,
         torch.nn.utils.clip_grad_norm_(params, st.clip)
         opt.step()
         h = state.history
-        h["step"].append(step), h["loss"].append(float(loss.detach())), h["lr"].append(opt.param_groups[0]["lr"])
+        h["step"].append(step), h["loss"].append(_global_mean(loss.detach(), dist)), h["lr"].append(opt.param_groups[0]["lr"])
         state.step = step + 1
         if state.step % st.val_every == 0 or state.step == st.steps:
             _validate(model, val_loss, state)
@@ -181,6 +181,17 @@ def fit(model, make_batch, loss_fn, val_loss, st: LoopSettings, seed: int, save,
             save(model, opt, state)
     state.seconds = time.perf_counter() - t0
     return state
+
+
+def _global_mean(loss: torch.Tensor, dist: Dist) -> float:
+    """The loss of the whole global batch (the mean of the ranks' equal shards)."""
+    if dist.world > 1:
+        import torch.distributed as tdist
+
+        loss = loss.clone()
+        tdist.all_reduce(loss)
+        loss = loss / dist.world
+    return float(loss)
 
 
 def _validate(model, val_loss, state: State) -> None:

@@ -25,7 +25,7 @@ import torch
 from ..model import ModelConfig, MotoVLA
 from ..model.tokenizer import Tokenizer
 from ..utils import BadInput, atomic_write_text, outputs_root
-from .checkpoint import _load_weights, load_checkpoint, save_checkpoint
+from .checkpoint import _load_weights, config_differences, load_checkpoint, save_checkpoint
 from .loop import State, save_loss_curve, state_from_dict, state_to_dict
 
 RUN_KEYS = ("variant", "io", "seed", "stats", "settings", "data", "step", "history", "best")
@@ -95,13 +95,20 @@ def model_from_run(ckpt: dict, path, weights: str = "best") -> tuple[MotoVLA, To
     return model, tok
 
 
-def resume_state(path, resume: bool, model: MotoVLA, stage: int, variant: str):
-    """(State, optimizer state) to continue from ``path`` with ``--resume``; fresh ones otherwise."""
+def resume_state(path, resume: bool, model: MotoVLA, stage: int, variant: str, settings: dict):
+    """(State, optimizer state) to continue from ``path`` with ``--resume``; fresh ones otherwise.
+    A checkpoint of another stage, variant, model config or setting (other than the step count) is refused."""
     path = Path(path)
     if not resume:
         return State(), None
     if not path.exists():
         raise BadInput(f"--resume: no checkpoint {path} to resume from")
     ckpt = load_run(path, stage, variant)
+    diff = config_differences(ckpt["config"], model.cfg.to_dict())
+    diff += [d for d in config_differences(ckpt["settings"], settings) if not d.startswith("loop.steps:")]
+    if diff:
+        raise BadInput(f"--resume: checkpoint {path} was trained with other settings: " + "; ".join(diff[:5]))
+    if ckpt["step"] > settings["loop"]["steps"]:
+        raise BadInput(f"--resume: checkpoint {path} is at step {ckpt['step']}, beyond --steps {settings['loop']['steps']}")
     _load_weights(model, ckpt["model"], path)
     return state_from_dict(ckpt), ckpt["optimizer"]

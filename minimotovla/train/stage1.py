@@ -29,7 +29,7 @@ from ..model import MotoVLA
 from ..presets import check_preset, current_preset, pick
 from ..utils import BadInput, get_device, set_seed
 from .augment import AugmentConfig, augment
-from .checkpoint import load_stage0
+from .checkpoint import load_stage0, stage0_path
 from .loop import LoopSettings, fit, init_dist, sample_noise, step_rng
 from .runs import lifted_config, resume_state, run_dir, save_run, tokens_for
 from .variants import Variant, get_variant
@@ -77,9 +77,10 @@ def load_video_data(preset: str, variant: Variant, image_size: int, n_points: in
     return out
 
 
-def build_stage1_model(variant: Variant, stage0=None, preset: str | None = None):
-    """(MotoVLA with the stage-0 VLM and a fresh ``variant.io`` Predictor, tokenizer, stage-0 checkpoint path)."""
-    vlm, tok, cfg, ckpt = load_stage0(stage0, preset)
+def build_stage1_model(variant: Variant, stage0=None, preset: str | None = None, root=None):
+    """(MotoVLA with the stage-0 VLM and a fresh ``variant.io`` Predictor, tokenizer). The VLM is the
+    shipped backbone ``data/stage0_<preset>.pt`` if there is one, else the stage 0 trained under ``root``."""
+    vlm, tok, cfg, _ = load_stage0(stage0_path(preset, stage0, root), preset)
     cfg = replace(cfg, predictor=replace(cfg.predictor, n_points=variant.n_points or cfg.predictor.n_points))
     model = MotoVLA(cfg, (variant.io,))
     model.vlm.load_state_dict(vlm.state_dict())
@@ -152,7 +153,7 @@ def train_stage1(preset: str | None = None, variant: str = "motovla-rh", seed: i
     set_seed(seed)
     device = get_device(device)
     dist = init_dist(device)
-    model, tok = build_stage1_model(var, stage0, preset)
+    model, tok = build_stage1_model(var, stage0, preset, root)
     freeze_for_stage1(model)
     data = load_video_data(preset, var, model.cfg.vlm.vision.image_size, model.cfg.predictor.n_points, root,
                            st.val_fraction, progress)
@@ -160,12 +161,12 @@ def train_stage1(preset: str | None = None, variant: str = "motovla-rh", seed: i
     train_s, val_s = Stage1Sampler(data, var.weights, "train"), val_sampler(data, var.weights)
     model.to(device)
     path = run_dir(preset, var.name, seed, root) / "stage1.pt"
-    state, opt_state = resume_state(path, resume, model, stage=1, variant=var.name)
     val = fixed_val_batch(val_s, st.loop.val_samples, tok, stats, st.augment, device)
     meta = {"stage": 1, "variant": var.name, "display": var.display, "io": [var.io], "seed": seed,
             "stats": stats.to_dict(), "settings": {"preset": preset, "loop": st.loop.to_dict(),
                                                    "augment": st.augment.to_dict(), "weights": list(var.weights)},
             "data": _data_meta(data)}
+    state, opt_state = resume_state(path, resume, model, 1, var.name, meta["settings"])
 
     def save(m, opt, s):
         save_run(path, m, tok, meta, opt, s, f"stage 1, {var.display}, seed {seed}")

@@ -27,7 +27,7 @@ from ..model import MotoVLA
 from ..presets import check_preset, current_preset, pick
 from ..utils import BadInput, get_device, set_seed
 from .augment import AugmentConfig, augment
-from .checkpoint import load_stage0
+from .checkpoint import load_stage0, stage0_path
 from .loop import LoopSettings, fit, init_dist, sample_noise, step_rng
 from .runs import load_run, manifest_hash, resume_state, run_dir, save_run, tokens_for
 from .variants import Variant, get_variant
@@ -55,14 +55,14 @@ def stage2_settings(preset: str, freeze_vision: bool | None = None, **loop) -> S
     return st if freeze_vision is None else replace(st, freeze_vision=bool(freeze_vision))
 
 
-def build_stage2_model(var: Variant, stage1_ckpt: dict | None, stage0=None, preset=None):
+def build_stage2_model(var: Variant, stage1_ckpt: dict | None, stage0=None, preset=None, root=None):
     """(MotoVLA for actions, tokenizer): the VLM and Predictor transformer of stage 1 (pi0: stage 0
     and fresh), *fresh* action encoders/decoders; ``cotrain`` also keeps stage 1's point io set."""
     from .runs import model_from_run
 
     io = ("actions", var.io) if var.cotrain else ("actions",)
     if stage1_ckpt is None:                                               # pi0 (B)
-        vlm, tok, cfg, _ = load_stage0(stage0, preset)
+        vlm, tok, cfg, _ = load_stage0(stage0_path(preset, stage0, root), preset)
         model = MotoVLA(cfg, io)
         model.vlm.load_state_dict(vlm.state_dict())
         return model, tok
@@ -124,7 +124,7 @@ def train_stage2(preset: str | None = None, variant: str = "motovla-rh", seed: i
         raise BadInput(f"stage 2 of {var.name!r} starts from stage 1: {s1_path} not found "
                        f"(python -m minimotovla train --stage 1 --variant {var.name} --seed {seed})")
     s1 = load_run(s1_path, stage=1, variant=var.name) if var.has_stage1 else None
-    model, tok = build_stage2_model(var, s1, stage0, preset)
+    model, tok = build_stage2_model(var, s1, stage0, preset, root)
     model.vlm.vision.requires_grad_(not st.freeze_vision)
     S = model.cfg.vlm.vision.image_size
     ds = load_labeled(preset, S, st.val_fraction, root)
@@ -134,7 +134,6 @@ def train_stage2(preset: str | None = None, variant: str = "motovla-rh", seed: i
     model.to(device)
     tag = "" if labeled_fraction >= 1 else f"_labeled{labeled_fraction:g}"
     path = run_dir(preset, var.name, seed, root) / f"stage2{tag}.pt"
-    state, opt_state = resume_state(path, resume, model, stage=2, variant=var.name)
     val_rows = ds.split_index("val")[np.random.default_rng([54321]).permutation(len(ds.split_index("val")))]
     val = action_batch(ds, tok, stats, val_rows, range(min(st.loop.val_samples, len(val_rows))), 54321, 0,
                        replace(st.augment, enabled=False), device)
@@ -143,6 +142,7 @@ def train_stage2(preset: str | None = None, variant: str = "motovla-rh", seed: i
             "settings": {"preset": preset, "loop": st.loop.to_dict(), "augment": st.augment.to_dict(),
                          "freeze_vision": st.freeze_vision, "labeled_fraction": labeled_fraction},
             "data": {"labeled": _labeled_meta(ds), **(s1["data"] if s1 else {})}}
+    state, opt_state = resume_state(path, resume, model, 2, var.name, meta["settings"])
     train_rows = ds.split_index("train")
 
     def make(step, ids):

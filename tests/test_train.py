@@ -1,0 +1,172 @@
+"""Stages 1 and 2 (train/stage1.py, stage2.py, loop.py, runs.py) on the tiny preset.
+
+References: a loss that falls on a repeated batch, weights compared bit for bit with the
+checkpoint they came from, a resumed run against one that never stopped, two DDP processes
+against one process with the same global batch.
+"""
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from minimotovla.train import stage1 as s1
+from minimotovla.train import stage2 as s2
+from minimotovla.train.variants import VARIANTS
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def home(tiny_datasets):
+    """The tiny datasets' outputs root, with a tiny stage-0 VLM trained in it."""
+    from minimotovla.train.stage0 import train_stage0
+
+    root = Path(tiny_datasets).parents[1]
+    torch.set_num_threads(1)
+    train_stage0("tiny", root=root, progress=False)
+    return root
+
+
+def _fresh_home(home: Path, dest: Path) -> Path:
+    """A new outputs root with the tiny datasets and stage-0 VLM of ``home`` and no runs."""
+    import shutil
+
+    shutil.copytree(home / "datasets", dest / "datasets")
+    (dest / "checkpoints" / "tiny").mkdir(parents=True)
+    shutil.copy(home / "checkpoints" / "tiny" / "stage0.pt", dest / "checkpoints" / "tiny" / "stage0.pt")
+    return dest
+
+
+def _fixed_batch_loss_falls(model, batch, loss_fn, steps=25):
+    opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=3e-3, weight_decay=0.0)
+    losses = []
+    for _ in range(steps):
+        loss = loss_fn(model, batch)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(float(loss.detach()))
+    return losses
+
+
+@pytest.mark.parametrize("name", [v for v in VARIANTS if VARIANTS[v].has_stage1])
+def test_stage1_loss_falls_on_a_fixed_batch(home, name):
+    var = VARIANTS[name]
+    model, tok = s1.build_stage1_model(var, preset="tiny", root=home)
+    data = s1.load_video_data("tiny", var, model.cfg.vlm.vision.image_size, model.cfg.predictor.n_points, home)
+    stats = s1.stage1_stats(data)
+    sampler = s1.Stage1Sampler(data, var.weights, "train")
+    batch = s1.points_batch(sampler, tok, stats, 0, range(4), 0, s1.AugmentConfig(), "cpu")
+    losses = _fixed_batch_loss_falls(model, batch, lambda m, b: s1.masked_points_loss(m, b, var.io))
+    assert min(losses[-5:]) < 0.5 * losses[0], losses
+
+
+@pytest.mark.parametrize("name", list(VARIANTS))
+def test_every_variant_trains_both_stages(home, name):
+    var = VARIANTS[name]
+    if var.has_stage1:
+        s1.train_stage1("tiny", name, root=home, progress=False)
+    out = s2.train_stage2("tiny", name, root=home, progress=False)
+    assert out["path"].exists() and out["path"].with_name("stage2_loss.png").stat().st_size > 1000
+    h = out["state"].history
+    assert len(h["loss"]) == s2.STAGE2["tiny"].loop.steps and np.isfinite(h["loss"]).all()
+
+
+def test_stage2_action_loss_falls_on_a_fixed_batch(home):
+    s1.train_stage1("tiny", "motovla-rh", root=home, progress=False)
+    var = VARIANTS["motovla-rh"]
+    ck = s2.load_run(s1.run_dir("tiny", var.name, 0, home) / "stage1.pt", 1, var.name)
+    model, tok = s2.build_stage2_model(var, ck, preset="tiny", root=home)
+    ds = s2.load_labeled("tiny", model.cfg.vlm.vision.image_size, 0.1, home)
+    stats = s2.stage2_stats(ds)
+    rows = ds.split_index("train")[:4]
+    batch = s2.action_batch(ds, tok, stats, rows, range(4), 0, 0, s2.AugmentConfig(), "cpu")
+    losses = _fixed_batch_loss_falls(model, batch, s2.action_loss)
+    assert min(losses[-5:]) < 0.5 * losses[0], losses
+
+
+@pytest.mark.parametrize("name", ["motovla-rh", "separate", "cotrain"])
+def test_stage2_keeps_stage1_transformer_bit_exactly_and_resets_io(home, name):
+    var = VARIANTS[name]
+    s1.train_stage1("tiny", name, root=home, progress=False)
+    ck = s2.load_run(s1.run_dir("tiny", name, 0, home) / "stage1.pt", 1, name)
+    model, _ = s2.build_stage2_model(var, ck, preset="tiny", root=home)
+    best = ck["best"]
+    vlm = {k: v for k, v in model.state_dict().items() if k.startswith("vlm.")}
+    assert all(torch.equal(v, best[k]) for k, v in vlm.items())          # the whole VLM, bit for bit
+    tower = {k: v for k, v in model.state_dict().items() if k.startswith("predictor.") and ".io." not in k}
+    same = [torch.equal(v, best[k]) for k, v in tower.items()]
+    assert all(same) if not var.separate else not any(same[:-1])      # separate: a fresh tower
+    assert "predictor.io.actions.out.weight" not in best                # the action io set is new
+    if var.cotrain:                                                     # cotrain keeps the point io set
+        assert torch.equal(model.state_dict()["predictor.io.points.out.weight"], best["predictor.io.points.out.weight"])
+
+
+def test_stage1_frozen_vision_is_unchanged_after_steps(home):
+    out = s1.train_stage1("tiny", "motovla-r", root=home, progress=False)
+    s0 = torch.load(home / "checkpoints" / "tiny" / "stage0.pt", weights_only=True)["model"]
+    after = out["model"].vlm.state_dict()
+    assert all(torch.equal(after[k], s0[k]) for k in s0 if k.startswith("vision."))
+    assert not all(torch.equal(after[k], s0[k]) for k in s0 if k.startswith("blocks."))  # the decoder trains
+
+
+def test_resume_gives_the_weights_of_a_run_that_never_stopped(home, tmp_path):
+    other = _fresh_home(home, tmp_path / "home")
+    straight = s2.train_stage2("tiny", "pi0", root=other, steps=4, progress=False)["model"].state_dict()
+    s2.train_stage2("tiny", "pi0", root=other, steps=2, seed=0, progress=False)
+    resumed = s2.train_stage2("tiny", "pi0", root=other, steps=4, resume=True, progress=False)["model"].state_dict()
+    assert all(torch.equal(straight[k], resumed[k]) for k in straight)
+
+
+def test_resume_refuses_other_settings_and_bad_checkpoints(home, tmp_path):
+    from minimotovla.utils import BadInput
+
+    s2.train_stage2("tiny", "pi0", root=home, progress=False)
+    with pytest.raises(BadInput, match="other settings"):
+        s2.train_stage2("tiny", "pi0", root=home, lr=5e-4, resume=True, progress=False)
+    with pytest.raises(BadInput, match="from stage 2, expected stage 1"):
+        s2.load_run(s1.run_dir("tiny", "pi0", 0, home) / "stage2.pt", stage=1)
+    bad = tmp_path / "stage2.pt"
+    bad.write_bytes(b"not a checkpoint")
+    with pytest.raises(BadInput, match="corrupt"):
+        s2.load_run(bad)
+
+
+def test_cli_errors_are_one_line(home, tmp_path):
+    env = {**os.environ, "MINIMOTOVLA_HOME": str(home), "PYTHONPATH": str(ROOT)}
+    for args, needle in [(["--stage", "2", "--variant", "nope"], "unknown variant"),
+                         (["--stage", "1", "--weights", "1,x"], "--weights"),
+                         (["--stage", "1", "--weights", "1"], "--weights needs 2"),
+                         (["--stage", "2", "--variant", "grid", "--seed", "7"], "starts from stage 1"),
+                         (["--stage", "2", "--labeled-fraction", "0"], "--labeled-fraction")]:
+        r = subprocess.run([sys.executable, "-m", "minimotovla", "train", "--preset", "tiny", *args],
+                           capture_output=True, text=True, env=env, timeout=120)
+        assert r.returncode == 2 and needle in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+
+
+def test_ddp_two_processes_match_one_with_the_same_global_batch(home, tmp_path):
+    """torchrun --nproc_per_node 2 (gloo) against one process: same weights up to float summation order."""
+    torchrun = Path(sys.executable).with_name("torchrun")
+    homes = {}
+    for name, launcher in (("one", [sys.executable, "-m", "minimotovla"]),
+                           ("two", [str(torchrun), "--nproc_per_node", "2", "--master_port", "29517",
+                                    "-m", "minimotovla"])):
+        h = _fresh_home(home, tmp_path / name)
+        env = {**os.environ, "MINIMOTOVLA_HOME": str(h), "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
+        r = subprocess.run([*launcher, "train", "--stage", "2", "--variant", "pi0", "--preset", "tiny",
+                            "--steps", "3", "--batch", "4", "--no-progress", "--threads", "1"],
+                           capture_output=True, text=True, env=env, timeout=300)
+        assert r.returncode == 0, r.stderr[-2000:]
+        homes[name] = torch.load(h / "checkpoints/tiny/pi0/seed0/stage2.pt", weights_only=True)
+    start = torch.load(home / "checkpoints/tiny/stage0.pt", weights_only=True)["model"]
+    a, b = homes["one"]["model"], homes["two"]["model"]
+    moved = sum(float(((a["vlm." + k] - v) ** 2).sum()) for k, v in start.items() if v.is_floating_point()) ** 0.5
+    diff = sum(float(((a[k] - b[k]) ** 2).sum()) for k in a) ** 0.5
+    # tolerance: the two runs' weights differ by < 0.1 % of how far training moved them (measured: 0.02 %;
+    # float summation order differs, and Adam's first steps magnify it where a gradient is almost zero)
+    assert moved > 0.05 and diff < 1e-3 * moved, (moved, diff)
+    assert np.allclose(homes["one"]["history"]["loss"], homes["two"]["history"]["loss"], rtol=1e-4)  # global loss
