@@ -1,0 +1,174 @@
+"""``python -m minimotovla offline CHECKPOINT``: the checks before any rollout, on validation episodes.
+
+- **Stage 1** (a ``stage1.pt``): for each video dataset of the run, on its validation
+  episodes (scenes the model never trained on), the error of the sampled future clouds
+  against the lifted targets -- mean distance over valid point-steps, in millimetres (pixels
+  for ``tracks-2d``) -- beside two baselines: *constant position* (no change) and *constant
+  velocity* (p_{t-1+k} - p_{t-1} = (k + 1)(p_{t-1} - p_{t-2}), zero where p_{t-2} is missing).
+- **Stage 2** (a ``stage2.pt``): on the validation demos, the open-loop error of the sampled
+  action chunk per dimension (mm, degrees, closedness) and the gripper open/close accuracy
+  (closedness above 0.5 or not), beside the mean-action baseline (the training mean).
+- **Language is used**: the same samples with a *swapped* instruction (another task's, fixed
+  order): a model that reads the instruction is closer to the truth with the right one.
+
+Sampling uses 10 Euler steps and fixed noise (seed 0), so the numbers are reproducible.
+The JSON is printed and written beside the checkpoint (``offline_stage<N>.json``).
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..datasets.stage1 import Stage1Stats, blocks, sample_arrays
+from ..sim.tasks import TASKS
+from ..utils import atomic_write_text, check_int, check_writable_file
+from .runs import load_run, model_from_run, tokens_for
+
+INSTRUCTIONS = [t.instruction for t in TASKS.values()]
+MAX_SAMPLES = 100_000
+
+
+def swapped(instruction: str) -> str:
+    """Another task's instruction: the next one in the task table (cyclic)."""
+    i = INSTRUCTIONS.index(instruction) if instruction in INSTRUCTIONS else -1
+    return INSTRUCTIONS[(i + 1) % len(INSTRUCTIONS)]
+
+
+@torch.no_grad()
+def sample_chunks(model, tok, images, instructions, state, io: str, seed: int = 0, batch: int = 32) -> torch.Tensor:
+    """Chunks (N, c, *elem) sampled with fixed noise, in batches."""
+    g = torch.Generator().manual_seed(seed)
+    elem = model.predictor.io[io].elem_shape
+    noise = torch.randn(len(images), model.cfg.predictor.chunk, *elem, generator=g)
+    out = []
+    for i in range(0, len(images), batch):
+        tokens, valid = tokens_for(tok, instructions[i:i + batch])
+        out.append(model.sample(images[i:i + batch], tokens, valid, state[i:i + batch], io=io,
+                                noise=noise[i:i + batch]))
+    return torch.cat(out)
+
+
+def _val_rows(n_val: int, n: int) -> np.ndarray:
+    return np.sort(np.random.default_rng(0).permutation(n_val)[:n])
+
+
+def velocity_baseline(ds, e: int, f: int, b: int) -> np.ndarray:
+    """(c, n, D) constant-velocity changes (k + 1)(p_f - p_{f-1}), zero where frame f-1 is missing/invalid."""
+    pc, c = ds.clouds[e], ds.cfg.c
+    _, n = blocks(pc)
+    p = (pc.points if ds.cfg.io == "points" else pc.tracks_2d)[:, b * n:(b + 1) * n]   # (T, n, D)
+    if f == 0:
+        return np.zeros((c, n, p.shape[-1]), np.float32)
+    v = pc.valid[:, b * n:(b + 1) * n]
+    vel = (p[f] - p[f - 1]) * (v[f] & v[f - 1])[:, None]                               # (n, D)
+    return (np.arange(1, c + 1)[:, None, None] * vel[None]).astype(np.float32)
+
+
+def _dist(pred, target, mask, scale: float) -> float:
+    """Mean distance over mask-True point-steps (pred, target (N, c, n, D); mask (N, c, n))."""
+    d = np.linalg.norm(pred - target, axis=-1)                                        # (N, c, n)
+    return float(d[mask].mean() * scale)
+
+
+def stage1_checks(ckpt: dict, path, n: int = 256, root=None) -> dict:
+    from .stage1 import load_video_data
+    from .variants import get_variant
+
+    model, tok = model_from_run(ckpt, path)
+    model.eval()
+    var, stats = get_variant(ckpt["variant"]), Stage1Stats.from_dict(ckpt["stats"])
+    preset = ckpt["settings"]["preset"]
+    data = load_video_data(preset, var, model.cfg.vlm.vision.image_size, model.cfg.predictor.n_points, root)
+    unit, scale = ("mm", 1000.0) if var.io == "points" else ("px", 1.0)
+    out = {"stage": 1, "variant": var.name, "unit": unit, "datasets": {}}
+    for ds in data:
+        rows = ds.split_index("val")
+        rows = rows[_val_rows(len(rows), n)]
+        if not len(rows):
+            continue
+        from ..datasets.stage1 import make_batch
+
+        b = make_batch(ds, rows)
+        target, mask = b["target"].numpy(), b["mask"].numpy()
+        state = stats.p_prev.normalize(b["p_prev"]) * b["valid_prev"][..., None]
+        res = {"samples": len(rows), "episodes": int(len(set(rows[:, 0])))}
+        for key, instr in (("model", b["instruction"]), ("swapped_instruction", [swapped(s) for s in b["instruction"]])):
+            x = sample_chunks(model, tok, b["image"], instr, state, var.io)
+            res[f"{key}_{unit}"] = _dist(stats.changes.denormalize(x).numpy(), target, mask, scale)
+        res[f"constant_position_{unit}"] = _dist(np.zeros_like(target), target, mask, scale)
+        vel = np.stack([velocity_baseline(ds, e, f, bl) for e, f, bl in rows])
+        res[f"constant_velocity_{unit}"] = _dist(vel, target, mask, scale)
+        res["beats_both_baselines"] = bool(res[f"model_{unit}"] < min(res[f"constant_position_{unit}"],
+                                                                          res[f"constant_velocity_{unit}"]))
+        res["language_used"] = bool(res[f"model_{unit}"] < res[f"swapped_instruction_{unit}"])
+        out["datasets"][ds.name] = res
+    return out
+
+
+DIMS = ("dx", "dy", "dz", "droll", "dpitch", "dyaw", "gripper")
+DIM_SCALE = np.array([1000, 1000, 1000, *(3 * [180 / np.pi]), 1.0])   # mm, degrees, closedness
+
+
+def stage2_checks(ckpt: dict, path, n: int = 256, root=None) -> dict:
+    from ..datasets.stage2 import Stage2Stats, make_batch
+    from .stage2 import load_labeled
+
+    model, tok = model_from_run(ckpt, path)
+    model.eval()
+    stats = Stage2Stats.from_dict(ckpt["stats"])
+    ds = load_labeled(ckpt["settings"]["preset"], model.cfg.vlm.vision.image_size, 0.1, root)
+    rows = ds.split_index("val")
+    rows = rows[_val_rows(len(rows), n)]
+    b = make_batch(ds, rows)
+    true = b["actions"].numpy()                                                 # (N, c, 7)
+    state = stats.q.normalize(b["q_prev"])
+    out = {"stage": 2, "variant": ckpt["variant"], "samples": len(rows), "episodes": int(len(set(rows[:, 0]))),
+           "units": "dx..dz mm, droll..dyaw degrees, gripper closedness"}
+    mean = np.broadcast_to(stats.actions.mean.astype(np.float32), true.shape).copy()
+    out["mean_action"] = _action_errors(mean, true)
+    for key, instr in (("model", b["instruction"]), ("swapped_instruction", [swapped(s) for s in b["instruction"]])):
+        x = sample_chunks(model, tok, b["image"], instr, state, "actions")
+        out[key] = _action_errors(stats.decode_actions(x.double()).numpy(), true)
+    out["language_used"] = bool(out["model"]["mean_position_mm"] < out["swapped_instruction"]["mean_position_mm"])
+    return out
+
+
+def _action_errors(pred: np.ndarray, true: np.ndarray) -> dict:
+    mae = (np.abs(pred - true) * DIM_SCALE).reshape(-1, 7).mean(0)               # (7,)
+    r = {f"mae_{d}": float(v) for d, v in zip(DIMS, mae)}
+    r["mean_position_mm"] = float(mae[:3].mean())
+    r["gripper_accuracy"] = float(((pred[..., 6] > 0.5) == (true[..., 6] > 0.5)).mean())
+    return r
+
+
+def offline_checks(path, n: int = 256, root=None) -> dict:
+    ckpt = load_run(path)
+    r = stage1_checks(ckpt, path, n, root) if ckpt["stage"] == 1 else stage2_checks(ckpt, path, n, root)
+    return {**r, "checkpoint": str(path), "git_revision": ckpt["git_revision"], "seed": ckpt["seed"],
+            "display": ckpt.get("display", ckpt["variant"])}
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("checkpoint", help="a stage1.pt or stage2.pt (outputs/checkpoints/<preset>/<variant>/seed<k>/)")
+    parser.add_argument("--samples", type=int, default=256, help="validation samples per dataset")
+    parser.add_argument("--json", default=None, help="write the JSON here (default: offline_stage<N>.json beside it)")
+    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+
+
+def main(args) -> int:
+    check_int("--samples", args.samples, 1, MAX_SAMPLES)
+    path = Path(args.checkpoint)
+    ckpt = load_run(path)                                            # refuses a missing / corrupt / stage-0 file
+    out = Path(args.json) if args.json else path.with_name(f"offline_stage{ckpt['stage']}.json")
+    check_writable_file(out, "--json")
+    if args.threads:
+        check_int("--threads", args.threads, 1, 256)
+        torch.set_num_threads(args.threads)
+    r = offline_checks(path, args.samples)
+    text = json.dumps(r, indent=1)
+    print(text)
+    atomic_write_text(out, text)
+    return 0

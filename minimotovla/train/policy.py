@@ -1,0 +1,63 @@
+"""A trained stage-2 checkpoint as a policy the evaluator can run (``evaluate/``).
+
+At every decision the policy sees the rendered frame I_t, the instruction l and the
+proprioception q_{t-1}, samples a chunk of c normalised actions by 10 Euler steps of the
+flow (the VLM runs once per decision; its KV cache h serves every step, ``model/motovla.py``),
+and returns the chunk in metres / radians / closedness (``Stage2Stats.decode_actions``).
+The noise of each decision comes from a generator seeded by the episode seed, so a rollout
+is a deterministic function of (checkpoint, task, seed).
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from ..datasets.stage2 import Stage2Stats
+from ..model.vlm import images_from_uint8
+from ..utils import BadInput
+from .runs import load_run, model_from_run, tokens_for
+
+SAMPLE_STEPS = 10  # Euler steps of the flow per decision (pi0: 10)
+
+
+class ActionPolicy:
+    """``reset(world, seed)`` then ``act(obs) -> (c, 7)`` actions (the evaluator's Policy interface)."""
+
+    def __init__(self, path, weights: str = "best", steps: int = SAMPLE_STEPS, device="cpu"):
+        ckpt = load_run(path)
+        if ckpt["stage"] != 2 or "actions" not in ckpt["io"]:
+            raise BadInput(f"checkpoint {path} is a stage-{ckpt['stage']} model trained for {'/'.join(ckpt['io'])}, "
+                           f"not a policy: evaluate a stage-2 checkpoint (stage2.pt)")
+        self.model, self.tok = model_from_run(ckpt, path, weights)
+        self.model.eval().to(device)
+        self.stats, self.device, self.steps = Stage2Stats.from_dict(ckpt["stats"]), device, int(steps)
+        self.name = ckpt.get("display", ckpt["variant"])
+        self.variant, self.path = ckpt["variant"], str(path)
+        self.used_seeds = {int(s) for d in ckpt["data"].values() for s in d.get("seeds", [])}
+        self._cache, self.gen = {}, torch.Generator().manual_seed(0)
+
+    def reset(self, world, seed: int) -> None:
+        self.gen = torch.Generator().manual_seed(int(seed))
+
+    def _tokens(self, instruction: str):
+        if instruction not in self._cache:
+            self._cache[instruction] = tokens_for(self.tok, [instruction])
+        return self._cache[instruction]
+
+    @torch.no_grad()
+    def act(self, obs: dict) -> np.ndarray:
+        image = images_from_uint8(np.asarray(obs["image"])[None]).to(self.device)      # (1, 3, H, W)
+        tokens, valid = self._tokens(obs["instruction"])
+        state = self.stats.q.normalize(torch.as_tensor(np.asarray(obs["q"], np.float32))[None])  # (1, 7)
+        c = self.model.cfg.predictor.chunk
+        noise = torch.randn(1, c, self.model.cfg.predictor.action_dim, generator=self.gen)
+        x = self.model.sample(image, tokens.to(self.device), valid.to(self.device), state.to(self.device),
+                              io="actions", steps=self.steps, noise=noise.to(self.device))   # (1, c, 7)
+        return self.stats.decode_actions(x[0].cpu().double()).numpy()                     # (c, 7)
+
+
+def load_policy(path, weights: str = "best", steps: int = SAMPLE_STEPS, device="cpu") -> ActionPolicy:
+    """The policy of a stage-2 checkpoint; a stage-1 (points) or stage-0 checkpoint is refused."""
+    if weights not in ("best", "final"):
+        raise BadInput(f"weights must be 'best' or 'final', got {weights!r}")
+    return ActionPolicy(path, weights, steps, device)
