@@ -118,6 +118,14 @@ class FrameCache:
         return self.frames[key]
 
 
+def preload(cache: FrameCache, paths, seeds, progress: bool = False, desc: str = "frames") -> None:
+    """Load every episode's frames into ``cache`` now (training then never waits on a file)."""
+    from tqdm import tqdm
+
+    for path, seed in tqdm(list(zip(paths, seeds)), desc=desc, disable=not progress, leave=False):
+        cache.get(path, seed)
+
+
 def resize_frames(rgb: np.ndarray, size: int) -> np.ndarray:
     """(T, H, W, 3) uint8 -> (T, size, size, 3) uint8, bilinear with antialiasing (as ``model/vlm.py``)."""
     import torch

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..datasets.stage1 import Stage1Stats, blocks, sample_arrays
+from ..datasets.stage1 import Stage1Stats, blocks
 from ..sim.tasks import TASKS
 from ..utils import atomic_write_text, check_int, check_writable_file
 from .runs import load_run, model_from_run, tokens_for

@@ -23,7 +23,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 import torch
 
-from ..datasets.split import FrameCache
+from ..datasets.split import FrameCache, preload
 from ..datasets.stage1 import Stage1Config, Stage1Sampler, Stage1Stats, load_stage1, make_batch, stage1_stats
 from ..model import MotoVLA
 from ..presets import check_preset, current_preset, pick
@@ -68,6 +68,7 @@ def load_video_data(preset: str, variant: Variant, image_size: int, n_points: in
         lifted = ensure_lifted(preset, name, lifted_config(preset, variant, n_points), root=root, progress=progress)
         ds = load_stage1(lifted, dataset_dir(preset, root) / name, cfg, name=name)
         ds.frames = FrameCache(10**6, image_size)                   # whole videos, at the VLM's size
+        preload(ds.frames, ds.episode_paths, [pc.seed for pc in ds.clouds], progress, f"{name} frames")
         kept = len(ds.split_index("train"))
         if kept == 0:
             raise BadInput(f"stage 1: dataset {name!r} ({lifted}) has no training samples: {len(ds.clouds)} lifted "

@@ -20,7 +20,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 import torch
 
-from ..datasets.split import FrameCache
+from ..datasets.split import FrameCache, preload
 from ..datasets.stage1 import Stage1Stats
 from ..datasets.stage2 import Stage2Config, Stage2Stats, load_stage2, make_batch, stage2_stats
 from ..model import MotoVLA
@@ -77,12 +77,13 @@ def build_stage2_model(var: Variant, stage1_ckpt: dict | None, stage0=None, pres
     return model, tok
 
 
-def load_labeled(preset: str, image_size: int, val_fraction: float, root=None):
+def load_labeled(preset: str, image_size: int, val_fraction: float, root=None, progress: bool = False):
     from ..sim.generate import dataset_dir, ensure_datasets
 
     ensure_datasets(preset=preset, root=root, datasets=("labeled",))
     ds = load_stage2(dataset_dir(preset, root) / "labeled", Stage2Config(val_fraction=val_fraction))
     ds.frames = FrameCache(10**6, image_size)
+    preload(ds.frames, ds.paths, ds.seeds, progress, "labeled frames")
     if not len(ds.split_index("train")) or not len(ds.split_index("val")):
         raise BadInput(f"stage 2: the labeled set gives {len(ds.split_index('train'))} training and "
                        f"{len(ds.split_index('val'))} validation samples from {len(ds.paths)} episodes; need both")
@@ -127,7 +128,7 @@ def train_stage2(preset: str | None = None, variant: str = "motovla-rh", seed: i
     model, tok = build_stage2_model(var, s1, stage0, preset, root)
     model.vlm.vision.requires_grad_(not st.freeze_vision)
     S = model.cfg.vlm.vision.image_size
-    ds = load_labeled(preset, S, st.val_fraction, root)
+    ds = load_labeled(preset, S, st.val_fraction, root, progress)
     keep_fraction(ds, labeled_fraction)
     stats = stage2_stats(ds)
     video = _cotrain_data(var, s1, preset, model, root, progress) if var.cotrain else None
