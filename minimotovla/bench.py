@@ -9,7 +9,10 @@
   its segmentation head: one question per row, four rows per image sharing one
   encoder pass, answer cross-entropy + per-patch segmentation loss; a sample is
   a row), and the fraction of the machine's measured float32 matmul FLOP rate they reach
-  (FLOPs counted by ``torch.utils.flop_counter``).
+  (FLOPs counted by ``torch.utils.flop_counter``);
+- evaluation rollouts: episodes per second of the ``random`` policy through the
+  closed-loop runner (``evaluate/``: render, act, step, 5 Hz), with 1 and with 2
+  worker processes (the 2-worker figure includes starting the workers).
 
 Timings are medians after a warm-up, with ``torch.set_num_threads(--threads)``.
 The default is one thread: at classroom size (about a million parameters) a
@@ -134,6 +137,24 @@ def training_throughput(model, vlm0, tok, B: int, repeats: int, peak: float) -> 
     return out
 
 
+ROLLOUT_BENCH = {"tiny": (2, 10), "smoke": (2, 20), "classroom": (8, None)}  # preset -> (episodes, step limit)
+
+
+def rollout_speed(episodes: int, max_steps: int | None = None, task: str = "red_cube_on_plate") -> dict:
+    """Episodes (and control steps) per second of the random policy, with 1 and 2 workers."""
+    from .evaluate import PolicySpec, evaluate
+
+    out = {}
+    for workers in (1, 2):
+        t = time.perf_counter()
+        r = evaluate(PolicySpec("random"), [task], episodes, workers=workers, record_videos=0, progress=False,
+                     max_steps=max_steps)
+        dt = time.perf_counter() - t
+        out[f"workers_{workers}"] = {"episodes": episodes, "episodes_per_s": episodes / dt,
+                                     "steps_per_s": sum(e["steps"] for e in r["episodes"]) / dt}
+    return out
+
+
 def run_bench(preset: str = "classroom", threads: int = 1, repeats: int = 20, batch: int = 16) -> dict:
     from .model import VLM
     from .train.stage0_data import build_tokenizer, stage0_config
@@ -149,9 +170,10 @@ def run_bench(preset: str = "classroom", threads: int = 1, repeats: int = 20, ba
     model.train()
     vlm0 = VLM(stage0_config(preset, len(tok)).vlm).train()
     throughput = training_throughput(model, vlm0, tok, batch, max(5, repeats // 4), peak)
+    rollouts = rollout_speed(*ROLLOUT_BENCH[preset])
     return {"preset": preset, "threads": threads, "machine": f"{platform.machine()} {platform.processor()}".strip(),
             "torch": torch.__version__, "parameters": params, "matmul_gflops": peak / 1e9,
-            "sampling": latency, "training": throughput,
+            "sampling": latency, "training": throughput, "rollouts": rollouts,
             "targets": {"cached_ms_below": 30.0, "ratio_below": 0.35,
                         "cached_ok": latency["cached_ms"] < 30.0, "ratio_ok": latency["ratio"] < 0.35}}
 
@@ -176,6 +198,10 @@ def format_table(r: dict) -> str:
     for name, d in r["training"].items():
         lines.append(f"  {name}: {d['samples_per_s']:7.1f} samples/s (batch {d['batch']}, {d['step_ms']:.0f} ms/step, "
                      f"{d['gflop_per_step']:.2f} GFLOP/step, {d['fraction_of_matmul_peak']:.1%} of matmul peak)")
+    lines += ["", "evaluation rollouts (random policy, render + act + step at 5 Hz control)"]
+    for name, d in r["rollouts"].items():
+        lines.append(f"  {name.replace('_', ' ')}: {d['episodes_per_s']:6.2f} episodes/s, {d['steps_per_s']:6.1f} steps/s "
+                     f"({d['episodes']} episodes{', including worker start-up' if name != 'workers_1' else ''})")
     return "\n".join(lines)
 
 

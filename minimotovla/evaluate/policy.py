@@ -125,19 +125,11 @@ class PolicySpec:
 
 
 def load_checkpoint_policy(path, options: dict) -> Policy:
-    """``train.policy.load_policy(path, **options)``, with clear errors before it exists."""
+    """``train.policy.load_policy(path, **options)``: a stage-2 checkpoint as a policy (BadInput otherwise)."""
     if not path or not Path(path).is_file():
         raise BadInput(f"policy {path!r} is neither expert, random nor a checkpoint file (not found)")
-    try:
-        from ..train.policy import load_policy
-    except ModuleNotFoundError as exc:
-        if exc.name != "minimotovla.train.policy":
-            raise
-        from ..train.checkpoint import load_checkpoint
+    from ..train.policy import load_policy  # torch and the model load only for a checkpoint
 
-        load_checkpoint(path)  # a corrupt file gets its own clear error first
-        raise BadInput(f"checkpoint {path}: trained action policies (train/policy.py, stage 2) "
-                       "are not part of this version yet") from None
     policy = load_policy(path, **options)
     if not all(callable(getattr(policy, m, None)) for m in ("reset", "act")):
         raise BadInput(f"checkpoint {path}: load_policy returned a {type(policy).__name__}, not a Policy")

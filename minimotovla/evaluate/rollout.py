@@ -9,9 +9,10 @@ chunk (k, 7) -> execute every action of it, one per control step
 success or at the step limit. The whole chunk is executed, as in the paper.
 
 Step limits (``MAX_STEPS``): SIMPLER gives Bridge tasks 60 control steps. The
-scripted expert needs 25-40 steps for pick/place and stack here (the longest
-seen over 50 seeds), so those get 60, one and a half times the longest; it
-presses the button or knocks the can over within 6-17 steps, so those get 40.
+scripted expert, measured on 20 evaluation seeds per task, succeeds after
+21-43 steps on pick/place and stack, so those keep SIMPLER's 60; it presses
+the button or knocks the can over after 8-21 steps, so those get 40 (about
+twice that).
 
 Nothing a policy or the physics does crashes a run: an action chunk of the
 wrong shape, NaN or inf, an exception in ``act``, NaN in the state, MuJoCo's
@@ -51,11 +52,11 @@ class EpisodeResult:
     seed: int  # scene seed
     success: bool  # the task's success check held after some action
     steps: int  # control steps taken
-    reached: bool  # see metrics.py for the five partial flags
-    touched: bool
-    grasped: bool
-    moved_right: bool
-    moved_wrong: bool
+    reached: bool  # the pinch came within metrics.REACH_DIST of the task object (the flags: metrics.py)
+    touched: bool  # the arm or fingers touched the task object
+    grasped: bool  # the task object was lifted while touched
+    moved_right: bool  # the task object moved (button: pressed; can: also tilted)
+    moved_wrong: bool  # some other object moved
     reason: str  # "success", "time limit", or "policy: ..." / "physics: ..." for a broken episode
     seconds: float  # wall-clock time of the rollout
     frames: np.ndarray | None = None  # recorded: (T, H, W, 3) uint8, T = frames kept (steps + 1 if not broken)
@@ -69,10 +70,6 @@ class EpisodeResult:
         """The JSON-able row of this episode (no arrays)."""
         return {"task": self.task, "seed": self.seed, "success": self.success, "steps": self.steps,
                 **{k: getattr(self, k) for k in FLAGS}, "reason": self.reason, "seconds": round(self.seconds, 3)}
-
-    def strip(self) -> EpisodeResult:
-        """This result without its recorded arrays (what crosses process boundaries)."""
-        return EpisodeResult(**self.outcome())
 
 
 def chunk_poses(q, chunk) -> np.ndarray:
@@ -134,6 +131,21 @@ def _ask(policy, obs) -> tuple[np.ndarray | None, str]:
     return check_chunk(chunk)
 
 
+def _run_chunk(world, task, chunk, limit: int, progress: Progress, frames, actions: list) -> str:
+    """Execute ``chunk`` up to control step ``limit``: "success", a problem, or "" (go on)."""
+    for a in chunk[: limit - world.t]:
+        problem = _step(world, a)
+        if problem:
+            return problem
+        actions.append(clip_action(a))
+        progress.update(world)
+        if frames is not None:
+            frames.add(world)
+        if task.success(world):
+            return "success"
+    return ""
+
+
 def rollout_episode(policy, task, seed: int, max_steps: int | None = None, record: bool = False,
                     image_size=DEFAULT_IMAGE_SIZE) -> EpisodeResult:
     """Run ``policy`` (a Policy, or a PolicySpec to build) on ``task`` in scene ``seed``.
@@ -149,29 +161,15 @@ def rollout_episode(policy, task, seed: int, max_steps: int | None = None, recor
     progress, frames = Progress(world, task), _Frames() if record else None
     if record:
         frames.add(world)
-    chunks, chunk_steps, actions, success, reason = [], [], [], False, "time limit"
-    while world.t < max_steps and not success and reason == "time limit":
-        obs = _observe(world, frames)
-        chunk, problem = _ask(policy, obs)
-        if problem:
-            reason = problem
-            break
-        chunks.append(chunk)
-        chunk_steps.append(world.t)
-        for a in chunk[: max_steps - world.t]:
-            problem = _step(world, a)
-            if problem:
-                reason = problem
-                break
-            actions.append(clip_action(a))
-            progress.update(world)
-            success = bool(task.success(world))
-            if record:
-                frames.add(world)
-            if success:
-                reason = "success"
-                break
-    res = EpisodeResult(task.name, int(seed), success, world.t, **progress.flags, reason=reason,
+    chunks, chunk_steps, actions, reason = [], [], [], ""
+    while world.t < max_steps and not reason:
+        chunk, reason = _ask(policy, _observe(world, frames))
+        if chunk is not None:
+            chunks.append(chunk)
+            chunk_steps.append(world.t)
+            reason = _run_chunk(world, task, chunk, max_steps, progress, frames, actions)
+    reason = reason or "time limit"
+    res = EpisodeResult(task.name, int(seed), reason == "success", world.t, **progress.flags, reason=reason,
                         seconds=time.perf_counter() - t0)
     if record:
         _keep_recording(res, world, frames, actions, chunks, chunk_steps, policy)
@@ -184,7 +182,7 @@ def _keep_recording(res, world, frames, actions, chunks, chunk_steps, policy) ->
     res.actions = np.stack(actions) if actions else np.zeros((0, 7))
     res.chunks, res.chunk_steps = chunks, chunk_steps
     if len(frames.rgb) >= 2:
-        extra = {"policy": getattr(policy, "name", type(policy).__name__), "reason": res.reason, **res.outcome()}
+        extra = {"policy": getattr(policy, "name", type(policy).__name__), **res.outcome()}
         try:
             res.episode = _episode(world, frames, actions, res.success, extra)
         except EpisodeError:  # a broken state that the Episode format refuses: keep the outcome, skip the file

@@ -1,0 +1,211 @@
+"""Closed-loop evaluation: the harness is checked against the scripted expert's own success
+rates, is deterministic and independent of the number of workers, survives broken policies and
+physics, refuses training seeds, and writes files that parse (and that the viewer opens)."""
+import csv
+import json
+import os
+import subprocess
+import sys
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from minimotovla.evaluate import Policy, PolicySpec, evaluate, rollout_episode
+from minimotovla.evaluate.rollout import chunk_poses
+from minimotovla.evaluate.runner import prepare
+from minimotovla.evaluate.seeds import VALIDATION_SEED_END, VALIDATION_SEED_START, check_eval_seeds, task_seeds
+from minimotovla.sim import EVAL_SEED_START, TASKS
+from minimotovla.utils import BadInput, read_json
+
+REPO = Path(__file__).resolve().parents[1]
+SMALL = (32, 32)  # observation size where the policy does not look at the image
+
+
+def _same(rows_a, rows_b):
+    strip = lambda rows: [{k: v for k, v in r.items() if k != "seconds"} for r in rows]
+    assert strip(rows_a) == strip(rows_b)
+
+
+class BrokenPolicy(Policy):
+    """A policy that fails in one of a few ways at step ``at``."""
+
+    name = "broken"
+
+    def __init__(self, how: str, at: int = 1):
+        self.how, self.at = how, at
+
+    def act(self, obs):
+        if obs["t"] < self.at:
+            return np.zeros((2, 7))
+        if self.how == "nan":
+            return np.full((1, 7), np.nan)
+        if self.how == "shape":
+            return np.zeros(3)
+        if self.how == "physics":
+            obs["world"].data.qvel[:] = np.nan
+            return np.zeros((1, 7))
+        raise RuntimeError("the policy crashed")
+
+
+def test_rollout_is_deterministic():
+    for spec, task, steps in ((PolicySpec("random"), "red_cube_on_plate", 8), (PolicySpec("expert"), "push_button", None)):
+        a = rollout_episode(spec, task, EVAL_SEED_START + 5, steps, record=True, image_size=SMALL)
+        b = rollout_episode(spec, task, EVAL_SEED_START + 5, steps, record=True, image_size=SMALL)
+        _same([a.outcome()], [b.outcome()])
+        np.testing.assert_array_equal(a.frames, b.frames)
+        np.testing.assert_array_equal(a.actions, b.actions)
+        assert a.frames.shape == (a.steps + 1, *SMALL, 3) and a.actions.shape == (a.steps, 7)
+    assert a.success and a.reason == "success" and a.reached and a.touched and a.moved_right and not a.moved_wrong
+
+
+def test_the_expert_through_the_harness_matches_success_rates():
+    """The oracle: the same seeds succeed through the evaluation code as in sim.expert's own loop."""
+    from minimotovla.sim.expert import success_rates
+
+    tasks = ["red_cube_on_plate", "push_button"]
+    r = evaluate(PolicySpec("expert"), tasks, 3, workers=1, record_videos=0, progress=False, image_size=(16, 16))
+    for task in tasks:
+        seeds = task_seeds(task, 3)
+        ok, n, fails = success_rates([task], seeds)[task]
+        got = {e["seed"]: e["success"] for e in r["episodes"] if e["task"] == task}
+        assert got == {s: s not in fails for s in seeds}
+        assert r["tasks"][task]["success"] == ok / n
+    assert r["means"]["in_domain"]["tasks"] == ["red_cube_on_plate"]
+    assert r["means"]["out_of_domain"]["tasks"] == ["push_button"]
+    seed = 1_002_007  # an evaluation seed on which the expert fails (a missed grasp) when this was written
+    res = rollout_episode(PolicySpec("expert"), "blue_cube_on_towel", seed, image_size=(16, 16))
+    assert res.success == (success_rates(["blue_cube_on_towel"], [seed])["blue_cube_on_towel"][0] == 1)
+
+
+def test_random_policy_scores_near_zero_on_pick_and_place():
+    r = evaluate(PolicySpec("random"), ["red_cube_on_plate", "stack_red_on_yellow"], 2, workers=1,
+                 record_videos=0, progress=False, image_size=SMALL)
+    assert r["means"]["in_domain"]["success"] == 0.0
+    assert all(e["steps"] == 60 and e["reason"] == "time limit" for e in r["episodes"])
+
+
+def test_two_workers_give_the_same_results_as_one():
+    kw = dict(record_videos=0, progress=False, max_steps=6, image_size=SMALL)
+    one = evaluate(PolicySpec("random", options={"chunk": 3}), ["push_button"], 2, workers=1, **kw)
+    two = evaluate(PolicySpec("random", options={"chunk": 3}), ["push_button"], 2, workers=2, **kw)
+    _same(one["episodes"], two["episodes"])
+    assert [e["steps"] for e in one["episodes"]] == [6, 6]
+
+
+def test_broken_policies_and_physics_fail_their_episode_only():
+    reasons = {how: rollout_episode(BrokenPolicy(how), "push_button", EVAL_SEED_START, 10, image_size=SMALL)
+               for how in ("nan", "shape", "physics", "raise")}
+    assert reasons["nan"].reason == "policy: action chunk contains NaN or inf" and reasons["nan"].steps == 2
+    assert "shape (3,)" in reasons["shape"].reason
+    assert reasons["physics"].reason.startswith("physics: ") and "QVEL" in reasons["physics"].reason
+    assert reasons["raise"].reason == "policy: act raised RuntimeError (the policy crashed)"
+    assert not any(r.success for r in reasons.values())
+    r = evaluate(BrokenPolicy("nan"), ["push_button", "knock_over_can"], 2, workers=1, record_videos=0,
+                 progress=False, image_size=SMALL)  # the run goes on: every episode gets its row
+    assert len(r["episodes"]) == 4 and r["tasks"]["push_button"]["reasons"] == {"policy: action chunk contains NaN or inf": 2}
+
+
+def test_chunk_poses_integrate_the_deltas():
+    q = np.array([0.2, 0.0, 0.15, 0.0, 0.0, 0.1, 0.0])
+    chunk = np.array([[0.01, 0, 0, 0, 0, 0.1, 1.0], [0.01, 0.02, -0.01, 0, 0, 0.1, 0.5], [1.0, 0, 0, 0, 0, 0, 0]])
+    p = chunk_poses(q, chunk)
+    np.testing.assert_allclose(p[:, :3], [[0.21, 0, 0.15], [0.22, 0.02, 0.14], [0.27, 0.02, 0.14]])  # last one clipped
+    np.testing.assert_allclose(p[:, 5], [0.2, 0.3, 0.3])
+    np.testing.assert_allclose(p[:, 6], [1.0, 0.5, 0.0])
+
+
+def test_seed_ranges_are_disjoint_and_checked():
+    from minimotovla.train.stage0_data import TRAIN_SEED_START
+
+    all_seeds = [s for t in TASKS for s in task_seeds(t, 24)]
+    assert len(set(all_seeds)) == len(all_seeds) and min(all_seeds) == EVAL_SEED_START
+    assert max(all_seeds) < VALIDATION_SEED_START and VALIDATION_SEED_END <= TRAIN_SEED_START
+    check_eval_seeds(all_seeds, "eval")
+    check_eval_seeds([VALIDATION_SEED_START + 3], "val")
+    for seeds, split, words in (([999_999], "eval", "below 1,000,000"), ([VALIDATION_SEED_START], "eval", "validation"),
+                                ([EVAL_SEED_START], "val", "validation seeds must be"),
+                                ([TRAIN_SEED_START], "val", "validation seeds must be")):
+        with pytest.raises(BadInput, match=words):
+            check_eval_seeds(seeds, split)
+
+    class Trained(Policy):
+        used_seeds = {EVAL_SEED_START + 1}
+
+    with pytest.raises(BadInput, match="trained or validated on"):
+        prepare(Trained(), ["red_cube_on_plate"], 3)
+    prepare(Trained(), ["red_cube_on_plate"], 3, seed_start=EVAL_SEED_START + 100)
+    with pytest.raises(BadInput, match="unknown_task"):
+        prepare(PolicySpec("expert"), ["unknown_task"], 3)
+
+
+def test_outputs_parse_and_the_viewer_opens_them(tmp_path):
+    import cv2
+
+    from minimotovla.datasets.results import load_predictions
+    from minimotovla.viewer.files import open_path
+
+    r = evaluate(PolicySpec("random", options={"chunk": 3}), ["push_button"], 2, workers=1, record_videos=1,
+                 out_dir=tmp_path, progress=False, max_steps=7, image_size=SMALL)
+    rows = list(csv.DictReader((tmp_path / "episodes.csv").open()))
+    assert [int(x["seed"]) for x in rows] == [e["seed"] for e in r["episodes"]] and rows[0]["reason"] == "time limit"
+    assert json.loads((tmp_path / "episodes.json").read_text())["episodes"] == r["episodes"]
+    summary = read_json(tmp_path / "summary.json")
+    assert summary["tasks"]["push_button"]["n"] == 2 and summary["policy"]["kind"] == "random"
+    assert summary["git_revision"] and summary["date"] and summary["seeds"]["push_button"] == task_seeds("push_button", 2)
+    (rec,) = summary["recorded"]["push_button"]
+    video = tmp_path / rec["video"]
+    assert video.suffix in (".webm", ".mp4") and video.stat().st_size > 0
+    cap = cv2.VideoCapture(str(video))
+    n = 0
+    while cap.read()[0]:
+        n += 1
+    assert n == 8  # 7 steps + the first frame
+    pred = load_predictions((tmp_path / rec["episode"]).with_suffix(".pred.npz"))
+    assert pred["pred_q"].shape == (3, 3, 7) and list(pred["steps"]) == [0, 3, 6]
+    cat = open_path(tmp_path / "rollouts")
+    assert cat.kind == "results" and cat.groups == ["random"] and len(cat.episodes()) == 1
+    assert "predicted actions" in cat.recording().layers
+
+
+# ------------------------------------------------------------------ the command line
+BAD = [  # (command line after "evaluate", what the error line must contain)
+    ("expert --tasks red_cube_on_plate,fly", "unknown task"),
+    ("expert --episodes 0", "--episodes must be an integer in 1..10,000"),
+    ("expert --episodes 10001", "--episodes"),
+    ("expert --workers 0", "--workers must be an integer in 1..64"),
+    ("expert --seed-start 999000", "evaluation seeds must be in 1,000,000"),
+    ("expert --split val --seed-start 1000000", "validation seeds must be"),
+    ("nope.pt", "not found"),
+    ("corrupt.pt", "corrupt"),
+    ("expert --out afile", "is not a folder"),
+]
+
+
+def _cli(root: Path, line: str):
+    env = {**os.environ, "MINIMOTOVLA_HOME": str(root / "home"), "OMP_NUM_THREADS": "1", "PYTHONPATH": str(REPO)}
+    env.pop("MINIMOTOVLA_DEBUG", None)
+    return subprocess.run([sys.executable, "-m", "minimotovla", "evaluate", *line.split()], cwd=root, env=env,
+                          capture_output=True, text=True, timeout=120)
+
+
+def test_cli_bad_input_is_one_error_line_before_any_work(tmp_path):
+    (tmp_path / "afile").write_text("a plain file")
+    (tmp_path / "corrupt.pt").write_bytes(b"not a checkpoint at all")
+    with ThreadPoolExecutor(2) as pool:
+        procs = list(pool.map(lambda row: _cli(tmp_path, row[0]), BAD))
+    for (line, expect), p in zip(BAD, procs):
+        lines = [x for x in p.stderr.splitlines() if x.strip()]
+        assert p.returncode == 2, f"{line!r}: exit {p.returncode}\n{p.stderr}"
+        assert len(lines) == 1 and lines[0].startswith("error: ") and expect in lines[0], f"{line!r}: {p.stderr}"
+    assert not (tmp_path / "home" / "evaluate").exists()
+    assert (tmp_path / "afile").read_text() == "a plain file"
+
+
+def test_cli_runs_and_prints_the_table(tmp_path):
+    p = _cli(tmp_path, "expert --tasks push_button --episodes 1 --workers 1 --videos 1 --no-progress")
+    assert p.returncode == 0, p.stderr
+    out = tmp_path / "home" / "evaluate" / "expert"
+    assert "push_button" in p.stdout and "100.0 ±  0.0%" in p.stdout and str(out) in p.stdout
+    assert (out / "summary.json").is_file() and list((out / "rollouts" / "expert").glob("ep_*.npz"))
