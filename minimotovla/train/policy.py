@@ -56,8 +56,21 @@ class ActionPolicy:
         return self.stats.decode_actions(x[0].cpu().double()).numpy()                     # (c, 7)
 
 
-def load_policy(path, weights: str = "best", steps: int = SAMPLE_STEPS, device="cpu") -> ActionPolicy:
-    """The policy of a stage-2 checkpoint; a stage-1 (points) or stage-0 checkpoint is refused."""
+def load_policy(path, weights: str = "best", steps: int = SAMPLE_STEPS, device="cpu"):
+    """The policy of a stage-2 checkpoint (or of a privileged one, ``train/privileged.py``);
+    a stage-1 (points) or stage-0 checkpoint is refused."""
     if weights not in ("best", "final"):
         raise BadInput(f"weights must be 'best' or 'final', got {weights!r}")
+    if _is_privileged(path):
+        from .privileged import PrivilegedPolicy
+
+        return PrivilegedPolicy(path, steps)
     return ActionPolicy(path, weights, steps, device)
+
+
+def _is_privileged(path) -> bool:
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception:  # noqa: BLE001 -- load_run below gives the clear error for a corrupt file
+        return False
+    return isinstance(ckpt, dict) and ckpt.get("policy_kind") == "privileged"

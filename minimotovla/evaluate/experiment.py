@@ -1,0 +1,217 @@
+"""``python -m minimotovla experiment``: the paper's experiments in miniature, resumable.
+
+For every training seed and variant (``train/variants.py``): stage 1 (if the variant has
+one), stage 2, then closed-loop evaluation on every task (``evaluate/runner.py``, the
+evaluation seed range). Beside them, reference rows: the scripted expert (the ceiling),
+the privileged policy (the same recipe on the true object positions, ``train/privileged.py``)
+and random actions (the floor). The data-efficiency runs train stage 2 of pi0 (B) and
+MotoVLA (R + H) on fewer labeled demos (``--fractions``) and evaluate the in-domain tasks.
+
+**Resumable**: every run writes ``<out>/runs/<row>/seed<k>[_labeled<f>]/summary.json``
+when its evaluation ends; a second call skips what is there, resumes a training stage
+whose checkpoint stopped early (``--resume`` of the loop) and rebuilds the report
+(``evaluate/experiment_report.py``) from the summaries. Settings of the preset are not
+chosen here: they were fixed on the validation seed range (docs/experiments.md).
+"""
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+
+from ..presets import check_preset, current_preset, pick
+from ..utils import BadInput, atomic_write_text, check_int, check_writable_dir, outputs_root
+from .policy import PolicySpec
+
+
+@dataclass(frozen=True)
+class ExperimentConfig:
+    variants: tuple           # the trained rows (train/variants.py names), in table order
+    seeds: tuple              # training seeds
+    episodes: int             # evaluation episodes per task and run
+    fractions: tuple          # labeled fractions of the data-efficiency runs (1.0 is the main run)
+    workers: int = 2          # rollout worker processes
+    videos: int = 1           # rollout videos per task and run
+    split: str = "eval"       # evaluation seed range ("val" while choosing settings)
+    references: bool = True   # also the expert, privileged and random rows
+
+
+ALL = ("pi0", "motovla-r", "motovla-rh", "tracks-2d", "points-32", "grid", "cotrain", "separate")
+EXPERIMENT = {
+    "tiny": ExperimentConfig(("pi0", "motovla-rh"), (0,), 1, (), workers=1, videos=0),
+    "smoke": ExperimentConfig(("pi0", "motovla-rh"), (0,), 1, (0.5,), workers=1, videos=1),
+    "classroom": ExperimentConfig(ALL, (0, 1, 2), 24, (0.25, 0.5)),
+}
+
+
+def experiment_config(preset: str, **overrides) -> ExperimentConfig:
+    return replace(pick(EXPERIMENT, preset), **{k: v for k, v in overrides.items() if v is not None})
+
+
+# ----------------------------------------------------------------------------- training (resumable)
+def _complete(path: Path) -> bool | None:
+    """True: a finished checkpoint; False: one that stopped early; None: none."""
+    if not path.exists():
+        return None
+    from ..train.runs import load_run
+
+    ck = load_run(path)
+    return ck["step"] >= ck["settings"]["loop"]["steps"]
+
+
+def ensure_stage(stage: int, preset: str, variant: str, seed: int, root=None, progress=True, fraction=1.0) -> Path:
+    """Train (or resume, or skip) one stage of one run; the checkpoint path."""
+    from ..train.runs import run_dir
+    from ..train.stage1 import train_stage1
+    from ..train.stage2 import train_stage2
+
+    tag = "" if stage == 1 or fraction >= 1 else f"_labeled{fraction:g}"
+    path = run_dir(preset, variant, seed, root) / f"stage{stage}{tag}.pt"
+    done = _complete(path)
+    if done:
+        return path
+    kw = dict(preset=preset, variant=variant, seed=seed, root=root, progress=progress, resume=done is False)
+    (train_stage1(**kw) if stage == 1 else train_stage2(**kw, labeled_fraction=fraction))
+    return path
+
+
+def ensure_privileged(preset: str, seed: int, root=None) -> Path:
+    from ..sim.generate import dataset_dir, ensure_datasets
+    from ..train.privileged import PRIVILEGED, train_privileged
+    from ..train.runs import run_dir
+
+    path = run_dir(preset, "privileged", seed, root) / "privileged.pt"
+    if not path.exists():
+        ensure_datasets(preset=preset, root=root, datasets=("labeled",))
+        path.parent.mkdir(parents=True, exist_ok=True)
+        train_privileged(dataset_dir(preset, root) / "labeled", path, pick(PRIVILEGED, preset), seed)
+    return path
+
+
+# ----------------------------------------------------------------------------- one run
+def evaluate_once(out: Path, spec: PolicySpec, cfg: ExperimentConfig, tasks, meta: dict, progress=True) -> dict:
+    """Evaluate ``spec`` into ``out`` unless ``out/summary.json`` exists already; the summary."""
+    from .runner import evaluate
+
+    done = out / "summary.json"
+    if done.exists():
+        try:
+            return json.loads(done.read_text())
+        except ValueError:
+            print(f"note: {done} is damaged; evaluating again")
+    t0 = time.perf_counter()
+    s = evaluate(spec, list(tasks), cfg.episodes, cfg.workers, cfg.split, record_videos=cfg.videos, out_dir=out,
+                 progress=progress)
+    s.update(meta, eval_seconds=time.perf_counter() - t0)
+    atomic_write_text(done, json.dumps(s, indent=1))
+    return s
+
+
+def _train_seconds(*paths) -> float:
+    from ..train.runs import load_run
+
+    return float(sum(load_run(p)["seconds"] for p in paths if p is not None))
+
+
+def run_variant(variant: str, seed: int, cfg: ExperimentConfig, preset: str, out: Path, root=None, progress=True,
+                fraction: float = 1.0, tasks=None) -> dict:
+    from ..sim import TASKS
+    from ..train.variants import get_variant
+
+    var = get_variant(variant)
+    tag = "" if fraction >= 1 else f"_labeled{fraction:g}"
+    target = out / "runs" / variant / f"seed{seed}{tag}"
+    if (target / "summary.json").exists():
+        return json.loads((target / "summary.json").read_text())
+    p1 = ensure_stage(1, preset, variant, seed, root, progress) if var.has_stage1 else None
+    p2 = ensure_stage(2, preset, variant, seed, root, progress, fraction)
+    meta = {"row": var.display, "variant": variant, "seed": seed, "labeled_fraction": fraction,
+            "checkpoint": str(p2), "train_seconds": _train_seconds(p1, p2)}
+    return evaluate_once(target, PolicySpec("checkpoint", str(p2)), cfg, tasks or list(TASKS), meta, progress)
+
+
+def run_references(cfg: ExperimentConfig, preset: str, out: Path, root=None, progress=True) -> None:
+    from ..sim import TASKS
+
+    for name, spec in (("expert", PolicySpec("expert")), ("random", PolicySpec("random"))):
+        evaluate_once(out / "runs" / name / "seed0", spec, cfg, list(TASKS), {"row": name, "seed": 0}, progress)
+    for seed in cfg.seeds:
+        path = ensure_privileged(preset, seed, root)
+        evaluate_once(out / "runs" / "privileged" / f"seed{seed}", PolicySpec("checkpoint", str(path)), cfg,
+                      list(TASKS), {"row": "privileged", "seed": seed}, progress)
+
+
+def run_experiment(preset: str | None = None, out=None, root=None, progress: bool = True, **overrides) -> Path:
+    """Everything of the module docstring; returns the report folder."""
+    from ..evaluate.report import IN_DOMAIN
+    from .experiment_report import write_report
+
+    preset = check_preset(preset or current_preset())
+    cfg = experiment_config(preset, **overrides)
+    out = Path(out or outputs_root() / "experiment" / preset)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    for seed in cfg.seeds:
+        for v in cfg.variants:
+            run_variant(v, seed, cfg, preset, out, root, progress)
+        for frac in cfg.fractions:
+            for v in [v for v in ("pi0", "motovla-rh") if v in cfg.variants]:
+                run_variant(v, seed, cfg, preset, out, root, progress, frac, tasks=IN_DOMAIN)
+    if cfg.references:
+        run_references(cfg, preset, out, root, progress)
+    report = write_report(out, cfg, preset)
+    _log_runtime(out, time.perf_counter() - t0, cfg, preset)
+    return report
+
+
+def _log_runtime(out: Path, seconds: float, cfg, preset) -> None:
+    log = out / "runtime.json"
+    rows = json.loads(log.read_text()) if log.exists() else []
+    rows.append({"seconds_this_call": seconds, "preset": preset, "config": asdict(cfg),
+                 "date": time.strftime("%Y-%m-%d %H:%M:%S")})
+    atomic_write_text(log, json.dumps(rows, indent=1))
+
+
+# ----------------------------------------------------------------------------- command line
+def add_arguments(parser) -> None:
+    parser.add_argument("--preset", default=None, help="tiny / smoke / classroom (default: the current preset)")
+    parser.add_argument("--variants", default=None, help="comma-separated variants (default: the preset's; all eight)")
+    parser.add_argument("--seeds", default=None, help="comma-separated training seeds (default: 0,1,2)")
+    parser.add_argument("--episodes", type=int, default=None, help="evaluation episodes per task (default: 24)")
+    parser.add_argument("--fractions", default=None, help="labeled fractions of the data-efficiency runs, e.g. 0.25,0.5")
+    parser.add_argument("--workers", type=int, default=None, help="rollout worker processes (default: 2)")
+    parser.add_argument("--out", default=None, help="report folder (default: outputs/experiment/<preset>)")
+    parser.add_argument("--no-progress", action="store_true")
+
+
+def _csv(text, kind, what):
+    try:
+        return tuple(kind(x) for x in text.split(",") if x.strip())
+    except ValueError:
+        raise BadInput(f"--{what} must be comma-separated {kind.__name__}s, got {text!r}") from None
+
+
+def main(args) -> int:
+    from ..train.variants import get_variant
+
+    preset = check_preset(args.preset or current_preset())
+    over = {"episodes": args.episodes, "workers": args.workers}
+    if args.variants:
+        over["variants"] = tuple(get_variant(v).name for v in _csv(args.variants, str, "variants"))
+    if args.seeds:
+        over["seeds"] = tuple(check_int("--seeds", s, 0, 2**31) for s in _csv(args.seeds, int, "seeds"))
+    if args.fractions:
+        over["fractions"] = _csv(args.fractions, float, "fractions")
+        if not all(0 < f < 1 for f in over["fractions"]):
+            raise BadInput(f"--fractions must lie in (0, 1), got {args.fractions!r}")
+    if args.episodes is not None:
+        check_int("--episodes", args.episodes, 1, 10_000)
+    if args.workers is not None:
+        check_int("--workers", args.workers, 1, 64)
+    if args.out:
+        check_writable_dir(args.out, "--out")
+    report = run_experiment(preset, args.out, progress=not args.no_progress, **over)
+    print((report / "table.md").read_text())
+    print(f"report: {report}")
+    return 0

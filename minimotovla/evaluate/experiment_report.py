@@ -1,0 +1,199 @@
+"""The experiment's report folder, rebuilt from the runs' ``summary.json`` files alone.
+
+    table.md / table.csv    success per task, rows as the paper's tables (mean +- s.e. over training
+                            seeds; the single-seed reference rows: +- the binomial s.e.)
+    partial.md              reached / grasped / moved the right object, in-domain and out-of-domain means
+    bars.png                in-domain and out-of-action-domain mean success per row, error bars
+    data_efficiency.png     in-domain success against labeled demonstrations per task (pi0 (B), MotoVLA (R + H))
+    loss_curves/            every run's stage-1 and stage-2 loss curves
+    results.json            every number above, with the command, seeds, revision and date
+"""
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import shutil
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ..sim import TASKS
+from ..utils import atomic_path, atomic_write_text, git_revision
+from .report import IN_DOMAIN, OUT_OF_DOMAIN
+
+REFERENCE_ROWS = {"privileged": "privileged (object poses)", "expert": "scripted expert (ceiling)",
+                  "random": "random actions (floor)"}
+PAPER = {"pi0": 56.8, "motovla-r": 65.6, "motovla-rh": 68.2, "tracks-2d": 64.2, "points-32": 60.9, "grid": 54.7,
+         "cotrain": 47.9, "separate": 46.9}   # SIMPLER in-domain average (%), the paper's tables
+
+
+def _load_runs(out: Path) -> dict:
+    """{row: {"main": [summary per seed], fraction: [...]}} from runs/<row>/seed<k>[_labeled<f>]/summary.json."""
+    rows = {}
+    for f in sorted((out / "runs").glob("*/seed*/summary.json")):
+        s = json.loads(f.read_text())
+        key = "main" if "_labeled" not in f.parent.name else float(f.parent.name.split("_labeled")[1])
+        rows.setdefault(f.parent.parent.name, {}).setdefault(key, []).append(s)
+    return rows
+
+
+def _cell(summaries: list, get) -> tuple[float, float, int]:
+    """(mean, s.e., n) of a figure over seeds; one seed: the binomial s.e. of that run."""
+    v = np.array([get(s) for s in summaries], float)
+    if len(v) == 1:
+        n = summaries[0]["tasks"][next(iter(summaries[0]["tasks"]))]["n"]
+        return float(v[0]), math.sqrt(max(v[0] * (1 - v[0]), 0) / max(n, 1)), 1
+    return float(v.mean()), float(v.std(ddof=1) / math.sqrt(len(v))), len(v)
+
+
+def table_rows(runs: dict, variants) -> list[dict]:
+    from ..train.variants import VARIANTS
+
+    order = [v for v in variants if v in runs] + [r for r in REFERENCE_ROWS if r in runs]
+    out = []
+    for name in order:
+        ss = runs[name].get("main", [])
+        if not ss:
+            continue
+        row = {"key": name, "row": VARIANTS[name].display if name in VARIANTS else REFERENCE_ROWS[name],
+               "seeds": sorted(int(s.get("seed", 0)) for s in ss), "paper": PAPER.get(name)}
+        for t in TASKS:
+            row[t] = _cell(ss, lambda s, t=t: s["tasks"][t]["success"])
+        for g, key in (("in_domain", "in-domain avg"), ("out_of_domain", "out-of-domain avg")):
+            row[key] = _cell(ss, lambda s, g=g: s["means"][g]["success"])
+            for m in ("reached", "grasped", "moved_right"):
+                row[f"{key} {m}"] = _cell(ss, lambda s, g=g, m=m: s["means"][g][m])
+        out.append(row)
+    return out
+
+
+COLS = [*IN_DOMAIN, "in-domain avg", *OUT_OF_DOMAIN, "out-of-domain avg"]
+
+
+def _fmt(c) -> str:
+    return f"{100 * c[0]:.1f} ± {100 * c[1]:.1f}"
+
+
+def markdown(rows: list, episodes: int) -> str:
+    head = "| row | " + " | ".join(c.replace("_", " ") for c in COLS) + " | paper (SIMPLER avg) | seeds |"
+    lines = [f"Success (%), mean ± s.e. over training seeds ({episodes} episodes per task and seed).", "",
+             head, "|" + "---|" * (len(COLS) + 3)]
+    for r in rows:
+        paper = f"{r['paper']:.1f}" if r["paper"] is not None else ""
+        lines.append(f"| {r['row']} | " + " | ".join(_fmt(r[c]) for c in COLS) + f" | {paper} | "
+                     f"{','.join(map(str, r['seeds']))} |")
+    return "\n".join(lines) + "\n"
+
+
+def partial_markdown(rows: list) -> str:
+    cols = [f"{g} {m}" for g in ("in-domain avg", "out-of-domain avg") for m in ("reached", "grasped", "moved_right")]
+    lines = ["Partial metrics (%), mean ± s.e. over training seeds.", "",
+             "| row | " + " | ".join(cols) + " |", "|" + "---|" * (len(cols) + 1)]
+    lines += [f"| {r['row']} | " + " | ".join(_fmt(r[c]) for c in cols) + " |" for r in rows]
+    return "\n".join(lines) + "\n"
+
+
+def write_csv(rows: list, path: Path) -> None:
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    w.writerow(["row", "seeds", *[f"{c} {k}" for c in COLS for k in ("mean", "se")], "paper_simpler_avg"])
+    for r in rows:
+        w.writerow([r["row"], " ".join(map(str, r["seeds"])), *[f"{x:.4f}" for c in COLS for x in r[c][:2]],
+                    r["paper"] if r["paper"] is not None else ""])
+    atomic_write_text(path, buf.getvalue())
+
+
+def _save(fig, path: Path) -> None:
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png")
+    plt.close(fig)
+
+
+def bar_chart(rows: list, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    x = np.arange(len(rows))
+    fig, ax = plt.subplots(figsize=(max(6, 0.9 * len(rows) + 2), 4), dpi=100)
+    for k, (key, colour) in enumerate((("in-domain avg", "C0"), ("out-of-domain avg", "C1"))):
+        m = [100 * r[key][0] for r in rows]
+        e = [100 * r[key][1] for r in rows]
+        ax.bar(x + (k - 0.5) * 0.38, m, 0.38, yerr=e, capsize=3, color=colour, label=key.replace("avg", "mean"))
+    ax.set_xticks(x, [r["row"] for r in rows], rotation=30, ha="right", fontsize=8)
+    ax.set(ylabel="success (%)", ylim=(0, 100), title="closed-loop success (mean ± s.e. over training seeds)")
+    ax.legend(fontsize=8)
+    _save(fig, path)
+
+
+def efficiency_plot(runs: dict, path: Path, demos_per_task: float) -> dict:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from ..train.variants import VARIANTS
+
+    points = {}
+    fig, ax = plt.subplots(figsize=(5, 3.5), dpi=100)
+    for name in ("pi0", "motovla-rh"):
+        if name not in runs:
+            continue
+        fr = sorted(k for k in runs[name] if k != "main") + (["main"] if "main" in runs[name] else [])
+        xs = [demos_per_task * (1.0 if f == "main" else f) for f in fr]
+        cells = [_cell(runs[name][f], lambda s: s["means"]["in_domain"]["success"]) for f in fr]
+        points[name] = [{"demos_per_task": x, "mean": c[0], "se": c[1], "seeds": c[2]} for x, c in zip(xs, cells)]
+        ax.errorbar(xs, [100 * c[0] for c in cells], [100 * c[1] for c in cells], marker="o", capsize=3,
+                    label=VARIANTS[name].display)
+    ax.set(xlabel="labeled demonstrations per in-domain task (training split)", ylabel="in-domain success (%)",
+           ylim=(0, 100), title="data efficiency")
+    ax.legend(fontsize=8)
+    _save(fig, path)
+    return points
+
+
+def copy_loss_curves(rows: list, preset: str, out: Path) -> None:
+    from ..train.runs import run_dir
+
+    dest = out / "loss_curves"
+    dest.mkdir(exist_ok=True)
+    for r in rows:
+        for seed in r["seeds"]:
+            for png in sorted(run_dir(preset, r["key"], seed).glob("stage*_loss.png")):
+                shutil.copyfile(png, dest / f"{r['key']}_seed{seed}_{png.name}")
+
+
+def write_report(out: Path, cfg, preset: str) -> Path:
+    runs = _load_runs(out)
+    rows = table_rows(runs, cfg.variants)
+    atomic_write_text(out / "table.md", markdown(rows, cfg.episodes))
+    atomic_write_text(out / "partial.md", partial_markdown(rows))
+    write_csv(rows, out / "table.csv")
+    if rows:
+        bar_chart(rows, out / "bars.png")
+    demos = _demos_per_task(runs)
+    eff = efficiency_plot(runs, out / "data_efficiency.png", demos) if cfg.fractions else {}
+    copy_loss_curves([r for r in rows if r["key"] not in REFERENCE_ROWS], preset, out)
+    results = {"preset": preset, "config": {k: list(v) if isinstance(v, tuple) else v for k, v in vars(cfg).items()},
+               "rows": rows, "data_efficiency": eff, "git_revision": git_revision(),
+               "date": time.strftime("%Y-%m-%d"), "command": "python -m minimotovla experiment --preset " + preset}
+    atomic_write_text(out / "results.json", json.dumps(results, indent=1))
+    return out
+
+
+def _demos_per_task(runs: dict) -> float:
+    """Labeled training episodes per in-domain task of the main runs (from a stage-2 checkpoint's data)."""
+    from ..train.runs import load_run
+
+    for name in ("motovla-rh", "pi0"):
+        for s in runs.get(name, {}).get("main", []):
+            d = load_run(s["checkpoint"])["data"]["labeled"]
+            return (d["episodes"] - len(d["val_seeds"])) / len(IN_DOMAIN)
+    return 1.0
