@@ -178,6 +178,45 @@ def step_viewer(ctx: DemoContext) -> list[Path]:
     return [html]
 
 
+# ----------------------------------------------------------------------------- steps: the method
+
+def demo_experiment(preset: str):
+    """The demo's experiment: pi0 (B) and MotoVLA (R + H), one training seed, a few episodes per task."""
+    from .evaluate.experiment import ExperimentConfig
+
+    episodes = {"tiny": 1, "smoke": 1}.get(preset, 6)
+    return ExperimentConfig(("pi0", "motovla-rh"), (0,), episodes, (), workers=1 if preset == "tiny" else 2,
+                            videos=1, references=("expert", "random"))
+
+
+def step_train(ctx: DemoContext) -> list[Path]:
+    """Stage 1 of MotoVLA (R + H), then stage 2 of it and of pi0 (B) (cached: a finished checkpoint is kept)."""
+    from .evaluate.experiment import ensure_stage
+
+    paths = [ensure_stage(1, ctx.preset, "motovla-rh", 0), ensure_stage(2, ctx.preset, "motovla-rh", 0),
+             ensure_stage(2, ctx.preset, "pi0", 0)]
+    from .train.runs import load_run
+
+    for p in paths:
+        ck = load_run(p)
+        print(f"  {ck.get('display')} stage {ck['stage']}: {ck['step']} steps in {ck['seconds']:.0f} s, "
+              f"best validation loss {ck['best_val']:.3f} (step {ck['best_step']})")
+    return paths + [p.with_name(p.stem + "_loss.png") for p in paths]
+
+
+def step_evaluate(ctx: DemoContext) -> list[Path]:
+    """Closed-loop rollouts of both policies on every task; the report folder; a 3D replay of one rollout."""
+    from .evaluate.experiment import run_experiment
+    from .viewer.export import save_html
+    from .viewer.server import open_path
+
+    report = run_experiment(ctx.preset, ctx.out / "experiment", cfg=demo_experiment(ctx.preset))
+    print((report / "table.md").read_text())
+    rollouts = report / "runs" / "motovla-rh" / "seed0" / "rollouts"
+    html = save_html(open_path(rollouts).recording(), ctx.out / "viewer_rollout.html")
+    return [report / n for n in ("table.md", "table.csv", "partial.md", "bars.png", "results.json")] + [html]
+
+
 # ----------------------------------------------------------------------------- the list of steps
 
 STEPS = [  # (name, function) in the order they run; later issues append here
@@ -185,6 +224,8 @@ STEPS = [  # (name, function) in the order they run; later issues append here
     ("world", step_world),
     ("lift", step_lift),
     ("viewer", step_viewer),
+    ("train", step_train),
+    ("evaluate", step_evaluate),
 ]
 
 

@@ -32,3 +32,23 @@ def test_pipeline_steps_on_tiny(tmp_path, tiny_datasets, monkeypatch):
     assert 0.1e6 < (tmp_path / "viewer_episode.html").stat().st_size < 4e6
     rows = json.loads((tmp_path / "world_datasets.json").read_text())["rows"]
     assert {r["dataset"] for r in rows} == {"labeled", "unlabeled", "human"}
+
+
+def test_method_steps_on_tiny(tmp_path, tiny_datasets, monkeypatch):
+    """train (stage 1 + 2 of MotoVLA (R + H), stage 2 of pi0 (B)) and evaluate (report, videos, 3D replay)."""
+    from minimotovla.train.stage0 import train_stage0
+
+    home = tiny_datasets.parents[1]
+    monkeypatch.setenv("MINIMOTOVLA_HOME", str(home))
+    if not (home / "checkpoints" / "tiny" / "stage0.pt").exists():
+        train_stage0("tiny", root=home, progress=False)
+    written = demo.run(tmp_path, preset="tiny", only=["train", "evaluate"])
+    names = [p.name for p in written]
+    assert names[:3] == ["stage1.pt", "stage2.pt", "stage2.pt"] and "viewer_rollout.html" in names
+    assert all(p.exists() for p in written)
+    table = (tmp_path / "experiment" / "table.md").read_text()
+    for row in ("pi0 (B)", "MotoVLA (R + H)", "scripted expert (ceiling)", "random actions (floor)"):
+        assert row in table
+    assert list((tmp_path / "experiment" / "runs" / "pi0" / "seed0" / "videos").glob("*.webm"))
+    again = demo.run(tmp_path, preset="tiny", only=["train", "evaluate"])      # a second run reuses everything
+    assert [p.name for p in again] == names

@@ -34,7 +34,7 @@ class ExperimentConfig:
     workers: int = 2          # rollout worker processes
     videos: int = 1           # rollout videos per task and run
     split: str = "eval"       # evaluation seed range ("val" while choosing settings)
-    references: bool = True   # also the expert, privileged and random rows
+    references: tuple = ("expert", "privileged", "random")  # reference rows to add (ceiling, perception solved, floor)
 
 
 ALL = ("pi0", "motovla-r", "motovla-rh", "tracks-2d", "points-32", "grid", "cotrain", "separate")
@@ -135,20 +135,22 @@ def run_references(cfg: ExperimentConfig, preset: str, out: Path, root=None, pro
     from ..sim import TASKS
 
     for name, spec in (("expert", PolicySpec("expert")), ("random", PolicySpec("random"))):
-        evaluate_once(out / "runs" / name / "seed0", spec, cfg, list(TASKS), {"row": name, "seed": 0}, progress)
-    for seed in cfg.seeds:
+        if name in cfg.references:
+            evaluate_once(out / "runs" / name / "seed0", spec, cfg, list(TASKS), {"row": name, "seed": 0}, progress)
+    for seed in cfg.seeds if "privileged" in cfg.references else ():
         path = ensure_privileged(preset, seed, root)
         evaluate_once(out / "runs" / "privileged" / f"seed{seed}", PolicySpec("checkpoint", str(path)), cfg,
                       list(TASKS), {"row": "privileged", "seed": seed}, progress)
 
 
-def run_experiment(preset: str | None = None, out=None, root=None, progress: bool = True, **overrides) -> Path:
-    """Everything of the module docstring; returns the report folder."""
+def run_experiment(preset: str | None = None, out=None, root=None, progress: bool = True,
+                   cfg: ExperimentConfig | None = None, **overrides) -> Path:
+    """Everything of the module docstring; returns the report folder. ``cfg``: instead of the preset's."""
     from ..evaluate.report import IN_DOMAIN
     from .experiment_report import write_report
 
     preset = check_preset(preset or current_preset())
-    cfg = experiment_config(preset, **overrides)
+    cfg = replace(cfg or experiment_config(preset), **{k: v for k, v in overrides.items() if v is not None})
     out = Path(out or outputs_root() / "experiment" / preset)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
@@ -158,8 +160,7 @@ def run_experiment(preset: str | None = None, out=None, root=None, progress: boo
         for frac in cfg.fractions:
             for v in [v for v in ("pi0", "motovla-rh") if v in cfg.variants]:
                 run_variant(v, seed, cfg, preset, out, root, progress, frac, tasks=IN_DOMAIN)
-    if cfg.references:
-        run_references(cfg, preset, out, root, progress)
+    run_references(cfg, preset, out, root, progress)
     report = write_report(out, cfg, preset)
     _log_runtime(out, time.perf_counter() - t0, cfg, preset)
     return report
