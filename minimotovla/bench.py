@@ -5,7 +5,8 @@
 - latency of one full action-chunk sample (VLM + 10 Euler steps) with and
   without the KV cache, and their ratio; the VLM pass and one predictor step;
 - training throughput (samples/s) of a stage-1 step (flow-matching loss on
-  point-cloud chunks, the whole VLA, AdamW) and of a stage-0 step (the VLM with
+  point-cloud chunks, the whole VLA, AdamW), of a stage-2 step (the same on action
+  chunks, proprioception as the state) and of a stage-0 step (the VLM with
   its segmentation head: one question per row, four rows per image sharing one
   encoder pass, answer cross-entropy + per-patch segmentation loss; a sample is
   a row), and the fraction of the machine's measured float32 matmul FLOP rate they reach
@@ -119,14 +120,20 @@ def _stage0_batch(tok, B, vision_cfg):
 
 
 def training_throughput(model, vlm0, tok, B: int, repeats: int, peak: float) -> dict:
-    """Stage 1 on ``model`` (the VLA); stage 0 on ``vlm0`` (a VLM with the stage-0 segmentation head)."""
+    """Stage 1 on ``model`` (the VLA, point chunks), stage 2 on a copy with the action io set,
+    stage 0 on ``vlm0`` (a VLM with the stage-0 segmentation head). Model steps only: the
+    real loops add batch assembly and augmentation (``train`` prints their samples/s)."""
     from torch.utils.flop_counter import FlopCounterMode
 
     image, tokens, valid, state, e_shape = _inputs(model, tok, B)
     s1 = (image, tokens, valid, state, torch.randn(B, model.cfg.predictor.chunk, *e_shape))
+    actor = MotoVLA(model.cfg, ("actions",)).train()
+    _, _, _, q, a_shape = _inputs(actor, tok, B, "actions")
+    s2 = (image, tokens, valid, q, torch.randn(B, model.cfg.predictor.chunk, *a_shape))
     s0 = _stage0_batch(tok, B, vlm0.cfg.vision)
     out = {}
-    for name, step, net, batch in (("stage1", _stage1_step, model, s1), ("stage0", _stage0_step, vlm0, s0)):
+    for name, step, net, batch in (("stage1", _stage1_step, model, s1), ("stage2", _stage1_step, actor, s2),
+                                   ("stage0", _stage0_step, vlm0, s0)):
         opt = torch.optim.AdamW(net.parameters(), lr=1e-5)
         with FlopCounterMode(display=False) as fc:
             step(net, opt, batch)

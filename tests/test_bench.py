@@ -7,7 +7,7 @@ def test_bench_reports_every_figure():
     assert r["parameters"]["paper"]["predictor_transformer"] > 250e6  # about 300M, built on the meta device
     s = r["sampling"]
     assert s["cached_ms"] > 0 and s["uncached_ms"] > 0 and abs(s["ratio"] - s["cached_ms"] / s["uncached_ms"]) < 1e-9
-    for stage in ("stage0", "stage1"):
+    for stage in ("stage0", "stage1", "stage2"):
         t = r["training"][stage]
         assert t["samples_per_s"] > 0 and 0 < t["fraction_of_matmul_peak"] < 1
     assert "with KV cache" in format_table(r)
