@@ -170,3 +170,18 @@ def test_ddp_two_processes_match_one_with_the_same_global_batch(home, tmp_path):
     # float summation order differs, and Adam's first steps magnify it where a gradient is almost zero)
     assert moved > 0.05 and diff < 1e-3 * moved, (moved, diff)
     assert np.allclose(homes["one"]["history"]["loss"], homes["two"]["history"]["loss"], rtol=1e-4)  # global loss
+
+
+def test_an_untrained_policy_scores_zero_and_a_points_checkpoint_is_refused(home):
+    """A stage-2 checkpoint after one step, through the evaluator; the stage-1 checkpoint is not a policy."""
+    from minimotovla.evaluate.policy import PolicySpec
+    from minimotovla.evaluate.runner import evaluate
+    from minimotovla.utils import BadInput
+
+    out = s2.train_stage2("tiny", "pi0", seed=5, steps=1, root=home, progress=False)
+    summary = evaluate(PolicySpec("checkpoint", str(out["path"])), ["red_cube_on_plate", "stack_red_on_yellow"],
+                       episodes=2, workers=1, record_videos=0, progress=False, max_steps=20)
+    assert summary["means"]["all"]["success"] == 0.0 and summary["means"]["all"]["grasped"] == 0.0
+    s1.train_stage1("tiny", "motovla-rh", root=home, progress=False)
+    with pytest.raises(BadInput, match="not a policy"):
+        PolicySpec("checkpoint", str(s1.run_dir("tiny", "motovla-rh", 0, home) / "stage1.pt")).build()
