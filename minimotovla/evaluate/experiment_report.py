@@ -27,7 +27,7 @@ from .report import IN_DOMAIN, OUT_OF_DOMAIN
 REFERENCE_ROWS = {"privileged": "privileged (object poses)", "expert": "scripted expert (ceiling)",
                   "random": "random actions (floor)"}
 PAPER = {"pi0": 56.8, "motovla-r": 65.6, "motovla-rh": 68.2, "tracks-2d": 64.2, "points-32": 60.9, "grid": 54.7,
-         "cotrain": 47.9, "separate": 46.9}   # SIMPLER in-domain average (%), the paper's tables
+         "cotrain": 47.9, "separate": 46.9}   # the paper's SIMPLER mean success (%) of each row
 
 
 def _load_runs(out: Path) -> dict:
@@ -106,23 +106,22 @@ def write_csv(rows: list, path: Path) -> None:
     atomic_write_text(path, buf.getvalue())
 
 
-def _save(fig, path: Path) -> None:
-    import matplotlib.pyplot as plt
+def _figure(size):
+    from matplotlib.figure import Figure  # no pyplot: a notebook's backend stays as it is
 
+    fig = Figure(figsize=size, dpi=100)
+    return fig, fig.subplots()
+
+
+def _save(fig, path: Path) -> None:
     fig.tight_layout()
     with atomic_path(path) as tmp:
         fig.savefig(tmp, format="png")
-    plt.close(fig)
 
 
 def bar_chart(rows: list, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     x = np.arange(len(rows))
-    fig, ax = plt.subplots(figsize=(max(6, 0.9 * len(rows) + 2), 4), dpi=100)
+    fig, ax = _figure((max(6, 0.9 * len(rows) + 2), 4))
     for k, (key, colour) in enumerate((("in-domain avg", "C0"), ("out-of-domain avg", "C1"))):
         m = [100 * r[key][0] for r in rows]
         e = [100 * r[key][1] for r in rows]
@@ -134,15 +133,10 @@ def bar_chart(rows: list, path: Path) -> None:
 
 
 def efficiency_plot(runs: dict, path: Path, demos_per_task: float) -> dict:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     from ..train.variants import VARIANTS
 
     points = {}
-    fig, ax = plt.subplots(figsize=(5, 3.5), dpi=100)
+    fig, ax = _figure((5, 3.5))
     for name in ("pi0", "motovla-rh"):
         if name not in runs:
             continue

@@ -58,7 +58,8 @@ def _main_stage12(args) -> int:
     if args.stage == 1:
         out = train_stage1(**kw, weights=args.weights)
     else:
-        out = train_stage2(**kw, freeze_vision=args.freeze_vision, labeled_fraction=args.labeled_fraction)
+        out = train_stage2(**kw, freeze_vision=args.freeze_vision, labeled_fraction=args.labeled_fraction,
+                           weights=args.weights)
     if not out["dist"].main:
         return 0
     s, h = out["state"], out["state"].history
@@ -96,7 +97,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--variant", default="motovla-rh", help="stages 1, 2: " + variant_help())
     parser.add_argument("--resume", action="store_true", help="stages 1, 2: continue the run's checkpoint exactly")
     parser.add_argument("--weights", default=None,
-                        help="stage 1: mixture weights of the variant's video datasets, e.g. 1,1 (robot, human)")
+                        help="stage 1: mixture weights of the variant's video datasets, e.g. 1,1 (robot, human); "
+                             "stage 2: start from the stage-1 run of those weights")
     parser.add_argument("--freeze-vision", action=argparse.BooleanOptionalAction, default=None,
                         help="stage 2: keep the vision encoder fixed (default: the preset's; the paper trains it)")
     parser.add_argument("--labeled-fraction", type=float, default=1.0,
@@ -151,7 +153,7 @@ def _check_stage12(args) -> None:
         args.weights = w
     if not (math.isfinite(args.labeled_fraction) and 0 < args.labeled_fraction <= 1):
         raise BadInput(f"--labeled-fraction must be in (0, 1], got {args.labeled_fraction!r}")
-    for flag, stage in (("weights", 1), ("freeze_vision", 2)):
+    for flag, stage in (("freeze_vision", 2),):
         if getattr(args, flag) is not None and args.stage != stage:
             raise BadInput(f"--{flag.replace('_', '-')} applies to stage {stage} only")
 

@@ -217,15 +217,13 @@ def state_from_dict(d: dict) -> State:
 
 def save_loss_curve(history: dict, path, title: str) -> Path:
     """Training loss (running mean) and validation loss against the step, as a PNG."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure  # no pyplot: a notebook's backend stays as it is
 
     loss = np.asarray(history["loss"], float)
     k = max(1, min(50, len(loss) // 10))
     smooth = np.convolve(loss, np.ones(k) / k, mode="valid") if len(loss) else loss
-    fig, ax = plt.subplots(figsize=(6, 3.5), dpi=100)
+    fig = Figure(figsize=(6, 3.5), dpi=100)
+    ax = fig.subplots()
     ax.plot(history["step"], loss, color="0.8", lw=0.8, label="training loss")
     ax.plot(np.asarray(history["step"][k - 1:]), smooth, color="C0", lw=1.5, label=f"training (mean of {k})")
     if history["val_step"]:
@@ -235,5 +233,4 @@ def save_loss_curve(history: dict, path, title: str) -> Path:
     fig.tight_layout()
     with atomic_path(path) as tmp:
         fig.savefig(tmp, format="png")
-    plt.close(fig)
     return Path(path)

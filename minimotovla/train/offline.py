@@ -119,7 +119,8 @@ def stage2_checks(ckpt: dict, path, n: int = 256, root=None) -> dict:
     model, tok = model_from_run(ckpt, path)
     model.eval()
     stats = Stage2Stats.from_dict(ckpt["stats"])
-    ds = load_labeled(ckpt["settings"]["preset"], model.cfg.vlm.vision.image_size, 0.1, root)
+    ds = load_labeled(ckpt["settings"]["preset"], model.cfg.vlm.vision.image_size,
+                      ckpt["settings"].get("val_fraction", 0.1), root)
     rows = ds.split_index("val")
     rows = rows[_val_rows(len(rows), n)]
     b = make_batch(ds, rows)

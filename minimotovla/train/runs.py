@@ -35,6 +35,17 @@ def run_dir(preset: str, variant: str, seed: int, root=None) -> Path:
     return Path(root or outputs_root()) / "checkpoints" / preset / variant / f"seed{int(seed)}"
 
 
+def run_name(variant) -> str:
+    """The run folder of a variant: its name, plus ``_w<weights>`` when the mixture weights are not its own
+    (``train --stage 1 --weights 1,3`` never overwrites the 1:1 run)."""
+    from .variants import get_variant
+
+    own = get_variant(variant.name).weights
+    if tuple(variant.weights) == tuple(own):
+        return variant.name
+    return variant.name + "_w" + "-".join(f"{w:g}" for w in variant.weights)
+
+
 def lifted_config(preset: str, variant, n_points: int):
     """The LiftConfig of a variant's videos (the preset's query frames; n points, sampling)."""
     from ..lifting.config import preset_config

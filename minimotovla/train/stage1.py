@@ -4,7 +4,7 @@ The stage-0 VLM and a fresh Predictor (``points`` encoders/decoders) are trained
 flow matching on chunks of future point-cloud changes (docs/method.md, section 7)::
 
     x   = normalise(p_{t+k} - p_{t-1}),  k = 0..c-1          (B, c, n, 3)
-    x_tau = tau x + (1 - tau) eps,  u = x - eps,  tau ~ Beta   (flow.py)
+    x_tau = (1 - (1 - sigma_min) tau) eps + tau x,  u = x - (1 - sigma_min) eps,  tau ~ Beta   (flow.py)
     L_points = mean_b [ sum_{k,i} m_{b,k,i} || v_theta(x_tau, tau | I_t, l, p_{t-1})_{k,i} - u_{k,i} ||^2
                         / (3 sum_{k,i} m_{b,k,i}) ]
 
@@ -23,6 +23,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 import torch
 
+from .. import flow
 from ..datasets.split import FrameCache, preload
 from ..datasets.stage1 import Stage1Config, Stage1Sampler, Stage1Stats, load_stage1, make_batch, stage1_stats
 from ..model import MotoVLA
@@ -31,7 +32,7 @@ from ..utils import BadInput, get_device, set_seed
 from .augment import AugmentConfig, augment
 from .checkpoint import load_stage0, stage0_path
 from .loop import LoopSettings, fit, init_dist, sample_noise, step_rng
-from .runs import lifted_config, resume_state, run_dir, save_run, tokens_for
+from .runs import lifted_config, resume_state, run_dir, run_name, save_run, tokens_for
 from .variants import Variant, get_variant
 
 
@@ -117,10 +118,9 @@ def _assemble(datasets, rows, ids, tok, stats: Stage1Stats, seed, step, aug, dev
 
 def masked_points_loss(model: MotoVLA, b: dict, io: str = "points") -> torch.Tensor:
     """L_points of the module docstring: per-sample masked mean of the squared velocity error, then the batch mean."""
-    tau = b["tau"].view(-1, *([1] * (b["x"].ndim - 1)))                      # (B, 1, 1, 1)
-    x_tau = tau * b["x"] + (1 - tau) * b["eps"]                               # (B, c, n, D)
+    x_tau = flow.noisy_sample(b["x"], b["eps"], b["tau"])                      # (B, c, n, D)
     v = model.velocity_joint(b["image"], b["tokens"], b["valid"], b["state"], x_tau, b["tau"], io)
-    err = ((v - (b["x"] - b["eps"])) ** 2).mean(-1)                           # (B, c, n)
+    err = ((v - flow.target_velocity(b["x"], b["eps"])) ** 2).mean(-1)         # (B, c, n)
     m = b["mask"].float()
     return ((err * m).flatten(1).sum(1) / m.flatten(1).sum(1).clamp(min=1)).mean()
 
@@ -161,7 +161,7 @@ def train_stage1(preset: str | None = None, variant: str = "motovla-rh", seed: i
     stats = stage1_stats(data)
     train_s, val_s = Stage1Sampler(data, var.weights, "train"), val_sampler(data, var.weights)
     model.to(device)
-    path = run_dir(preset, var.name, seed, root) / "stage1.pt"
+    path = run_dir(preset, run_name(var), seed, root) / "stage1.pt"
     val = fixed_val_batch(val_s, st.loop.val_samples, tok, stats, st.augment, device)
     meta = {"stage": 1, "variant": var.name, "display": var.display, "io": [var.io], "seed": seed,
             "stats": stats.to_dict(), "settings": {"preset": preset, "loop": st.loop.to_dict(),

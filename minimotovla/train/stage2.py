@@ -4,7 +4,7 @@ The VLM and the Predictor *transformer* come from stage 1 (for pi0 (B): the stag
 fresh Predictor); the ``actions`` encoders/decoders are *fresh* (docs/method.md, section 8)::
 
     x = normalise(a_t .. a_{t+c-1})                               (B, c, 7)
-    L_action = mean_b mean_{k,d} || v_theta(x_tau, tau | I_t, l, q_{t-1}) - (x - eps) ||^2
+    L_action = mean_b mean_{k,d} || v_theta(x_tau, tau | I_t, l, q_{t-1}) - u ||^2   (x_tau, u: flow.py)
 
 Everything trains (the paper's choice; ``freeze_vision`` measures the frozen encoder). The
 ``cotrain`` variant adds stage 1's loss on the video data, L = L_points + L_action; the
@@ -20,6 +20,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 import torch
 
+from .. import flow
 from ..datasets.split import FrameCache, preload
 from ..datasets.stage1 import Stage1Stats
 from ..datasets.stage2 import Stage2Config, Stage2Stats, load_stage2, make_batch, stage2_stats
@@ -29,7 +30,7 @@ from ..utils import BadInput, get_device, set_seed
 from .augment import AugmentConfig, augment
 from .checkpoint import load_stage0, stage0_path
 from .loop import LoopSettings, fit, init_dist, sample_noise, step_rng
-from .runs import load_run, manifest_hash, resume_state, run_dir, save_run, tokens_for
+from .runs import load_run, manifest_hash, resume_state, run_dir, run_name, save_run, tokens_for
 from .variants import Variant, get_variant
 
 
@@ -103,24 +104,27 @@ def action_batch(ds, tok, stats: Stage2Stats, rows, ids, seed, step, aug: Augmen
 
 def action_loss(model: MotoVLA, b: dict) -> torch.Tensor:
     """L_action of the module docstring (each sample weighs the same)."""
-    tau = b["tau"].view(-1, 1, 1)                                            # (B, 1, 1)
-    x_tau = tau * b["x"] + (1 - tau) * b["eps"]                              # (B, c, 7)
+    x_tau = flow.noisy_sample(b["x"], b["eps"], b["tau"])                     # (B, c, 7)
     v = model.velocity_joint(b["image"], b["tokens"], b["valid"], b["state"], x_tau, b["tau"], "actions")
-    return ((v - (b["x"] - b["eps"])) ** 2).flatten(1).mean(1).mean()
+    return ((v - flow.target_velocity(b["x"], b["eps"])) ** 2).flatten(1).mean(1).mean()
 
 
 def train_stage2(preset: str | None = None, variant: str = "motovla-rh", seed: int = 0, steps=None, batch=None,
                  lr=None, device=None, resume: bool = False, progress: bool = True, root=None,
-                 freeze_vision: bool | None = None, stage0=None, labeled_fraction: float = 1.0) -> dict:
+                 freeze_vision: bool | None = None, stage0=None, labeled_fraction: float = 1.0,
+                 weights=None) -> dict:
     """Train stage 2 of ``variant`` (from its stage-1 run; pi0: from stage 0); save ``<run>/stage2.pt``.
-    ``labeled_fraction`` < 1 keeps that share of each task's training episodes (data-efficiency runs)."""
+    ``labeled_fraction`` < 1 keeps that share of each task's training episodes (data-efficiency runs);
+    ``weights``: the stage-1 run of that video mixture (``train --stage 1 --weights``)."""
     preset = check_preset(preset or current_preset())
     var = get_variant(variant)
     st = stage2_settings(preset, freeze_vision, steps=steps, batch=batch, lr=lr)
     set_seed(seed)
     device = get_device(device)
     dist = init_dist(device)
-    s1_path = run_dir(preset, var.name, seed, root) / "stage1.pt"
+    if weights is not None:
+        var = replace(var, weights=tuple(float(w) for w in weights))
+    s1_path = run_dir(preset, run_name(var), seed, root) / "stage1.pt"
     if var.has_stage1 and not s1_path.exists():
         raise BadInput(f"stage 2 of {var.name!r} starts from stage 1: {s1_path} not found "
                        f"(python -m minimotovla train --stage 1 --variant {var.name} --seed {seed})")
@@ -134,14 +138,15 @@ def train_stage2(preset: str | None = None, variant: str = "motovla-rh", seed: i
     video = _cotrain_data(var, s1, preset, model, root, progress) if var.cotrain else None
     model.to(device)
     tag = "" if labeled_fraction >= 1 else f"_labeled{labeled_fraction:g}"
-    path = run_dir(preset, var.name, seed, root) / f"stage2{tag}.pt"
+    path = run_dir(preset, run_name(var), seed, root) / f"stage2{tag}.pt"
     val_rows = ds.split_index("val")[np.random.default_rng([54321]).permutation(len(ds.split_index("val")))]
     val = action_batch(ds, tok, stats, val_rows, range(min(st.loop.val_samples, len(val_rows))), 54321, 0,
                        replace(st.augment, enabled=False), device)
     meta = {"stage": 2, "variant": var.name, "display": var.display, "io": list(model.predictor.io), "seed": seed,
             "stats": stats.to_dict(), "points_stats": s1["stats"] if var.cotrain else None,
             "settings": {"preset": preset, "loop": st.loop.to_dict(), "augment": st.augment.to_dict(),
-                         "freeze_vision": st.freeze_vision, "labeled_fraction": labeled_fraction},
+                         "freeze_vision": st.freeze_vision, "labeled_fraction": labeled_fraction,
+                         "val_fraction": st.val_fraction},
             "data": {"labeled": _labeled_meta(ds), **(s1["data"] if s1 else {})}}
     state, opt_state = resume_state(path, resume, model, 2, var.name, meta["settings"])
     train_rows = ds.split_index("train")
