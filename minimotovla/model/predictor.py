@@ -35,7 +35,15 @@ class IOSet(nn.Module):
 
     state token   = Linear(state flattened)
     noise token k = Linear(Swish(Linear([Linear(x_tau[k]) ; sinusoid(tau)])))
-    velocity[k]   = Linear(output of noise token k)
+    velocity[k]   = Linear(output of noise token k)                                  (actions)
+    velocity[k,i] = Linear(Swish(A h_k + B x_tau[k,i] + C state[i]))                (points, tracks2d)
+
+    **Per-point decoder** (points and 2D tracks; docs/deviations.md): one token of width D
+    cannot carry the n x 3 = 600 numbers of a noisy cloud at our D = 64 (the paper's D is
+    1024), and flow matching needs them: the velocity u = x - (1 - sigma_min) eps contains
+    every point's own noise. A small MLP shared by the points reads the token h_k together
+    with that point's x_tau and current position, so per-point noise passes straight through
+    while the token carries the motion.
     """
 
     def __init__(self, kind: str, cfg: PredictorConfig):
@@ -47,6 +55,11 @@ class IOSet(nn.Module):
         self.chunk_in = nn.Linear(e_dim, D)
         self.time_mlp = nn.Sequential(nn.Linear(2 * D, D), nn.SiLU(), nn.Linear(D, D))
         self.out = nn.Linear(D, e_dim)
+        self.pointwise = len(self.elem_shape) == 2                       # (n, 2 or 3) elements: per-point decoder
+        if self.pointwise:
+            d = self.elem_shape[1]
+            self.point_h, self.point_x, self.point_s = nn.Linear(D, D), nn.Linear(d, D), nn.Linear(d, D)
+            self.point_out = nn.Linear(D, d)
 
     def check(self, state: torch.Tensor, x_tau: torch.Tensor) -> None:
         B, c = state.shape[0], self.cfg.chunk
@@ -68,10 +81,16 @@ class IOSet(nn.Module):
         n = self.time_mlp(torch.cat([e, t[:, None].expand(B, c, D)], -1))  # (B, c, D)
         return torch.cat([s, n], 1)
 
-    def decode(self, hidden: torch.Tensor) -> torch.Tensor:
-        """hidden of the noise tokens (B, c, D) -> velocity (B, c, *elem_shape)."""
+    def decode(self, hidden: torch.Tensor, x_tau: torch.Tensor | None = None,
+               state: torch.Tensor | None = None) -> torch.Tensor:
+        """hidden of the noise tokens (B, c, D) -> velocity (B, c, *elem_shape) (the class docstring;
+        the per-point decoder also needs x_tau (B, c, n, d) and the state (B, n, d))."""
         B, c, _ = hidden.shape
-        return self.out(hidden).view(B, c, *self.elem_shape)
+        v = self.out(hidden).view(B, c, *self.elem_shape)
+        if not self.pointwise:
+            return v
+        a = self.point_h(hidden)[:, :, None] + self.point_x(x_tau) + self.point_s(state)[:, None]  # (B, c, n, D)
+        return v + self.point_out(torch.nn.functional.silu(a))                                   # (B, c, n, d)
 
 
 class Predictor(nn.Module):
