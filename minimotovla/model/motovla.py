@@ -64,7 +64,7 @@ class MotoVLA(nn.Module):
                        io: str | None = None) -> Tensor:
         """v_theta(x_tau, o) without a cache: (B, c, *elem_shape)."""
         _, hp, io_set = self.hidden_joint(image, tokens, valid, state, x_tau, tau, io)
-        return io_set.decode(hp[:, 1:], x_tau, state)
+        return io_set.decode(hp[:, 1:], x_tau, state, self._tau(tau, state))
 
     def encode_prefix(self, image: Tensor, tokens: Tensor, valid: Tensor | None = None) -> KVCache:
         """Run the VLM once over image + prompt; return its per-layer KV cache h."""
@@ -99,7 +99,13 @@ class MotoVLA(nn.Module):
     def velocity(self, h: KVCache, state: Tensor, x_tau: Tensor, tau: Tensor, io: str | None = None) -> Tensor:
         """v_theta(x_tau, o) from the cache h: (B, c, *elem_shape)."""
         hp, io_set = self.hidden_cached(h, state, x_tau, tau, io)
-        return io_set.decode(hp[:, 1:], x_tau, state)
+        return io_set.decode(hp[:, 1:], x_tau, state, self._tau(tau, state))
+
+    @staticmethod
+    def _tau(tau, state) -> Tensor:
+        """tau as a (B,) tensor (it may come as a scalar)."""
+        tau = torch.as_tensor(tau, dtype=torch.float32, device=state.device)
+        return tau.expand(state.shape[0]) if tau.ndim == 0 else tau
 
     @torch.no_grad()
     def sample(self, image: Tensor, tokens: Tensor, valid: Tensor, state: Tensor, io: str | None = None, steps: int = 10,

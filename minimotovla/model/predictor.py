@@ -18,6 +18,8 @@ from .. import flow
 from .attention import Block, RMSNorm
 from .config import IO_KINDS, PredictorConfig
 
+X_PRED_MIN_DIVISOR = 0.1  # clouds and tracks: the divisor 1 - (1 - sigma_min) tau of the implied velocity, floored
+
 
 def io_shapes(kind: str, cfg: PredictorConfig) -> tuple[tuple[int, ...], tuple[int, ...]]:
     """(state shape, chunk-element shape) of an encoder/decoder set, batch excluded."""
@@ -36,14 +38,17 @@ class IOSet(nn.Module):
     state token   = Linear(state flattened)
     noise token k = Linear(Swish(Linear([Linear(x_tau[k]) ; sinusoid(tau)])))
     velocity[k]   = Linear(output of noise token k)                                  (actions)
-    velocity[k,i] = Linear(Swish(A h_k + B x_tau[k,i] + C state[i]))                (points, tracks2d)
+    points, tracks2d (docs/deviations.md), a clean-chunk estimate and the velocity it implies:
+    x_hat[k,i]    = Linear(h_k)[i] + Linear(Swish(A h_k + B x_tau[k,i] + C state[i]))
+    velocity      = (x_hat - (1 - sigma_min) x_tau) / max(1 - (1 - sigma_min) tau, 0.1)
 
-    **Per-point decoder** (points and 2D tracks; docs/deviations.md): one token of width D
-    cannot carry the n x 3 = 600 numbers of a noisy cloud at our D = 64 (the paper's D is
-    1024), and flow matching needs them: the velocity u = x - (1 - sigma_min) eps contains
-    every point's own noise. A small MLP shared by the points reads the token h_k together
-    with that point's x_tau and current position, so per-point noise passes straight through
-    while the token carries the motion.
+    **Why** (points and 2D tracks): one token of width D cannot carry the n x 3 = 600 numbers
+    of a noisy cloud at our D = 64 (the paper's D is 1024), yet the velocity u = x - (1 -
+    sigma_min) eps contains every point's own noise. The clean chunk x is low-dimensional
+    (a hand moves almost rigidly), so the network predicts it (x-prediction) and the noise
+    part of u is computed exactly from x_tau; a small MLP shared by the points adds each
+    point's own detail. Below tau = 0.9 the velocity is the exact one of x_hat; above it the
+    divisor is held at 0.1 (Euler's 10 steps never go there; it bounds the training weight).
     """
 
     def __init__(self, kind: str, cfg: PredictorConfig):
@@ -81,16 +86,19 @@ class IOSet(nn.Module):
         n = self.time_mlp(torch.cat([e, t[:, None].expand(B, c, D)], -1))  # (B, c, D)
         return torch.cat([s, n], 1)
 
-    def decode(self, hidden: torch.Tensor, x_tau: torch.Tensor | None = None,
-               state: torch.Tensor | None = None) -> torch.Tensor:
+    def decode(self, hidden: torch.Tensor, x_tau: torch.Tensor | None = None, state: torch.Tensor | None = None,
+               tau: torch.Tensor | None = None) -> torch.Tensor:
         """hidden of the noise tokens (B, c, D) -> velocity (B, c, *elem_shape) (the class docstring;
-        the per-point decoder also needs x_tau (B, c, n, d) and the state (B, n, d))."""
+        clouds and tracks also need x_tau (B, c, n, d), the state (B, n, d) and tau (B,))."""
         B, c, _ = hidden.shape
         v = self.out(hidden).view(B, c, *self.elem_shape)
         if not self.pointwise:
             return v
         a = self.point_h(hidden)[:, :, None] + self.point_x(x_tau) + self.point_s(state)[:, None]  # (B, c, n, D)
-        return v + self.point_out(torch.nn.functional.silu(a))                                   # (B, c, n, d)
+        x_hat = v + self.point_out(torch.nn.functional.silu(a))                                   # (B, c, n, d)
+        keep = 1 - flow.SIGMA_MIN                                                                # (1 - sigma_min)
+        d = (1 - keep * tau.to(x_hat.dtype)).clamp(min=X_PRED_MIN_DIVISOR).view(B, 1, 1, 1)          # (B, 1, 1, 1)
+        return (x_hat - keep * x_tau) / d
 
 
 class Predictor(nn.Module):
