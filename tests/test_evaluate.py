@@ -209,3 +209,16 @@ def test_cli_runs_and_prints_the_table(tmp_path):
     out = tmp_path / "home" / "evaluate" / "expert"
     assert "push_button" in p.stdout and "100.0 ±  0.0%" in p.stdout and str(out) in p.stdout
     assert (out / "summary.json").is_file() and list((out / "rollouts" / "expert").glob("ep_*.npz"))
+
+
+def test_experiment_cli_refuses_bad_settings_before_any_work(tmp_path):
+    import subprocess
+    import sys
+
+    for args, needle in [(["--variants", "pi0,nope"], "unknown variant"), (["--seeds", "0,x"], "--seeds"),
+                         (["--fractions", "1.5"], "--fractions"), (["--episodes", "0"], "--episodes")]:
+        r = subprocess.run([sys.executable, "-m", "minimotovla", "experiment", "--preset", "tiny",
+                            "--out", str(tmp_path / "exp"), *args], capture_output=True, text=True, timeout=120,
+                           env={**__import__("os").environ, "MINIMOTOVLA_HOME": str(tmp_path / "home")})
+        assert r.returncode == 2 and needle in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+        assert not (tmp_path / "exp").exists() and not (tmp_path / "home" / "checkpoints").exists()

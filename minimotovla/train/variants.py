@@ -54,7 +54,6 @@ VARIANTS = {v.name: v for v in [
     Variant("separate", "separation", separate=True),
 ]}
 
-MAIN_ROWS = ("pi0", "motovla-r", "motovla-rh")  # the paper's Table 1 rows; the rest are the ablations
 
 
 def get_variant(name: str) -> Variant:
