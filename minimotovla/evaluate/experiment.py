@@ -35,6 +35,8 @@ class ExperimentConfig:
     videos: int = 1           # rollout videos per task and run
     split: str = "eval"       # evaluation seed range ("val" while choosing settings)
     references: tuple = ("expert", "privileged", "random")  # reference rows to add (ceiling, perception solved, floor)
+    steps1: int | None = None  # stage-1 steps (None: the preset's STAGE1); more than a run has: it is resumed
+    steps2: int | None = None  # stage-2 steps (None: the preset's STAGE2)
 
 
 ALL = ("pi0", "motovla-r", "motovla-rh", "tracks-2d", "points-32", "grid", "cotrain", "separate")
@@ -50,28 +52,30 @@ def experiment_config(preset: str, **overrides) -> ExperimentConfig:
 
 
 # ----------------------------------------------------------------------------- training (resumable)
-def _complete(path: Path) -> bool | None:
-    """True: a finished checkpoint; False: one that stopped early; None: none."""
+def _complete(path: Path, steps: int | None) -> bool | None:
+    """True: a checkpoint with ``steps`` steps done (None: its own target); False: one with fewer; None: none."""
     if not path.exists():
         return None
     from ..train.runs import load_run
 
     ck = load_run(path)
-    return ck["step"] >= ck["settings"]["loop"]["steps"]
+    return ck["step"] >= (steps or ck["settings"]["loop"]["steps"])
 
 
-def ensure_stage(stage: int, preset: str, variant: str, seed: int, root=None, progress=True, fraction=1.0) -> Path:
-    """Train (or resume, or skip) one stage of one run; the checkpoint path."""
+def ensure_stage(stage: int, preset: str, variant: str, seed: int, root=None, progress=True, fraction=1.0,
+                 steps: int | None = None) -> Path:
+    """Train (or resume, or skip) one stage of one run to ``steps`` (None: the preset's); the checkpoint path."""
     from ..train.runs import run_dir
     from ..train.stage1 import train_stage1
     from ..train.stage2 import train_stage2
 
     tag = "" if stage == 1 or fraction >= 1 else f"_labeled{fraction:g}"
     path = run_dir(preset, variant, seed, root) / f"stage{stage}{tag}.pt"
-    done = _complete(path)
+    done = _complete(path, steps)
     if done:
         return path
-    kw = dict(preset=preset, variant=variant, seed=seed, root=root, progress=progress, resume=done is False)
+    kw = dict(preset=preset, variant=variant, seed=seed, root=root, progress=progress, resume=done is False,
+              steps=steps)
     (train_stage1(**kw) if stage == 1 else train_stage2(**kw, labeled_fraction=fraction))
     return path
 
@@ -124,8 +128,8 @@ def run_variant(variant: str, seed: int, cfg: ExperimentConfig, preset: str, out
     target = out / "runs" / variant / f"seed{seed}{tag}"
     if (target / "summary.json").exists():
         return json.loads((target / "summary.json").read_text())
-    p1 = ensure_stage(1, preset, variant, seed, root, progress) if var.has_stage1 else None
-    p2 = ensure_stage(2, preset, variant, seed, root, progress, fraction)
+    p1 = ensure_stage(1, preset, variant, seed, root, progress, steps=cfg.steps1) if var.has_stage1 else None
+    p2 = ensure_stage(2, preset, variant, seed, root, progress, fraction, cfg.steps2)
     meta = {"row": var.display, "variant": variant, "seed": seed, "labeled_fraction": fraction,
             "checkpoint": str(p2), "train_seconds": _train_seconds(p1, p2)}
     return evaluate_once(target, PolicySpec("checkpoint", str(p2)), cfg, tasks or list(TASKS), meta, progress)
@@ -182,6 +186,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--episodes", type=int, default=None, help="evaluation episodes per task (default: 24)")
     parser.add_argument("--fractions", default=None, help="labeled fractions of the data-efficiency runs, e.g. 0.25,0.5")
     parser.add_argument("--workers", type=int, default=None, help="rollout worker processes (default: 2)")
+    parser.add_argument("--steps1", type=int, default=None, help="stage-1 steps (default: the preset's; more resumes)")
+    parser.add_argument("--steps2", type=int, default=None, help="stage-2 steps (default: the preset's; more resumes)")
     parser.add_argument("--out", default=None, help="report folder (default: outputs/experiment/<preset>)")
     parser.add_argument("--no-progress", action="store_true")
 
@@ -197,7 +203,10 @@ def main(args) -> int:
     from ..train.variants import get_variant
 
     preset = check_preset(args.preset or current_preset())
-    over = {"episodes": args.episodes, "workers": args.workers}
+    over = {"episodes": args.episodes, "workers": args.workers, "steps1": args.steps1, "steps2": args.steps2}
+    for name in ("steps1", "steps2"):
+        if over[name] is not None:
+            check_int(f"--{name}", over[name], 1, 1_000_000)
     if args.variants:
         over["variants"] = tuple(get_variant(v).name for v in _csv(args.variants, str, "variants"))
     if args.seeds:
