@@ -124,7 +124,8 @@ def run_variant(variant: str, seed: int, cfg: ExperimentConfig, preset: str, out
     from ..train.variants import get_variant
 
     var = get_variant(variant)
-    tag = "" if fraction >= 1 else f"_labeled{fraction:g}"
+    tag = ("" if fraction >= 1 else f"_labeled{fraction:g}") + \
+        ("" if cfg.steps1 is None and cfg.steps2 is None else f"_steps{cfg.steps1 or 'preset'}-{cfg.steps2 or 'preset'}")
     target = out / "runs" / variant / f"seed{seed}{tag}"
     if (target / "summary.json").exists():
         return json.loads((target / "summary.json").read_text())

@@ -35,7 +35,7 @@ def _load_runs(out: Path) -> dict:
     rows = {}
     for f in sorted((out / "runs").glob("*/seed*/summary.json")):
         s = json.loads(f.read_text())
-        key = "main" if "_labeled" not in f.parent.name else float(f.parent.name.split("_labeled")[1])
+        key = "main" if "_labeled" not in f.parent.name else float(f.parent.name.split("_labeled")[1].split("_")[0])
         rows.setdefault(f.parent.parent.name, {}).setdefault(key, []).append(s)
     return rows
 
