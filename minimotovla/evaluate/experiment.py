@@ -124,8 +124,9 @@ def run_variant(variant: str, seed: int, cfg: ExperimentConfig, preset: str, out
     from ..train.variants import get_variant
 
     var = get_variant(variant)
-    tag = ("" if fraction >= 1 else f"_labeled{fraction:g}") + \
-        ("" if cfg.steps1 is None and cfg.steps2 is None else f"_steps{cfg.steps1 or 'preset'}-{cfg.steps2 or 'preset'}")
+    from .experiment_report import steps_tag
+
+    tag = ("" if fraction >= 1 else f"_labeled{fraction:g}") + steps_tag(cfg)
     target = out / "runs" / variant / f"seed{seed}{tag}"
     if (target / "summary.json").exists():
         return json.loads((target / "summary.json").read_text())
