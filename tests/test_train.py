@@ -185,3 +185,16 @@ def test_an_untrained_policy_scores_zero_and_a_points_checkpoint_is_refused(home
     s1.train_stage1("tiny", "motovla-rh", root=home, progress=False)
     with pytest.raises(BadInput, match="not a policy"):
         PolicySpec("checkpoint", str(s1.run_dir("tiny", "motovla-rh", 0, home) / "stage1.pt")).build()
+
+
+def test_training_refuses_an_all_filtered_dataset_with_the_counts(home, monkeypatch):
+    """Every sample filtered (min_valid = 1.01: no cloud is that complete): one clear error naming the counts."""
+    import functools
+
+    from minimotovla.datasets.stage1 import Stage1Config
+    from minimotovla.utils import BadInput
+
+    monkeypatch.setattr("minimotovla.datasets.stage1.Stage1Config.validate", lambda self: self)  # allow > 1
+    monkeypatch.setattr(s1, "Stage1Config", functools.partial(Stage1Config, min_valid=1.01))
+    with pytest.raises(BadInput, match=r"has no training samples: \d+ lifted episodes, 0 samples"):
+        s1.train_stage1("tiny", "motovla-r", seed=3, root=home, progress=False)
