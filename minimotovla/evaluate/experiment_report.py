@@ -1,7 +1,7 @@
 """The experiment's report folder, rebuilt from the runs' ``summary.json`` files alone.
 
     table.md / table.csv    success per task, rows as the paper's tables (mean +- s.e. over training
-                            seeds; the single-seed reference rows: +- the binomial s.e.)
+                            seeds; a single-seed row: +- the binomial s.e. of its episodes)
     partial.md              reached / grasped / moved the right object, in-domain and out-of-domain means
     bars.png                in-domain and out-of-action-domain mean success per row, error bars
     data_efficiency.png     in-domain success against labeled demonstrations per task (pi0 (B), MotoVLA (R + H))
@@ -44,13 +44,16 @@ def _load_runs(out: Path, steps_tag: str = "") -> dict:
     return rows
 
 
-def _cell(summaries: list, get) -> tuple[float, float, int]:
-    """(mean, s.e., n) of a figure over seeds; one seed: the binomial s.e. of that run."""
+def _cell(summaries: list, get, se_one=None) -> tuple[float, float, int]:
+    """(mean, s.e., n) of a figure over seeds; one seed: ``se_one(summary)``, the run's own s.e."""
     v = np.array([get(s) for s in summaries], float)
     if len(v) == 1:
-        n = summaries[0]["tasks"][next(iter(summaries[0]["tasks"]))]["n"]
-        return float(v[0]), math.sqrt(max(v[0] * (1 - v[0]), 0) / max(n, 1)), 1
+        return float(v[0]), float(se_one(summaries[0])) if se_one else float("nan"), 1
     return float(v.mean()), float(v.std(ddof=1) / math.sqrt(len(v))), len(v)
+
+
+def _binomial_se(p: float, n: int) -> float:
+    return math.sqrt(max(p * (1 - p), 0.0) / max(n, 1))
 
 
 def table_rows(runs: dict, variants) -> list[dict]:
@@ -65,11 +68,12 @@ def table_rows(runs: dict, variants) -> list[dict]:
         row = {"key": name, "row": VARIANTS[name].display if name in VARIANTS else REFERENCE_ROWS[name],
                "seeds": sorted(int(s.get("seed", 0)) for s in ss), "paper": PAPER.get(name)}
         for t in TASKS:
-            row[t] = _cell(ss, lambda s, t=t: s["tasks"][t]["success"])
+            row[t] = _cell(ss, lambda s, t=t: s["tasks"][t]["success"], lambda s, t=t: s["tasks"][t]["se"])
         for g, key in (("in_domain", "in-domain avg"), ("out_of_domain", "out-of-domain avg")):
-            row[key] = _cell(ss, lambda s, g=g: s["means"][g]["success"])
+            row[key] = _cell(ss, lambda s, g=g: s["means"][g]["success"], lambda s, g=g: s["means"][g]["se"])
             for m in ("reached", "grasped", "moved_right"):
-                row[f"{key} {m}"] = _cell(ss, lambda s, g=g, m=m: s["means"][g][m])
+                row[f"{key} {m}"] = _cell(ss, lambda s, g=g, m=m: s["means"][g][m],
+                                          lambda s, g=g, m=m: _binomial_se(s["means"][g][m], s["means"][g]["n"]))
         out.append(row)
     return out
 
@@ -146,7 +150,8 @@ def efficiency_plot(runs: dict, path: Path, demos_per_task: float) -> dict:
             continue
         fr = sorted(k for k in runs[name] if k != "main") + (["main"] if "main" in runs[name] else [])
         xs = [demos_per_task * (1.0 if f == "main" else f) for f in fr]
-        cells = [_cell(runs[name][f], lambda s: s["means"]["in_domain"]["success"]) for f in fr]
+        cells = [_cell(runs[name][f], lambda s: s["means"]["in_domain"]["success"],
+                       lambda s: s["means"]["in_domain"]["se"]) for f in fr]
         points[name] = [{"demos_per_task": x, "mean": c[0], "se": c[1], "seeds": c[2]} for x, c in zip(xs, cells)]
         ax.errorbar(xs, [100 * c[0] for c in cells], [100 * c[1] for c in cells], marker="o", capsize=3,
                     label=VARIANTS[name].display)
