@@ -8,6 +8,10 @@
 - **Stage 2** (a ``stage2.pt``): on the validation demos, the open-loop error of the sampled
   action chunk per dimension (mm, degrees, closedness) and the gripper open/close accuracy
   (closedness above 0.5 or not), beside the mean-action baseline (the training mean).
+  A sample is one draw of a generative model: where each point's future carries noise no
+  image can predict (tracking noise, a link's own motion), one draw is further from the
+  truth than its mean, so the mean of 4 draws and the error of the chunk's centroid (the
+  mean change of the valid points: where the hand goes) are reported too.
 - **Language is used**: the same samples with a *swapped* instruction (another task's, fixed
   order): a model that reads the instruction is closer to the truth with the right one.
 
@@ -29,6 +33,7 @@ from .runs import load_run, model_from_run, tokens_for
 
 INSTRUCTIONS = [t.instruction for t in TASKS.values()]
 MAX_SAMPLES = 100_000
+MEAN_OF = 4  # stage 1 also scores the mean of this many sampled chunks (an estimate of the conditional mean)
 
 
 def swapped(instruction: str) -> str:
@@ -67,6 +72,15 @@ def velocity_baseline(ds, e: int, f: int, b: int) -> np.ndarray:
     return (np.arange(1, c + 1)[:, None, None] * vel[None]).astype(np.float32)
 
 
+def _centroid_dist(pred, target, mask, scale: float) -> float:
+    """Mean distance between the predicted and true centroid changes (mean over each chunk step's valid points)."""
+    m = mask[..., None].astype(np.float32)                                            # (N, c, n, 1)
+    w = m.sum(2).clip(min=1)                                                          # (N, c, 1)
+    pc, tc = (pred * m).sum(2) / w, (target * m).sum(2) / w                           # (N, c, D)
+    keep = mask.any(-1)                                                               # (N, c)
+    return float(np.linalg.norm(pc - tc, axis=-1)[keep].mean() * scale)
+
+
 def _dist(pred, target, mask, scale: float) -> float:
     """Mean distance over mask-True point-steps (pred, target (N, c, n, D); mask (N, c, n))."""
     d = np.linalg.norm(pred - target, axis=-1)                                        # (N, c, n)
@@ -96,13 +110,18 @@ def stage1_checks(ckpt: dict, path, n: int = 256, root=None) -> dict:
         state = stats.p_prev.normalize(b["p_prev"]) * b["valid_prev"][..., None]
         res = {"samples": len(rows), "episodes": int(len(set(rows[:, 0])))}
         for key, instr in (("model", b["instruction"]), ("swapped_instruction", [swapped(s) for s in b["instruction"]])):
-            x = sample_chunks(model, tok, b["image"], instr, state, var.io)
-            res[f"{key}_{unit}"] = _dist(stats.changes.denormalize(x).numpy(), target, mask, scale)
-        res[f"constant_position_{unit}"] = _dist(np.zeros_like(target), target, mask, scale)
+            xs = [stats.changes.denormalize(sample_chunks(model, tok, b["image"], instr, state, var.io, seed=k)).numpy()
+                  for k in range(MEAN_OF)]
+            res[f"{key}_{unit}"] = _dist(xs[0], target, mask, scale)
+            res[f"{key}_mean_of_{MEAN_OF}_{unit}"] = _dist(np.mean(xs, 0), target, mask, scale)
+            res[f"{key}_centroid_{unit}"] = _centroid_dist(np.mean(xs, 0), target, mask, scale)
         vel = np.stack([velocity_baseline(ds, e, f, bl) for e, f, bl in rows])
-        res[f"constant_velocity_{unit}"] = _dist(vel, target, mask, scale)
-        res["beats_both_baselines"] = bool(res[f"model_{unit}"] < min(res[f"constant_position_{unit}"],
-                                                                          res[f"constant_velocity_{unit}"]))
+        for key, pred in (("constant_position", np.zeros_like(target)), ("constant_velocity", vel)):
+            res[f"{key}_{unit}"] = _dist(pred, target, mask, scale)
+            res[f"{key}_centroid_{unit}"] = _centroid_dist(pred, target, mask, scale)
+        best = min(res[f"constant_position_{unit}"], res[f"constant_velocity_{unit}"])
+        res["beats_both_baselines"] = bool(res[f"model_{unit}"] < best)
+        res[f"mean_of_{MEAN_OF}_beats_both_baselines"] = bool(res[f"model_mean_of_{MEAN_OF}_{unit}"] < best)
         res["language_used"] = bool(res[f"model_{unit}"] < res[f"swapped_instruction_{unit}"])
         out["datasets"][ds.name] = res
     return out
