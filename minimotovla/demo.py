@@ -146,15 +146,18 @@ def _film_strips(png: Path, episodes, n_frames: int = 6) -> None:
 
 # ----------------------------------------------------------------------------- step: lifting
 
+LIFTED = ("unlabeled", "human")  # the videos stage 1 learns from (the labeled demos train stage 2 from q and actions)
+
+
 def step_lift(ctx: DemoContext) -> list[Path]:
-    """Lift every dataset to dynamic point clouds (cached); report the errors against ground truth."""
+    """Lift the videos of stage 1 to dynamic point clouds (cached); report the errors against ground truth."""
     from .lifting.cli import REPORT, ensure_lifted, format_report
     from .lifting.config import preset_config
 
     cfg, rows = preset_config(ctx.preset), {}
     print(f"  {'dataset':<10} {'kept':>9} {'IoU':>6} {'valid':>6} {'2D med':>6} {'2D p90':>6}"
           f" {'3D med':>7} {'3D p90':>7} {'frames/s':>8}   (px, mm)")
-    for name in ("labeled", "unlabeled", "human"):
+    for name in LIFTED:
         folder = ensure_lifted(ctx.preset, name, cfg)
         rows[name] = json.loads((folder / REPORT).read_text())
         print("  " + format_report(name, rows[name]))
@@ -166,13 +169,13 @@ def step_lift(ctx: DemoContext) -> list[Path]:
 # ----------------------------------------------------------------------------- step: the viewer
 
 def step_viewer(ctx: DemoContext) -> list[Path]:
-    """A static, self-contained 3D scene of one lifted robot episode (open it in a browser)."""
+    """A static, self-contained 3D scene of one lifted robot video (open it in a browser)."""
     from .lifting.cli import ensure_lifted
     from .lifting.config import preset_config
     from .viewer.export import save_html
     from .viewer.server import open_path
 
-    folder = ensure_lifted(ctx.preset, "labeled", preset_config(ctx.preset))
+    folder = ensure_lifted(ctx.preset, "unlabeled", preset_config(ctx.preset))
     html = save_html(open_path(folder).recording(), ctx.out / "viewer_episode.html")
     print(f"  3D scene: {html} ({html.stat().st_size / 1e6:.1f} MB)")
     return [html]
@@ -184,17 +187,24 @@ def demo_experiment(preset: str):
     """The demo's experiment: pi0 (B) and MotoVLA (R + H), one training seed, a few episodes per task."""
     from .evaluate.experiment import ExperimentConfig
 
-    episodes = {"tiny": 1, "smoke": 1}.get(preset, 6)
+    episodes = {"tiny": 1, "smoke": 1}.get(preset, 4)
+    steps = DEMO_STEPS.get(preset, (None, None))
     return ExperimentConfig(("pi0", "motovla-rh"), (0,), episodes, (), workers=1 if preset == "tiny" else 2,
-                            videos=1, references=("expert", "random"))
+                            videos=1, references=("expert", "random"), steps1=steps[0], steps2=steps[1])
+
+
+DEMO_STEPS = {"classroom": (400, 300)}  # stage-1, stage-2 steps of the demo (the classroom preset trains longer):
+#                                         the whole demo fits in 20 minutes on 2 cores
 
 
 def step_train(ctx: DemoContext) -> list[Path]:
     """Stage 1 of MotoVLA (R + H), then stage 2 of it and of pi0 (B) (cached: a finished checkpoint is kept)."""
     from .evaluate.experiment import ensure_stage
 
-    paths = [ensure_stage(1, ctx.preset, "motovla-rh", 0), ensure_stage(2, ctx.preset, "motovla-rh", 0),
-             ensure_stage(2, ctx.preset, "pi0", 0)]
+    cfg = demo_experiment(ctx.preset)
+    paths = [ensure_stage(1, ctx.preset, "motovla-rh", 0, steps=cfg.steps1),
+             ensure_stage(2, ctx.preset, "motovla-rh", 0, steps=cfg.steps2),
+             ensure_stage(2, ctx.preset, "pi0", 0, steps=cfg.steps2)]
     from .train.runs import load_run
 
     for p in paths:
@@ -212,7 +222,9 @@ def step_evaluate(ctx: DemoContext) -> list[Path]:
 
     report = run_experiment(ctx.preset, ctx.out / "experiment", cfg=demo_experiment(ctx.preset))
     print((report / "table.md").read_text())
-    rollouts = report / "runs" / "motovla-rh" / "seed0" / "rollouts"
+    from .evaluate.experiment_report import steps_tag
+
+    rollouts = report / "runs" / "motovla-rh" / f"seed0{steps_tag(demo_experiment(ctx.preset))}" / "rollouts"
     html = save_html(open_path(rollouts).recording(), ctx.out / "viewer_rollout.html")
     return [report / n for n in ("table.md", "table.csv", "partial.md", "bars.png", "results.json")] + [html]
 

@@ -27,8 +27,8 @@ def test_pipeline_steps_on_tiny(tmp_path, tiny_datasets, monkeypatch):
     names = [p.name for p in written]
     assert names == ["world_episodes.png", "world_datasets.json", "lifting_report.json", "viewer_episode.html"]
     report = json.loads((tmp_path / "lifting_report.json").read_text())
-    assert set(report) == {"labeled", "unlabeled", "human"}
-    assert report["labeled"]["kept"] > 0 and report["labeled"]["metrics"]["err_3d_mm"]["median"] > 0
+    assert set(report) == {"unlabeled", "human"}
+    assert report["unlabeled"]["kept"] > 0 and report["unlabeled"]["metrics"]["err_3d_mm"]["median"] > 0
     assert 0.1e6 < (tmp_path / "viewer_episode.html").stat().st_size < 4e6
     rows = json.loads((tmp_path / "world_datasets.json").read_text())["rows"]
     assert {r["dataset"] for r in rows} == {"labeled", "unlabeled", "human"}

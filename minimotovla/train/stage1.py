@@ -46,8 +46,8 @@ class Stage1Settings:
 STAGE1 = {
     "tiny": Stage1Settings(LoopSettings(steps=4, batch=4, lr=1e-3, warmup=2, val_every=2, val_samples=4)),
     "smoke": Stage1Settings(LoopSettings(steps=6, batch=4, lr=1e-3, warmup=2, val_every=3, val_samples=8)),
-    "classroom": Stage1Settings(LoopSettings(steps=1200, batch=32, lr=1e-3, warmup=100, val_every=100,
-                                             val_samples=128)),
+    "classroom": Stage1Settings(LoopSettings(steps=1000, batch=32, lr=1e-3, warmup=100, val_every=100,
+                                             val_samples=128)),   # stages 1 + 2 + pi0 in about 14 min
 }
 
 

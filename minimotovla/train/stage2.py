@@ -45,7 +45,7 @@ class Stage2Settings:
 STAGE2 = {
     "tiny": Stage2Settings(LoopSettings(steps=4, batch=4, lr=1e-3, warmup=2, val_every=2, val_samples=4)),
     "smoke": Stage2Settings(LoopSettings(steps=6, batch=4, lr=1e-3, warmup=2, val_every=3, val_samples=8)),
-    "classroom": Stage2Settings(LoopSettings(steps=1200, batch=32, lr=1e-3, warmup=100, val_every=100,
+    "classroom": Stage2Settings(LoopSettings(steps=600, batch=32, lr=1e-3, warmup=100, val_every=100,
                                              val_samples=128)),
 }
 
