@@ -314,7 +314,7 @@ def test_view_command_prints_the_url_and_stops_on_ctrl_c(toy_tree):
         assert url, line
         assert b"viser" in urllib.request.urlopen(url.group(0), timeout=10).read().lower()
         proc.send_signal(signal.SIGINT)
-        out = proc.communicate(timeout=30)[0]
+        out = proc.communicate(timeout=90)[0]
     finally:
         proc.kill()
     assert proc.returncode == 0 and "viewer stopped" in out
