@@ -282,11 +282,25 @@ def main(args) -> int:
         print(f"wrote {out} ({out.stat().st_size / 1e6:.2f} MB)")
         return 0
     viewer = ViewerServer(cat, host=args.host, port=args.port, episode=args.episode, group=args.model)
-    if args.host not in ("127.0.0.1", "localhost", "::1"):
-        print(f"note: bound to {args.host}: anyone on your network can open the viewer")
-    print(f"minimotovla viewer ({cat.kind}: {cat.root}) at {viewer.url}  (Ctrl-C to stop)")
-    for note in viewer.view.rec.notes:
-        print(f"  missing: {note}")
-    viewer.wait()
-    print("viewer stopped")
+    try:                                     # a Ctrl-C before wait() is reached stops the server too
+        if args.host not in ("127.0.0.1", "localhost", "::1"):
+            print(f"note: bound to {args.host}: anyone on your network can open the viewer")
+        print(f"minimotovla viewer ({cat.kind}: {cat.root}) at {viewer.url}  (Ctrl-C to stop)", flush=True)
+        for note in viewer.view.rec.notes:
+            print(f"  missing: {note}")
+        viewer.wait()
+    except KeyboardInterrupt:
+        viewer.stop()
+    print("viewer stopped", flush=True)
+    _exit_now()
     return 0
+
+
+def _exit_now() -> None:
+    """Leave the process once the server is stopped, even if a library thread still lingers at exit
+    (under a fully loaded CPU the command once hung there after Ctrl-C)."""
+    import os
+    import sys
+
+    sys.stdout.flush(), sys.stderr.flush()
+    os._exit(0)
