@@ -383,3 +383,21 @@ def test_real_tiny_episode_scene_and_export(tiny_datasets, tmp_path):
     np.testing.assert_allclose(rec.ee[:, :3, 3], pinch, atol=2e-3)
     out = save_html(rec, tmp_path / "real.html")
     assert out.stat().st_size < 4e6, f"export of one episode is {out.stat().st_size / 1e6:.1f} MB"
+
+
+def test_view_command_stops_on_ctrl_c_even_if_started_with_it_ignored(toy_tree):
+    """A Python started with SIGINT ignored (as a child of a process that ignores it) keeps ignoring it
+    unless the command installs the handler: it used to hang here."""
+    import signal
+    import subprocess
+    import sys
+
+    proc = subprocess.Popen([sys.executable, "-m", "minimotovla", "view", str(toy_tree / "datasets" / "tiny" / "labeled")],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
+    try:
+        assert "http://127.0.0.1:" in proc.stdout.readline()
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(timeout=60) == 0
+    finally:
+        proc.kill()

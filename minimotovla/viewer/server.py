@@ -219,6 +219,7 @@ class ViewerServer:
         """Block until Ctrl-C (or SIGTERM), then stop."""
         if threading.current_thread() is threading.main_thread():
             signal.signal(signal.SIGTERM, _raise_interrupt)
+            signal.signal(signal.SIGINT, signal.default_int_handler)  # even if the parent process ignored Ctrl-C
         try:
             while not self._stop.wait(0.5):
                 pass
@@ -281,6 +282,7 @@ def main(args) -> int:
         out = save_html(cat.recording(args.episode, args.model), args.export)
         print(f"wrote {out} ({out.stat().st_size / 1e6:.2f} MB)")
         return 0
+    signal.signal(signal.SIGINT, signal.default_int_handler)  # a Python started with Ctrl-C ignored keeps ignoring it
     viewer = ViewerServer(cat, host=args.host, port=args.port, episode=args.episode, group=args.model)
     try:                                     # a Ctrl-C before wait() is reached stops the server too
         if args.host not in ("127.0.0.1", "localhost", "::1"):
