@@ -294,15 +294,4 @@ def main(args) -> int:
     except KeyboardInterrupt:
         viewer.stop()
     print("viewer stopped", flush=True)
-    _exit_now()
     return 0
-
-
-def _exit_now() -> None:
-    """Leave the process once the server is stopped, even if a library thread still lingers at exit
-    (under a fully loaded CPU the command once hung there after Ctrl-C)."""
-    import os
-    import sys
-
-    sys.stdout.flush(), sys.stderr.flush()
-    os._exit(0)
