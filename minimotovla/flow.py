@@ -108,6 +108,18 @@ def target_velocity(x: torch.Tensor, eps: torch.Tensor) -> torch.Tensor:
     return x - (1 - SIGMA_MIN) * eps
 
 
+def clean_estimate(v: torch.Tensor, x_tau: torch.Tensor, tau: float | torch.Tensor) -> torch.Tensor:
+    """x_hat = (1 - (1 - sigma_min) tau) v + (1 - sigma_min) x_tau: the clean sample a velocity implies.
+
+    Solving x_tau and u above for x gives x = (1 - (1 - sigma_min) tau) u + (1 - sigma_min) x_tau exactly.
+    A network trained by the squared loss predicts v = E[u | x_tau, o], so at tau = 0 (x_tau = eps,
+    which carries nothing about x) x_hat estimates the conditional mean E[x | o]: the model's *expected*
+    outcome, a point prediction to set beside deterministic baselines (one sample is one guess)."""
+    _check_pair(v, x_tau)
+    tau = _broadcast_tau(tau, v)  # (B, 1, ..., 1)
+    return (1 - (1 - SIGMA_MIN) * tau) * v + (1 - SIGMA_MIN) * x_tau
+
+
 def tau_cdf(t: float | torch.Tensor, dist: str = "beta") -> torch.Tensor:
     """Analytic CDF P(tau <= t) of :func:`sample_tau` (for tests and plots).
 

@@ -6,6 +6,7 @@ import torch
 
 from minimotovla.flow import (
     SIGMA_MIN,
+    clean_estimate,
     euler_sample,
     flow_matching_loss,
     noisy_sample,
@@ -89,6 +90,19 @@ def test_target_is_the_time_derivative_of_the_noisy_sample():
     tau, h = torch.tensor([0.2, 0.5, 0.9], dtype=torch.float64), 1e-6
     finite_diff = (noisy_sample(x, eps, tau + h) - noisy_sample(x, eps, tau - h)) / (2 * h)
     torch.testing.assert_close(finite_diff, target_velocity(x, eps))
+
+
+def test_clean_estimate_inverts_the_noisy_sample_and_its_velocity():
+    x, eps = _pair((3, 4, 200, 3), dtype=torch.float64)
+    tau = torch.tensor([0.0, 0.4, 0.95], dtype=torch.float64)
+    x_tau, u = noisy_sample(x, eps, tau), target_velocity(x, eps)
+    torch.testing.assert_close(clean_estimate(u, x_tau, tau), x)          # the true velocity gives x back exactly
+    # at tau = 0 the mean of the target u over the noise is E[x] (u = x - (1 - sigma_min) eps, E eps = 0):
+    # a velocity equal to that mean gives x_hat = E[x] + (1 - sigma_min) eps, whose noise average is E[x]
+    eps_many = torch.randn(20000, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
+    mean_x = torch.tensor([0.3, -1.0, 2.0], dtype=torch.float64)
+    x_hat = clean_estimate(mean_x.expand(20000, 3), eps_many, 0.0)
+    torch.testing.assert_close(x_hat.mean(0), mean_x, atol=0.03, rtol=0)
 
 
 def test_per_sample_tau_broadcasts():

@@ -186,7 +186,7 @@ def test_freeze_vision_keeps_its_weights_while_the_rest_move():
 
 
 @pytest.mark.parametrize("kind, state_shape, elem_shape", [
-    ("points", (16, 3), (16, 3)), ("actions", (7,), (7,)), ("tracks2d", (16, 2), (16, 2))])
+    ("points", (16, 6), (16, 3)), ("actions", (7,), (7,)), ("tracks2d", (16, 4), (16, 2))])
 def test_shapes_of_each_io_set(kind, state_shape, elem_shape):
     m = _model()
     assert io_shapes(kind, m.cfg.predictor) == (state_shape, elem_shape)

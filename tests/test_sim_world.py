@@ -61,7 +61,11 @@ def test_render_depth_segmentation_and_projection_agree():
     assert abs(p[2] - top[2]) < 1.5e-3 and np.all(np.abs(p[:2] - top[:2]) < CUBE_HALF)
     assert abs(obs["depth"][v, u] - z) < 0.01
     mask = world.embodiment_mask(obs["seg_body"])
-    assert 0.01 < mask.mean() < 0.5, "the arm should be visible"
+    assert 0.002 < mask.mean() < 0.2, "the gripper should be visible"
+    gripper = [world.model.body(b).id for b in arm.GRIPPER_BODIES]
+    links = [world.model.body(b).id for b in arm.ARM_BODIES if b not in arm.GRIPPER_BODIES]
+    np.testing.assert_array_equal(mask, np.isin(obs["seg_body"], gripper))   # the mask is the gripper ...
+    assert np.isin(obs["seg_body"], links).any() and not (mask & np.isin(obs["seg_body"], links)).any()  # ... not the links
     R = world.T_world_cam[:3, :3]
     np.testing.assert_allclose(R.T @ R, np.eye(3), atol=1e-9)
 

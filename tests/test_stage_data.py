@@ -10,7 +10,8 @@ import pytest
 from minimotovla.datasets.episode import write_manifest
 from minimotovla.datasets.pointcloud import DynamicPointCloud, save_pointcloud
 from minimotovla.datasets.split import episode_split, split_key
-from minimotovla.datasets.stage1 import Stage1Config, Stage1Sampler, load_stage1, make_batch, sample_arrays, stage1_stats
+from minimotovla.datasets.stage1 import (Stage1Config, Stage1Sampler, load_stage1, make_batch, point_state, sample_arrays,
+                                         stage1_stats)
 from minimotovla.datasets.stage2 import GRIPPER, load_stage2, stage2_stats
 from minimotovla.datasets.stage2 import make_batch as make_batch2
 from minimotovla.lifting.cli import lift_dataset
@@ -54,6 +55,28 @@ def test_stage1_targets_and_mask_match_the_cloud_arrays(tmp_path):
                 want = pc.points[f + 1 + k, i] - pc.points[f, i] if ok else np.zeros(3)
                 np.testing.assert_allclose(s["target"][k, i], want, atol=1e-6)
         np.testing.assert_array_equal(s["p_prev"], pc.points[f])
+        for i in range(pc.n):                                # the last change: frame f minus f-1 where both tracked
+            ok = bool(f > 0 and pc.valid[f, i] and pc.valid[f - 1, i])
+            assert s["valid_dp"][i] == ok
+            want = pc.points[f, i] - pc.points[f - 1, i] if ok else np.zeros(3)
+            np.testing.assert_allclose(s["dp_prev"][i], want, atol=1e-6)
+
+
+def test_point_state_is_the_normalised_cloud_and_last_change_with_lost_points_at_zero(tmp_path):
+    lifted, episodes = _synthetic(tmp_path, "unlabeled")
+    ds = load_stage1(lifted, episodes, Stage1Config(c=3, min_valid=0.5, val_fraction=0.25))
+    import torch
+
+    samples = [sample_arrays(ds, e, f, b) for e, f, b in ds.index[:5]]
+    st, b = stage1_stats(ds), {k: torch.from_numpy(np.stack([s[k] for s in samples])) for k in samples[0]}
+    state = point_state(st, b).numpy()                       # (B, n, 6)
+    assert state.shape == (len(samples), ds.clouds[0].n, 6)
+    p, dp = b["p_prev"].numpy(), b["dp_prev"].numpy()
+    vp, vd = b["valid_prev"].numpy(), b["valid_dp"].numpy()
+    np.testing.assert_allclose(state[vp][:, :3], ((p - st.p_prev.mean) / st.p_prev.std)[vp], atol=1e-5)
+    np.testing.assert_allclose(state[vd][:, 3:], ((dp - st.dp_prev.mean) / st.dp_prev.std)[vd], atol=1e-5)
+    assert not state[~vp][:, :3].any() and not state[~vd][:, 3:].any()
+    assert vd.any() and (~vd).any()
 
 
 def test_stage1_stats_equal_numpy_on_the_training_split(tmp_path):
@@ -61,19 +84,23 @@ def test_stage1_stats_equal_numpy_on_the_training_split(tmp_path):
     ds = load_stage1(lifted, episodes, Stage1Config(c=4, val_fraction=0.34))
     st = stage1_stats(ds)
     train = [e for e in range(len(ds.clouds)) if not ds.val_episode[e]]
-    changes, prev = [], []
+    changes, prev, last = [], [], []
     for e in train:
         pc = ds.clouds[e]
         for f in ds.index[ds.index[:, 0] == e][:, 1]:
             prev.append(pc.points[f][pc.valid[f]])
+            if f > 0:
+                last.append((pc.points[f] - pc.points[f - 1])[pc.valid[f] & pc.valid[f - 1]])
             for k in range(4):
                 m = pc.valid[f] & pc.valid[f + 1 + k]
                 changes.append((pc.points[f + 1 + k] - pc.points[f])[m])
-    changes, prev = np.concatenate(changes), np.concatenate(prev)
+    changes, prev, last = np.concatenate(changes), np.concatenate(prev), np.concatenate(last)
     np.testing.assert_allclose(st.changes.mean, changes.mean(0), atol=1e-6)
     np.testing.assert_allclose(st.changes.std, changes.std(0), atol=1e-6)
     np.testing.assert_allclose(st.p_prev.mean, prev.mean(0), atol=1e-6)
     np.testing.assert_allclose(st.p_prev.std, prev.std(0), atol=1e-6)
+    np.testing.assert_allclose(st.dp_prev.mean, last.mean(0), atol=1e-6)
+    np.testing.assert_allclose(st.dp_prev.std, last.std(0), atol=1e-6)
     assert type(st).from_dict(st.to_dict()).to_dict() == st.to_dict()
 
 

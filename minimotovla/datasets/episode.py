@@ -18,8 +18,10 @@ Conventions
   ``t`` (delta xyz in metres, delta roll/pitch/yaw in radians, gripper
   closedness), so ``len(actions) == T - 1``. Human episodes have neither.
 - ``seg_body[t, v, u]`` is the index into ``body_names`` of the body seen at
-  pixel (u, v), or -1 for none; ``mask`` is True on the embodiment (the
-  bodies named in ``embodiment_bodies``: arm + gripper, or the hand).
+  pixel (u, v), or -1 for none; ``mask`` is True on what a detector of the
+  embodiment segments: the gripper (``extra["mask_bodies"]``, ``sim/arm.py:
+  GRIPPER_BODIES``) or the hand's palm and fingers. ``embodiment_bodies`` are
+  the bodies that touch things (the whole arm and gripper, or the hand).
 - Geometry for the viewer: one row per geom, posed by its body's pose.
 
 Arrays (T frames, H x W images, B bodies, G geoms)::

@@ -5,8 +5,14 @@ A sample of the 3D Dynamics Predictor (docs/method.md, section 7), in the paper'
     image I_t            (3, H, W) float in [0, 1]     the frame f of the episode
     instruction l        str
     p_{t-1}              (n, 3) camera frame, metres   the cloud at frame f (the state seen with I_t)
+    dp_{t-1}             (n, 3)                        its last change p_{t-1} - p_{t-2}: frame f minus f-1,
+                                                       0 where either is untracked (and at f = 0)
     target               (c, n, 3)                     p_{t+k} - p_{t-1}, k = 0..c-1: frames f+1..f+c minus frame f
     mask                 (c, n) bool                   valid at frame f AND at frame f+1+k
+
+**The state** the Predictor reads is the cloud *and its last change* (:func:`point_state`),
+a deviation from the paper's p_{t-1} alone (docs/deviations.md, "The state"): one frame does not
+tell whether the hand is moving or pausing between moves, and the last change does.
 
 **Alignment.** The paper's p_{t-1} is the state observed together with the image I_t
 (its index counts the last completed step), so both come from the same frame f; the c
@@ -32,8 +38,8 @@ ablation). The lifted variants of the other ablations (``points-32``: n = 32, ``
 are simply other lifted folders.
 
 **Normalisation** (:func:`stage1_stats`): per-axis mean and std of the target changes
-(over mask-True entries) and of the current cloud (over its valid points), on the
-training split only; ``Stage1Stats.to_dict`` stores them with a checkpoint.
+(over mask-True entries), of the current cloud (over its valid points) and of its last change
+(where tracked), on the training split only; ``Stage1Stats.to_dict`` stores them with a checkpoint.
 
 **Mixing R and R+H** (:class:`Stage1Sampler`): each batch element first draws a dataset
 with probability weight / sum of weights (1:1 by default), then a sample of that dataset
@@ -129,7 +135,8 @@ def sample_index(pc, cfg: Stage1Config, episode: int = 0) -> np.ndarray:
 
 
 def sample_arrays(ds: Stage1Dataset, e: int, f: int, b: int) -> dict:
-    """One sample as numpy arrays: p_prev (n, D), target (c, n, D), mask (c, n), valid_prev (n,)."""
+    """One sample as numpy arrays: p_prev (n, D), target (c, n, D), mask (c, n), valid_prev (n,),
+    dp_prev (n, D) the last change p_f - p_{f-1} (0 where untracked), valid_dp (n,)."""
     pc, c = ds.clouds[e], ds.cfg.c
     _, n = blocks(pc)
     p = pc.points if ds.cfg.io == "points" else pc.tracks_2d  # (T, k n, D)
@@ -137,7 +144,9 @@ def sample_arrays(ds: Stage1Dataset, e: int, f: int, b: int) -> dict:
     v = pc.valid[:, b * n:(b + 1) * n]                       # (T, n)
     mask = v[f][None] & v[f + 1:f + 1 + c]                   # (c, n): valid at f and at f+1+k
     target = (p[f + 1:f + 1 + c] - p[f][None]) * mask[..., None]  # (c, n, D); masked entries are 0
-    return {"p_prev": p[f], "target": target, "mask": mask, "valid_prev": v[f]}
+    valid_dp = v[f] & v[f - 1] if f > 0 else np.zeros_like(v[f])  # (n,): tracked at f-1 and at f
+    dp = (p[f] - p[max(f - 1, 0)]) * valid_dp[:, None]             # (n, D): the last change, 0 where untracked
+    return {"p_prev": p[f], "target": target, "mask": mask, "valid_prev": v[f], "dp_prev": dp, "valid_dp": valid_dp}
 
 
 @dataclass
@@ -146,34 +155,52 @@ class Stage1Stats:
 
     changes: AxisStats  # per-axis mean/std of the target changes p_{t+k} - p_{t-1} (mask-True entries)
     p_prev: AxisStats   # per-axis mean/std of the current cloud p_{t-1} (its valid points)
+    dp_prev: AxisStats  # per-axis mean/std of the last change p_{t-1} - p_{t-2} (points tracked at both)
     io: str = "points"  # which io they were computed for
 
     def to_dict(self) -> dict:
-        return {"changes": self.changes.to_dict(), "p_prev": self.p_prev.to_dict(), "io": self.io}
+        return {"changes": self.changes.to_dict(), "p_prev": self.p_prev.to_dict(),
+                "dp_prev": self.dp_prev.to_dict(), "io": self.io}
 
     @classmethod
     def from_dict(cls, d: dict) -> Stage1Stats:
-        return cls(AxisStats.from_dict(d["changes"]), AxisStats.from_dict(d["p_prev"]), d["io"])
+        if "dp_prev" not in d:
+            raise BadInput("stage-1 statistics without the last change dp_prev: a checkpoint from before the "
+                           "state held it (docs/deviations.md, 'The state'); train it again")
+        return cls(AxisStats.from_dict(d["changes"]), AxisStats.from_dict(d["p_prev"]),
+                   AxisStats.from_dict(d["dp_prev"]), d["io"])
 
 
 def stage1_stats(datasets) -> Stage1Stats:
     """Statistics over the training samples of one or several Stage1Datasets."""
     datasets = [datasets] if isinstance(datasets, Stage1Dataset) else list(datasets)
     D = 3 if datasets[0].cfg.io == "points" else 2
-    changes, prev = Moments(D), Moments(D)
+    changes, prev, dprev = Moments(D), Moments(D), Moments(D)
     for ds in datasets:
         for e, f, b in ds.split_index("train"):
             s = sample_arrays(ds, e, f, b)
             changes.add(s["target"][s["mask"]])              # (N, D)
             prev.add(s["p_prev"][s["valid_prev"]])           # (N', D)
-    return Stage1Stats(changes.stats("target change"), prev.stats("current cloud"), datasets[0].cfg.io)
+            dprev.add(s["dp_prev"][s["valid_dp"]])           # (N'', D)
+    return Stage1Stats(changes.stats("target change"), prev.stats("current cloud"), dprev.stats("last change"),
+                       datasets[0].cfg.io)
+
+
+def point_state(stats: Stage1Stats, b: dict):
+    """The Predictor's state of a batch (:func:`make_batch`): each point's normalised position and last
+    change, an untracked entry at 0: (B, n, 2 D) = [p_{t-1}, p_{t-1} - p_{t-2}]."""
+    import torch
+
+    p = stats.p_prev.normalize(b["p_prev"]) * b["valid_prev"][..., None]     # (B, n, D)
+    dp = stats.dp_prev.normalize(b["dp_prev"]) * b["valid_dp"][..., None]    # (B, n, D)
+    return torch.cat([p, dp], -1)                                           # (B, n, 2 D)
 
 
 def make_batch(ds: Stage1Dataset, rows) -> dict:
     """Torch batch of the samples ``rows`` ((B, 3) episode, f, block) of ``ds``::
 
-        image (B, 3, H, W) float [0, 1]; instruction list[str]; p_prev (B, n, D);
-        target (B, c, n, D); mask (B, c, n) bool; valid_prev (B, n) bool; D = 3 (points) or 2 (tracks2d)
+        image (B, 3, H, W) float [0, 1]; instruction list[str]; p_prev, dp_prev (B, n, D);
+        target (B, c, n, D); mask (B, c, n) bool; valid_prev, valid_dp (B, n) bool; D = 3 (points) or 2 (tracks2d)
     """
     import torch
 

@@ -108,6 +108,16 @@ class MotoVLA(nn.Module):
         return tau.expand(state.shape[0]) if tau.ndim == 0 else tau
 
     @torch.no_grad()
+    def expected(self, image: Tensor, tokens: Tensor, valid: Tensor, state: Tensor, noise: Tensor,
+                 io: str | None = None) -> Tensor:
+        """The model's expected chunk E[x | o]: the clean estimate at tau = 0 from the noise ``noise``
+        (B, c, *elem_shape), one Predictor pass (``flow.clean_estimate``). Average a few noises for a
+        steadier estimate."""
+        h = self.encode_prefix(image, tokens, valid)
+        tau = torch.zeros(state.shape[0], device=state.device)
+        return flow.clean_estimate(self.velocity(h, state, noise, tau, io), noise, tau)
+
+    @torch.no_grad()
     def sample(self, image: Tensor, tokens: Tensor, valid: Tensor, state: Tensor, io: str | None = None, steps: int = 10,
                noise: Tensor | None = None, use_cache: bool = True) -> Tensor:
         """A chunk by Euler integration of dx/dtau = v from tau = 0 (noise) to 1 (data).

@@ -24,9 +24,9 @@ X_PRED_MIN_DIVISOR = 0.1  # clouds and tracks: the divisor 1 - (1 - sigma_min) t
 def io_shapes(kind: str, cfg: PredictorConfig) -> tuple[tuple[int, ...], tuple[int, ...]]:
     """(state shape, chunk-element shape) of an encoder/decoder set, batch excluded."""
     if kind == "points":
-        return (cfg.n_points, 3), (cfg.n_points, 3)           # p_{t-1}; changes of p_{t..t+c-1}
+        return (cfg.n_points, 6), (cfg.n_points, 3)           # [p_{t-1}, p_{t-1} - p_{t-2}]; changes of p_{t..t+c-1}
     if kind == "tracks2d":
-        return (cfg.n_points, 2), (cfg.n_points, 2)           # 2D pixel tracks (ablation)
+        return (cfg.n_points, 4), (cfg.n_points, 2)           # the same for 2D pixel tracks (ablation)
     if kind == "actions":
         return (cfg.proprio_dim,), (cfg.action_dim,)          # q_{t-1}; actions a_t..a_{t+c-1}
     raise ValueError(f"unknown io kind {kind!r}; expected one of {', '.join(IO_KINDS)}")
@@ -35,7 +35,8 @@ def io_shapes(kind: str, cfg: PredictorConfig) -> tuple[tuple[int, ...], tuple[i
 class IOSet(nn.Module):
     """The interchangeable ends of the Predictor for one kind of data.
 
-    state token   = Linear(state flattened)
+    state token   = Linear(state flattened); clouds and tracks: each point's position and its
+                    last change [p_{t-1}, p_{t-1} - p_{t-2}] (docs/deviations.md, "The state")
     noise token k = Linear(Swish(Linear([Linear(x_tau[k]) ; sinusoid(tau)])))
     velocity[k]   = Linear(output of noise token k)                                  (actions)
     points, tracks2d (docs/deviations.md), a clean-chunk estimate and the velocity it implies:
@@ -62,8 +63,8 @@ class IOSet(nn.Module):
         self.out = nn.Linear(D, e_dim)
         self.pointwise = len(self.elem_shape) == 2                       # (n, 2 or 3) elements: per-point decoder
         if self.pointwise:
-            d = self.elem_shape[1]
-            self.point_h, self.point_x, self.point_s = nn.Linear(D, D), nn.Linear(d, D), nn.Linear(d, D)
+            d, ds = self.elem_shape[1], self.state_shape[1]
+            self.point_h, self.point_x, self.point_s = nn.Linear(D, D), nn.Linear(d, D), nn.Linear(ds, D)
             self.point_out = nn.Linear(D, d)
 
     def check(self, state: torch.Tensor, x_tau: torch.Tensor) -> None:
@@ -89,7 +90,7 @@ class IOSet(nn.Module):
     def decode(self, hidden: torch.Tensor, x_tau: torch.Tensor | None = None, state: torch.Tensor | None = None,
                tau: torch.Tensor | None = None) -> torch.Tensor:
         """hidden of the noise tokens (B, c, D) -> velocity (B, c, *elem_shape) (the class docstring;
-        clouds and tracks also need x_tau (B, c, n, d), the state (B, n, d) and tau (B,))."""
+        clouds and tracks also need x_tau (B, c, n, d), the state (B, n, 2d) and tau (B,))."""
         B, c, _ = hidden.shape
         v = self.out(hidden).view(B, c, *self.elem_shape)
         if not self.pointwise:

@@ -52,6 +52,10 @@ HOME = {"waist": 0.0, "shoulder": -0.96, "elbow": 1.16, "forearm_roll": 0.0,
 KP_ARM, KP_FINGER, DAMPING_RATIO, FORCE_LIMIT = 50.0, 200.0, 0.95, 35.0
 ARMATURE, FRICTIONLOSS = 0.1, 0.1
 ARM_BODIES = [row[0] for row in LINKS] + ["left_finger_link", "right_finger_link"]
+# The mask lifting samples on a robot video: the gripper and the wrist link it hangs from, what a detector
+# prompted with "robot gripper" segments (the paper's points are on the gripper, as on the hand). The links
+# behind it are drawn and collide, but move differently from the gripper (docs/deviations.md, "The mask").
+GRIPPER_BODIES = ["wrist_link", "gripper_link", "left_finger_link", "right_finger_link"]
 
 # Looks: (geom type, size, fromto or pos) per link; links are dark, fingers light.
 _CAPSULE, _BOX, _CYL = mujoco.mjtGeom.mjGEOM_CAPSULE, mujoco.mjtGeom.mjGEOM_BOX, mujoco.mjtGeom.mjGEOM_CYLINDER

@@ -98,7 +98,7 @@ def quantize_depth(depth: np.ndarray) -> np.ndarray:
 
 def _episode(world, frames: _Frames, actions: list, success: bool, extra: dict) -> Episode:
     seg = np.stack(frames.seg)  # (T, H, W)
-    ids = [world.model.body(n).id for n in world.embodiment_bodies]
+    ids = [world.model.body(n).id for n in world.mask_bodies]
     return Episode(
         rgb=np.stack(frames.rgb), depth=quantize_depth(np.stack(frames.depth)), mask=np.isin(seg, ids), seg_body=seg,
         K=world.K, T_world_cam=world.T_world_cam, T_world_base=world.T_world_base.copy(),
@@ -108,4 +108,4 @@ def _episode(world, frames: _Frames, actions: list, success: bool, extra: dict) 
         fps=5.0, embodiment_bodies=list(world.embodiment_bodies),
         q=np.stack(frames.q) if world.is_robot else None,
         actions=np.stack(actions) if world.is_robot and actions else None,
-        extra={"objects": sorted(world.objects), **extra}).validate()
+        extra={"objects": sorted(world.objects), "mask_bodies": list(world.mask_bodies), **extra}).validate()

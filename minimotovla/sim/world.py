@@ -115,8 +115,11 @@ class World:
         self.model, self.data = model, mujoco.MjData(model)
         self.seed, self.task, self.embodiment, self.image_size = seed, task, embodiment, image_size
         self.drawn_bodies = list(embodiment_bodies)  # every body of the arm or hand (the viewer draws them)
-        # the bodies of the mask: the whole arm + gripper, or the hand's palm and fingers only (hand.py)
+        # the bodies that touch things: the whole arm + gripper, or the hand's palm and fingers (hand.py)
         self.embodiment_bodies = self.drawn_bodies if self.is_robot else _hand_mask_bodies(self.drawn_bodies)
+        # the bodies of the mask lifting samples: the gripper (arm.GRIPPER_BODIES), or the hand's palm and fingers
+        self.mask_bodies = ([b for b in self.drawn_bodies if b in arm.GRIPPER_BODIES] if self.is_robot
+                            else list(self.embodiment_bodies))
         self.rng = np.random.default_rng(seed)
         self.body_names = [model.body(i).name or "world" for i in range(model.nbody)]
         self.T_world_base = np.eye(4)
@@ -283,8 +286,8 @@ class World:
         return _renderer(self.embodiment, self.model, *self.image_size).render(self.data)
 
     def embodiment_mask(self, seg_body) -> np.ndarray:
-        """(H, W) bool: pixels that show the arm+gripper, or the hand (palm and fingers, not the forearm)."""
-        ids = [self.model.body(n).id for n in self.embodiment_bodies]
+        """(H, W) bool: pixels that show the gripper (``mask_bodies``), or the hand (palm and fingers, not the forearm)."""
+        ids = [self.model.body(n).id for n in self.mask_bodies]
         return np.isin(seg_body, ids)
 
     def close(self) -> None:

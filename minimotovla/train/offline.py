@@ -7,11 +7,15 @@
   velocity* (p_{t-1+k} - p_{t-1} = (k + 1)(p_{t-1} - p_{t-2}), zero where p_{t-2} is missing).
 - **Stage 2** (a ``stage2.pt``): on the validation demos, the open-loop error of the sampled
   action chunk per dimension (mm, degrees, closedness) and the gripper open/close accuracy
-  (closedness above 0.5 or not), beside the mean-action baseline (the training mean).
-  A sample is one draw of a generative model: where each point's future carries noise no
-  image can predict (tracking noise, a link's own motion), one draw is further from the
-  truth than its mean, so the mean of 4 draws and the error of the chunk's centroid (the
-  mean change of the valid points: where the hand goes) are reported too.
+  (closedness above 0.5 or not), beside the mean-action baseline (the training mean); the
+  model's expected chunk (below) too, though a policy executes samples.
+  A sample is one draw of a generative model: where the future is uncertain (when the next
+  stroke starts, tracking noise), one draw is further from the truth than the mean. So stage 1
+  also reports the model's **expected** future, E[x | o] as the network itself estimates it
+  (the clean estimate at tau = 0, ``flow.clean_estimate``, averaged over 4 noises): the point
+  prediction set beside the two point baselines, and the one ``beats_both_baselines`` and
+  ``language_used`` judge. The mean of 4 sampled chunks, one sample, and the error of the
+  chunk's centroid (the mean change of the valid points: where the hand goes) are reported too.
 - **Language is used**: the same samples with a *swapped* instruction (another task's, fixed
   order): a model that reads the instruction is closer to the truth with the right one.
 
@@ -26,7 +30,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..datasets.stage1 import Stage1Stats, blocks
+from ..datasets.stage1 import Stage1Stats, point_state, sample_arrays
 from ..sim.tasks import TASKS
 from ..utils import atomic_write_text, check_int, check_writable_file
 from .runs import load_run, model_from_run, tokens_for
@@ -43,16 +47,19 @@ def swapped(instruction: str) -> str:
 
 
 @torch.no_grad()
-def sample_chunks(model, tok, images, instructions, state, io: str, seed: int = 0, batch: int = 32) -> torch.Tensor:
-    """Chunks (N, c, *elem) sampled with fixed noise, in batches."""
+def sample_chunks(model, tok, images, instructions, state, io: str, seed: int = 0, batch: int = 32,
+                  expected: bool = False) -> torch.Tensor:
+    """Chunks (N, c, *elem) sampled with fixed noise, in batches; ``expected``: the model's expected
+    chunk from that noise instead (``MotoVLA.expected``, one Predictor pass)."""
     g = torch.Generator().manual_seed(seed)
     elem = model.predictor.io[io].elem_shape
     noise = torch.randn(len(images), model.cfg.predictor.chunk, *elem, generator=g)
     out = []
     for i in range(0, len(images), batch):
         tokens, valid = tokens_for(tok, instructions[i:i + batch])
-        out.append(model.sample(images[i:i + batch], tokens, valid, state[i:i + batch], io=io,
-                                noise=noise[i:i + batch]))
+        args = (images[i:i + batch], tokens, valid, state[i:i + batch])
+        out.append(model.expected(*args, noise[i:i + batch], io) if expected else
+                   model.sample(*args, io=io, noise=noise[i:i + batch]))
     return torch.cat(out)
 
 
@@ -61,15 +68,10 @@ def _val_rows(n_val: int, n: int) -> np.ndarray:
 
 
 def velocity_baseline(ds, e: int, f: int, b: int) -> np.ndarray:
-    """(c, n, D) constant-velocity changes (k + 1)(p_f - p_{f-1}), zero where frame f-1 is missing/invalid."""
-    pc, c = ds.clouds[e], ds.cfg.c
-    _, n = blocks(pc)
-    p = (pc.points if ds.cfg.io == "points" else pc.tracks_2d)[:, b * n:(b + 1) * n]   # (T, n, D)
-    if f == 0:
-        return np.zeros((c, n, p.shape[-1]), np.float32)
-    v = pc.valid[:, b * n:(b + 1) * n]
-    vel = (p[f] - p[f - 1]) * (v[f] & v[f - 1])[:, None]                               # (n, D)
-    return (np.arange(1, c + 1)[:, None, None] * vel[None]).astype(np.float32)
+    """(c, n, D) constant-velocity changes (k + 1)(p_f - p_{f-1}), zero where frame f-1 is missing/invalid
+    (the last change ``dp_prev`` the model's state holds too: the baseline knows what the model knows)."""
+    dp = sample_arrays(ds, e, f, b)["dp_prev"]                                         # (n, D)
+    return (np.arange(1, ds.cfg.c + 1)[:, None, None] * dp[None]).astype(np.float32)
 
 
 def _centroid_dist(pred, target, mask, scale: float) -> float:
@@ -107,7 +109,7 @@ def stage1_checks(ckpt: dict, path, n: int = 256, root=None) -> dict:
 
         b = make_batch(ds, rows)
         target, mask = b["target"].numpy(), b["mask"].numpy()
-        state = stats.p_prev.normalize(b["p_prev"]) * b["valid_prev"][..., None]
+        state = point_state(stats, b)                                                 # (N, n, 2 D)
         res = {"samples": len(rows), "episodes": int(len(set(rows[:, 0])))}
         for key, instr in (("model", b["instruction"]), ("swapped_instruction", [swapped(s) for s in b["instruction"]])):
             xs = [stats.changes.denormalize(sample_chunks(model, tok, b["image"], instr, state, var.io, seed=k)).numpy()
@@ -115,14 +117,21 @@ def stage1_checks(ckpt: dict, path, n: int = 256, root=None) -> dict:
             res[f"{key}_{unit}"] = _dist(xs[0], target, mask, scale)
             res[f"{key}_mean_of_{MEAN_OF}_{unit}"] = _dist(np.mean(xs, 0), target, mask, scale)
             res[f"{key}_centroid_{unit}"] = _centroid_dist(np.mean(xs, 0), target, mask, scale)
+            ex = np.mean([stats.changes.denormalize(sample_chunks(model, tok, b["image"], instr, state, var.io,
+                                                                  seed=k, expected=True)).numpy()
+                          for k in range(MEAN_OF)], 0)                               # (N, c, n, D)
+            res[f"{key}_expected_{unit}"] = _dist(ex, target, mask, scale)
+            res[f"{key}_expected_centroid_{unit}"] = _centroid_dist(ex, target, mask, scale)
         vel = np.stack([velocity_baseline(ds, e, f, bl) for e, f, bl in rows])
         for key, pred in (("constant_position", np.zeros_like(target)), ("constant_velocity", vel)):
             res[f"{key}_{unit}"] = _dist(pred, target, mask, scale)
             res[f"{key}_centroid_{unit}"] = _centroid_dist(pred, target, mask, scale)
         best = min(res[f"constant_position_{unit}"], res[f"constant_velocity_{unit}"])
-        res["beats_both_baselines"] = bool(res[f"model_{unit}"] < best)
+        res["beats_both_baselines"] = bool(res[f"model_expected_{unit}"] < best)
+        res["sample_beats_both_baselines"] = bool(res[f"model_{unit}"] < best)
         res[f"mean_of_{MEAN_OF}_beats_both_baselines"] = bool(res[f"model_mean_of_{MEAN_OF}_{unit}"] < best)
-        res["language_used"] = bool(res[f"model_{unit}"] < res[f"swapped_instruction_{unit}"])
+        res["language_used"] = bool(res[f"model_expected_{unit}"] < res[f"swapped_instruction_expected_{unit}"])
+        res["language_used_by_samples"] = bool(res[f"model_{unit}"] < res[f"swapped_instruction_{unit}"])
         out["datasets"][ds.name] = res
     return out
 
@@ -152,6 +161,9 @@ def stage2_checks(ckpt: dict, path, n: int = 256, root=None) -> dict:
     for key, instr in (("model", b["instruction"]), ("swapped_instruction", [swapped(s) for s in b["instruction"]])):
         x = sample_chunks(model, tok, b["image"], instr, state, "actions")
         out[key] = _action_errors(stats.decode_actions(x.double()).numpy(), true)
+    ex = torch.stack([sample_chunks(model, tok, b["image"], b["instruction"], state, "actions", seed=k, expected=True)
+                      for k in range(MEAN_OF)]).mean(0)                                 # (N, c, 7) normalised
+    out["model_expected"] = _action_errors(stats.decode_actions(ex.double()).numpy(), true)
     out["language_used"] = bool(out["model"]["mean_position_mm"] < out["swapped_instruction"]["mean_position_mm"])
     return out
 

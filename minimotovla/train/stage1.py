@@ -5,7 +5,7 @@ flow matching on chunks of future point-cloud changes (docs/method.md, section 7
 
     x   = normalise(p_{t+k} - p_{t-1}),  k = 0..c-1          (B, c, n, 3)
     x_tau = (1 - (1 - sigma_min) tau) eps + tau x,  u = x - (1 - sigma_min) eps,  tau ~ Beta   (flow.py)
-    L_points = mean_b [ sum_{k,i} m_{b,k,i} || v_theta(x_tau, tau | I_t, l, p_{t-1})_{k,i} - u_{k,i} ||^2
+    L_points = mean_b [ sum_{k,i} m_{b,k,i} || v_theta(x_tau, tau | I_t, l, p_{t-1}, dp_{t-1})_{k,i} - u_{k,i} ||^2
                         / (3 sum_{k,i} m_{b,k,i}) ]
 
 m is the validity mask (a point counts at step k only where it is tracked at t-1 and there);
@@ -25,7 +25,8 @@ import torch
 
 from .. import flow
 from ..datasets.split import FrameCache, preload
-from ..datasets.stage1 import Stage1Config, Stage1Sampler, Stage1Stats, load_stage1, make_batch, stage1_stats
+from ..datasets.stage1 import (Stage1Config, Stage1Sampler, Stage1Stats, load_stage1, make_batch, point_state,
+                               stage1_stats)
 from ..model import MotoVLA
 from ..presets import check_preset, current_preset, pick
 from ..utils import BadInput, get_device, set_seed
@@ -105,12 +106,13 @@ def points_batch(sampler: Stage1Sampler, tok, stats: Stage1Stats, step: int, ids
 
 def _assemble(datasets, rows, ids, tok, stats: Stage1Stats, seed, step, aug, device) -> dict:
     parts = [make_batch(datasets[i], [rows[i]]) for i in ids]
-    b = {k: torch.cat([p[k] for p in parts]) for k in ("image", "p_prev", "target", "mask", "valid_prev")}
+    b = {k: torch.cat([p[k] for p in parts]) for k in ("image", "p_prev", "target", "mask", "valid_prev", "dp_prev",
+                                                       "valid_dp")}
     b["instruction"] = [p["instruction"][0] for p in parts]
     rngs = [np.random.default_rng([seed, step, i, 1]) for i in ids]
     b["image"] = augment(b["image"], rngs, aug)
     b["tokens"], b["valid"] = tokens_for(tok, b["instruction"])
-    b["state"] = stats.p_prev.normalize(b["p_prev"]) * b["valid_prev"][..., None]   # (B, n, D); lost points at 0
+    b["state"] = point_state(stats, b)                                              # (B, n, 2 D); lost points at 0
     b["x"] = stats.changes.normalize(b["target"]) * b["mask"][..., None]             # (B, c, n, D)
     b["eps"], b["tau"] = sample_noise(ids, b["x"].shape[1:], seed, step)
     return {k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in b.items()}
