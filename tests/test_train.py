@@ -187,6 +187,38 @@ def test_an_untrained_policy_scores_zero_and_a_points_checkpoint_is_refused(home
         PolicySpec("checkpoint", str(s1.run_dir("tiny", "motovla-rh", 0, home) / "stage1.pt")).build()
 
 
+def test_the_expected_act_policy_executes_the_mean_clean_estimate(home):
+    """act="expected": the chunk is the mean over EXPECTED_NOISES noises of the clean estimate at tau = 0,
+    computed here a second way from the velocity; a bad act is refused."""
+    import torch
+
+    from minimotovla import flow
+    from minimotovla.sim import build_world
+    from minimotovla.train.policy import EXPECTED_NOISES, load_policy
+    from minimotovla.utils import BadInput
+
+    out = s2.train_stage2("tiny", "pi0", seed=6, steps=1, root=home, progress=False)
+    pol = load_policy(out["path"], act="expected")
+    world = build_world(2_000_001, "red_cube_on_plate")
+    pol.reset(world, 2_000_001)
+    obs = {"image": world.render()["rgb"], "q": world.ee_pose(), "instruction": world.task.instruction}
+    chunk = pol.act(obs)                                                     # (c, 7)
+    m, st = pol.model, pol.stats
+    g = torch.Generator().manual_seed(2_000_001)
+    noise = torch.randn(EXPECTED_NOISES, m.cfg.predictor.chunk, m.cfg.predictor.action_dim, generator=g)
+    image = torch.as_tensor(np.asarray(obs["image"]), dtype=torch.float32).permute(2, 0, 1)[None] / 255
+    tokens, valid = pol._tokens(obs["instruction"])
+    q = st.q.normalize(torch.as_tensor(np.asarray(obs["q"], np.float32))[None])
+    with torch.no_grad():
+        h = m.encode_prefix(image.expand(EXPECTED_NOISES, -1, -1, -1), tokens.expand(EXPECTED_NOISES, -1),
+                            valid.expand(EXPECTED_NOISES, -1))
+        v = m.velocity(h, q.expand(EXPECTED_NOISES, -1), noise, torch.zeros(EXPECTED_NOISES), "actions")
+    want = st.decode_actions((v + (1 - flow.SIGMA_MIN) * noise).mean(0).double()).numpy()
+    np.testing.assert_allclose(chunk, want, atol=1e-5)
+    with pytest.raises(BadInput, match="act must be one of"):
+        load_policy(out["path"], act="greedy")
+
+
 def test_training_refuses_an_all_filtered_dataset_with_the_counts(home, monkeypatch):
     """Every sample filtered (min_valid = 1.01: no cloud is that complete): one clear error naming the counts."""
     import functools

@@ -38,6 +38,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--videos", type=int, default=DEFAULT_VIDEOS, help="recorded episodes per task (0: none)")
     parser.add_argument("--out", default=None, help="output folder (default: outputs/evaluate/<policy name>)")
     parser.add_argument("--device", default="cpu", help="checkpoint policies: cpu, cuda, cuda:N, mps or auto")
+    parser.add_argument("--act", choices=["sample", "expected"], default="sample",
+                        help="checkpoint policies: execute a sampled chunk (pi0) or the model's expected chunk")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -54,7 +56,8 @@ def check_args(args):
         check_writable_dir(args.out, "--out")
     spec = PolicySpec.parse(args.policy)
     if spec.kind == "checkpoint":
-        spec = PolicySpec.parse(args.policy, {"device": str(get_device(args.device))})
+        options = {"device": str(get_device(args.device))}
+        spec = PolicySpec.parse(args.policy, options if args.act == "sample" else {**options, "act": args.act})
     plan = prepare(spec, tasks, args.episodes, args.split, args.seed_start)
     out = Path(args.out) if args.out is not None else outputs_root() / "evaluate" / slug(plan.policy.name)
     return plan, check_writable_dir(out, "--out")

@@ -6,6 +6,11 @@ flow (the VLM runs once per decision; its KV cache h serves every step, ``model/
 and returns the chunk in metres / radians / closedness (``Stage2Stats.decode_actions``).
 The noise of each decision comes from a generator seeded by the episode seed, so a rollout
 is a deterministic function of (checkpoint, task, seed).
+
+``act="expected"`` executes the model's expected chunk instead of a sample: the clean estimate
+at tau = 0 (``MotoVLA.expected``, ``flow.clean_estimate``; one Predictor pass, averaged over
+``EXPECTED_NOISES`` noises), the network's own estimate of E[a | o]. pi0 executes samples; which
+of the two a policy here executes is a setting to choose on validation seeds (docs/deviations.md).
 """
 from __future__ import annotations
 
@@ -18,12 +23,17 @@ from ..utils import BadInput
 from .runs import load_run, model_from_run, tokens_for
 
 SAMPLE_STEPS = 10  # Euler steps of the flow per decision (pi0: 10)
+ACTS = ("sample", "expected")  # what a decision executes: a sampled chunk (pi0) or the model's expected chunk
+EXPECTED_NOISES = 4  # act="expected": noises the clean estimate is averaged over
 
 
 class ActionPolicy:
     """``reset(world, seed)`` then ``act(obs) -> (c, 7)`` actions (the evaluator's Policy interface)."""
 
-    def __init__(self, path, weights: str = "best", steps: int = SAMPLE_STEPS, device="cpu"):
+    def __init__(self, path, weights: str = "best", steps: int = SAMPLE_STEPS, device="cpu", act: str = "sample"):
+        if act not in ACTS:
+            raise BadInput(f"act must be one of {ACTS}, got {act!r}")
+        self.act_mode = act
         ckpt = load_run(path)
         if ckpt["stage"] != 2 or "actions" not in ckpt["io"]:
             raise BadInput(f"checkpoint {path} is a stage-{ckpt['stage']} model trained for {'/'.join(ckpt['io'])}, "
@@ -50,22 +60,29 @@ class ActionPolicy:
         tokens, valid = self._tokens(obs["instruction"])
         state = self.stats.q.normalize(torch.as_tensor(np.asarray(obs["q"], np.float32))[None])  # (1, 7)
         c = self.model.cfg.predictor.chunk
-        noise = torch.randn(1, c, self.model.cfg.predictor.action_dim, generator=self.gen)
-        x = self.model.sample(image, tokens.to(self.device), valid.to(self.device), state.to(self.device),
-                              io="actions", steps=self.steps, noise=noise.to(self.device))   # (1, c, 7)
+        args = (image, tokens.to(self.device), valid.to(self.device), state.to(self.device))
+        if self.act_mode == "expected":
+            noise = torch.randn(EXPECTED_NOISES, c, self.model.cfg.predictor.action_dim, generator=self.gen)
+            rep = [a.expand(EXPECTED_NOISES, *a.shape[1:]) for a in args]
+            x = self.model.expected(*rep, noise.to(self.device), "actions").mean(0, keepdim=True)  # (1, c, 7)
+        else:
+            noise = torch.randn(1, c, self.model.cfg.predictor.action_dim, generator=self.gen)
+            x = self.model.sample(*args, io="actions", steps=self.steps, noise=noise.to(self.device))  # (1, c, 7)
         return self.stats.decode_actions(x[0].cpu().double()).numpy()                     # (c, 7)
 
 
-def load_policy(path, weights: str = "best", steps: int = SAMPLE_STEPS, device="cpu"):
+def load_policy(path, weights: str = "best", steps: int = SAMPLE_STEPS, device="cpu", act: str = "sample"):
     """The policy of a stage-2 checkpoint (or of a privileged one, ``train/privileged.py``);
-    a stage-1 (points) or stage-0 checkpoint is refused."""
+    a stage-1 (points) or stage-0 checkpoint is refused. ``act``: "sample" or "expected" (module docstring)."""
     if weights not in ("best", "final"):
         raise BadInput(f"weights must be 'best' or 'final', got {weights!r}")
+    if act not in ACTS:
+        raise BadInput(f"act must be one of {ACTS}, got {act!r}")
     if _is_privileged(path):
         from .privileged import PrivilegedPolicy
 
         return PrivilegedPolicy(path, steps)
-    return ActionPolicy(path, weights, steps, device)
+    return ActionPolicy(path, weights, steps, device, act)
 
 
 def _is_privileged(path) -> bool:
