@@ -10,8 +10,15 @@ import pytest
 from minimotovla.datasets.episode import write_manifest
 from minimotovla.datasets.pointcloud import DynamicPointCloud, save_pointcloud
 from minimotovla.datasets.split import episode_split, split_key
-from minimotovla.datasets.stage1 import (Stage1Config, Stage1Sampler, load_stage1, make_batch, point_state, sample_arrays,
-                                         stage1_stats)
+from minimotovla.datasets.stage1 import (
+    Stage1Config,
+    Stage1Sampler,
+    load_stage1,
+    make_batch,
+    point_state,
+    sample_arrays,
+    stage1_stats,
+)
 from minimotovla.datasets.stage2 import GRIPPER, load_stage2, stage2_stats
 from minimotovla.datasets.stage2 import make_batch as make_batch2
 from minimotovla.lifting.cli import lift_dataset

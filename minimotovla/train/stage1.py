@@ -25,8 +25,7 @@ import torch
 
 from .. import flow
 from ..datasets.split import FrameCache, preload
-from ..datasets.stage1 import (Stage1Config, Stage1Sampler, Stage1Stats, load_stage1, make_batch, point_state,
-                               stage1_stats)
+from ..datasets.stage1 import Stage1Config, Stage1Sampler, Stage1Stats, load_stage1, make_batch, point_state, stage1_stats
 from ..model import MotoVLA
 from ..presets import check_preset, current_preset, pick
 from ..utils import BadInput, get_device, set_seed
