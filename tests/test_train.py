@@ -230,3 +230,33 @@ def test_training_refuses_an_all_filtered_dataset_with_the_counts(home, monkeypa
     monkeypatch.setattr(s1, "Stage1Config", functools.partial(Stage1Config, min_valid=1.01))
     with pytest.raises(BadInput, match=r"has no training samples: \d+ lifted episodes, 0 samples"):
         s1.train_stage1("tiny", "motovla-r", seed=3, root=home, progress=False)
+
+
+def test_offline_checks_report_expected_samples_baselines_and_the_sampler_path(home):
+    """Stage-1 checks on tiny validation videos: every number finite; the constant-velocity baseline equals
+    (k + 1) times the last change computed from the cloud arrays; on the sampler's path and on the true
+    x_tau the first estimate is the same (both start from the same noise); stage 2 adds the expected chunk."""
+    from minimotovla.datasets.stage1 import blocks
+    from minimotovla.train.offline import offline_checks, velocity_baseline
+
+    out1 = s1.train_stage1("tiny", "motovla-r", seed=4, steps=2, root=home, progress=False)
+    r = offline_checks(out1["path"], 8, root=home)
+    assert r["stage"] == 1 and r["datasets"], r
+    for name, d in r["datasets"].items():
+        for k in ("model_expected_mm", "model_mm", "model_mean_of_4_mm", "constant_position_mm",
+                  "constant_velocity_mm", "swapped_instruction_expected_mm"):
+            assert np.isfinite(d[k]) and d[k] >= 0, (name, k, d[k])
+        sp = d["sampler_path"]
+        assert len(sp["on_path"]) == len(sp["on_true_x_tau"]) == 10 and sp["on_path"][0] == sp["on_true_x_tau"][0]
+        assert d["beats_both_baselines"] == (d["model_expected_mm"] < min(d["constant_position_mm"],
+                                                                          d["constant_velocity_mm"]))
+    ds = out1["data"][0]
+    e, f, b = next(row for row in ds.index if row[1] > 0)
+    pc = ds.clouds[e]
+    _, n = blocks(pc)                                                                      # points per query block
+    p, v = pc.points[:, b * n:(b + 1) * n], pc.valid[:, b * n:(b + 1) * n]
+    last = (p[f] - p[f - 1]) * (v[f] & v[f - 1])[:, None]                                   # (n, 3) by hand
+    np.testing.assert_allclose(velocity_baseline(ds, e, f, b), np.arange(1, 5)[:, None, None] * last[None], atol=1e-6)
+    out2 = s2.train_stage2("tiny", "pi0", seed=4, steps=1, root=home, progress=False)
+    r2 = offline_checks(out2["path"], 8, root=home)
+    assert np.isfinite(r2["model_expected"]["mean_position_mm"]) and 0 <= r2["model_expected"]["gripper_accuracy"] <= 1

@@ -15,7 +15,9 @@
   (the clean estimate at tau = 0, ``flow.clean_estimate``, averaged over 4 noises): the point
   prediction set beside the two point baselines, and the one ``beats_both_baselines`` and
   ``language_used`` judge. The mean of 4 sampled chunks, one sample, and the error of the
-  chunk's centroid (the mean change of the valid points: where the hand goes) are reported too.
+  chunk's centroid (the mean change of the valid points: where the hand goes) are reported too,
+  and ``sampler_path``: the clean estimate at every Euler step on the sampler's own path and on the
+  true noisy chunk (:func:`sampler_path`), which shows where sampling drifts.
 - **Language is used**: the same samples with a *swapped* instruction (another task's, fixed
   order): a model that reads the instruction is closer to the truth with the right one.
 
@@ -30,6 +32,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from .. import flow
 from ..datasets.stage1 import Stage1Stats, point_state, sample_arrays
 from ..sim.tasks import TASKS
 from ..utils import atomic_write_text, check_int, check_writable_file
@@ -65,6 +68,34 @@ def sample_chunks(model, tok, images, instructions, state, io: str, seed: int = 
 
 def _val_rows(n_val: int, n: int) -> np.ndarray:
     return np.sort(np.random.default_rng(0).permutation(n_val)[:n])
+
+
+@torch.no_grad()
+def sampler_path(model, tok, b: dict, state, x_true, io: str, denorm, dist, steps: int = 10, batch: int = 32) -> dict:
+    """Where sampling goes wrong, if it does: at each Euler step tau_k the model's clean estimate
+    (``flow.clean_estimate``) on its own path, and on the *true* noisy chunk noisy_sample(x, eps, tau_k)
+    with the same eps, each as ``dist`` to the truth. A good denoiser improves on true inputs as tau grows;
+    a sampler that keeps too much noise drifts on its own path."""
+    on_path, on_truth = [], []
+    for i in range(0, len(state), batch):
+        sl = slice(i, i + batch)
+        tokens, valid = tokens_for(tok, b["instruction"][sl])
+        h = model.encode_prefix(b["image"][sl], tokens, valid)
+        eps = torch.randn(x_true[sl].shape, generator=torch.Generator().manual_seed(i))
+        x, est_path, est_true = eps, [], []
+        for k in range(steps):
+            tau = torch.full((len(eps),), k / steps)
+            v = model.velocity(h, state[sl], x, tau, io)
+            est_path.append(flow.clean_estimate(v, x, tau))
+            xt = flow.noisy_sample(x_true[sl], eps, tau)
+            est_true.append(flow.clean_estimate(model.velocity(h, state[sl], xt, tau, io), xt, tau))
+            x = x + v / steps
+        on_path.append(torch.stack(est_path, 1))                                     # (B, steps, c, ...)
+        on_truth.append(torch.stack(est_true, 1))
+    P, T = torch.cat(on_path), torch.cat(on_truth)                                   # (N, steps, c, ...)
+    return {"tau": [k / steps for k in range(steps)],
+            "on_path": [dist(denorm(P[:, k])) for k in range(steps)],
+            "on_true_x_tau": [dist(denorm(T[:, k])) for k in range(steps)]}
 
 
 def velocity_baseline(ds, e: int, f: int, b: int) -> np.ndarray:
@@ -122,6 +153,10 @@ def stage1_checks(ckpt: dict, path, n: int = 256, root=None) -> dict:
                           for k in range(MEAN_OF)], 0)                               # (N, c, n, D)
             res[f"{key}_expected_{unit}"] = _dist(ex, target, mask, scale)
             res[f"{key}_expected_centroid_{unit}"] = _centroid_dist(ex, target, mask, scale)
+        x_true = stats.changes.normalize(b["target"]) * b["mask"][..., None]            # (N, c, n, D)
+        res["sampler_path"] = sampler_path(model, tok, b, state, x_true, var.io,
+                                           lambda x: stats.changes.denormalize(x).numpy(),
+                                           lambda p: round(_dist(p, target, mask, scale), 2))
         vel = np.stack([velocity_baseline(ds, e, f, bl) for e, f, bl in rows])
         for key, pred in (("constant_position", np.zeros_like(target)), ("constant_velocity", vel)):
             res[f"{key}_{unit}"] = _dist(pred, target, mask, scale)
