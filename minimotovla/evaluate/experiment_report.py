@@ -133,9 +133,11 @@ def bar_chart(rows: list, path: Path) -> None:
     for k, (key, colour) in enumerate((("in-domain avg", "C0"), ("out-of-domain avg", "C1"))):
         m = [100 * r[key][0] for r in rows]
         e = [100 * r[key][1] for r in rows]
-        ax.bar(x + (k - 0.5) * 0.38, m, 0.38, yerr=e, capsize=3, color=colour, label=key.replace("avg", "mean"))
+        bars = ax.bar(x + (k - 0.5) * 0.38, m, 0.38, yerr=e, capsize=3, color=colour, label=key.replace("avg", "mean"))
+        ax.bar_label(bars, labels=[f"{v:.0f}" for v in m], fontsize=7, padding=2)   # a 0 % bar is visible as "0"
     ax.set_xticks(x, [r["row"] for r in rows], rotation=30, ha="right", fontsize=8)
-    ax.set(ylabel="success (%)", ylim=(0, 100), title="closed-loop success (mean ± s.e. over training seeds)")
+    ax.set(ylabel="success (%)", ylim=(0, 110),
+           title="closed-loop success, % (trained rows: mean ± s.e. over seeds)")
     ax.legend(fontsize=8)
     _save(fig, path)
 
