@@ -260,3 +260,18 @@ def test_offline_checks_report_expected_samples_baselines_and_the_sampler_path(h
     out2 = s2.train_stage2("tiny", "pi0", seed=4, steps=1, root=home, progress=False)
     r2 = offline_checks(out2["path"], 8, root=home)
     assert np.isfinite(r2["model_expected"]["mean_position_mm"]) and 0 <= r2["model_expected"]["gripper_accuracy"] <= 1
+
+
+def test_fill_untracked_sets_each_lost_point_step_to_the_mean_of_the_tracked_ones():
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(2, 3, 5, 3, generator=g)                                    # (B, c, n, D)
+    mask = torch.rand(2, 3, 5, generator=g) > 0.4
+    mask[1, 2] = False                                                          # a step with nothing tracked
+    out = s1.fill_untracked(x, mask)
+    for bi in range(2):
+        for k in range(3):
+            m = mask[bi, k]
+            want = x[bi, k][m].mean(0) if m.any() else torch.zeros(3)
+            torch.testing.assert_close(out[bi, k][m], x[bi, k][m])              # tracked entries untouched
+            for i in torch.nonzero(~m).flatten():
+                torch.testing.assert_close(out[bi, k, i], want)

@@ -121,7 +121,7 @@ def _dist(pred, target, mask, scale: float) -> float:
 
 
 def stage1_checks(ckpt: dict, path, n: int = 256, root=None) -> dict:
-    from .stage1 import load_video_data
+    from .stage1 import fill_untracked, load_video_data
     from .variants import get_variant
 
     model, tok = model_from_run(ckpt, path)
@@ -153,7 +153,7 @@ def stage1_checks(ckpt: dict, path, n: int = 256, root=None) -> dict:
                           for k in range(MEAN_OF)], 0)                               # (N, c, n, D)
             res[f"{key}_expected_{unit}"] = _dist(ex, target, mask, scale)
             res[f"{key}_expected_centroid_{unit}"] = _centroid_dist(ex, target, mask, scale)
-        x_true = stats.changes.normalize(b["target"]) * b["mask"][..., None]            # (N, c, n, D)
+        x_true = fill_untracked(stats.changes.normalize(b["target"]), b["mask"])      # (N, c, n, D), as in training
         res["sampler_path"] = sampler_path(model, tok, b, state, x_true, var.io,
                                            lambda x: stats.changes.denormalize(x).numpy(),
                                            lambda p: round(_dist(p, target, mask, scale), 2))

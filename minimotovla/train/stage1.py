@@ -112,9 +112,19 @@ def _assemble(datasets, rows, ids, tok, stats: Stage1Stats, seed, step, aug, dev
     b["image"] = augment(b["image"], rngs, aug)
     b["tokens"], b["valid"] = tokens_for(tok, b["instruction"])
     b["state"] = point_state(stats, b)                                              # (B, n, 2 D); lost points at 0
-    b["x"] = stats.changes.normalize(b["target"]) * b["mask"][..., None]             # (B, c, n, D)
+    b["x"] = fill_untracked(stats.changes.normalize(b["target"]), b["mask"])          # (B, c, n, D)
     b["eps"], b["tau"] = sample_noise(ids, b["x"].shape[1:], seed, step)
     return {k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in b.items()}
+
+
+def fill_untracked(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """x (B, c, n, D) with every untracked point-step (mask False) set to the mean of the tracked points of
+    the same sample and step (0 where none is tracked). The loss never counts them; they only keep the
+    noisy chunk x_tau the network sees in training like the one it sees when sampling, where every point
+    carries motion (docs/deviations.md, "Untracked points are filled")."""
+    m = mask[..., None].to(x.dtype)                                                # (B, c, n, 1)
+    mean = (x * m).sum(2, keepdim=True) / m.sum(2, keepdim=True).clamp(min=1)      # (B, c, 1, D)
+    return x * m + mean * (1 - m)
 
 
 def masked_points_loss(model: MotoVLA, b: dict, io: str = "points") -> torch.Tensor:
