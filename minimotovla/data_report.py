@@ -91,7 +91,7 @@ def data_report(preset: str, lift_cfg: LiftConfig, s1: Stage1Config, s2: Stage2C
 
 # ------------------------------------------------------------------ CLI
 def add_arguments(parser) -> None:
-    parser.add_argument("--preset", default=None, help="tiny | smoke | classroom (default: the current preset)")
+    parser.add_argument("--preset", default=None, help="tiny | smoke | classroom | long (default: the current preset)")
     parser.add_argument("--n-queries", type=int, default=None,
                         help=f"query frames per lifted episode, 1..{MAX_QUERIES} (default: the preset's, "
                              "lifting/config.py: PRESET_QUERIES)")

@@ -8,6 +8,11 @@ is sized by a *preset*:
                   ``MINIMOTOVLA_SMOKE=1`` (``make test`` sets it). Every
                   notebook runs in well under a minute.
 - ``classroom`` : the default; the real (small) result a student should see.
+- ``long``      : the classroom data, model, stage 0 and stage 1, with a longer
+                  stage 2 (``train/stage2.py: STAGE2``); where a table has no
+                  ``long`` row it uses the classroom one (:data:`BASE`), and the
+                  datasets, lifted clouds and stage-0 backbone are the classroom
+                  ones on disk. Its runs live in ``checkpoints/long/``.
 
 Modules keep their own preset tables (e.g. a dict ``{"tiny": ..., "smoke":
 ..., "classroom": ...}``) and ask :func:`current_preset` which one to use.
@@ -18,7 +23,8 @@ import os
 
 SMOKE_ENV = "MINIMOTOVLA_SMOKE"  # set to 1 to select the smoke preset everywhere
 PRESET_ENV = "MINIMOTOVLA_PRESET"  # optional explicit preset name (overrides the smoke switch)
-PRESETS = ("tiny", "smoke", "classroom")
+PRESETS = ("tiny", "smoke", "classroom", "long")
+BASE = {"long": "classroom"}  # a preset that shares another's data: tables without a row of their own use that one's
 
 
 def is_smoke() -> bool:
@@ -41,9 +47,18 @@ def check_preset(name: str) -> str:
     return name
 
 
+def data_preset(name: str | None = None) -> str:
+    """The preset whose datasets, lifted clouds and stage-0 backbone ``name`` uses (``long`` -> ``classroom``)."""
+    name = check_preset(name or current_preset())
+    return BASE.get(name, name)
+
+
 def pick(table: dict, preset: str | None = None):
-    """Look up ``table[preset]`` (default: the current preset) with a clear error."""
+    """Look up ``table[preset]`` (default: the current preset; a preset without a row of its own
+    falls back to its :data:`BASE`) with a clear error."""
     preset = check_preset(preset or current_preset())
+    if preset not in table and BASE.get(preset) in table:
+        return table[BASE[preset]]
     if preset not in table:
         raise ValueError(f"preset {preset!r} not defined here; available: {', '.join(table)}")
     return table[preset]

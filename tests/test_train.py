@@ -107,11 +107,27 @@ def test_stage2_keeps_stage1_transformer_bit_exactly_and_resets_io(home, name):
 
 
 def test_stage1_frozen_vision_is_unchanged_after_steps(home):
-    out = s1.train_stage1("tiny", "motovla-r", root=home, progress=False)
+    out = s1.train_stage1("tiny", "motovla-r", root=home, progress=False, freeze_vlm=False)   # the paper's choice
     s0 = torch.load(home / "checkpoints" / "tiny" / "stage0.pt", weights_only=True)["model"]
     after = out["model"].vlm.state_dict()
     assert all(torch.equal(after[k], s0[k]) for k in s0 if k.startswith("vision."))
     assert not all(torch.equal(after[k], s0[k]) for k in s0 if k.startswith("blocks."))  # the decoder trains
+
+
+def test_stage1_with_a_frozen_vlm_keeps_all_of_stage0_and_trains_the_predictor(home, tmp_path):
+    other = _fresh_home(home, tmp_path / "home")
+    out = s1.train_stage1("tiny", "motovla-r", root=other, progress=False, freeze_vlm=True)
+    s0 = torch.load(home / "checkpoints" / "tiny" / "stage0.pt", weights_only=True)["model"]
+    after = out["model"].vlm.state_dict()
+    assert all(torch.equal(after[k], s0[k]) for k in s0)                     # every VLM weight, bit for bit
+    from minimotovla.train.runs import load_run
+    from minimotovla.utils import set_seed
+
+    set_seed(0)                                                              # the initialisation train_stage1 drew
+    untrained = s1.build_stage1_model(VARIANTS["motovla-r"], None, "tiny", other)[0].predictor.state_dict()
+    moved = out["model"].predictor.state_dict()
+    assert any(not torch.equal(moved[k], untrained[k]) for k in untrained if k.startswith("blocks."))
+    assert out["settings"].freeze_vlm and load_run(out["path"])["settings"]["freeze_vlm"] is True
 
 
 def test_resume_gives_the_weights_of_a_run_that_never_stopped(home, tmp_path):
@@ -120,6 +136,22 @@ def test_resume_gives_the_weights_of_a_run_that_never_stopped(home, tmp_path):
     s2.train_stage2("tiny", "pi0", root=other, steps=2, seed=0, progress=False)
     resumed = s2.train_stage2("tiny", "pi0", root=other, steps=4, resume=True, progress=False)["model"].state_dict()
     assert all(torch.equal(straight[k], resumed[k]) for k in straight)
+
+
+def test_cosine_decay_runs_from_the_peak_to_a_tenth_and_the_history_records_it(home, tmp_path):
+    import math
+
+    from minimotovla.train.loop import lr_at
+
+    assert lr_at(9, 1e-3, 10, 110, "cosine") == pytest.approx(1e-3)               # end of warm-up: the peak
+    assert lr_at(60, 1e-3, 10, 111, "cosine") == pytest.approx(1e-3 * 0.55)       # half way: the mean of both
+    assert lr_at(110, 1e-3, 10, 111, "cosine") == pytest.approx(1e-4)             # the last step: 10 %
+    assert lr_at(35, 1e-3, 10, 111, "cosine") == pytest.approx(1e-3 * (0.1 + 0.45 * (1 + math.cos(math.pi / 4))))
+    assert lr_at(500, 1e-3, 10, 111) == 1e-3                                       # constant: the paper's
+    other = _fresh_home(home, tmp_path / "home")
+    h = s2.train_stage2("tiny", "pi0", root=other, steps=6, decay="cosine", progress=False)["state"].history
+    assert h["lr"] == pytest.approx([lr_at(k, 1e-3, 2, 6, "cosine") for k in range(6)])
+    assert h["lr"][-1] == pytest.approx(1e-4)
 
 
 def test_resume_refuses_other_settings_and_bad_checkpoints(home, tmp_path):
@@ -142,7 +174,9 @@ def test_cli_errors_are_one_line(home, tmp_path):
                          (["--stage", "1", "--weights", "1,x"], "--weights"),
                          (["--stage", "1", "--weights", "1"], "--weights needs 2"),
                          (["--stage", "2", "--variant", "grid", "--seed", "7"], "starts from stage 1"),
-                         (["--stage", "2", "--labeled-fraction", "0"], "--labeled-fraction")]:
+                         (["--stage", "2", "--labeled-fraction", "0"], "--labeled-fraction"),
+                         (["--stage", "0", "--decay", "cosine"], "--decay applies to stages 1 and 2"),
+                         (["--stage", "2", "--variant", "pi0", "--freeze-vlm"], "--freeze-vlm applies to stage 1 only")]:
         r = subprocess.run([sys.executable, "-m", "minimotovla", "train", "--preset", "tiny", *args],
                            capture_output=True, text=True, env=env, timeout=120)
         assert r.returncode == 2 and needle in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr

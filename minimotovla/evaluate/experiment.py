@@ -66,11 +66,11 @@ def ensure_stage(stage: int, preset: str, variant: str, seed: int, root=None, pr
                  steps: int | None = None) -> Path:
     """Train (or resume, or skip) one stage of one run to ``steps`` (None: the preset's); the checkpoint path."""
     from ..train.runs import run_dir
-    from ..train.stage1 import train_stage1
+    from ..train.stage1 import stage1_path, train_stage1
     from ..train.stage2 import train_stage2
 
-    tag = "" if stage == 1 or fraction >= 1 else f"_labeled{fraction:g}"
-    path = run_dir(preset, variant, seed, root) / f"stage{stage}{tag}.pt"
+    tag = "" if fraction >= 1 else f"_labeled{fraction:g}"
+    path = stage1_path(preset, variant, seed, root) if stage == 1 else run_dir(preset, variant, seed, root) / f"stage2{tag}.pt"
     done = _complete(path, steps)
     if done:
         return path
@@ -182,11 +182,12 @@ def _log_runtime(out: Path, seconds: float, cfg, preset) -> None:
 
 # ----------------------------------------------------------------------------- command line
 def add_arguments(parser) -> None:
-    parser.add_argument("--preset", default=None, help="tiny / smoke / classroom (default: the current preset)")
+    parser.add_argument("--preset", default=None, help="tiny / smoke / classroom / long (default: the current preset)")
     parser.add_argument("--variants", default=None, help="comma-separated variants (default: the preset's; all eight)")
     parser.add_argument("--seeds", default=None, help="comma-separated training seeds (default: 0,1,2)")
     parser.add_argument("--episodes", type=int, default=None, help="evaluation episodes per task (default: 24)")
-    parser.add_argument("--fractions", default=None, help="labeled fractions of the data-efficiency runs, e.g. 0.25,0.5")
+    parser.add_argument("--fractions", default=None,
+                        help="labeled fractions of the data-efficiency runs, e.g. 0.25,0.5 (none: skip them)")
     parser.add_argument("--workers", type=int, default=None, help="rollout worker processes (default: 2)")
     parser.add_argument("--steps1", type=int, default=None, help="stage-1 steps (default: the preset's; more resumes)")
     parser.add_argument("--steps2", type=int, default=None, help="stage-2 steps (default: the preset's; more resumes)")
@@ -213,7 +214,9 @@ def main(args) -> int:
         over["variants"] = tuple(get_variant(v).name for v in _csv(args.variants, str, "variants"))
     if args.seeds:
         over["seeds"] = tuple(check_int("--seeds", s, 0, 2**31) for s in _csv(args.seeds, int, "seeds"))
-    if args.fractions:
+    if args.fractions and args.fractions.strip().lower() == "none":
+        over["fractions"] = ()
+    elif args.fractions:
         over["fractions"] = _csv(args.fractions, float, "fractions")
         if not all(0 < f < 1 for f in over["fractions"]):
             raise BadInput(f"--fractions must lie in (0, 1), got {args.fractions!r}")

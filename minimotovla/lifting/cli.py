@@ -27,7 +27,7 @@ import numpy as np
 
 from ..datasets.episode import EpisodeError, load_episode, read_manifest, write_manifest
 from ..datasets.pointcloud import PointCloudError, load_pointcloud, save_pointcloud
-from ..presets import check_preset, current_preset
+from ..presets import check_preset, current_preset, data_preset
 from ..utils import (
     BadInput,
     atomic_write_text,
@@ -178,8 +178,8 @@ def _report(src_dir, cfg, clouds, dropped, total, frames, seconds) -> dict:
 
 
 def lifted_dir(preset: str, dataset: str, cfg: LiftConfig, root=None) -> Path:
-    """``<root>/lifted/<preset>/<dataset>/<variant>`` (root: outputs_root())."""
-    return Path(root or outputs_root()) / "lifted" / preset / dataset / cfg.variant()
+    """``<root>/lifted/<preset>/<dataset>/<variant>`` (root: outputs_root(); ``long`` uses the classroom clouds)."""
+    return Path(root or outputs_root()) / "lifted" / data_preset(preset) / dataset / cfg.variant()
 
 
 def ensure_lifted(preset: str | None = None, dataset: str = "human", cfg: LiftConfig | None = None,
@@ -220,7 +220,7 @@ def add_arguments(parser) -> None:
 
 def _config(args) -> LiftConfig:
     """The settings; --n-queries defaults to the preset's (``PRESET_QUERIES``; 1 for --src)."""
-    n_queries = args.n_queries or (1 if args.src else PRESET_QUERIES.get(args.preset or current_preset(), 1))
+    n_queries = args.n_queries or (1 if args.src else PRESET_QUERIES.get(data_preset(args.preset), 1))
     return LiftConfig(n_points=args.n_points, sampling=args.sampling, mask_source=args.mask_source,
                       depth_source=args.depth_source, align=args.align, fb_threshold=args.fb_threshold,
                       n_queries=n_queries, seed=args.seed).validate()

@@ -19,7 +19,9 @@ PRESET_QUERIES = {"tiny": 1, "smoke": 1, "classroom": 4}
 
 def preset_config(preset: str, **fields) -> LiftConfig:
     """The LiftConfig a preset lifts with by default (``PRESET_QUERIES``), other fields as given."""
-    return LiftConfig(**{"n_queries": PRESET_QUERIES.get(preset, 1), **fields}).validate()
+    from ..presets import BASE
+
+    return LiftConfig(**{"n_queries": PRESET_QUERIES.get(BASE.get(preset, preset), 1), **fields}).validate()
 
 
 class LiftingError(ValueError):

@@ -44,7 +44,7 @@ from pathlib import Path
 import numpy as np
 
 from ..datasets.episode import MANIFEST, save_episode
-from ..presets import check_preset, current_preset, pick
+from ..presets import check_preset, current_preset, data_preset, pick
 from ..utils import BadInput, atomic_write_text, check_int, check_writable_dir, outputs_root, read_json, safe_child
 from .tasks import DATASETS, TASKS, get_task, tasks_for
 
@@ -78,8 +78,8 @@ PRESETS = {
 
 
 def dataset_dir(preset: str | None = None, root: str | Path | None = None) -> Path:
-    """``root/datasets/<preset>`` (root defaults to ``outputs_root()``)."""
-    return Path(root or outputs_root()) / "datasets" / check_preset(preset or current_preset())
+    """``root/datasets/<preset>`` (root defaults to ``outputs_root()``; ``long`` uses the classroom data)."""
+    return Path(root or outputs_root()) / "datasets" / data_preset(preset)
 
 
 WORLD_SOURCES = ("arm.py", "scene.py", "textures.py", "tasks.py", "world.py", "render.py", "ik.py",
@@ -270,7 +270,7 @@ def ensure_datasets(preset: str | None = None, root: str | Path | None = None,
 
 # ------------------------------------------------------------------ CLI
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--preset", default=None, help="tiny | smoke | classroom (default: current preset)")
+    parser.add_argument("--preset", default=None, help="tiny | smoke | classroom | long (default: current preset)")
     parser.add_argument("--out", default=None, help="outputs root (default: outputs_root()); data goes to OUT/datasets/PRESET")
     parser.add_argument("--datasets", default=",".join(DATASETS), help="comma-separated subset of labeled,unlabeled,human")
     parser.add_argument("--force", action="store_true", help="regenerate even if episodes exist")

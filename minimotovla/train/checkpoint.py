@@ -17,7 +17,7 @@ import torch
 
 from ..model import VLM, ModelConfig, MotoVLA
 from ..model.tokenizer import Tokenizer
-from ..presets import current_preset
+from ..presets import current_preset, data_preset
 from ..utils import BadInput, atomic_path, git_revision, outputs_root, repo_root
 from .stage0_data import stage0_config
 
@@ -25,13 +25,14 @@ CHECKPOINT_KEYS = ("stage", "model", "config", "tokenizer", "git_revision")
 
 
 def checkpoint_path(preset: str, stage: int, root=None) -> Path:
-    return Path(root or outputs_root()) / "checkpoints" / preset / f"stage{stage}.pt"
+    """``<root>/checkpoints/<preset>/stage<stage>.pt`` (stage 0; ``long`` shares the classroom's)."""
+    return Path(root or outputs_root()) / "checkpoints" / data_preset(preset) / f"stage{stage}.pt"
 
 
 def shipped_stage0_path(preset: str) -> Path | None:
     """``data/stage0_<preset>.pt`` of the checkout (a stage-0 backbone shipped with the repository), if any."""
     root = repo_root()
-    return None if root is None else root / "data" / f"stage0_{preset}.pt"
+    return None if root is None else root / "data" / f"stage0_{data_preset(preset)}.pt"
 
 
 def find_stage0(preset: str, root=None) -> Path | None:

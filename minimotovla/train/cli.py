@@ -19,6 +19,7 @@ import numpy as np
 
 from ..presets import check_preset, current_preset
 from ..utils import BadInput, check_float, check_int, check_writable_dir, get_device, outputs_root
+from .loop import DECAYS
 from .variants import variant_help
 
 MAX_STEPS = 1_000_000  # optimiser steps (the classroom preset uses a few thousand)
@@ -54,9 +55,9 @@ def _main_stage12(args) -> int:
     from .stage2 import train_stage2
 
     kw = dict(preset=args.preset, variant=args.variant, seed=args.seed, steps=args.steps, batch=args.batch,
-              lr=args.lr, device=args.device, resume=args.resume, progress=not args.no_progress)
+              lr=args.lr, device=args.device, resume=args.resume, progress=not args.no_progress, decay=args.decay)
     if args.stage == 1:
-        out = train_stage1(**kw, weights=args.weights)
+        out = train_stage1(**kw, weights=args.weights, freeze_vlm=args.freeze_vlm)
     else:
         out = train_stage2(**kw, freeze_vision=args.freeze_vision, labeled_fraction=args.labeled_fraction,
                            weights=args.weights)
@@ -77,7 +78,7 @@ STAGES = {0: _main_stage0, 1: _main_stage12, 2: _main_stage12}
 def add_arguments(parser) -> None:
     parser.add_argument("--stage", type=int, required=True, choices=[0, 1, 2],
                         help="0: VLM pretraining; 1: dynamics from videos; 2: actions from labeled demos")
-    parser.add_argument("--preset", default=None, help="tiny / smoke / classroom (default: the current preset)")
+    parser.add_argument("--preset", default=None, help="tiny / smoke / classroom / long (default: the current preset)")
     parser.add_argument("--steps", type=int, default=None, help="optimiser steps (default: the preset's)")
     parser.add_argument("--batch", type=int, default=None, help="images per batch (default: the preset's)")
     parser.add_argument("--lr", type=float, default=None, help="peak learning rate (default: the preset's)")
@@ -92,6 +93,8 @@ def add_arguments(parser) -> None:
                         help="stage 0: soft location targets, std in bins (0 = one-hot; default: the preset's)")
     parser.add_argument("--schedule", default=None, choices=["cosine", "wsd"],
                         help="stage 0: learning rate after warm-up (default: the preset's)")
+    parser.add_argument("--decay", default=None, choices=list(DECAYS),
+                        help="stages 1, 2: learning rate after warm-up, constant (the paper's; default) or cosine to 10 %%")
     parser.add_argument("--eval-split", default="heldout", choices=["heldout", "val"],
                         help="stage 0: scenes of the report printed after training (val: choosing settings)")
     parser.add_argument("--variant", default="motovla-rh", help="stages 1, 2: " + variant_help())
@@ -101,6 +104,8 @@ def add_arguments(parser) -> None:
                              "stage 2: start from the stage-1 run of those weights")
     parser.add_argument("--freeze-vision", action=argparse.BooleanOptionalAction, default=None,
                         help="stage 2: keep the vision encoder fixed (default: the preset's; the paper trains it)")
+    parser.add_argument("--freeze-vlm", action=argparse.BooleanOptionalAction, default=None,
+                        help="stage 1: keep the whole VLM at stage 0, train only the Predictor (default: the preset's)")
     parser.add_argument("--labeled-fraction", type=float, default=1.0,
                         help="stage 2: share of each task's labeled training episodes (data-efficiency runs)")
     parser.add_argument("--device", default=None, help="cpu (default), cuda, auto")
@@ -122,6 +127,8 @@ def check_args(args) -> None:
     check_int("--seed", args.seed, 0, 2**32 - 1)
     if args.stage in (1, 2):
         _check_stage12(args)
+    elif args.decay is not None:
+        raise BadInput("--decay applies to stages 1 and 2 (stage 0 has --schedule)")
     for name, value, hi in (("--aux-weight", args.aux_weight, MAX_AUX_WEIGHT), ("--loc-sigma", args.loc_sigma, MAX_LOC_SIGMA)):
         if value is not None and not (math.isfinite(value) and 0 <= value <= hi):
             raise BadInput(f"{name} must be a finite number in [0, {hi:g}], got {value!r}")
@@ -153,7 +160,7 @@ def _check_stage12(args) -> None:
         args.weights = w
     if not (math.isfinite(args.labeled_fraction) and 0 < args.labeled_fraction <= 1):
         raise BadInput(f"--labeled-fraction must be in (0, 1], got {args.labeled_fraction!r}")
-    for flag, stage in (("freeze_vision", 2),):
+    for flag, stage in (("freeze_vision", 2), ("freeze_vlm", 1)):
         if getattr(args, flag) is not None and args.stage != stage:
             raise BadInput(f"--{flag.replace('_', '-')} applies to stage {stage} only")
 

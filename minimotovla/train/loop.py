@@ -3,7 +3,9 @@ resume, DistributedDataParallel and the loss-curve picture.
 
 **Hyperparameters from the paper** (pi0's recipe): AdamW with weight decay 0, linear warm-up
 then a constant learning rate, gradient clipping at 1.0, flow-matching time tau ~ Beta
-(``flow.sample_tau``). Sizes and step counts are scaled to a 2-core CPU (docs/deviations.md).
+(``flow.sample_tau``). ``LoopSettings.decay = "cosine"`` instead decays the rate to 10 % of
+its peak by the last step (the long setting of stage 2, docs/experiments.md). Sizes and step
+counts are scaled to a 2-core CPU (docs/deviations.md).
 
 **Everything random is a function of (seed, step, sample)**: the samples of step s are drawn
 by ``np.random.default_rng([seed, s])``, and the noise eps and time tau of global sample i
@@ -47,14 +49,25 @@ class LoopSettings:
     val_samples: int      # validation samples (fixed, with fixed noise) per validation
     clip: float = 1.0     # gradient-norm clip (paper: 1.0)
     weight_decay: float = 0.0  # AdamW weight decay (paper: 0)
+    decay: str = "constant"    # after warm-up: "constant" (paper) or "cosine" (down to 10 % at the last step)
 
     def to_dict(self) -> dict:
         return asdict(self)
 
 
-def lr_at(step: int, lr: float, warmup: int) -> float:
-    """Linear warm-up over ``warmup`` steps, then constant (the paper's schedule)."""
-    return lr * min(1.0, (step + 1) / max(1, warmup))
+DECAYS = ("constant", "cosine")
+
+
+def lr_at(step: int, lr: float, warmup: int, steps: int = 0, decay: str = "constant") -> float:
+    """Linear warm-up over ``warmup`` steps, then constant (the paper's schedule), or with
+    ``decay="cosine"``: lr * (0.1 + 0.9 * (1 + cos(pi * f)) / 2), f = (step - warmup) / (steps - 1 - warmup),
+    so the last of ``steps`` steps runs at 10 % of ``lr``."""
+    if decay not in DECAYS:
+        raise BadInput(f"decay must be one of {', '.join(DECAYS)}, got {decay!r}")
+    if step < warmup or decay == "constant":
+        return lr * min(1.0, (step + 1) / max(1, warmup))
+    f = min(1.0, (step - warmup) / max(1, steps - 1 - warmup))
+    return float(lr * (0.1 + 0.45 * (1 + np.cos(np.pi * f))))
 
 
 def step_rng(seed: int, step: int) -> np.random.Generator:
@@ -163,7 +176,7 @@ def fit(model, make_batch, loss_fn, val_loss, st: LoopSettings, seed: int, save,
     t0 = time.perf_counter() - state.seconds
     for step in bar:
         for g in opt.param_groups:
-            g["lr"] = lr_at(step, st.lr, st.warmup)
+            g["lr"] = lr_at(step, st.lr, st.warmup, st.steps, st.decay)
         model.train()
         loss = net(make_batch(step, ids))   # mean over this rank's B / N samples; DDP averages the N ranks
         opt.zero_grad(set_to_none=True)

@@ -19,6 +19,7 @@ R + H: plus human video, 1:1), with image augmentation (``train/augment.py``).
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -41,6 +42,8 @@ class Stage1Settings:
     loop: LoopSettings                                          # steps, batch, lr, warm-up, validation
     augment: AugmentConfig = field(default_factory=AugmentConfig)  # image augmentation
     val_fraction: float = 0.1                                   # episodes held out per task for validation
+    freeze_vlm: bool = True                                     # the whole VLM stays at stage 0 and only the Predictor
+                                                                # learns (paper: only vision; docs/deviations.md)
 
 
 STAGE1 = {
@@ -51,10 +54,23 @@ STAGE1 = {
 }
 
 
-def stage1_settings(preset: str, **loop) -> Stage1Settings:
-    """The preset's settings with loop fields (steps, batch, lr) overridden where not None."""
+def stage1_preset(preset: str) -> str:
+    """The preset whose stage-1 runs ``preset`` uses: its own, or (``long``, no row here) its base's."""
+    from ..presets import BASE
+
+    return preset if preset in STAGE1 else BASE.get(preset, preset)
+
+
+def stage1_path(preset: str, variant: str, seed: int, root=None) -> Path:
+    """``<run>/stage1.pt`` of :func:`stage1_preset` (``long`` trains stage 2 only, from the classroom's stage 1)."""
+    return run_dir(stage1_preset(preset), variant, seed, root) / "stage1.pt"
+
+
+def stage1_settings(preset: str, freeze_vlm: bool | None = None, **loop) -> Stage1Settings:
+    """The preset's settings with loop fields (steps, batch, lr) and ``freeze_vlm`` overridden where not None."""
     st = pick(STAGE1, preset)
-    return replace(st, loop=replace(st.loop, **{k: v for k, v in loop.items() if v is not None}))
+    st = replace(st, loop=replace(st.loop, **{k: v for k, v in loop.items() if v is not None}))
+    return st if freeze_vlm is None else replace(st, freeze_vlm=bool(freeze_vlm))
 
 
 def load_video_data(preset: str, variant: Variant, image_size: int, n_points: int, root=None,
@@ -89,9 +105,13 @@ def build_stage1_model(variant: Variant, stage0=None, preset: str | None = None,
     return model, tok
 
 
-def freeze_for_stage1(model: MotoVLA) -> None:
-    """The vision encoder is frozen in stage 1 (the paper); so is the unused segmentation head."""
+def freeze_for_stage1(model: MotoVLA, freeze_vlm: bool = False) -> None:
+    """The vision encoder is frozen in stage 1 (the paper); so is the unused segmentation head.
+    ``freeze_vlm``: the decoder, projector and embeddings too, so the VLM stage 2 starts from is
+    stage 0's, exactly as pi0 (B)'s (``Stage1Settings.freeze_vlm``)."""
     model.vlm.freeze_vision(True)
+    if freeze_vlm:
+        model.vlm.requires_grad_(False)
 
 
 def points_batch(sampler: Stage1Sampler, tok, stats: Stage1Stats, step: int, ids, seed: int, aug: AugmentConfig,
@@ -153,30 +173,33 @@ def fixed_val_batch(sampler_val: Stage1Sampler, n: int, tok, stats, aug, device)
 
 def train_stage1(preset: str | None = None, variant: str = "motovla-rh", seed: int = 0, steps=None, batch=None,
                  lr=None, device=None, resume: bool = False, progress: bool = True, root=None, weights=None,
-                 stage0=None) -> dict:
+                 stage0=None, decay=None, freeze_vlm: bool | None = None) -> dict:
     """Train stage 1 of ``variant``; save ``<run>/stage1.pt`` (+ loss curve). Returns the run summary."""
-    preset = check_preset(preset or current_preset())
+    preset = stage1_preset(check_preset(preset or current_preset()))
     var = get_variant(variant)
     if not var.has_stage1:
         raise BadInput(f"variant {variant!r} has no stage 1 (pi0 (B) trains stage 2 only from the stage-0 VLM)")
     if weights is not None:
         var = replace(var, weights=tuple(float(w) for w in weights))
-    st = stage1_settings(preset, steps=steps, batch=batch, lr=lr)
+    if freeze_vlm is None and var.separate:          # separation: the VLM is what carries stage 1 into stage 2
+        freeze_vlm = False
+    st = stage1_settings(preset, freeze_vlm, steps=steps, batch=batch, lr=lr, decay=decay)
     set_seed(seed)
     device = get_device(device)
     dist = init_dist(device)
     model, tok = build_stage1_model(var, stage0, preset, root)
-    freeze_for_stage1(model)
+    freeze_for_stage1(model, st.freeze_vlm)
     data = load_video_data(preset, var, model.cfg.vlm.vision.image_size, model.cfg.predictor.n_points, root,
                            st.val_fraction, progress)
     stats = stage1_stats(data)
     train_s, val_s = Stage1Sampler(data, var.weights, "train"), val_sampler(data, var.weights)
     model.to(device)
-    path = run_dir(preset, run_name(var), seed, root) / "stage1.pt"
+    path = stage1_path(preset, run_name(var), seed, root)
     val = fixed_val_batch(val_s, st.loop.val_samples, tok, stats, st.augment, device)
     meta = {"stage": 1, "variant": var.name, "display": var.display, "io": [var.io], "seed": seed,
             "stats": stats.to_dict(), "settings": {"preset": preset, "loop": st.loop.to_dict(),
-                                                   "augment": st.augment.to_dict(), "weights": list(var.weights)},
+                                                   "augment": st.augment.to_dict(), "weights": list(var.weights),
+                                                   "freeze_vlm": st.freeze_vlm},
             "data": _data_meta(data)}
     state, opt_state = resume_state(path, resume, model, 1, var.name, meta["settings"])
 

@@ -31,6 +31,7 @@ from .augment import AugmentConfig, augment
 from .checkpoint import load_stage0, stage0_path
 from .loop import LoopSettings, fit, init_dist, sample_noise, step_rng
 from .runs import load_run, manifest_hash, resume_state, run_dir, run_name, save_run, tokens_for
+from .stage1 import stage1_path
 from .variants import Variant, get_variant
 
 
@@ -47,6 +48,8 @@ STAGE2 = {
     "smoke": Stage2Settings(LoopSettings(steps=6, batch=4, lr=1e-3, warmup=2, val_every=3, val_samples=8)),
     "classroom": Stage2Settings(LoopSettings(steps=600, batch=32, lr=1e-3, warmup=100, val_every=100,
                                              val_samples=128)),
+    # the classroom data and stage 1, five times the steps (docs/experiments.md, "The long preset")
+    "long": Stage2Settings(LoopSettings(steps=3000, batch=32, lr=1e-3, warmup=100, val_every=100, val_samples=128)),
 }
 
 
@@ -112,19 +115,19 @@ def action_loss(model: MotoVLA, b: dict) -> torch.Tensor:
 def train_stage2(preset: str | None = None, variant: str = "motovla-rh", seed: int = 0, steps=None, batch=None,
                  lr=None, device=None, resume: bool = False, progress: bool = True, root=None,
                  freeze_vision: bool | None = None, stage0=None, labeled_fraction: float = 1.0,
-                 weights=None) -> dict:
+                 weights=None, decay=None) -> dict:
     """Train stage 2 of ``variant`` (from its stage-1 run; pi0: from stage 0); save ``<run>/stage2.pt``.
     ``labeled_fraction`` < 1 keeps that share of each task's training episodes (data-efficiency runs);
     ``weights``: the stage-1 run of that video mixture (``train --stage 1 --weights``)."""
     preset = check_preset(preset or current_preset())
     var = get_variant(variant)
-    st = stage2_settings(preset, freeze_vision, steps=steps, batch=batch, lr=lr)
+    st = stage2_settings(preset, freeze_vision, steps=steps, batch=batch, lr=lr, decay=decay)
     set_seed(seed)
     device = get_device(device)
     dist = init_dist(device)
     if weights is not None:
         var = replace(var, weights=tuple(float(w) for w in weights))
-    s1_path = run_dir(preset, run_name(var), seed, root) / "stage1.pt"
+    s1_path = stage1_path(preset, run_name(var), seed, root)
     if var.has_stage1 and not s1_path.exists():
         raise BadInput(f"stage 2 of {var.name!r} starts from stage 1: {s1_path} not found "
                        f"(python -m minimotovla train --stage 1 --variant {var.name} --seed {seed})")
