@@ -129,6 +129,8 @@ def check_args(args) -> None:
         _check_stage12(args)
     elif args.decay is not None:
         raise BadInput("--decay applies to stages 1 and 2 (stage 0 has --schedule)")
+    elif args.freeze_vlm is not None or args.freeze_vision is not None:
+        raise BadInput("--freeze-vlm / --freeze-vision apply to stages 1 / 2 only")
     for name, value, hi in (("--aux-weight", args.aux_weight, MAX_AUX_WEIGHT), ("--loc-sigma", args.loc_sigma, MAX_LOC_SIGMA)):
         if value is not None and not (math.isfinite(value) and 0 <= value <= hi):
             raise BadInput(f"{name} must be a finite number in [0, {hi:g}], got {value!r}")
