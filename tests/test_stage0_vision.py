@@ -101,6 +101,23 @@ def test_resnet_stem_keeps_the_grid_and_its_scale():
         VisionEncoder(VisionConfig(image_size=48, patch_size=12, width=32, n_heads=2)).aux_logits(enc(x))
 
 
+def test_sincos_positions_are_linearly_readable_and_used_by_the_classroom_net():
+    from minimotovla.model import model_config
+    from minimotovla.model.vlm import initial_positions, sincos_positions
+    pos = sincos_positions(8, 64).double()                                  # (64, 64)
+    rc = torch.stack(torch.meshgrid(torch.arange(8.0), torch.arange(8.0), indexing="ij"), -1)
+    rc = rc.reshape(64, 2).double()                                         # (row, col) of each token
+    feats = torch.cat([pos, torch.ones(64, 1, dtype=torch.float64)], 1)
+    fit = feats @ (torch.linalg.pinv(feats) @ rc)                           # least-squares read-out
+    assert (fit - rc).abs().max() < 1e-6
+    assert torch.equal(pos[:8, :32], pos[:1, :32].expand(8, -1))            # first half: the row only
+    assert 0.5 < pos.std() < 1                                              # the stem's scale, not 0.02
+    cfg = model_config("classroom").vlm.vision
+    assert cfg.pos_init == "sincos" and initial_positions(cfg).shape == (1, cfg.n_patches, cfg.width)
+    with pytest.raises(ValueError, match="pos_init"):
+        initial_positions(VisionConfig(pos_init="nope"))
+
+
 def test_blind_baseline_is_the_best_constant_list():
     answers = ["plate ; cup", "plate", "plate ; cup ; button"]
     assert ev._best_constant_list(answers) == "plate ; cup"

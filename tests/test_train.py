@@ -154,6 +154,30 @@ def test_cosine_decay_runs_from_the_peak_to_a_tenth_and_the_history_records_it(h
     assert h["lr"][-1] == pytest.approx(1e-4)
 
 
+def test_runs_record_their_backbone_and_one_on_another_backbone_is_trained_again(home, tmp_path, capsys):
+    from minimotovla.evaluate.experiment import ensure_stage
+    from minimotovla.train.checkpoint import backbone_id
+    from minimotovla.train.runs import load_run
+    from minimotovla.train.stage0 import train_stage0
+    from minimotovla.utils import BadInput
+
+    other = _fresh_home(home, tmp_path / "home")
+    backbone = other / "checkpoints" / "tiny" / "stage0.pt"
+    path = ensure_stage(2, "tiny", "pi0", 0, other, progress=False, steps=2)
+    first = backbone_id(backbone)
+    assert load_run(path)["backbone"] == first and len(first["sha256"]) == 16
+    stamp = path.stat().st_mtime_ns
+    assert ensure_stage(2, "tiny", "pi0", 0, other, progress=False, steps=2) == path
+    assert path.stat().st_mtime_ns == stamp                                   # same backbone: reused
+    train_stage0("tiny", root=other, seed=1, progress=False, evaluate=False)  # a new backbone in its place
+    assert backbone_id(backbone) != first
+    with pytest.raises(BadInput, match="stage-0 backbone"):
+        s2.train_stage2("tiny", "pi0", root=other, steps=3, resume=True, progress=False)
+    ensure_stage(2, "tiny", "pi0", 0, other, progress=False, steps=2)
+    assert "training it again" in capsys.readouterr().out
+    assert load_run(path)["backbone"] == backbone_id(backbone)
+
+
 def test_resume_refuses_other_settings_and_bad_checkpoints(home, tmp_path):
     from minimotovla.utils import BadInput
 
@@ -176,7 +200,9 @@ def test_cli_errors_are_one_line(home, tmp_path):
                          (["--stage", "2", "--variant", "grid", "--seed", "7"], "starts from stage 1"),
                          (["--stage", "2", "--labeled-fraction", "0"], "--labeled-fraction"),
                          (["--stage", "0", "--decay", "cosine"], "--decay applies to stages 1 and 2"),
-                         (["--stage", "2", "--variant", "pi0", "--freeze-vlm"], "--freeze-vlm applies to stage 1 only")]:
+                         (["--stage", "2", "--variant", "pi0", "--freeze-vlm"], "--freeze-vlm applies to stage 1 only"),
+                         (["--stage", "0", "--freeze-vlm"], "apply to stages 1 / 2"),
+                         (["--stage", "0", "--freeze-vision"], "apply to stages 1 / 2")]:
         r = subprocess.run([sys.executable, "-m", "minimotovla", "train", "--preset", "tiny", *args],
                            capture_output=True, text=True, env=env, timeout=120)
         assert r.returncode == 2 and needle in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr

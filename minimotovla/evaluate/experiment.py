@@ -62,6 +62,24 @@ def _complete(path: Path, steps: int | None) -> bool | None:
     return ck["step"] >= (steps or ck["settings"]["loop"]["steps"])
 
 
+def _stale(path: Path, preset: str, root=None) -> str | None:
+    """Why the run at ``path`` must be trained again (another stage-0 backbone than today's), or None."""
+    from ..train.checkpoint import backbone_id, stage0_path
+    from ..train.runs import load_run, other_backbone
+
+    current = stage0_path(preset, None, root)
+    return other_backbone(load_run(path), backbone_id(current)) if current.exists() else None
+
+
+def _stale_summary(summary: dict, preset: str, root=None) -> str | None:
+    """Why a stored evaluation is of a run on another stage-0 backbone than today's, or None."""
+    from ..train.checkpoint import backbone_id, stage0_path
+    from ..train.runs import other_backbone
+
+    current = stage0_path(preset, None, root)
+    return other_backbone(summary, backbone_id(current)) if current.exists() else None
+
+
 def ensure_stage(stage: int, preset: str, variant: str, seed: int, root=None, progress=True, fraction=1.0,
                  steps: int | None = None) -> Path:
     """Train (or resume, or skip) one stage of one run to ``steps`` (None: the preset's); the checkpoint path."""
@@ -72,6 +90,10 @@ def ensure_stage(stage: int, preset: str, variant: str, seed: int, root=None, pr
     tag = "" if fraction >= 1 else f"_labeled{fraction:g}"
     path = stage1_path(preset, variant, seed, root) if stage == 1 else run_dir(preset, variant, seed, root) / f"stage2{tag}.pt"
     done = _complete(path, steps)
+    stale = _stale(path, preset, root) if done is not None else None
+    if stale:
+        print(f"note: {path}: {stale}; training it again")
+        done = None
     if done:
         return path
     kw = dict(preset=preset, variant=variant, seed=seed, root=root, progress=progress, resume=done is False,
@@ -94,12 +116,14 @@ def ensure_privileged(preset: str, seed: int, root=None) -> Path:
 
 
 # ----------------------------------------------------------------------------- one run
-def evaluate_once(out: Path, spec: PolicySpec, cfg: ExperimentConfig, tasks, meta: dict, progress=True) -> dict:
-    """Evaluate ``spec`` into ``out`` unless ``out/summary.json`` exists already; the summary."""
+def evaluate_once(out: Path, spec: PolicySpec, cfg: ExperimentConfig, tasks, meta: dict, progress=True,
+                  again: bool = False) -> dict:
+    """Evaluate ``spec`` into ``out`` unless ``out/summary.json`` exists already (``again``: replace it);
+    the summary."""
     from .runner import evaluate
 
     done = out / "summary.json"
-    if done.exists():
+    if done.exists() and not again:
         try:
             return json.loads(done.read_text())
         except ValueError:
@@ -128,13 +152,22 @@ def run_variant(variant: str, seed: int, cfg: ExperimentConfig, preset: str, out
 
     tag = ("" if fraction >= 1 else f"_labeled{fraction:g}") + steps_tag(cfg)
     target = out / "runs" / variant / f"seed{seed}{tag}"
+    again = False
     if (target / "summary.json").exists():
-        return json.loads((target / "summary.json").read_text())
+        done = json.loads((target / "summary.json").read_text())
+        stale = _stale_summary(done, preset, root)
+        if not stale:
+            return done
+        print(f"note: {target}: {stale}; training and evaluating it again")
+        again = True
     p1 = ensure_stage(1, preset, variant, seed, root, progress, steps=cfg.steps1) if var.has_stage1 else None
     p2 = ensure_stage(2, preset, variant, seed, root, progress, fraction, cfg.steps2)
+    from ..train.runs import load_run
+
     meta = {"row": var.display, "variant": variant, "seed": seed, "labeled_fraction": fraction,
-            "checkpoint": str(p2), "train_seconds": _train_seconds(p1, p2)}
-    return evaluate_once(target, PolicySpec("checkpoint", str(p2)), cfg, tasks or list(TASKS), meta, progress)
+            "checkpoint": str(p2), "train_seconds": _train_seconds(p1, p2), "backbone": load_run(p2).get("backbone")}
+    return evaluate_once(target, PolicySpec("checkpoint", str(p2)), cfg, tasks or list(TASKS), meta, progress,
+                         again=again)
 
 
 def run_references(cfg: ExperimentConfig, preset: str, out: Path, root=None, progress=True) -> None:

@@ -22,6 +22,7 @@ class VisionConfig:
     n_heads: int = 4         # ViT attention heads
     mlp_dim: int = 256       # ViT MLP hidden width (GELU)
     stem: str = "patch"      # "patch": linear patch embedding (SigLIP); "conv": small conv stem; "resnet": residual conv stem
+    pos_init: str = "random"  # start of the learned positions: "random" N(0, 0.02) (SigLIP); "sincos" 2D sinusoids
     aux_cells: int = 3       # the per-patch segmentation head splits each patch into aux_cells x aux_cells cells
     aux_classes: int = 0     # classes of that head (objects + background; stage 0 sets it); 0 = no head
 
@@ -87,7 +88,9 @@ def _tiny() -> ModelConfig:
 def _classroom() -> ModelConfig:
     # a small residual conv stem and an 8x8 token grid (patch 12); it learns to see only together with
     # stage 0's per-patch segmentation loss (without it the VLM stayed at blind accuracy whatever the stem)
-    return ModelConfig(VLMConfig(vision=VisionConfig(patch_size=12, stem="resnet")), PredictorConfig())
+    # the positions start as 2D sinusoids so that a token's place in the image is readable from the first step
+    return ModelConfig(VLMConfig(vision=VisionConfig(patch_size=12, stem="resnet", pos_init="sincos")),
+                       PredictorConfig())
 
 
 def _paper() -> ModelConfig:

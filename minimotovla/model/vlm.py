@@ -127,6 +127,33 @@ class ResNetStem(nn.Module):
         return self.net(x)
 
 
+def sincos_positions(grid: int, width: int) -> torch.Tensor:
+    """2D sine-cosine positions of a row-major ``grid`` x ``grid`` token grid: (grid**2, width).
+
+    Half the channels encode the row, half the column; each half holds sin and cos of
+    u = (i + 0.5) / grid at width/4 frequencies from 0.25 to grid/2 cycles across the image,
+    so a linear read-out recovers a token's place (and neighbouring tokens start similar).
+    """
+    if width % 4:
+        raise ValueError(f"sincos positions need a width divisible by 4, got {width}")
+    u = (torch.arange(grid, dtype=torch.float32) + 0.5) / grid                  # (G,)
+    f = torch.logspace(-2, math.log2(grid / 2), width // 4, base=2.0)           # (W/4,) cycles
+    ang = 2 * torch.pi * u[:, None] * f[None]                                   # (G, W/4)
+    axis = torch.cat([torch.sin(ang), torch.cos(ang)], 1)                       # (G, W/2)
+    rows = axis[:, None, :].expand(grid, grid, -1)                              # (Gy, Gx, W/2)
+    cols = axis[None, :, :].expand(grid, grid, -1)
+    return torch.cat([rows, cols], -1).reshape(grid * grid, width)              # (G*G, W)
+
+
+def initial_positions(cfg: VisionConfig) -> torch.Tensor:
+    """The starting value of the learned position embedding, (1, n_patches, width)."""
+    if cfg.pos_init == "random":
+        return torch.randn(1, cfg.n_patches, cfg.width) * 0.02
+    if cfg.pos_init == "sincos":
+        return sincos_positions(cfg.image_size // cfg.patch_size, cfg.width)[None]
+    raise ValueError(f"pos_init must be 'random' or 'sincos', got {cfg.pos_init!r}")
+
+
 class VisionEncoder(nn.Module):
     """SigLIP-like ViT: (B, 3, S, S) in [-1, 1] -> (B, n_patches, width)."""
 
@@ -138,7 +165,7 @@ class VisionEncoder(nn.Module):
             raise ValueError(f"vision width {cfg.width} must be a multiple of n_heads {cfg.n_heads}")
         self.cfg = cfg
         self.patch = _stem(cfg)
-        self.pos = nn.Parameter(torch.randn(1, cfg.n_patches, cfg.width) * 0.02)
+        self.pos = nn.Parameter(initial_positions(cfg))                     # (1, P, Dv), learned
         self.blocks = nn.ModuleList([ViTBlock(cfg.width, cfg.n_heads, cfg.mlp_dim) for _ in range(cfg.depth)])
         self.norm = nn.LayerNorm(cfg.width, eps=1e-6)
         k, c = cfg.aux_classes, cfg.aux_cells

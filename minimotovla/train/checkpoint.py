@@ -11,6 +11,7 @@ Later stages start from stage 0 with :func:`load_stage0` / :func:`motovla_from_s
 """
 from __future__ import annotations
 
+import hashlib
 from pathlib import Path
 
 import torch
@@ -48,6 +49,13 @@ def stage0_path(preset: str | None, path=None, root=None) -> Path:
     """``path`` if given, else the stage-0 backbone :func:`find_stage0` picks (or where it would be trained)."""
     name = preset or current_preset()
     return Path(path) if path else (find_stage0(name, root) or checkpoint_path(name, 0, root))
+
+
+def backbone_id(path) -> dict:
+    """What identifies a stage-0 backbone file: its name and the first 16 hex digits of its SHA-256.
+    Stage-1/2 runs record it (``backbone``), so a run trained on another backbone is recognised."""
+    path = Path(path)
+    return {"file": path.name, "sha256": hashlib.sha256(path.read_bytes()).hexdigest()[:16]}
 
 
 def save_checkpoint(path, stage: int, model: torch.nn.Module, cfg: ModelConfig, tok: Tokenizer, **extra) -> Path:
@@ -91,11 +99,15 @@ def _flat(d: dict, prefix: str = "") -> dict:
     return out
 
 
+INIT_ONLY = ("vlm.vision.pos_init",)   # settings that only choose a starting value, not the network
+
+
 def config_differences(saved: dict, expected: dict) -> list[str]:
-    """``"name: saved X, expected Y"`` for every setting that differs between two config dicts."""
+    """``"name: saved X, expected Y"`` for every setting that differs between two config dicts
+    (settings of :data:`INIT_ONLY` aside: trained weights replace what they chose)."""
     a, b = _flat(saved), _flat(expected)
     return [f"{k}: checkpoint {a.get(k, '-')!r}, expected {b.get(k, '-')!r}"
-            for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)]
+            for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k) and k not in INIT_ONLY]
 
 
 def _load_weights(module: torch.nn.Module, weights: dict, path) -> None:

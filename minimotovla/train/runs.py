@@ -74,7 +74,7 @@ def save_run(path, model: MotoVLA, tok: Tokenizer, meta: dict, opt, state: State
     save_checkpoint(path, meta["stage"], model, model.cfg, tok, **{k: v for k, v in meta.items() if k != "stage"},
                     optimizer=opt.state_dict(), **state_to_dict(state))
     save_loss_curve(state.history, path.with_name(path.stem + "_loss.png"), title)
-    summary = {k: meta[k] for k in ("variant", "display", "seed", "settings", "data") if k in meta}
+    summary = {k: meta[k] for k in ("variant", "display", "seed", "settings", "data", "backbone") if k in meta}
     summary.update(step=state.step, best_step=state.best_step, best_val=state.best_val, seconds=state.seconds,
                    final_loss=state.history["loss"][-1] if state.history["loss"] else None)
     atomic_write_text(path.with_suffix(".json"), json.dumps(summary, indent=1))
@@ -106,9 +106,21 @@ def model_from_run(ckpt: dict, path, weights: str = "best") -> tuple[MotoVLA, To
     return model, tok
 
 
-def resume_state(path, resume: bool, model: MotoVLA, stage: int, variant: str, settings: dict):
+def other_backbone(ckpt: dict, backbone: dict | None) -> str | None:
+    """Why the run ``ckpt`` did not start from ``backbone`` (:func:`checkpoint.backbone_id`), or None
+    (same backbone, or one of the two unknown: runs written before runs recorded it)."""
+    had = ckpt.get("backbone")
+    if not had or not backbone or had.get("sha256") == backbone.get("sha256"):
+        return None
+    return (f"it was trained from the stage-0 backbone {had.get('file')} {had.get('sha256')}, "
+            f"not {backbone['file']} {backbone['sha256']}")
+
+
+def resume_state(path, resume: bool, model: MotoVLA, stage: int, variant: str, settings: dict,
+                 backbone: dict | None = None):
     """(State, optimizer state) to continue from ``path`` with ``--resume``; fresh ones otherwise.
-    A checkpoint of another stage, variant, model config or setting (other than the step count) is refused."""
+    A checkpoint of another stage, variant, model config, setting (other than the step count) or
+    stage-0 backbone is refused."""
     path = Path(path)
     if not resume:
         return State(), None
@@ -119,6 +131,8 @@ def resume_state(path, resume: bool, model: MotoVLA, stage: int, variant: str, s
     diff += [d for d in config_differences(ckpt["settings"], settings) if not d.startswith("loop.steps:")]
     if diff:
         raise BadInput(f"--resume: checkpoint {path} was trained with other settings: " + "; ".join(diff[:5]))
+    if other_backbone(ckpt, backbone):
+        raise BadInput(f"--resume: checkpoint {path}: {other_backbone(ckpt, backbone)}")
     if ckpt["step"] > settings["loop"]["steps"]:
         raise BadInput(f"--resume: checkpoint {path} is at step {ckpt['step']}, beyond --steps {settings['loop']['steps']}")
     _load_weights(model, ckpt["model"], path)

@@ -31,7 +31,7 @@ from ..model import MotoVLA
 from ..presets import check_preset, current_preset, pick
 from ..utils import BadInput, get_device, set_seed
 from .augment import AugmentConfig, augment
-from .checkpoint import load_stage0, stage0_path
+from .checkpoint import backbone_id, load_stage0, stage0_path
 from .loop import LoopSettings, fit, init_dist, sample_noise, step_rng
 from .runs import lifted_config, resume_state, run_dir, run_name, save_run, tokens_for
 from .variants import Variant, get_variant
@@ -200,8 +200,8 @@ def train_stage1(preset: str | None = None, variant: str = "motovla-rh", seed: i
             "stats": stats.to_dict(), "settings": {"preset": preset, "loop": st.loop.to_dict(),
                                                    "augment": st.augment.to_dict(), "weights": list(var.weights),
                                                    "freeze_vlm": st.freeze_vlm},
-            "data": _data_meta(data)}
-    state, opt_state = resume_state(path, resume, model, 1, var.name, meta["settings"])
+            "data": _data_meta(data), "backbone": backbone_id(stage0_path(preset, stage0, root))}
+    state, opt_state = resume_state(path, resume, model, 1, var.name, meta["settings"], meta["backbone"])
 
     def save(m, opt, s):
         save_run(path, m, tok, meta, opt, s, f"stage 1, {var.display}, seed {seed}")

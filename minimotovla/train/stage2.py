@@ -28,7 +28,7 @@ from ..model import MotoVLA
 from ..presets import check_preset, current_preset, pick
 from ..utils import BadInput, get_device, set_seed
 from .augment import AugmentConfig, augment
-from .checkpoint import load_stage0, stage0_path
+from .checkpoint import backbone_id, load_stage0, stage0_path
 from .loop import LoopSettings, fit, init_dist, sample_noise, step_rng
 from .runs import load_run, manifest_hash, resume_state, run_dir, run_name, save_run, tokens_for
 from .stage1 import stage1_path
@@ -150,8 +150,9 @@ def train_stage2(preset: str | None = None, variant: str = "motovla-rh", seed: i
             "settings": {"preset": preset, "loop": st.loop.to_dict(), "augment": st.augment.to_dict(),
                          "freeze_vision": st.freeze_vision, "labeled_fraction": labeled_fraction,
                          "val_fraction": st.val_fraction},
-            "data": {"labeled": _labeled_meta(ds), **(s1["data"] if s1 else {})}}
-    state, opt_state = resume_state(path, resume, model, 2, var.name, meta["settings"])
+            "data": {"labeled": _labeled_meta(ds), **(s1["data"] if s1 else {})},
+            "backbone": s1.get("backbone") if s1 else backbone_id(stage0_path(preset, stage0, root))}
+    state, opt_state = resume_state(path, resume, model, 2, var.name, meta["settings"], meta["backbone"])
     train_rows = ds.split_index("train")
 
     def make(step, ids):
