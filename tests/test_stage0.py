@@ -125,10 +125,10 @@ def test_train_stage0_writes_a_checkpoint_later_stages_can_load(tmp_path, tok):
 
 def test_stage0_settings_are_one_dataclass_per_preset():
     names = {f.name for f in fields(s0.Stage0Settings)}
-    assert {"aux_weight", "pack", "loc_init", "loc_sigma"} <= names
+    assert {"aux_weight", "pack", "loc_init", "loc_sigma", "ref_weight"} <= names
     for preset in ("tiny", "smoke", "classroom"):
         st = s0.stage0_settings(preset)
-        assert set(st) == names and st["steps"] >= 1 and st["aux_weight"] > 0 and not st["pack"]
+        assert set(st) == names and st["steps"] >= 1 and st["aux_weight"] > 0 and st["ref_weight"] > 0 and not st["pack"]
         st["steps"] = -1                                      # a copy: the table is untouched
         assert s0.stage0_settings(preset)["steps"] >= 1
     with pytest.raises(FrozenInstanceError):
@@ -140,6 +140,8 @@ def test_stage0_settings_are_one_dataclass_per_preset():
     (["--loc-sigma", "nan"], "--loc-sigma"),
     (["--aux-weight", "-0.5"], "--aux-weight must be"),
     (["--pack"], "--pack needs --aux-weight 0"),
+    (["--pack", "--aux-weight", "0"], "--pack needs --ref-weight 0"),
+    (["--ref-weight", "nan"], "--ref-weight must be a finite number"),
 ])
 def test_cli_refuses_bad_stage0_options(flags, message, capsys, monkeypatch, tmp_path):
     from minimotovla.__main__ import main

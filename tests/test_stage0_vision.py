@@ -57,6 +57,41 @@ def test_aux_loss_off_and_on(scenes, tok):
     assert vlm.vision.aux_head.weight.grad.abs().sum() > 0
 
 
+def test_referring_targets_and_loss_point_at_the_object_the_prompt_names(scenes, tok):
+    import math
+
+    from minimotovla.train.stage0 import referring_loss
+
+    vlm = _tiny_vlm(tok)
+    c, G = vlm.cfg.vision.aux_cells, s0.aux_grid(vlm.cfg.vision)
+    g = G // c
+    batch = s0.sample_rows(scenes, tok, 3, 3, np.random.default_rng(0), aux=s0.aux_labels(scenes["labels"], G))
+    r0 = int(torch.nonzero(batch["objects"] >= 0)[0])              # paint a named object over some cells
+    batch["aux"][batch["image_index"][r0], :c + 1, :2] = int(batch["objects"][r0]) + 1
+    target = s0.referring_targets(batch["aux"][batch["image_index"]], batch["objects"], c)    # (B, P)
+    names = s0.object_names()
+    for r, j in enumerate(batch["objects"].tolist()):
+        prompt = tok.decode(batch["tokens"][r][(batch["ar"][r] == 0) & batch["valid"][r].bool()].tolist())
+        assert (s0.words(names[j]) in prompt) if j >= 0 else ("list objects" in prompt), prompt
+        cells = batch["aux"][batch["image_index"][r]]                                        # (G, G)
+        for p in range(g * g):                                                               # count by hand
+            ty, tx = divmod(p, g)
+            share = (cells[ty * c:(ty + 1) * c, tx * c:(tx + 1) * c] == j + 1).float().mean() if j >= 0 else 0.0
+            assert float(target[r, p]) == pytest.approx(float(share))
+    assert (batch["objects"] >= 0).any() and target.sum() > 0
+    off, on = stage0_losses(vlm, batch, 1.0, ref_weight=0.0), stage0_losses(vlm, batch, 1.0, ref_weight=2.0)
+    assert off["ref"] == 0 and on["ref"] > 0 and torch.allclose(on["total"], on["lm"] + on["aux"] + 2 * on["ref"])
+    x = vlm.hidden(batch["images"], batch["tokens"], batch["ar"], batch["valid"], image_index=batch["image_index"])
+    P, keep, bce = g * g, batch["objects"] >= 0, []
+    for r in torch.nonzero(keep).flatten().tolist():                                         # a second way
+        sep = P + int(((batch["ar"][r] == 0) & batch["valid"][r].bool()).sum()) - 1
+        s = x[r, :P] @ x[r, sep] / math.sqrt(x.shape[-1])
+        bce.append(torch.nn.functional.binary_cross_entropy_with_logits(s, target[r], reduction="none"))
+    assert torch.allclose(referring_loss(vlm, x, batch), torch.cat(bce).mean(), atol=1e-6)
+    on["total"].backward()
+    assert vlm.blocks[0].parameters().__next__().grad.abs().sum() > 0
+
+
 def test_rows_mirror_images_and_labels_together(scenes, tok):
     aux = s0.aux_labels(scenes["labels"], 12)
     batch = s0.sample_rows(scenes, tok, 8, 3, np.random.default_rng(3), aux=aux)
@@ -163,9 +198,13 @@ def test_aux_weight_flag_and_pack_reach_training(tmp_path):
     assert out["settings"]["aux_weight"] == 0 and max(out["history"]["aux"]) == 0
     with pytest.raises(ValueError, match="aux_weight=0"):
         train_stage0("tiny", steps=1, progress=False, root=tmp_path, save=False, pack=True)
+    with pytest.raises(ValueError, match="ref_weight=0"):
+        train_stage0("tiny", steps=1, progress=False, root=tmp_path, save=False, pack=True, aux_weight=0)
     out = train_stage0("tiny", steps=2, progress=False, root=tmp_path, evaluate=False, save=False, pack=True,
-                       aux_weight=0)
-    assert out["settings"]["pack"]
+                       aux_weight=0, ref_weight=0)
+    assert out["settings"]["pack"] and max(out["history"]["ref"]) == 0
+    out = train_stage0("tiny", steps=2, progress=False, root=tmp_path, evaluate=False, save=False, ref_weight=0.5)
+    assert out["settings"]["ref_weight"] == 0.5 and min(out["history"]["ref"]) > 0
 
 
 def test_report_spread_over_seeds():

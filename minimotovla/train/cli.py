@@ -35,7 +35,7 @@ def _main_stage0(args) -> int:
     out = train_stage0(args.preset, args.steps, args.batch, args.lr, args.seed, args.device,
                        progress=not args.no_progress, aux_weight=args.aux_weight, pack=True if args.pack else None,
                        loc_init=args.loc_init, loc_sigma=args.loc_sigma, schedule=args.schedule,
-                       eval_split=args.eval_split)
+                       eval_split=args.eval_split, ref_weight=args.ref_weight)
     m, s = out["metrics"], out["settings"]
     print(f"stage 0 ({s['preset']}): {s['steps']} steps x {s['batch']} images x {s['per_image']} questions "
           f"in {s['train_seconds']:.0f} s, "
@@ -85,6 +85,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--seed", type=int, default=0, help="training seed")
     parser.add_argument("--aux-weight", type=float, default=None,
                         help="stage 0: weight of the per-patch segmentation loss (0 = off; default: the preset's)")
+    parser.add_argument("--ref-weight", type=float, default=None,
+                        help="stage 0: weight of the referring loss (image tokens point at the named object; "
+                             "0 = off; default: the preset's)")
     parser.add_argument("--pack", action="store_true",
                         help="stage 0: packed rows (image tokens see no prompt in training; needs --aux-weight 0)")
     parser.add_argument("--loc-init", action=argparse.BooleanOptionalAction, default=None,
@@ -131,13 +134,17 @@ def check_args(args) -> None:
         raise BadInput("--decay applies to stages 1 and 2 (stage 0 has --schedule)")
     elif args.freeze_vlm is not None or args.freeze_vision is not None:
         raise BadInput("--freeze-vlm / --freeze-vision apply to stages 1 / 2 only")
-    for name, value, hi in (("--aux-weight", args.aux_weight, MAX_AUX_WEIGHT), ("--loc-sigma", args.loc_sigma, MAX_LOC_SIGMA)):
+    for name, value, hi in (("--aux-weight", args.aux_weight, MAX_AUX_WEIGHT), ("--loc-sigma", args.loc_sigma, MAX_LOC_SIGMA),
+                            ("--ref-weight", args.ref_weight, MAX_AUX_WEIGHT)):
         if value is not None and not (math.isfinite(value) and 0 <= value <= hi):
             raise BadInput(f"{name} must be a finite number in [0, {hi:g}], got {value!r}")
     from .stage0_data import stage0_settings
 
-    if args.pack and (stage0_settings(args.preset)["aux_weight"] if args.aux_weight is None else args.aux_weight) > 0:
+    st = stage0_settings(args.preset)
+    if args.pack and (st["aux_weight"] if args.aux_weight is None else args.aux_weight) > 0:
         raise BadInput("--pack needs --aux-weight 0 (packed batches carry no segmentation labels)")
+    if args.pack and (st["ref_weight"] if args.ref_weight is None else args.ref_weight) > 0:
+        raise BadInput("--pack needs --ref-weight 0 (packed batches carry no segmentation labels)")
     if args.threads is not None:
         check_int("--threads", args.threads, 1, MAX_THREADS)
     check_writable_dir(outputs_root() / "checkpoints" / args.preset, "checkpoint folder")

@@ -2,7 +2,7 @@
 web pretraining, which the paper downloads).
 
 The data (scenes, questions, vocabulary) is ``stage0_data.py``, the held-out
-metrics ``stage0_eval.py``. Two losses:
+metrics ``stage0_eval.py``. Three losses:
 
 - the cross-entropy of the answer tokens only (prefix-LM: the prompt is given, not predicted)::
 
@@ -13,6 +13,10 @@ metrics ``stage0_eval.py``. Two losses:
   background (labels from the renderer, :func:`stage0_data.aux_labels`). PaliGemma itself
   was pretrained with dense tasks (segmentation, detection) besides captioning; this is
   their stand-in, and without it the classroom VLM stayed blind.
+- a referring loss (weight ``ref_weight``; 0 = off, :func:`referring_loss`): the image tokens,
+  which see the prompt in the prefix-LM, score whether they show the object the prompt names
+  (PaliGemma's referring segmentation, in miniature). Without it the decoder bound object
+  names to image tokens late and by chance (one training seed of three kept poor boxes).
 
 Each question is its own row with the prefix-LM of inference (image tokens see their
 prompt); the image encoder runs once per image and its tokens are shared by its rows.
@@ -43,6 +47,7 @@ from .stage0_data import (
     aux_labels,
     build_tokenizer,
     load_scenes,
+    referring_targets,
     sample_packed,
     sample_rows,
     stage0_config,
@@ -115,18 +120,44 @@ def answer_loss(logits, targets, tok, loc_sigma: float = 0.0) -> torch.Tensor:
     return -(q * F.log_softmax(flat, -1)).sum(-1).mean()
 
 
-def stage0_losses(vlm, batch: dict, aux_weight: float, tok=None, loc_sigma: float = 0.0) -> dict:
-    """lm (answer tokens), aux (segmentation cells) and total = lm + aux_weight * aux of a
-    :func:`stage0_data.sample_rows` batch (``aux`` ignored when the weight is 0)."""
+def referring_loss(vlm, x: torch.Tensor, batch: dict) -> torch.Tensor:
+    """The image tokens point at the object the prompt names (a stand-in for PaliGemma's referring
+    segmentation). Each row's score for image token p is the scaled dot product of the decoder's last
+    hidden state at p with the one at the prompt's last token (``<sep>``), which has read the prompt::
+
+        s_p = <x_p, x_sep> / sqrt(D),   L_ref = mean_p BCE(sigmoid(s_p), share of p's cells showing the object)
+
+    over the rows whose question names an object (``detect``, ``is there a``: all 0 when it is absent).
+    No new weights: the scores come from the states the answers are read from. x (B, P + T, D)."""
+    B, N, D = x.shape
+    P = N - batch["tokens"].shape[1]
+    cells = batch["aux"][batch["image_index"]]                                   # (B, G, G) of each row's image
+    target = referring_targets(cells, batch["objects"], vlm.cfg.vision.aux_cells)  # (B, P)
+    keep = batch["objects"] >= 0
+    if not keep.any():
+        return torch.zeros((), device=x.device)
+    sep = ((batch["ar"] == 0) & batch["valid"].bool()).sum(1) + P - 1             # (B,) index of <sep>
+    score = (x[:, :P] * x[torch.arange(B, device=x.device), sep][:, None]).sum(-1) / math.sqrt(D)  # (B, P)
+    return F.binary_cross_entropy_with_logits(score[keep], target[keep])
+
+
+def stage0_losses(vlm, batch: dict, aux_weight: float, tok=None, loc_sigma: float = 0.0,
+                  ref_weight: float = 0.0) -> dict:
+    """lm (answer tokens), aux (segmentation cells), ref (:func:`referring_loss`) and
+    total = lm + aux_weight * aux + ref_weight * ref of a :func:`stage0_data.sample_rows` batch
+    (a loss of weight 0 is not computed)."""
     vision = vlm.encode_image(batch["images"])                # (B_img, P, Dv): one pass per image
-    logits = vlm(batch["images"], batch["tokens"], batch["ar"], batch["valid"], batch.get("segment"),
-                 batch.get("text_pos"), batch.get("image_index"), vision)              # (B, T, V)
+    x = vlm.hidden(batch["images"], batch["tokens"], batch["ar"], batch["valid"], batch.get("segment"),
+                   batch.get("text_pos"), batch.get("image_index"), vision)             # (B, P + T, D)
+    logits = x[:, -batch["tokens"].shape[1]:] @ vlm.embed.weight.T                     # (B, T, V): VLM.forward
     if tok is not None:
         lm = answer_loss(logits, batch["targets"], tok, loc_sigma)
     else:
         lm = F.cross_entropy(logits.reshape(-1, logits.shape[-1]), batch["targets"].reshape(-1), ignore_index=-100)
-    aux = aux_loss(vlm, vision, batch["aux"]) if aux_weight > 0 else torch.zeros((), device=lm.device)
-    return {"lm": lm, "aux": aux, "total": lm + aux_weight * aux}
+    zero = torch.zeros((), device=lm.device)
+    aux = aux_loss(vlm, vision, batch["aux"]) if aux_weight > 0 else zero
+    ref = referring_loss(vlm, x, batch) if ref_weight > 0 else zero
+    return {"lm": lm, "aux": aux, "ref": ref, "total": lm + aux_weight * aux + ref_weight * ref}
 
 
 def stage0_model(preset: str, tok: Tokenizer) -> ModelConfig:
@@ -151,10 +182,12 @@ def resolve_settings(preset: str, **overrides) -> dict:
     if unknown:
         raise TypeError(f"unknown stage-0 settings {sorted(unknown)}")
     st.update({k: v for k, v in overrides.items() if v is not None})
-    if st["pack"] and st["aux_weight"] > 0:
-        raise BadInput("stage 0 with pack=True needs aux_weight=0 (packed batches carry no cell labels)")
+    if st["pack"] and (st["aux_weight"] > 0 or st["ref_weight"] > 0):
+        raise BadInput("stage 0 with pack=True needs aux_weight=0 and ref_weight=0 (packed batches carry no cell labels)")
     if st["schedule"] not in SCHEDULES:
         raise BadInput(f"schedule must be one of {', '.join(SCHEDULES)}, got {st['schedule']!r}")
+    if st["ref_weight"] < 0 or not math.isfinite(st["ref_weight"]):
+        raise BadInput(f"ref_weight must be a finite number >= 0, got {st['ref_weight']}")
     if st["loc_sigma"] < 0 or not math.isfinite(st["loc_sigma"]):
         raise BadInput(f"loc_sigma must be a finite number >= 0, got {st['loc_sigma']}")
     return st
@@ -164,7 +197,7 @@ def train_stage0(preset: str | None = None, steps: int | None = None, batch: int
                  lr: float | None = None, seed: int = 0, device=None, progress: bool = True,
                  evaluate: bool = True, save: bool = True, root=None, aux_weight: float | None = None,
                  pack: bool | None = None, loc_init: bool | None = None, loc_sigma: float | None = None,
-                 schedule: str | None = None, eval_split: str = "heldout") -> dict:
+                 schedule: str | None = None, eval_split: str = "heldout", ref_weight: float | None = None) -> dict:
     """Pretrain the VLM on stage-0 questions plus the per-patch segmentation loss; evaluate
     on held-out scenes; save stage0.pt. Every setting left None is the preset's
     (:class:`stage0_data.Stage0Settings`).
@@ -175,7 +208,7 @@ def train_stage0(preset: str | None = None, steps: int | None = None, batch: int
 
     preset = check_preset(current_preset() if preset is None else preset)
     st = resolve_settings(preset, steps=steps, batch=batch, lr=lr, aux_weight=aux_weight, pack=pack,
-                          loc_init=loc_init, loc_sigma=loc_sigma, schedule=schedule)
+                          loc_init=loc_init, loc_sigma=loc_sigma, schedule=schedule, ref_weight=ref_weight)
     steps, batch, lr = st["steps"], st["batch"], st["lr"]
     set_seed(seed)
     device = get_device(device)
@@ -185,23 +218,25 @@ def train_stage0(preset: str | None = None, steps: int | None = None, batch: int
     if st["loc_init"]:
         init_location_embeddings(vlm, tok)
     train = load_scenes("train", preset, cfg.vlm.vision.image_size, root=root, progress=progress)
-    aux = aux_labels(train["labels"], aux_grid(cfg.vlm.vision)) if st["aux_weight"] > 0 else None  # (N, G, G)
+    cells = st["aux_weight"] > 0 or st["ref_weight"] > 0
+    aux = aux_labels(train["labels"], aux_grid(cfg.vlm.vision)) if cells else None  # (N, G, G)
     opt = torch.optim.AdamW(vlm.parameters(), lr=lr, betas=(0.9, 0.95), weight_decay=0.01)
     rng, t0 = np.random.default_rng(seed), time.perf_counter()
-    history = {"step": [], "loss": [], "lm": [], "aux": []}
+    history = {"step": [], "loss": [], "lm": [], "aux": [], "ref": []}
     bar = tqdm(range(steps), desc="stage 0", disable=not progress)
     for step in bar:
         for g in opt.param_groups:
             g["lr"] = lr_at(step, steps, lr, min(100, max(1, steps // 10)), st["schedule"])
         losses = stage0_losses(vlm, _stage0_batch(train, aux, tok, st, batch, rng, device), st["aux_weight"], tok,
-                               st["loc_sigma"])
+                               st["loc_sigma"], st["ref_weight"])
         opt.zero_grad(set_to_none=True)
         losses["total"].backward()
         torch.nn.utils.clip_grad_norm_(vlm.parameters(), 1.0)
         opt.step()
         history["step"].append(step), history["loss"].append(losses["total"].item())
         history["lm"].append(losses["lm"].item()), history["aux"].append(losses["aux"].item())
-        bar.set_postfix(lm=f"{history['lm'][-1]:.3f}", aux=f"{history['aux'][-1]:.3f}")
+        history["ref"].append(losses["ref"].item())
+        bar.set_postfix(lm=f"{history['lm'][-1]:.3f}", aux=f"{history['aux'][-1]:.3f}", ref=f"{history['ref'][-1]:.3f}")
     train_s = time.perf_counter() - t0
     metrics = {}
     if evaluate:
@@ -209,7 +244,7 @@ def train_stage0(preset: str | None = None, steps: int | None = None, batch: int
         metrics = evaluate_vlm(vlm.cpu(), tok, held)
         vlm.to(device)
     settings = {"preset": preset, **{k: st[k] for k in ("steps", "batch", "per_image", "lr", "aux_weight", "pack",
-                                                        "loc_init", "loc_sigma", "schedule")},
+                                                        "loc_init", "loc_sigma", "schedule", "ref_weight")},
                 "eval_split": eval_split,
                 "seed": seed, "train_seconds": train_s,
                 "train_seeds": [TRAIN_SEED_START, TRAIN_SEED_START + st["n_train"]],

@@ -27,7 +27,9 @@ a few thousand at most).
 Every scene also keeps the renderer's segmentation as object labels (0 background, j + 1
 object j) at the render size: stage 0's per-patch auxiliary loss (:func:`aux_labels`)
 classifies small cells of each image patch into these classes. Without that dense
-signal the question answering alone left the VLM close to blind on held-out scenes.
+signal the question answering alone left the VLM close to blind on held-out scenes. The
+same cell labels give the referring loss its targets (:func:`referring_targets`: which image
+tokens show the object a question names).
 
 Rendered scenes are cached in ``outputs_root()/stage0/<preset>/<split>_<S>px.npz``; a
 damaged cache is rendered again (with a ``note:`` on stderr), a stale one silently.
@@ -71,6 +73,7 @@ class Stage0Settings:
     schedule: str = "cosine"  # learning rate after warm-up: "cosine" decay to 10 %, or "wsd" (constant, then a
                               # linear decay to 10 % over the last 20 % of the steps)
     n_val: int = 0           # validation scenes (choosing settings; 0 = none)
+    ref_weight: float = 1.0  # weight of the referring loss (image tokens point at the object the prompt names; 0 = off)
 
 
 STAGE0 = {
@@ -266,12 +269,23 @@ def sample_batch(scenes: dict, tok, batch: int, rng: np.random.Generator, augmen
     return (images, *tok.encode_qa(prompts, answers))
 
 
-def _pick_questions(scenes, i, tok, per_image, rng, flip):
-    """``per_image`` distinct (prompt, answer) of scene i, drawn so each kind gets its ``KIND_WEIGHTS`` share."""
+def _pick_questions(scenes, i, tok, per_image, rng, flip, with_object: bool = False):
+    """``per_image`` distinct (prompt, answer) of scene i, drawn so each kind gets its ``KIND_WEIGHTS`` share
+    (``with_object``: (prompt, answer, object index or -1))."""
     qs = questions(scenes, i, tok.n_loc, flip)
     w = np.array([KIND_WEIGHTS[KINDS.index(q[0])] / sum(q2[0] == q[0] for q2 in qs) for q in qs])
     pick_ = rng.choice(len(qs), size=min(per_image, int((w > 0).sum())), replace=False, p=w / w.sum())
-    return [(qs[k][1], qs[k][2]) for k in pick_]
+    return [(qs[k][1], qs[k][2], qs[k][3]) if with_object else (qs[k][1], qs[k][2]) for k in pick_]
+
+
+def referring_targets(cells: torch.Tensor, objects: torch.Tensor, cells_per_token: int) -> torch.Tensor:
+    """Which image tokens show the object a question names: cell labels (B, G, G) of each row's image
+    and the object index (B,) of each row (-1: the question names none) -> (B, P) the share of each
+    token's cells labelled with that object (0 where it is absent; rows without an object all 0)."""
+    B, G, c = cells.shape[0], cells.shape[1], cells_per_token
+    hit = (cells == (objects[:, None, None] + 1)) & (objects[:, None, None] >= 0)        # (B, G, G)
+    g = G // c
+    return hit.view(B, g, c, g, c).float().mean((2, 4)).reshape(B, g * g)                # (B, P) row-major
 
 
 def sample_rows(scenes: dict, tok, n_images: int, per_image: int, rng: np.random.Generator,
@@ -280,21 +294,23 @@ def sample_rows(scenes: dict, tok, n_images: int, per_image: int, rng: np.random
     question per row with the true prefix-LM (image tokens see their prompt, as at inference).
 
     Returns dict(images (B_img, 3, S, S) in [0, 1]; tokens, ar, valid, targets (B, T);
-    image_index (B,) the image of each row; aux (B_img, G, G) cell labels if ``aux`` (N, G, G) given).
+    image_index (B,) the image of each row; objects (B,) the object each question names (-1: none);
+    aux (B_img, G, G) cell labels if ``aux`` (N, G, G) given).
     Mirrored images (``augment``) get mirrored boxes and labels.
     """
     rows, idx, flips, index = [], [], [], []
     for b in range(n_images):
         i, flip = int(rng.integers(len(scenes["seeds"]))), bool(augment and rng.random() < 0.5)
-        qa = _pick_questions(scenes, i, tok, per_image, rng, flip)
+        qa = _pick_questions(scenes, i, tok, per_image, rng, flip, with_object=True)
         rows += qa
         index += [b] * len(qa)
         idx.append(i), flips.append(flip)
     images = images_from_uint8(scenes["rgb"][idx])                         # (B_img, 3, S, S)
     flips = torch.tensor(flips)
     images[flips] = images[flips].flip(-1)
-    tokens, ar, valid, targets = tok.encode_qa([p for p, _ in rows], [a for _, a in rows])
-    out = dict(images=images, tokens=tokens, ar=ar, valid=valid, targets=targets, image_index=torch.tensor(index))
+    tokens, ar, valid, targets = tok.encode_qa([p for p, _, _ in rows], [a for _, a, _ in rows])
+    out = dict(images=images, tokens=tokens, ar=ar, valid=valid, targets=targets, image_index=torch.tensor(index),
+               objects=torch.tensor([j for _, _, j in rows]))
     if aux is not None:
         lab = torch.from_numpy(aux[idx])                                   # (B_img, G, G)
         lab[flips] = lab[flips].flip(-1)
