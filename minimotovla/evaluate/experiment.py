@@ -62,22 +62,14 @@ def _complete(path: Path, steps: int | None) -> bool | None:
     return ck["step"] >= (steps or ck["settings"]["loop"]["steps"])
 
 
-def _stale(path: Path, preset: str, root=None) -> str | None:
-    """Why the run at ``path`` must be trained again (another stage-0 backbone than today's), or None."""
-    from ..train.checkpoint import backbone_id, stage0_path
-    from ..train.runs import load_run, other_backbone
-
-    current = stage0_path(preset, None, root)
-    return other_backbone(load_run(path), backbone_id(current)) if current.exists() else None
-
-
-def _stale_summary(summary: dict, preset: str, root=None) -> str | None:
-    """Why a stored evaluation is of a run on another stage-0 backbone than today's, or None."""
+def _stale(record: dict, preset: str, root=None) -> str | None:
+    """Why a run (its checkpoint or its evaluation summary) must be done again: it started from
+    another stage-0 backbone than today's; None if not (or if either is unknown)."""
     from ..train.checkpoint import backbone_id, stage0_path
     from ..train.runs import other_backbone
 
     current = stage0_path(preset, None, root)
-    return other_backbone(summary, backbone_id(current)) if current.exists() else None
+    return other_backbone(record, backbone_id(current)) if current.exists() else None
 
 
 def ensure_stage(stage: int, preset: str, variant: str, seed: int, root=None, progress=True, fraction=1.0,
@@ -90,7 +82,9 @@ def ensure_stage(stage: int, preset: str, variant: str, seed: int, root=None, pr
     tag = "" if fraction >= 1 else f"_labeled{fraction:g}"
     path = stage1_path(preset, variant, seed, root) if stage == 1 else run_dir(preset, variant, seed, root) / f"stage2{tag}.pt"
     done = _complete(path, steps)
-    stale = _stale(path, preset, root) if done is not None else None
+    from ..train.runs import load_run
+
+    stale = _stale(load_run(path), preset, root) if done is not None else None
     if stale:
         print(f"note: {path}: {stale}; training it again")
         done = None
@@ -155,7 +149,7 @@ def run_variant(variant: str, seed: int, cfg: ExperimentConfig, preset: str, out
     again = False
     if (target / "summary.json").exists():
         done = json.loads((target / "summary.json").read_text())
-        stale = _stale_summary(done, preset, root)
+        stale = _stale(done, preset, root)
         if not stale:
             return done
         print(f"note: {target}: {stale}; training and evaluating it again")

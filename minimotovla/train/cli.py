@@ -89,7 +89,8 @@ def add_arguments(parser) -> None:
                         help="stage 0: weight of the referring loss (image tokens point at the named object; "
                              "0 = off; default: the preset's)")
     parser.add_argument("--pack", action="store_true",
-                        help="stage 0: packed rows (image tokens see no prompt in training; needs --aux-weight 0)")
+                        help="stage 0: packed rows (image tokens see no prompt in training; "
+                             "needs --aux-weight 0 --ref-weight 0)")
     parser.add_argument("--loc-init", action=argparse.BooleanOptionalAction, default=None,
                         help="stage 0: smooth initial embeddings of the location tokens (default: the preset's)")
     parser.add_argument("--loc-sigma", type=float, default=None,

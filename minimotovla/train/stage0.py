@@ -198,7 +198,7 @@ def train_stage0(preset: str | None = None, steps: int | None = None, batch: int
                  evaluate: bool = True, save: bool = True, root=None, aux_weight: float | None = None,
                  pack: bool | None = None, loc_init: bool | None = None, loc_sigma: float | None = None,
                  schedule: str | None = None, eval_split: str = "heldout", ref_weight: float | None = None) -> dict:
-    """Pretrain the VLM on stage-0 questions plus the per-patch segmentation loss; evaluate
+    """Pretrain the VLM on stage-0 questions plus the segmentation and referring losses; evaluate
     on held-out scenes; save stage0.pt. Every setting left None is the preset's
     (:class:`stage0_data.Stage0Settings`).
 
