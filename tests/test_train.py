@@ -202,7 +202,9 @@ def test_cli_errors_are_one_line(home, tmp_path):
                          (["--stage", "0", "--decay", "cosine"], "--decay applies to stages 1 and 2"),
                          (["--stage", "2", "--variant", "pi0", "--freeze-vlm"], "--freeze-vlm applies to stage 1 only"),
                          (["--stage", "0", "--freeze-vlm"], "apply to stages 1 / 2"),
-                         (["--stage", "0", "--freeze-vision"], "apply to stages 1 / 2")]:
+                         (["--stage", "0", "--freeze-vision"], "apply to stages 1 / 2"),
+                         (["--stage", "1", "--ref-weight", "1"], "--ref-weight applies to stage 0 only"),
+                         (["--stage", "2", "--variant", "pi0", "--pack"], "--pack applies to stage 0 only")]:
         r = subprocess.run([sys.executable, "-m", "minimotovla", "train", "--preset", "tiny", *args],
                            capture_output=True, text=True, env=env, timeout=120)
         assert r.returncode == 2 and needle in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr

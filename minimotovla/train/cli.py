@@ -27,6 +27,7 @@ MAX_BATCH = 512        # images per batch (the classroom stage 0 uses 8, each wi
 MAX_THREADS = 256
 MAX_AUX_WEIGHT = 100.0  # weight of the segmentation loss beside the answers' (the presets use 1)
 MAX_LOC_SIGMA = 64.0    # std of the soft location targets, in bins (there are 64 bins)
+STAGE0_ONLY = ("aux_weight", "ref_weight", "pack", "loc_init", "loc_sigma", "schedule")  # flags stages 1 / 2 refuse
 
 
 def _main_stage0(args) -> int:
@@ -173,6 +174,9 @@ def _check_stage12(args) -> None:
     for flag, stage in (("freeze_vision", 2), ("freeze_vlm", 1)):
         if getattr(args, flag) is not None and args.stage != stage:
             raise BadInput(f"--{flag.replace('_', '-')} applies to stage {stage} only")
+    given = [f for f in STAGE0_ONLY if getattr(args, f) not in (None, False)]
+    if given:
+        raise BadInput(f"--{given[0].replace('_', '-')} applies to stage 0 only")
 
 
 def main(args) -> int:
