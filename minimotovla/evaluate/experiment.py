@@ -52,13 +52,18 @@ def experiment_config(preset: str, **overrides) -> ExperimentConfig:
 
 
 # ----------------------------------------------------------------------------- training (resumable)
-def _complete(path: Path, steps: int | None) -> bool | None:
-    """True: a checkpoint with ``steps`` steps done (None: its own target); False: one with fewer; None: none."""
+def _complete(path: Path, steps: int | None, preset: str, root=None) -> bool | None:
+    """True: a checkpoint with ``steps`` steps done (None: its own target); False: one with fewer;
+    None: none, or one trained from another stage-0 backbone than today's (said in a ``note:``)."""
     if not path.exists():
         return None
     from ..train.runs import load_run
 
     ck = load_run(path)
+    stale = _stale(ck, preset, root)
+    if stale:
+        print(f"note: {path}: {stale}; training it again")
+        return None
     return ck["step"] >= (steps or ck["settings"]["loop"]["steps"])
 
 
@@ -81,13 +86,7 @@ def ensure_stage(stage: int, preset: str, variant: str, seed: int, root=None, pr
 
     tag = "" if fraction >= 1 else f"_labeled{fraction:g}"
     path = stage1_path(preset, variant, seed, root) if stage == 1 else run_dir(preset, variant, seed, root) / f"stage2{tag}.pt"
-    done = _complete(path, steps)
-    from ..train.runs import load_run
-
-    stale = _stale(load_run(path), preset, root) if done is not None else None
-    if stale:
-        print(f"note: {path}: {stale}; training it again")
-        done = None
+    done = _complete(path, steps, preset, root)
     if done:
         return path
     kw = dict(preset=preset, variant=variant, seed=seed, root=root, progress=progress, resume=done is False,
