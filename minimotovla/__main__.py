@@ -27,6 +27,7 @@ COMMANDS = {
     "view": ("minimotovla.viewer.server", "open an episode / lifted dataset / result folder in the 3D viewer"),
     "train": ("minimotovla.train.cli", "train a stage (0: VLM pretraining, 1: dynamics, 2: actions)"),
     "evaluate": ("minimotovla.evaluate.cli", "closed-loop rollouts of a policy (expert, random, checkpoint): success per task"),
+    "noise-sweep": ("minimotovla.evaluate.noise", "how precise must perception be: a privileged policy with a position error"),
     "experiment": ("minimotovla.evaluate.experiment", "train and evaluate every variant over seeds; the results table"),
     "offline": ("minimotovla.train.offline", "checks before rollouts: stage-1 cloud error vs baselines, stage-2 action error"),
     "vlm-report": ("minimotovla.train.vlm_report", "held-out table of a stage-0 VLM beside the blind baseline, and a probe"),

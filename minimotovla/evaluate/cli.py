@@ -40,6 +40,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--device", default="cpu", help="checkpoint policies: cpu, cuda, cuda:N, mps or auto")
     parser.add_argument("--act", choices=["sample", "expected"], default="sample",
                         help="checkpoint policies: execute a sampled chunk (pi0) or the model's expected chunk")
+    parser.add_argument("--position-noise", type=float, default=None, metavar="MM",
+                        help="privileged policies: a perception error of MM millimetres (x, y std, per episode)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -57,7 +59,11 @@ def check_args(args):
     spec = PolicySpec.parse(args.policy)
     if spec.kind == "checkpoint":
         options = {"device": str(get_device(args.device))}
-        spec = PolicySpec.parse(args.policy, options if args.act == "sample" else {**options, "act": args.act})
+        options.update({} if args.act == "sample" else {"act": args.act})
+        options.update({} if args.position_noise is None else {"noise_mm": args.position_noise})
+        spec = PolicySpec.parse(args.policy, options)
+    elif args.position_noise is not None:
+        raise BadInput("--position-noise applies to a privileged checkpoint only")
     plan = prepare(spec, tasks, args.episodes, args.split, args.seed_start)
     out = Path(args.out) if args.out is not None else outputs_root() / "evaluate" / slug(plan.policy.name)
     return plan, check_writable_dir(out, "--out")

@@ -71,9 +71,11 @@ class ActionPolicy:
         return self.stats.decode_actions(x[0].cpu().double()).numpy()                     # (c, 7)
 
 
-def load_policy(path, weights: str = "best", steps: int = SAMPLE_STEPS, device="cpu", act: str = "sample"):
+def load_policy(path, weights: str = "best", steps: int = SAMPLE_STEPS, device="cpu", act: str = "sample",
+                noise_mm: float | None = None):
     """The policy of a stage-2 checkpoint (or of a privileged one, ``train/privileged.py``);
-    a stage-1 (points) or stage-0 checkpoint is refused. ``act``: "sample" or "expected" (module docstring)."""
+    a stage-1 (points) or stage-0 checkpoint is refused. ``act``: "sample" or "expected" (module docstring);
+    ``noise_mm``: a privileged policy's position error (``PrivilegedPolicy``), refused for any other."""
     if weights not in ("best", "final"):
         raise BadInput(f"weights must be 'best' or 'final', got {weights!r}")
     if act not in ACTS:
@@ -81,7 +83,9 @@ def load_policy(path, weights: str = "best", steps: int = SAMPLE_STEPS, device="
     if _is_privileged(path):
         from .privileged import PrivilegedPolicy
 
-        return PrivilegedPolicy(path, steps)
+        return PrivilegedPolicy(path, steps, noise_mm or 0.0)
+    if noise_mm is not None:
+        raise BadInput(f"{path}: a position error applies to a privileged policy only (it reads no positions)")
     return ActionPolicy(path, weights, steps, device, act)
 
 

@@ -129,26 +129,53 @@ def train_privileged(episode_dir, out_path, st: LoopSettings, seed: int = 0) -> 
 
 
 class PrivilegedPolicy:
-    """Reads the true object positions from ``obs["world"]`` (evaluator Policy interface)."""
+    """Reads the true object positions from ``obs["world"]`` (evaluator Policy interface).
+
+    ``noise_mm`` > 0 stands in for a perception error: at each episode's start every position the
+    policy reads (the task's object and its target) gets its own horizontal offset, x and y drawn
+    from N(0, noise_mm^2) by a generator seeded with the episode seed, kept for the whole episode
+    (an object seen in the wrong place stays there); heights stay true (the objects rest on the
+    table). ``evaluate/noise.py`` sweeps it: how precise must perception be for this data?"""
 
     name = "privileged (object poses)"
 
-    def __init__(self, path, steps: int = 10):
+    def __init__(self, path, steps: int = 10, noise_mm: float = 0.0):
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
         self.model = FlowMLP()
         self.model.load_state_dict(ckpt["model"])
         self.model.eval()
         self.s, self.stats = AxisStats.from_dict(ckpt["s"]), Stage2Stats.from_dict(ckpt["actions"])
         self.used_seeds, self.steps = set(ckpt["seeds"]), steps
+        self.noise_mm = check_noise_mm(noise_mm)
+        if self.noise_mm:
+            self.name = f"privileged, {self.noise_mm:g} mm position error"
 
     def reset(self, world, seed: int) -> None:
         self.gen = torch.Generator().manual_seed(int(seed))
+        offsets = np.random.default_rng([int(seed), NOISE_STREAM]).normal(0.0, self.noise_mm / 1000, (2, 2))
+        self.offset = np.concatenate([offsets, np.zeros((2, 1))], 1)                 # (object | target, xyz) metres
 
     @torch.no_grad()
     def act(self, obs: dict) -> np.ndarray:
         world, task = obs["world"], obs["world"].task
-        tgt = world.body_pose(task.target)[0] if task.target else None
-        s = torch.from_numpy(self.s.normalize(features(obs["q"], task.name, world.body_pose(task.obj)[0], tgt)))[None]
+        obj = world.body_pose(task.obj)[0] + self.offset[0]
+        tgt = world.body_pose(task.target)[0] + self.offset[1] if task.target else None
+        s = torch.from_numpy(self.s.normalize(features(obs["q"], task.name, obj, tgt)))[None]
         noise = torch.randn(1, 4, 7, generator=self.gen)
         x = flow.euler_sample(lambda x, tau: self.model(s.float(), x, tau), noise, num_steps=self.steps)
         return self.stats.decode_actions(x[0].double()).numpy()                   # (c, 7)
+
+
+NOISE_STREAM = 4242  # second key of the offsets' generator, so they do not repeat the flow noise's draws
+MAX_NOISE_MM = 1000.0
+
+
+def check_noise_mm(noise_mm) -> float:
+    """``noise_mm`` as a float in [0, MAX_NOISE_MM] (BadInput otherwise)."""
+    try:
+        v = float(noise_mm)
+    except (TypeError, ValueError):
+        raise BadInput(f"position noise must be a number of millimetres, got {noise_mm!r}") from None
+    if not 0 <= v <= MAX_NOISE_MM:   # also refuses NaN
+        raise BadInput(f"position noise must be in [0, {MAX_NOISE_MM:g}] mm, got {noise_mm!r}")
+    return v
