@@ -49,6 +49,26 @@ def test_interrupted_run_is_completed(tiny_datasets, tmp_path):
     assert all(p.stat().st_mtime_ns == t for p, t in others.items())
 
 
+def test_more_labeled_demos_keep_the_presets_own_and_add_the_next_seeds(tiny_datasets, tmp_path):
+    import shutil
+
+    root = tmp_path / "more"
+    shutil.copytree(tiny_datasets, root / "datasets" / "tiny")
+    folder = root / "datasets" / "tiny" / "labeled"
+    before = {p: p.stat().st_mtime_ns for p in folder.glob("ep_*.npz")}
+    ensure_datasets(preset="tiny", root=root, datasets=["labeled"], labeled_per_task=2)
+    rows = read_manifest(folder)
+    tasks = task_list(PRESETS["tiny"], "labeled")
+    assert sorted(r["task"] for r in rows) == sorted(tasks * 2)
+    assert all(p.stat().st_mtime_ns == t for p, t in before.items())        # the preset's own demos stay
+    first = {r["task"]: r["seed"] for r in read_manifest(tiny_datasets / "labeled")}
+    for task in tasks:
+        seeds = sorted(r["seed"] for r in rows if r["task"] == task)
+        assert seeds[0] == first[task] and seeds[1] > seeds[0]
+    assert sorted(p.name for p in (root / "datasets" / "tiny").iterdir()) == sorted(
+        p.name for p in tiny_datasets.iterdir())
+
+
 def test_bad_files_and_folders_give_clear_errors(tiny_datasets, tmp_path):
     with pytest.raises(EpisodeError, match="not found"):
         episode_paths(tmp_path / "no_such_dataset")

@@ -138,6 +138,44 @@ def test_resume_gives_the_weights_of_a_run_that_never_stopped(home, tmp_path):
     assert all(torch.equal(straight[k], resumed[k]) for k in straight)
 
 
+def test_stage2_with_the_vlm_frozen_reads_the_cache_and_trains_only_the_predictor(home, tmp_path):
+    other = _fresh_home(home, tmp_path / "home")
+    var = VARIANTS["pi0"]
+    model, tok = s2.build_stage2_model(var, None, preset="tiny", root=other)
+    ds = s2.load_labeled("tiny", model.cfg.vlm.vision.image_size, 0.1, other)
+    b = s2.action_batch(ds, tok, s2.stage2_stats(ds), ds.split_index("train")[:4], range(4), 0, 0,
+                        s2.AugmentConfig(), "cpu")
+    model.eval()
+    with torch.no_grad():
+        assert float(s2.action_loss(model, b, True)) == pytest.approx(float(s2.action_loss(model, b)), rel=1e-5,
+                                                                      abs=1e-6)
+    start = {k: v.clone() for k, v in model.state_dict().items()}
+    out = s2.train_stage2("tiny", "pi0", root=other, steps=3, freeze_vlm=True, shift=0, progress=False)
+    after = out["model"].state_dict()
+    assert all(torch.equal(after[k], start[k]) for k in start if k.startswith("vlm."))      # the VLM as it started
+    assert any(not torch.equal(after[k], start[k]) for k in start if k.startswith("predictor.blocks."))
+    saved = s2.load_run(out["path"])["settings"]
+    assert saved["freeze_vlm"] is True and saved["augment"]["shift"] == 0
+    resumed = dict(saved)
+    del resumed["freeze_vlm"]                                          # a run saved before the setting existed
+    from minimotovla.train.runs import LATER_SETTINGS
+
+    assert {**LATER_SETTINGS, **resumed}["freeze_vlm"] is False
+
+
+def test_shift_and_freeze_flags_reach_the_settings_and_bad_ones_are_refused(home):
+    from minimotovla.__main__ import main
+
+    st = s2.stage2_settings("classroom", shift=0, freeze_vlm=True)
+    assert st.augment.shift == 0 and st.freeze_vlm and st.augment.jitter == s2.STAGE2["classroom"].augment.jitter
+    assert s2.stage2_settings("classroom").augment.shift == 4 and not s2.stage2_settings("classroom").freeze_vlm
+    for line in (["--stage", "2", "--shift", "-1"], ["--stage", "2", "--shift", "99"], ["--stage", "1", "--shift", "0"],
+                 ["--stage", "0", "--shift", "0"], ["--stage", "0", "--freeze-vlm"]):
+        with pytest.raises(SystemExit) as e:
+            sys.exit(main(["train", "--preset", "tiny", *line]))
+        assert e.value.code == 2, line
+
+
 def test_cosine_decay_runs_from_the_peak_to_a_tenth_and_the_history_records_it(home, tmp_path):
     import math
 

@@ -37,7 +37,7 @@ import json
 import os
 import time
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from multiprocessing import get_context
 from pathlib import Path
 
@@ -50,6 +50,7 @@ from .tasks import DATASETS, TASKS, get_task, tasks_for
 
 DEFAULT_WORKERS = min(2, os.cpu_count() or 1)  # parallel generation processes (the classroom laptop has 2 cores)
 MAX_WORKERS = 64
+MAX_PER_TASK = 400  # --labeled-per-task at most (seed_for allows 1000 attempts, a task may take 2n + 2)
 SEED_BASE = {"labeled": 0, "unlabeled": 100_000, "human": 200_000}  # + 1000 * task index + attempt
 
 
@@ -244,12 +245,16 @@ def _pending_jobs(folder, dataset, cfg, rows, n) -> list[tuple]:
 
 def ensure_datasets(preset: str | None = None, root: str | Path | None = None,
                     datasets=DATASETS, force: bool = False, workers: int | None = None,
-                    show_progress: bool = False) -> Path:
+                    show_progress: bool = False, labeled_per_task: int | None = None) -> Path:
     """Generate whatever is missing of ``datasets`` for ``preset``; return ``root/datasets/<preset>``.
-    ``workers`` processes render in parallel (default: ``DEFAULT_WORKERS``)."""
+    ``workers`` processes render in parallel (default: ``DEFAULT_WORKERS``). ``labeled_per_task``
+    asks for that many labeled demos per task instead of the preset's (the first ones are the
+    preset's own, same seeds): stage 2 then trains on all of them, so use another ``root``."""
     workers = DEFAULT_WORKERS if workers is None else int(workers)
     preset = check_preset(preset or current_preset())
     cfg, out = config_for(preset), dataset_dir(preset, root)
+    if labeled_per_task is not None:
+        cfg = replace(cfg, per_task={**cfg.per_task, "labeled": int(labeled_per_task)})
     unknown = set(datasets) - set(DATASETS)
     if unknown:
         raise ValueError(f"unknown datasets {sorted(unknown)}; expected some of {DATASETS}")
@@ -275,6 +280,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--datasets", default=",".join(DATASETS), help="comma-separated subset of labeled,unlabeled,human")
     parser.add_argument("--force", action="store_true", help="regenerate even if episodes exist")
     parser.add_argument("--workers", type=int, default=DEFAULT_WORKERS, help="parallel processes")
+    parser.add_argument("--labeled-per-task", type=int, default=None, metavar="N",
+                        help="labeled demos per task instead of the preset's (more data: use another --out)")
 
 
 def summary(folder: Path, datasets) -> str:
@@ -301,6 +308,8 @@ def check_args(args) -> list[str]:
     if len(set(datasets)) != len(datasets):
         raise BadInput(f"--datasets names a dataset twice: {args.datasets!r}")
     check_int("--workers", args.workers, 1, MAX_WORKERS)
+    if args.labeled_per_task is not None:
+        check_int("--labeled-per-task", args.labeled_per_task, 1, MAX_PER_TASK)
     check_writable_dir(dataset_dir(preset, args.out), "--out" if args.out else "outputs folder")
     return datasets
 
@@ -308,7 +317,8 @@ def check_args(args) -> list[str]:
 def main(args) -> int:
     datasets = check_args(args)
     t0 = time.perf_counter()
-    out = ensure_datasets(args.preset, args.out, datasets, force=args.force, workers=args.workers, show_progress=True)
+    out = ensure_datasets(args.preset, args.out, datasets, force=args.force, workers=args.workers, show_progress=True,
+                          labeled_per_task=args.labeled_per_task)
     seconds = time.perf_counter() - t0
     print(summary(out, datasets))
     print(f"wrote {out} in {seconds:.1f} s ({args.workers} worker(s))")

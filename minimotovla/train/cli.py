@@ -27,6 +27,7 @@ MAX_BATCH = 512        # images per batch (the classroom stage 0 uses 8, each wi
 MAX_THREADS = 256
 MAX_AUX_WEIGHT = 100.0  # weight of the segmentation loss beside the answers' (the presets use 1)
 MAX_LOC_SIGMA = 64.0    # std of the soft location targets, in bins (there are 64 bins)
+MAX_SHIFT = 16          # --shift: pixels of random image shift at most (the classroom images are 96 px)
 STAGE0_ONLY = ("aux_weight", "ref_weight", "pack", "loc_init", "loc_sigma", "schedule")  # flags stages 1 / 2 refuse
 
 
@@ -61,7 +62,7 @@ def _main_stage12(args) -> int:
         out = train_stage1(**kw, weights=args.weights, freeze_vlm=args.freeze_vlm)
     else:
         out = train_stage2(**kw, freeze_vision=args.freeze_vision, labeled_fraction=args.labeled_fraction,
-                           weights=args.weights)
+                           weights=args.weights, freeze_vlm=args.freeze_vlm, shift=args.shift)
     if not out["dist"].main:
         return 0
     s, h = out["state"], out["state"].history
@@ -110,7 +111,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--freeze-vision", action=argparse.BooleanOptionalAction, default=None,
                         help="stage 2: keep the vision encoder fixed (default: the preset's; the paper trains it)")
     parser.add_argument("--freeze-vlm", action=argparse.BooleanOptionalAction, default=None,
-                        help="stage 1: keep the whole VLM at stage 0, train only the Predictor (default: the preset's)")
+                        help="stages 1, 2: keep the whole VLM as it starts, train only the Predictor (default: the preset's)")
+    parser.add_argument("--shift", type=int, default=None, metavar="PX",
+                        help="stage 2: largest random image shift of the augmentation, pixels (default: the preset's)")
     parser.add_argument("--labeled-fraction", type=float, default=1.0,
                         help="stage 2: share of each task's labeled training episodes (data-efficiency runs)")
     parser.add_argument("--device", default=None, help="cpu (default), cuda, auto")
@@ -134,8 +137,8 @@ def check_args(args) -> None:
         _check_stage12(args)
     elif args.decay is not None:
         raise BadInput("--decay applies to stages 1 and 2 (stage 0 has --schedule)")
-    elif args.freeze_vlm is not None or args.freeze_vision is not None:
-        raise BadInput("--freeze-vlm / --freeze-vision apply to stages 1 / 2 only")
+    elif args.freeze_vlm is not None or args.freeze_vision is not None or args.shift is not None:
+        raise BadInput("--freeze-vlm / --freeze-vision / --shift apply to stages 1, 2 only")
     for name, value, hi in (("--aux-weight", args.aux_weight, MAX_AUX_WEIGHT), ("--loc-sigma", args.loc_sigma, MAX_LOC_SIGMA),
                             ("--ref-weight", args.ref_weight, MAX_AUX_WEIGHT)):
         if value is not None and not (math.isfinite(value) and 0 <= value <= hi):
@@ -171,7 +174,9 @@ def _check_stage12(args) -> None:
         args.weights = w
     if not (math.isfinite(args.labeled_fraction) and 0 < args.labeled_fraction <= 1):
         raise BadInput(f"--labeled-fraction must be in (0, 1], got {args.labeled_fraction!r}")
-    for flag, stage in (("freeze_vision", 2), ("freeze_vlm", 1)):
+    if args.shift is not None:
+        check_int("--shift", args.shift, 0, MAX_SHIFT)
+    for flag, stage in (("freeze_vision", 2), ("shift", 2)):
         if getattr(args, flag) is not None and args.stage != stage:
             raise BadInput(f"--{flag.replace('_', '-')} applies to stage {stage} only")
     given = [f for f in STAGE0_ONLY if getattr(args, f) not in (None, False)]

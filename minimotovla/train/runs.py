@@ -116,6 +116,9 @@ def other_backbone(ckpt: dict, backbone: dict | None) -> str | None:
             f"not {backbone['file']} {backbone['sha256']}")
 
 
+LATER_SETTINGS = {"freeze_vlm": False}  # settings added after runs were saved: such a run had this value
+
+
 def resume_state(path, resume: bool, model: MotoVLA, stage: int, variant: str, settings: dict,
                  backbone: dict | None = None):
     """(State, optimizer state) to continue from ``path`` with ``--resume``; fresh ones otherwise.
@@ -128,7 +131,8 @@ def resume_state(path, resume: bool, model: MotoVLA, stage: int, variant: str, s
         raise BadInput(f"--resume: no checkpoint {path} to resume from")
     ckpt = load_run(path, stage, variant)
     diff = config_differences(ckpt["config"], model.cfg.to_dict())
-    diff += [d for d in config_differences(ckpt["settings"], settings) if not d.startswith("loop.steps:")]
+    saved = {**LATER_SETTINGS, **ckpt["settings"]}
+    diff += [d for d in config_differences(saved, settings) if not d.startswith("loop.steps:")]
     if diff:
         raise BadInput(f"--resume: checkpoint {path} was trained with other settings: " + "; ".join(diff[:5]))
     if other_backbone(ckpt, backbone):

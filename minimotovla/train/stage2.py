@@ -6,7 +6,9 @@ fresh Predictor); the ``actions`` encoders/decoders are *fresh* (docs/method.md,
     x = normalise(a_t .. a_{t+c-1})                               (B, c, 7)
     L_action = mean_b mean_{k,d} || v_theta(x_tau, tau | I_t, l, q_{t-1}) - u ||^2   (x_tau, u: flow.py)
 
-Everything trains (the paper's choice; ``freeze_vision`` measures the frozen encoder). The
+Everything trains (the paper's choice; ``freeze_vision`` measures the frozen encoder, ``freeze_vlm``
+the whole VLM frozen: then its prefix runs without gradients and the Predictor reads its KV cache h,
+the same function as the joint pass, about twice as fast here). The
 ``cotrain`` variant adds stage 1's loss on the video data, L = L_points + L_action; the
 ``separate`` variant trains a fresh Predictor tower for the actions (``train/variants.py``).
 Action and state normalisation (training split) is stored in the checkpoint.
@@ -40,6 +42,7 @@ class Stage2Settings:
     loop: LoopSettings                                          # steps, batch, lr, warm-up, validation
     augment: AugmentConfig = field(default_factory=AugmentConfig)  # image augmentation
     freeze_vision: bool = False                                 # keep the vision encoder fixed (paper: trains)
+    freeze_vlm: bool = False                                    # keep the whole VLM fixed, train the Predictor only
     val_fraction: float = 0.1                                   # labeled episodes held out per task
 
 
@@ -53,9 +56,15 @@ STAGE2 = {
 }
 
 
-def stage2_settings(preset: str, freeze_vision: bool | None = None, **loop) -> Stage2Settings:
+def stage2_settings(preset: str, freeze_vision: bool | None = None, freeze_vlm: bool | None = None,
+                    shift: int | None = None, **loop) -> Stage2Settings:
+    """The preset's settings with the loop fields, the freezing and the augmentation shift overridden where given."""
     st = pick(STAGE2, preset)
     st = replace(st, loop=replace(st.loop, **{k: v for k, v in loop.items() if v is not None}))
+    if shift is not None:
+        st = replace(st, augment=replace(st.augment, shift=int(shift)))
+    if freeze_vlm is not None:
+        st = replace(st, freeze_vlm=bool(freeze_vlm))
     return st if freeze_vision is None else replace(st, freeze_vision=bool(freeze_vision))
 
 
@@ -105,23 +114,30 @@ def action_batch(ds, tok, stats: Stage2Stats, rows, ids, seed, step, aug: Augmen
     return {k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in b.items()}
 
 
-def action_loss(model: MotoVLA, b: dict) -> torch.Tensor:
-    """L_action of the module docstring (each sample weighs the same)."""
+def action_loss(model: MotoVLA, b: dict, frozen_vlm: bool = False) -> torch.Tensor:
+    """L_action of the module docstring (each sample weighs the same). ``frozen_vlm``: the VLM's
+    prefix under no_grad, the Predictor from its cache (``MotoVLA.velocity``)."""
     x_tau = flow.noisy_sample(b["x"], b["eps"], b["tau"])                     # (B, c, 7)
-    v = model.velocity_joint(b["image"], b["tokens"], b["valid"], b["state"], x_tau, b["tau"], "actions")
+    if frozen_vlm:
+        with torch.no_grad():
+            h = model.encode_prefix(b["image"], b["tokens"], b["valid"])
+        v = model.velocity(h, b["state"], x_tau, b["tau"], "actions")
+    else:
+        v = model.velocity_joint(b["image"], b["tokens"], b["valid"], b["state"], x_tau, b["tau"], "actions")
     return ((v - flow.target_velocity(b["x"], b["eps"])) ** 2).flatten(1).mean(1).mean()
 
 
 def train_stage2(preset: str | None = None, variant: str = "motovla-rh", seed: int = 0, steps=None, batch=None,
                  lr=None, device=None, resume: bool = False, progress: bool = True, root=None,
                  freeze_vision: bool | None = None, stage0=None, labeled_fraction: float = 1.0,
-                 weights=None, decay=None) -> dict:
+                 weights=None, decay=None, freeze_vlm: bool | None = None, shift: int | None = None) -> dict:
     """Train stage 2 of ``variant`` (from its stage-1 run; pi0: from stage 0); save ``<run>/stage2.pt``.
     ``labeled_fraction`` < 1 keeps that share of each task's training episodes (data-efficiency runs);
-    ``weights``: the stage-1 run of that video mixture (``train --stage 1 --weights``)."""
+    ``weights``: the stage-1 run of that video mixture (``train --stage 1 --weights``); ``freeze_vlm``,
+    ``shift``: see :class:`Stage2Settings` and ``train/augment.py``."""
     preset = check_preset(preset or current_preset())
     var = get_variant(variant)
-    st = stage2_settings(preset, freeze_vision, steps=steps, batch=batch, lr=lr, decay=decay)
+    st = stage2_settings(preset, freeze_vision, freeze_vlm, shift, steps=steps, batch=batch, lr=lr, decay=decay)
     set_seed(seed)
     device = get_device(device)
     dist = init_dist(device)
@@ -134,6 +150,8 @@ def train_stage2(preset: str | None = None, variant: str = "motovla-rh", seed: i
     s1 = load_run(s1_path, stage=1, variant=var.name) if var.has_stage1 else None
     model, tok = build_stage2_model(var, s1, stage0, preset, root)
     model.vlm.vision.requires_grad_(not st.freeze_vision)
+    if st.freeze_vlm:
+        model.vlm.requires_grad_(False)
     S = model.cfg.vlm.vision.image_size
     ds = load_labeled(preset, S, st.val_fraction, root, progress)
     keep_fraction(ds, labeled_fraction)
@@ -148,7 +166,7 @@ def train_stage2(preset: str | None = None, variant: str = "motovla-rh", seed: i
     meta = {"stage": 2, "variant": var.name, "display": var.display, "io": list(model.predictor.io), "seed": seed,
             "stats": stats.to_dict(), "points_stats": s1["stats"] if var.cotrain else None,
             "settings": {"preset": preset, "loop": st.loop.to_dict(), "augment": st.augment.to_dict(),
-                         "freeze_vision": st.freeze_vision, "labeled_fraction": labeled_fraction,
+                         "freeze_vision": st.freeze_vision, "freeze_vlm": st.freeze_vlm, "labeled_fraction": labeled_fraction,
                          "val_fraction": st.val_fraction},
             "data": {"labeled": _labeled_meta(ds), **(s1["data"] if s1 else {})},
             "backbone": s1.get("backbone") if s1 else backbone_id(stage0_path(preset, stage0, root))}
@@ -166,7 +184,7 @@ def train_stage2(preset: str | None = None, variant: str = "motovla-rh", seed: i
         return b
 
     def loss(m, b):
-        out = action_loss(m, b)
+        out = action_loss(m, b, st.freeze_vlm)
         if "points" in b:
             from .stage1 import masked_points_loss
 
@@ -176,7 +194,7 @@ def train_stage2(preset: str | None = None, variant: str = "motovla-rh", seed: i
     def save(m, opt, s):
         save_run(path, m, tok, meta, opt, s, f"stage 2, {var.display}, seed {seed}")
 
-    state = fit(model, make, loss, lambda m: float(action_loss(m, val)), st.loop, seed, save, state, opt_state,
+    state = fit(model, make, loss, lambda m: float(action_loss(m, val, st.freeze_vlm)), st.loop, seed, save, state, opt_state,
                 dist, progress, f"stage 2 {var.name}")
     return {"path": path, "state": state, "model": model, "tokenizer": tok, "stats": stats, "data": ds,
             "settings": st, "dist": dist}
