@@ -62,7 +62,7 @@ def _main_stage12(args) -> int:
         out = train_stage1(**kw, weights=args.weights, freeze_vlm=args.freeze_vlm)
     else:
         out = train_stage2(**kw, freeze_vision=args.freeze_vision, labeled_fraction=args.labeled_fraction,
-                           weights=args.weights, freeze_vlm=args.freeze_vlm, shift=args.shift)
+                           weights=args.weights, freeze_vlm=args.freeze_vlm, shift=args.shift, boxes=args.boxes)
     if not out["dist"].main:
         return 0
     s, h = out["state"], out["state"].history
@@ -112,6 +112,9 @@ def add_arguments(parser) -> None:
                         help="stage 2: keep the vision encoder fixed (default: the preset's; the paper trains it)")
     parser.add_argument("--freeze-vlm", action=argparse.BooleanOptionalAction, default=None,
                         help="stages 1, 2: keep the whole VLM as it starts, train only the Predictor (default: the preset's)")
+    parser.add_argument("--boxes", action=argparse.BooleanOptionalAction, default=None,
+                        help="stage 2: stage 0's box centres of the task's objects join the state "
+                             "(train/grounding.py; an extension, not the paper)")
     parser.add_argument("--shift", type=int, default=None, metavar="PX",
                         help="stage 2: largest random image shift of the augmentation, pixels (default: the preset's)")
     parser.add_argument("--labeled-fraction", type=float, default=1.0,
@@ -137,8 +140,8 @@ def check_args(args) -> None:
         _check_stage12(args)
     elif args.decay is not None:
         raise BadInput("--decay applies to stages 1 and 2 (stage 0 has --schedule)")
-    elif args.freeze_vlm is not None or args.freeze_vision is not None or args.shift is not None:
-        raise BadInput("--freeze-vlm / --freeze-vision / --shift apply to stages 1, 2 only")
+    elif any(getattr(args, f) is not None for f in ("freeze_vlm", "freeze_vision", "shift", "boxes")):
+        raise BadInput("--freeze-vlm / --freeze-vision / --shift / --boxes apply to stages 1, 2 only")
     for name, value, hi in (("--aux-weight", args.aux_weight, MAX_AUX_WEIGHT), ("--loc-sigma", args.loc_sigma, MAX_LOC_SIGMA),
                             ("--ref-weight", args.ref_weight, MAX_AUX_WEIGHT)):
         if value is not None and not (math.isfinite(value) and 0 <= value <= hi):
@@ -176,7 +179,7 @@ def _check_stage12(args) -> None:
         raise BadInput(f"--labeled-fraction must be in (0, 1], got {args.labeled_fraction!r}")
     if args.shift is not None:
         check_int("--shift", args.shift, 0, MAX_SHIFT)
-    for flag, stage in (("freeze_vision", 2), ("shift", 2)):
+    for flag, stage in (("freeze_vision", 2), ("shift", 2), ("boxes", 2)):
         if getattr(args, flag) is not None and args.stage != stage:
             raise BadInput(f"--{flag.replace('_', '-')} applies to stage {stage} only")
     given = [f for f in STAGE0_ONLY if getattr(args, f) not in (None, False)]

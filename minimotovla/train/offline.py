@@ -35,7 +35,7 @@ import torch
 from .. import flow
 from ..datasets.stage1 import Stage1Stats, point_state, sample_arrays
 from ..sim.tasks import TASKS
-from ..utils import atomic_write_text, check_int, check_writable_file
+from ..utils import BadInput, atomic_write_text, check_int, check_writable_file
 from .runs import load_run, model_from_run, tokens_for
 
 INSTRUCTIONS = [t.instruction for t in TASKS.values()]
@@ -179,6 +179,9 @@ def stage2_checks(ckpt: dict, path, n: int = 256, root=None) -> dict:
     from ..datasets.stage2 import Stage2Stats, make_batch
     from .stage2 import load_labeled
 
+    if ckpt["settings"].get("boxes"):
+        raise BadInput(f"{path}: offline checks of a run with boxes in the state are not implemented; "
+                       "evaluate it in closed loop (python -m minimotovla evaluate)")
     model, tok = model_from_run(ckpt, path)
     model.eval()
     stats = Stage2Stats.from_dict(ckpt["stats"])

@@ -20,6 +20,7 @@ import torch
 from ..datasets.stage2 import Stage2Stats
 from ..model.vlm import images_from_uint8
 from ..utils import BadInput
+from . import grounding
 from .runs import load_run, model_from_run, tokens_for
 
 SAMPLE_STEPS = 10  # Euler steps of the flow per decision (pi0: 10)
@@ -45,9 +46,12 @@ class ActionPolicy:
         self.variant, self.path = ckpt["variant"], str(path)
         self.used_seeds = {int(s) for d in ckpt["data"].values() for s in d.get("seeds", [])}
         self._cache, self.gen = {}, torch.Generator().manual_seed(0)
+        self.detector = _detector(ckpt, path) if ckpt["settings"].get("boxes") else None
+        self.last_boxes = None
 
     def reset(self, world, seed: int) -> None:
         self.gen = torch.Generator().manual_seed(int(seed))
+        self.last_boxes = None
 
     def _tokens(self, instruction: str):
         if instruction not in self._cache:
@@ -59,6 +63,11 @@ class ActionPolicy:
         image = images_from_uint8(np.asarray(obs["image"])[None]).to(self.device)      # (1, 3, H, W)
         tokens, valid = self._tokens(obs["instruction"])
         state = self.stats.q.normalize(torch.as_tensor(np.asarray(obs["q"], np.float32))[None])  # (1, 7)
+        if self.detector is not None:                                        # (1, 7 + 4): train/grounding.py
+            g = grounding.fill_missing(grounding.detect_centres(self.detector, self.tok, image, [obs["instruction"]]),
+                                       self.last_boxes)
+            self.last_boxes = g[-1]
+            state = torch.cat([state, grounding.normalise(g)], 1)
         c = self.model.cfg.predictor.chunk
         args = (image, tokens.to(self.device), valid.to(self.device), state.to(self.device))
         if self.act_mode == "expected":
@@ -69,6 +78,19 @@ class ActionPolicy:
             noise = torch.randn(1, c, self.model.cfg.predictor.action_dim, generator=self.gen)
             x = self.model.sample(*args, io="actions", steps=self.steps, noise=noise.to(self.device))  # (1, c, 7)
         return self.stats.decode_actions(x[0].cpu().double()).numpy()                     # (c, 7)
+
+
+def _detector(ckpt: dict, path):
+    """The frozen stage-0 VLM a boxes run detects with (kept in its checkpoint)."""
+    from ..model.config import ModelConfig
+    from ..model.vlm import VLM
+
+    try:
+        vlm = VLM(ModelConfig.from_dict(ckpt["detector_config"]).vlm)
+        vlm.load_state_dict(ckpt["detector"])
+    except (KeyError, TypeError, ValueError, RuntimeError) as exc:
+        raise BadInput(f"checkpoint {path} was trained with boxes but its detector is missing or damaged ({exc})") from exc
+    return vlm.eval()
 
 
 def load_policy(path, weights: str = "best", steps: int = SAMPLE_STEPS, device="cpu", act: str = "sample",

@@ -116,7 +116,7 @@ def other_backbone(ckpt: dict, backbone: dict | None) -> str | None:
             f"not {backbone['file']} {backbone['sha256']}")
 
 
-LATER_SETTINGS = {"freeze_vlm": False}  # settings added after runs were saved: such a run had this value
+LATER_SETTINGS = {"freeze_vlm": False, "boxes": False}  # settings added after runs were saved: such a run had this value
 
 
 def resume_state(path, resume: bool, model: MotoVLA, stage: int, variant: str, settings: dict,

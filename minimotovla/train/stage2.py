@@ -29,6 +29,7 @@ from ..datasets.stage2 import Stage2Config, Stage2Stats, load_stage2, make_batch
 from ..model import MotoVLA
 from ..presets import check_preset, current_preset, pick
 from ..utils import BadInput, get_device, set_seed
+from . import grounding
 from .augment import AugmentConfig, augment
 from .checkpoint import backbone_id, load_stage0, stage0_path
 from .loop import LoopSettings, fit, init_dist, sample_noise, step_rng
@@ -43,6 +44,7 @@ class Stage2Settings:
     augment: AugmentConfig = field(default_factory=AugmentConfig)  # image augmentation
     freeze_vision: bool = False                                 # keep the vision encoder fixed (paper: trains)
     freeze_vlm: bool = False                                    # keep the whole VLM fixed, train the Predictor only
+    boxes: bool = False                                         # stage-0 box centres join the state (grounding.py)
     val_fraction: float = 0.1                                   # labeled episodes held out per task
 
 
@@ -57,7 +59,7 @@ STAGE2 = {
 
 
 def stage2_settings(preset: str, freeze_vision: bool | None = None, freeze_vlm: bool | None = None,
-                    shift: int | None = None, **loop) -> Stage2Settings:
+                    shift: int | None = None, boxes: bool | None = None, **loop) -> Stage2Settings:
     """The preset's settings with the loop fields, the freezing and the augmentation shift overridden where given."""
     st = pick(STAGE2, preset)
     st = replace(st, loop=replace(st.loop, **{k: v for k, v in loop.items() if v is not None}))
@@ -65,22 +67,26 @@ def stage2_settings(preset: str, freeze_vision: bool | None = None, freeze_vlm: 
         st = replace(st, augment=replace(st.augment, shift=int(shift)))
     if freeze_vlm is not None:
         st = replace(st, freeze_vlm=bool(freeze_vlm))
+    if boxes is not None:
+        st = replace(st, boxes=bool(boxes))
     return st if freeze_vision is None else replace(st, freeze_vision=bool(freeze_vision))
 
 
-def build_stage2_model(var: Variant, stage1_ckpt: dict | None, stage0=None, preset=None, root=None):
+def build_stage2_model(var: Variant, stage1_ckpt: dict | None, stage0=None, preset=None, root=None,
+                       extra_state: int = 0):
     """(MotoVLA for actions, tokenizer): the VLM and Predictor transformer of stage 1 (pi0: stage 0
-    and fresh), *fresh* action encoders/decoders; ``cotrain`` also keeps stage 1's point io set."""
+    and fresh), *fresh* action encoders/decoders; ``cotrain`` also keeps stage 1's point io set.
+    ``extra_state``: numbers added to the proprioception (the boxes, ``grounding.py``)."""
     from .runs import model_from_run
 
     io = ("actions", var.io) if var.cotrain else ("actions",)
     if stage1_ckpt is None:                                               # pi0 (B)
         vlm, tok, cfg, _ = load_stage0(stage0_path(preset, stage0, root), preset)
-        model = MotoVLA(cfg, io)
+        model = MotoVLA(_with_state(cfg, extra_state), io)
         model.vlm.load_state_dict(vlm.state_dict())
         return model, tok
     s1, tok = model_from_run(stage1_ckpt, "stage 1", weights="best")
-    model = MotoVLA(s1.cfg, io)
+    model = MotoVLA(_with_state(s1.cfg, extra_state), io)
     model.vlm.load_state_dict(s1.vlm.state_dict())
     if not var.separate:                                                  # separate: a fresh tower
         own = {k: v for k, v in s1.predictor.state_dict().items() if not k.startswith("io.")}
@@ -88,6 +94,11 @@ def build_stage2_model(var: Variant, stage1_ckpt: dict | None, stage0=None, pres
     if var.cotrain:
         model.predictor.io[var.io].load_state_dict(s1.predictor.io[var.io].state_dict())
     return model, tok
+
+
+def _with_state(cfg, extra: int):
+    """A copy of ``cfg`` whose action state has ``extra`` more numbers than q."""
+    return replace(cfg, predictor=replace(cfg.predictor, proprio_dim=cfg.predictor.proprio_dim + int(extra)))
 
 
 def load_labeled(preset: str, image_size: int, val_fraction: float, root=None, progress: bool = False):
@@ -109,6 +120,9 @@ def action_batch(ds, tok, stats: Stage2Stats, rows, ids, seed, step, aug: Augmen
     b["image"] = augment(b["image"], [np.random.default_rng([seed, step, i, 1]) for i in ids], aug)
     b["tokens"], b["valid"] = tokens_for(tok, b["instruction"])
     b["state"] = stats.q.normalize(b["q_prev"])                              # (B, 7)
+    if getattr(ds, "boxes", None) is not None:                                # (B, 7 + 4): grounding.py
+        g = np.stack([ds.boxes[e][f] for e, f in np.asarray([rows[i] for i in ids]).reshape(-1, 2)])
+        b["state"] = torch.cat([b["state"], grounding.normalise(g)], 1)
     b["x"] = stats.actions.normalize(b["actions"])                           # (B, c, 7)
     b["eps"], b["tau"] = sample_noise(ids, b["x"].shape[1:], seed, step)
     return {k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in b.items()}
@@ -130,14 +144,15 @@ def action_loss(model: MotoVLA, b: dict, frozen_vlm: bool = False) -> torch.Tens
 def train_stage2(preset: str | None = None, variant: str = "motovla-rh", seed: int = 0, steps=None, batch=None,
                  lr=None, device=None, resume: bool = False, progress: bool = True, root=None,
                  freeze_vision: bool | None = None, stage0=None, labeled_fraction: float = 1.0,
-                 weights=None, decay=None, freeze_vlm: bool | None = None, shift: int | None = None) -> dict:
+                 weights=None, decay=None, freeze_vlm: bool | None = None, shift: int | None = None,
+                 boxes: bool | None = None) -> dict:
     """Train stage 2 of ``variant`` (from its stage-1 run; pi0: from stage 0); save ``<run>/stage2.pt``.
     ``labeled_fraction`` < 1 keeps that share of each task's training episodes (data-efficiency runs);
     ``weights``: the stage-1 run of that video mixture (``train --stage 1 --weights``); ``freeze_vlm``,
     ``shift``: see :class:`Stage2Settings` and ``train/augment.py``."""
     preset = check_preset(preset or current_preset())
     var = get_variant(variant)
-    st = stage2_settings(preset, freeze_vision, freeze_vlm, shift, steps=steps, batch=batch, lr=lr, decay=decay)
+    st = stage2_settings(preset, freeze_vision, freeze_vlm, shift, boxes, steps=steps, batch=batch, lr=lr, decay=decay)
     set_seed(seed)
     device = get_device(device)
     dist = init_dist(device)
@@ -148,13 +163,15 @@ def train_stage2(preset: str | None = None, variant: str = "motovla-rh", seed: i
         raise BadInput(f"stage 2 of {var.name!r} starts from stage 1: {s1_path} not found "
                        f"(python -m minimotovla train --stage 1 --variant {var.name} --seed {seed})")
     s1 = load_run(s1_path, stage=1, variant=var.name) if var.has_stage1 else None
-    model, tok = build_stage2_model(var, s1, stage0, preset, root)
+    model, tok = build_stage2_model(var, s1, stage0, preset, root, grounding.N_BOX if st.boxes else 0)
     model.vlm.vision.requires_grad_(not st.freeze_vision)
     if st.freeze_vlm:
         model.vlm.requires_grad_(False)
     S = model.cfg.vlm.vision.image_size
     ds = load_labeled(preset, S, st.val_fraction, root, progress)
     keep_fraction(ds, labeled_fraction)
+    detector = load_stage0(stage0_path(preset, stage0, root), preset) if st.boxes else None   # (vlm, tok, cfg, ckpt)
+    ds.boxes = grounding.dataset_centres(detector[0], detector[1], ds, progress) if st.boxes else None
     stats = stage2_stats(ds)
     video = _cotrain_data(var, s1, preset, model, root, progress) if var.cotrain else None
     model.to(device)
@@ -166,10 +183,13 @@ def train_stage2(preset: str | None = None, variant: str = "motovla-rh", seed: i
     meta = {"stage": 2, "variant": var.name, "display": var.display, "io": list(model.predictor.io), "seed": seed,
             "stats": stats.to_dict(), "points_stats": s1["stats"] if var.cotrain else None,
             "settings": {"preset": preset, "loop": st.loop.to_dict(), "augment": st.augment.to_dict(),
-                         "freeze_vision": st.freeze_vision, "freeze_vlm": st.freeze_vlm, "labeled_fraction": labeled_fraction,
+                         "freeze_vision": st.freeze_vision, "freeze_vlm": st.freeze_vlm, "boxes": st.boxes,
+                         "labeled_fraction": labeled_fraction,
                          "val_fraction": st.val_fraction},
             "data": {"labeled": _labeled_meta(ds), **(s1["data"] if s1 else {})},
             "backbone": s1.get("backbone") if s1 else backbone_id(stage0_path(preset, stage0, root))}
+    if detector is not None:                                   # the policy detects with this very VLM
+        meta.update(detector=detector[0].state_dict(), detector_config=detector[2].to_dict())
     state, opt_state = resume_state(path, resume, model, 2, var.name, meta["settings"], meta["backbone"])
     train_rows = ds.split_index("train")
 

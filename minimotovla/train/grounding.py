@@ -1,0 +1,94 @@
+"""Boxes in the state: the stage-0 VLM says where the task's objects are, the Predictor reads numbers.
+
+An extension, not the paper's method (docs/deviations.md, "Boxes in the state"). In MotoVLA the
+Predictor must find the task's object by attending over the VLM's KV cache h; here the probes
+showed that it reads the object's position far less precisely than stage 0 sees it
+(docs/experiments.md). With ``Stage2Settings.boxes`` the frozen stage-0 VLM (the *detector*, a
+copy kept in the stage-2 checkpoint) first answers ``detect <object>`` and ``detect <target>``
+(greedy, PaliGemma's detection prompt), and the box centres join the proprioception::
+
+    g_t   = [cy_obj, cx_obj, cy_target, cx_target]   in [0, 1] of the image (0.5 where a task has
+            no target; an object not found keeps its last centre, 0.5 before the first)
+    state = [normalise(q_{t-1}) ; (g_t - 0.5) / 0.25]                               (B, 7 + 4)
+
+Everything else (the KV cache h, the flow, the chunk) is unchanged; the same detector serves
+training (every labeled frame, once, before training) and rollouts (every decision).
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from ..sim import TASKS
+from ..utils import BadInput
+from .stage0_data import words
+from .stage0_eval import greedy_answers, parse_box
+
+N_BOX = 4                 # numbers g_t adds to the state
+CENTRE, SCALE = 0.5, 0.25  # g is normalised as (g - CENTRE) / SCALE
+_BY_INSTRUCTION = {t.instruction: t for t in TASKS.values()}
+
+
+def task_of(instruction: str):
+    """The task an instruction names (the policy reads the instruction, never the simulator)."""
+    if instruction not in _BY_INSTRUCTION:
+        raise BadInput(f"boxes: no task has the instruction {instruction!r}")
+    return _BY_INSTRUCTION[instruction]
+
+
+@torch.no_grad()
+def detect_centres(vlm, tok, images: torch.Tensor, instructions: list[str]) -> np.ndarray:
+    """(B, 4) box centres [cy, cx] of each instruction's object and target; NaN where none was
+    found, 0.5 where the task has no target. ``images``: (B, 3, H, W) in [0, 1]."""
+    B = len(instructions)
+    out = np.full((B, N_BOX), np.nan)
+    prompts, where = [], []
+    for b, instr in enumerate(instructions):
+        task = task_of(instr)
+        for k, name in enumerate((task.obj, task.target)):
+            if name is None:
+                out[b, 2 * k:2 * k + 2] = CENTRE
+            else:
+                prompts.append(f"detect {words(name)}")
+                where.append((b, k))
+    index = torch.tensor([b for b, _ in where], dtype=torch.long)
+    answers = greedy_answers(vlm, tok, images[index], prompts, max_new=4) if prompts else []
+    for (b, k), ids in zip(where, answers):
+        box = parse_box(ids, tok)                                      # (y0, x0, y1, x1) or None
+        if box is not None:
+            out[b, 2 * k:2 * k + 2] = (box[0] + box[2]) / 2, (box[1] + box[3]) / 2
+    return out
+
+
+def fill_missing(g: np.ndarray, last: np.ndarray | None = None) -> np.ndarray:
+    """Frames (T, 4) in time order: a missing centre keeps the last one found (``last`` before the
+    first frame; 0.5 if none)."""
+    g = np.array(g, dtype=np.float64)
+    prev = np.full(N_BOX, CENTRE) if last is None else np.asarray(last, np.float64)
+    for t in range(len(g)):
+        g[t] = np.where(np.isnan(g[t]), prev, g[t])
+        prev = g[t]
+    return g
+
+
+def episode_centres(vlm, tok, frames_uint8: np.ndarray, instruction: str, batch: int = 64) -> np.ndarray:
+    """g_t of every frame of one episode (T, H, W, 3) uint8, missing ones filled: (T, 4)."""
+    from ..model.vlm import images_from_uint8
+
+    parts = [detect_centres(vlm, tok, images_from_uint8(frames_uint8[s:s + batch]),
+                            [instruction] * len(frames_uint8[s:s + batch])) for s in range(0, len(frames_uint8), batch)]
+    return fill_missing(np.concatenate(parts))
+
+
+def normalise(g) -> torch.Tensor:
+    """(B, 4) centres -> the state's extra part, float32."""
+    return (torch.as_tensor(np.asarray(g), dtype=torch.float32) - CENTRE) / SCALE
+
+
+def dataset_centres(vlm, tok, ds, progress: bool = False) -> list[np.ndarray]:
+    """g of every labeled episode of a stage-2 dataset (its frames at the VLM's size): list of (T, 4)."""
+    from tqdm import tqdm
+
+    vlm.eval()
+    return [episode_centres(vlm, tok, ds.frames.get(ds.paths[e], ds.seeds[e]), ds.instructions[e])
+            for e in tqdm(range(len(ds.paths)), desc="boxes of the labeled frames", disable=not progress)]

@@ -1,0 +1,71 @@
+"""Boxes in the state (train/grounding.py): the detector's answers, filling, and a run that uses them."""
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from minimotovla.train import grounding
+from minimotovla.utils import BadInput
+
+
+def _fake_answers(tok, boxes):
+    """greedy_answers stand-in: answer prompt k with the location tokens of ``boxes[k]`` (bins) or nothing."""
+    def answers(vlm, tok_, images, prompts, max_new, batch=64):
+        assert max_new == 4 and len(images) == len(prompts)
+        return [[] if boxes[k] is None else [tok.loc0 + b for b in boxes[k]] for k in range(len(prompts))]
+    return answers
+
+
+def test_centres_are_the_answered_boxes_and_missing_or_absent_ones_are_marked(tok, monkeypatch):
+    n = tok.n_loc
+    boxes = [(0, 0, n - 1, n - 1), (10, 20, 30, 40), None]     # plate task: cube, plate; then a can with no box
+    monkeypatch.setattr(grounding, "greedy_answers", _fake_answers(tok, boxes))
+    g = grounding.detect_centres(None, tok, torch.zeros(2, 3, 8, 8),
+                                 ["put the red cube on the plate", "knock over the can"])
+    np.testing.assert_allclose(g[0], [0.5, 0.5, (10 + 30 + 1) / 2 / n, (20 + 40 + 1) / 2 / n])
+    assert np.isnan(g[1, :2]).all() and (g[1, 2:] == 0.5).all()          # not found; the can task has no target
+    with pytest.raises(BadInput):
+        grounding.detect_centres(None, tok, torch.zeros(1, 3, 8, 8), ["fly to the moon"])
+
+
+def test_fill_keeps_the_last_centre_found():
+    nan = np.nan
+    g = np.array([[nan, nan, 0.2, 0.3], [0.1, 0.1, nan, nan], [nan, nan, nan, nan]])
+    np.testing.assert_allclose(grounding.fill_missing(g), [[0.5, 0.5, 0.2, 0.3], [0.1, 0.1, 0.2, 0.3],
+                                                           [0.1, 0.1, 0.2, 0.3]])
+    np.testing.assert_allclose(grounding.fill_missing(g[2:], last=[0.9, 0.8, 0.7, 0.6]), [[0.9, 0.8, 0.7, 0.6]])
+    np.testing.assert_allclose(grounding.normalise([[0.5, 0.75, 0.25, 1.0]]).numpy(), [[0, 1, -1, 2]])
+
+
+def test_a_boxes_run_keeps_its_detector_and_its_policy_puts_the_centres_in_the_state(tiny_datasets, tmp_path,
+                                                                                   monkeypatch):
+    import shutil
+
+    from minimotovla.evaluate.rollout import rollout_episode
+    from minimotovla.train import stage2 as s2
+    from minimotovla.train.policy import load_policy
+    from minimotovla.train.runs import load_run
+    from minimotovla.train.stage0 import train_stage0
+
+    home = tmp_path / "home"
+    shutil.copytree(tiny_datasets, home / "datasets" / "tiny")
+    torch.set_num_threads(1)
+    vlm = train_stage0("tiny", root=home, progress=False, evaluate=False)
+    out = s2.train_stage2("tiny", "pi0", root=home, steps=2, boxes=True, progress=False)
+    ckpt = load_run(out["path"])
+    assert ckpt["settings"]["boxes"] and ckpt["config"]["predictor"]["proprio_dim"] == 7 + grounding.N_BOX
+    stage0 = torch.load(home / "checkpoints" / "tiny" / "stage0.pt", map_location="cpu", weights_only=True)
+    assert all(torch.equal(ckpt["detector"][k], v) for k, v in stage0["model"].items())   # the stage-0 VLM itself
+    assert vlm is not None
+    seen = []
+    real = grounding.detect_centres
+    monkeypatch.setattr(grounding, "detect_centres", lambda *a: seen.append(a[3]) or real(*a))
+    pol = load_policy(out["path"])
+    r = rollout_episode(pol, "red_cube_on_plate", 1_000_000, max_steps=8)
+    assert r.steps == 8 and seen and seen[0] == ["put the red cube on the plate"] and pol.last_boxes.shape == (4,)
+    broken = dict(ckpt)
+    del broken["detector"]
+    torch.save(broken, tmp_path / "broken.pt")
+    with pytest.raises(BadInput, match="detector"):
+        load_policy(Path(tmp_path / "broken.pt"))
