@@ -37,7 +37,9 @@ TASK_NAMES = list(TASKS)
 FEATURES = 7 + 3 + 3 + len(TASK_NAMES)
 PRIVILEGED = {"tiny": LoopSettings(steps=20, batch=16, lr=1e-3, warmup=5, val_every=10, val_samples=16),
               "smoke": LoopSettings(steps=20, batch=16, lr=1e-3, warmup=5, val_every=10, val_samples=16),
-              "classroom": LoopSettings(steps=4000, batch=64, lr=1e-3, warmup=200, val_every=250, val_samples=512)}
+              # 12000 x 64: validation rollouts (12 per in-domain task, seed 0) gave 31 % in-domain at 3000 x 32,
+              # 44 % at 4000 x 64 (the setting until 2026-12-15) and 77 % here; about 35 s on 2 cores
+              "classroom": LoopSettings(steps=12000, batch=64, lr=1e-3, warmup=200, val_every=250, val_samples=512)}
 
 
 def features(q, task: str, obj_pos, target_pos) -> np.ndarray:
