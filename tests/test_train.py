@@ -238,9 +238,10 @@ def test_cli_errors_are_one_line(home, tmp_path):
                          (["--stage", "2", "--variant", "grid", "--seed", "7"], "starts from stage 1"),
                          (["--stage", "2", "--labeled-fraction", "0"], "--labeled-fraction"),
                          (["--stage", "0", "--decay", "cosine"], "--decay applies to stages 1 and 2"),
-                         (["--stage", "2", "--variant", "pi0", "--freeze-vlm"], "--freeze-vlm applies to stage 1 only"),
-                         (["--stage", "0", "--freeze-vlm"], "apply to stages 1 / 2"),
-                         (["--stage", "0", "--freeze-vision"], "apply to stages 1 / 2"),
+                         (["--stage", "1", "--boxes"], "--boxes applies to stage 2 only"),
+                         (["--stage", "1", "--freeze-vision"], "--freeze-vision applies to stage 2 only"),
+                         (["--stage", "0", "--freeze-vlm"], "apply to stages 1, 2 only"),
+                         (["--stage", "0", "--freeze-vision"], "apply to stages 1, 2 only"),
                          (["--stage", "1", "--ref-weight", "1"], "--ref-weight applies to stage 0 only"),
                          (["--stage", "2", "--variant", "pi0", "--pack"], "--pack applies to stage 0 only")]:
         r = subprocess.run([sys.executable, "-m", "minimotovla", "train", "--preset", "tiny", *args],
