@@ -222,9 +222,9 @@ def step_evaluate(ctx: DemoContext) -> list[Path]:
 
     report = run_experiment(ctx.preset, ctx.out / "experiment", cfg=demo_experiment(ctx.preset))
     print((report / "table.md").read_text())
-    from .evaluate.experiment_report import steps_tag
+    from .evaluate.experiment_report import run_tag
 
-    rollouts = report / "runs" / "motovla-rh" / f"seed0{steps_tag(demo_experiment(ctx.preset))}" / "rollouts"
+    rollouts = report / "runs" / "motovla-rh" / f"seed0{run_tag(demo_experiment(ctx.preset))}" / "rollouts"
     html = save_html(open_path(rollouts).recording(), ctx.out / "viewer_rollout.html")
     return [report / n for n in ("table.md", "table.csv", "partial.md", "bars.png", "results.json")] + [html]
 

@@ -222,3 +222,27 @@ def test_experiment_cli_refuses_bad_settings_before_any_work(tmp_path):
                            env={**__import__("os").environ, "MINIMOTOVLA_HOME": str(tmp_path / "home")})
         assert r.returncode == 2 and needle in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
         assert not (tmp_path / "exp").exists() and not (tmp_path / "home" / "checkpoints").exists()
+
+
+def test_the_report_reads_only_the_runs_of_its_own_setting(tmp_path):
+    """Run folders seed<k>[_labeled<f>][<tag>]: the paper's runs, step settings and boxes runs never mix."""
+    from dataclasses import replace
+
+    from minimotovla.evaluate.experiment import experiment_config
+    from minimotovla.evaluate.experiment_report import _load_runs, run_tag
+
+    cfg = experiment_config("tiny")
+    want = {  # tag: (its config, {key: run folders})
+        "": (cfg, {"main": ["seed0", "seed1"], 0.5: ["seed0_labeled0.5"]}),
+        "_boxes": (replace(cfg, boxes=True), {"main": ["seed0_boxes"], 0.5: ["seed0_labeled0.5_boxes"]}),
+        "_steps10-preset": (replace(cfg, steps1=10), {"main": ["seed0_steps10-preset"]}),
+        "_steps10-preset_boxes": (replace(cfg, steps1=10, boxes=True), {"main": ["seed0_steps10-preset_boxes"]})}
+    for name in [n for _, runs in want.values() for v in runs.values() for n in v] + ["expert"]:
+        folder = tmp_path / "runs" / ("expert/seed0" if name == "expert" else f"pi0/{name}")
+        folder.mkdir(parents=True)
+        (folder / "summary.json").write_text(json.dumps({"name": name}))
+    for tag, (c, runs) in want.items():
+        assert run_tag(c) == tag
+        got = _load_runs(tmp_path, tag)
+        assert {k: sorted(s["name"] for s in v) for k, v in got["pi0"].items()} == runs, tag
+        assert got["expert"]["main"][0]["name"] == "expert"                       # reference rows in every report

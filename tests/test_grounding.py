@@ -42,6 +42,7 @@ def test_a_boxes_run_keeps_its_detector_and_its_policy_puts_the_centres_in_the_s
                                                                                    monkeypatch):
     import shutil
 
+    from minimotovla.datasets.episode import load_episode
     from minimotovla.evaluate.rollout import rollout_episode
     from minimotovla.train import stage2 as s2
     from minimotovla.train.policy import load_policy
@@ -55,6 +56,9 @@ def test_a_boxes_run_keeps_its_detector_and_its_policy_puts_the_centres_in_the_s
     out = s2.train_stage2("tiny", "pi0", root=home, steps=2, boxes=True, progress=False)
     ckpt = load_run(out["path"])
     assert ckpt["settings"]["boxes"] and ckpt["config"]["predictor"]["proprio_dim"] == 7 + grounding.N_BOX
+    assert ckpt["settings"]["box_labels"] == "simulator"                 # the default: true centres in training
+    ds = out["data"]
+    assert all(np.array_equal(g, grounding.projected_centres(load_episode(p))) for g, p in zip(ds.boxes, ds.paths))
     stage0 = torch.load(home / "checkpoints" / "tiny" / "stage0.pt", map_location="cpu", weights_only=True)
     assert all(torch.equal(ckpt["detector"][k], v) for k, v in stage0["model"].items())   # the stage-0 VLM itself
     assert vlm is not None
@@ -69,3 +73,29 @@ def test_a_boxes_run_keeps_its_detector_and_its_policy_puts_the_centres_in_the_s
     torch.save(broken, tmp_path / "broken.pt")
     with pytest.raises(BadInput, match="detector"):
         load_policy(Path(tmp_path / "broken.pt"))
+
+
+def test_true_centres_are_the_cameras_projection_inside_each_visible_cube(tiny_datasets):
+    """The simulator's g_t against a second computation: the rendered segmentation's box of each task object."""
+    from minimotovla.datasets.episode import load_episode, read_manifest
+    from minimotovla.sim import TASKS
+
+    folder = Path(tiny_datasets) / "labeled"
+    checked = 0
+    for row in read_manifest(folder):
+        ep = load_episode(folder / row["file"])
+        g, task = grounding.projected_centres(ep), TASKS[ep.task]
+        assert g.shape == (len(ep.q), grounding.N_BOX) and np.isfinite(g).all()
+        if task.target is None:
+            assert (g[:, 2:] == grounding.CENTRE).all()
+        H, W = ep.rgb.shape[1:3]
+        for k, name in enumerate((task.obj, task.target)):
+            if name is None or "cube" not in name:
+                continue
+            ys, xs = np.nonzero(ep.seg_body[0] == ep.body_names.index(name))
+            if len(ys) >= 20:                                            # a clearly visible cube at the start
+                cy, cx = g[0, 2 * k:2 * k + 2]
+                assert ys.min() / H - 1 / H <= cy <= (ys.max() + 1) / H + 1 / H, (row["file"], name)
+                assert xs.min() / W - 1 / W <= cx <= (xs.max() + 1) / W + 1 / W, (row["file"], name)
+                checked += 1
+    assert checked >= 2

@@ -55,6 +55,43 @@ def test_cached_and_uncached_velocity_and_chunk_agree(kind):
     assert not torch.allclose(a, noise)                    # the sampler moved
 
 
+def _mlp_head_model(seed=0):
+    from dataclasses import replace
+
+    cfg = model_config("tiny", VOCAB)
+    torch.manual_seed(seed)
+    return MotoVLA(replace(cfg, predictor=replace(cfg.predictor, action_head="mlp", head_width=32)),
+                   io=("actions",)).eval()
+
+
+def test_mlp_action_head_keeps_cache_equivalence_and_reads_the_state_directly():
+    m = _mlp_head_model()
+    image, tokens, valid, state, x_tau, tau = _inputs(m, "actions")
+    with torch.no_grad():
+        v_joint = m.velocity_joint(image, tokens, valid, state, x_tau, tau, io="actions")
+        h = m.encode_prefix(image, tokens, valid)
+        v_cached = m.velocity(h, state, x_tau, tau, io="actions")
+        hp, io_set = m.hidden_cached(h, state, x_tau, tau, "actions")
+        linear_only = io_set.out(hp[:, 1:])                              # (B, c, 7): the pi0 part of the decoder
+        # the transformer's hidden of this state, the decoder handed another state: only the head can notice
+        other = io_set.decode(hp[:, 1:], x_tau, state + 1, tau)
+    torch.testing.assert_close(v_cached, v_joint, atol=TOL, rtol=TOL)
+    assert not torch.allclose(v_cached, linear_only, atol=1e-4)          # the head adds something
+    assert not torch.allclose(other, v_cached, atol=1e-4)                # and reads the state it is handed
+    plain = _model(io=("actions",)).predictor.io["actions"]
+    assert plain.head is None                                            # the default stays pi0's linear decoder
+    assert torch.equal(plain.decode(hp[:, 1:, :plain.cfg.width], x_tau, state, tau),
+                       plain.decode(hp[:, 1:, :plain.cfg.width], x_tau, state + 1, tau))
+
+
+def test_unknown_action_head_is_a_clear_error():
+    from dataclasses import replace
+
+    cfg = model_config("tiny", VOCAB)
+    with pytest.raises(ValueError, match="action_head must be one of"):
+        MotoVLA(replace(cfg, predictor=replace(cfg.predictor, action_head="deep")), io=("actions",))
+
+
 def test_state_token_does_not_see_the_noise():
     m = _model()
     image, tokens, valid, state, x_tau, tau = _inputs(m)

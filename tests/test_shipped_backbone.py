@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from minimotovla.train.checkpoint import load_stage0, shipped_stage0_path
-from minimotovla.train.stage0_data import load_scenes
+from minimotovla.train.stage0_data import load_scenes, stage0_settings
 from minimotovla.train.stage0_eval import evaluate
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -29,6 +29,7 @@ def test_shipped_backbone_reproduces_its_recorded_held_out_numbers():
     torch.set_num_threads(2)
     vlm, tok, cfg, ckpt = load_stage0(SHIPPED, preset="classroom")
     recorded = ckpt["metrics"]
+    assert ckpt["settings"]["manip"] == stage0_settings("classroom")["manip"]   # today's recipe (manipulation scenes)
     held = load_scenes("heldout", "classroom", cfg.vlm.vision.image_size, progress=False)  # rendered once, cached
     assert len(held["seeds"]) == recorded["n_scenes"]
     got = evaluate(vlm, tok, held)

@@ -29,6 +29,28 @@ def test_boxes_contain_the_projected_object_centres(scenes):
     assert scenes["rgb"].shape == (4, 32, 32, 3) and scenes["rgb"].dtype == np.uint8
 
 
+def test_manipulation_scenes_move_the_arm_by_the_expert_and_no_manip_is_the_plain_world():
+    """manip 0: the plain build_world scene; manip 1: the expert has worked (the arm moved, a task's
+    objects are on the table), the same every time; the boxes still come from the renderer."""
+    from minimotovla.sim import build_world
+
+    moved = 0
+    for seed in range(s0.TRAIN_SEED_START, s0.TRAIN_SEED_START + 4):
+        plain, posed = s0.posed_world(seed, (32, 32), 0.0), s0.posed_world(seed, (32, 32), 1.0)
+        ref = build_world(seed, image_size=(32, 32))
+        assert np.array_equal(plain.ee_pose(), ref.ee_pose()) and plain.task is None
+        assert posed.task is not None and posed.task.name in s0.tasks_for_manip()
+        again = s0.posed_world(seed, (32, 32), 1.0)
+        assert np.array_equal(posed.ee_pose(), again.ee_pose())                # deterministic per seed
+        start = build_world(seed, posed.task.name, image_size=(32, 32)).ee_pose()
+        moved += np.linalg.norm(posed.ee_pose()[:3] - start[:3]) > 0.01
+        for w in (plain, posed, ref, again):
+            w.close()
+    assert moved >= 2                                                           # most draws take steps
+    sc = s0.render_scene(s0.TRAIN_SEED_START, (32, 32), 1.0)
+    assert sc["boxes"].shape == (len(s0.object_names()), 4) and sc["labels"].max() > 0
+
+
 def test_questions_follow_the_scene_and_use_known_words(scenes, tok):
     names = s0.object_names()
     assert {"cup", "button"} <= set(names)

@@ -270,3 +270,14 @@ def test_a_damaged_scene_cache_is_rendered_again_with_a_note(tmp_path, capsys):
     assert np.array_equal(first["rgb"], again["rgb"]) and np.array_equal(first["labels"], again["labels"])
     s0.load_scenes("heldout", "tiny", 32, root=tmp_path, progress=False)   # now intact: read, no note
     assert capsys.readouterr().err == ""
+
+
+def test_a_scene_cache_of_another_manipulation_share_is_rendered_again(tmp_path, monkeypatch):
+    """The cache remembers its manipulation share: a recipe with another share never reads it."""
+    plain = s0.load_scenes("heldout", "tiny", 32, root=tmp_path, progress=False)
+    assert float(plain["manip"]) == s0.stage0_settings("tiny")["manip"] == 0.0
+    monkeypatch.setitem(s0.STAGE0, "tiny", s0.replace(s0.STAGE0["tiny"], manip=1.0))
+    posed = s0.load_scenes("heldout", "tiny", 32, root=tmp_path, progress=False)
+    assert float(posed["manip"]) == 1.0 and not np.array_equal(plain["rgb"], posed["rgb"])
+    fresh = s0.render_scenes(posed["seeds"], 32, progress=False, manip=1.0)
+    assert np.array_equal(posed["rgb"], fresh["rgb"]) and np.array_equal(posed["boxes"], fresh["boxes"])

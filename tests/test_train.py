@@ -163,6 +163,26 @@ def test_stage2_with_the_vlm_frozen_reads_the_cache_and_trains_only_the_predicto
     assert {**LATER_SETTINGS, **resumed}["freeze_vlm"] is False
 
 
+def test_stage2_mlp_head_is_saved_its_policy_acts_and_a_linear_resume_is_refused(home, tmp_path):
+    from minimotovla.train.policy import load_policy
+    from minimotovla.utils import BadInput
+
+    other = _fresh_home(home, tmp_path / "home")
+    out = s2.train_stage2("tiny", "pi0", root=other, steps=2, head="mlp", progress=False)
+    ckpt = s2.load_run(out["path"])
+    assert ckpt["settings"]["head"] == "mlp" and out["model"].predictor.io["actions"].head is not None
+    policy = load_policy(out["path"])
+    assert policy.model.cfg.predictor.action_head == "mlp"
+    assert torch.equal(policy.model.predictor.io["actions"].head[0].weight,
+                       out["model"].predictor.io["actions"].head[0].weight)
+    with pytest.raises(BadInput, match="other settings"):
+        s2.train_stage2("tiny", "pi0", root=other, steps=3, resume=True, progress=False)   # the default head
+    assert s2.stage2_settings("classroom").head == "linear"
+    assert s2.stage2_settings("classroom", box_labels="detector").box_labels == "detector"
+    with pytest.raises(BadInput, match="box_labels must be one of"):
+        s2.stage2_settings("classroom", box_labels="oracle")
+
+
 def test_shift_and_freeze_flags_reach_the_settings_and_bad_ones_are_refused(home):
     from minimotovla.__main__ import main
 
@@ -239,6 +259,9 @@ def test_cli_errors_are_one_line(home, tmp_path):
                          (["--stage", "2", "--labeled-fraction", "0"], "--labeled-fraction"),
                          (["--stage", "0", "--decay", "cosine"], "--decay applies to stages 1 and 2"),
                          (["--stage", "1", "--boxes"], "--boxes applies to stage 2 only"),
+                         (["--stage", "1", "--head", "mlp"], "--head applies to stage 2 only"),
+                         (["--stage", "2", "--box-labels", "detector"], "--box-labels needs --boxes"),
+                         (["--stage", "0", "--box-labels", "detector"], "apply to stages 1, 2 only"),
                          (["--stage", "1", "--freeze-vision"], "--freeze-vision applies to stage 2 only"),
                          (["--stage", "0", "--freeze-vlm"], "apply to stages 1, 2 only"),
                          (["--stage", "0", "--freeze-vision"], "apply to stages 1, 2 only"),

@@ -37,6 +37,7 @@ class ExperimentConfig:
     references: tuple = ("expert", "privileged", "random")  # reference rows to add (ceiling, perception solved, floor)
     steps1: int | None = None  # stage-1 steps (None: the preset's STAGE1); more than a run has: it is resumed
     steps2: int | None = None  # stage-2 steps (None: the preset's STAGE2)
+    boxes: bool = False        # stage 2 with stage 0's boxes in the state (train/grounding.py; an extension, not the paper)
 
 
 ALL = ("pi0", "motovla-r", "motovla-rh", "tracks-2d", "points-32", "grid", "cotrain", "separate")
@@ -78,20 +79,21 @@ def _stale(record: dict, preset: str, root=None) -> str | None:
 
 
 def ensure_stage(stage: int, preset: str, variant: str, seed: int, root=None, progress=True, fraction=1.0,
-                 steps: int | None = None) -> Path:
-    """Train (or resume, or skip) one stage of one run to ``steps`` (None: the preset's); the checkpoint path."""
+                 steps: int | None = None, boxes: bool = False) -> Path:
+    """Train (or resume, or skip) one stage of one run to ``steps`` (None: the preset's); the checkpoint path.
+    ``boxes``: stage 2 with stage 0's boxes in the state (its own checkpoint file)."""
     from ..train.runs import run_dir
     from ..train.stage1 import stage1_path, train_stage1
-    from ..train.stage2 import train_stage2
+    from ..train.stage2 import stage2_file, train_stage2
 
-    tag = "" if fraction >= 1 else f"_labeled{fraction:g}"
-    path = stage1_path(preset, variant, seed, root) if stage == 1 else run_dir(preset, variant, seed, root) / f"stage2{tag}.pt"
+    path = stage1_path(preset, variant, seed, root) if stage == 1 else \
+        run_dir(preset, variant, seed, root) / stage2_file(fraction, boxes)
     done = _complete(path, steps, preset, root)
     if done:
         return path
     kw = dict(preset=preset, variant=variant, seed=seed, root=root, progress=progress, resume=done is False,
               steps=steps)
-    (train_stage1(**kw) if stage == 1 else train_stage2(**kw, labeled_fraction=fraction))
+    (train_stage1(**kw) if stage == 1 else train_stage2(**kw, labeled_fraction=fraction, boxes=boxes or None))
     return path
 
 
@@ -141,9 +143,9 @@ def run_variant(variant: str, seed: int, cfg: ExperimentConfig, preset: str, out
     from ..train.variants import get_variant
 
     var = get_variant(variant)
-    from .experiment_report import steps_tag
+    from .experiment_report import run_tag
 
-    tag = ("" if fraction >= 1 else f"_labeled{fraction:g}") + steps_tag(cfg)
+    tag = ("" if fraction >= 1 else f"_labeled{fraction:g}") + run_tag(cfg)
     target = out / "runs" / variant / f"seed{seed}{tag}"
     again = False
     if (target / "summary.json").exists():
@@ -154,7 +156,7 @@ def run_variant(variant: str, seed: int, cfg: ExperimentConfig, preset: str, out
         print(f"note: {target}: {stale}; training and evaluating it again")
         again = True
     p1 = ensure_stage(1, preset, variant, seed, root, progress, steps=cfg.steps1) if var.has_stage1 else None
-    p2 = ensure_stage(2, preset, variant, seed, root, progress, fraction, cfg.steps2)
+    p2 = ensure_stage(2, preset, variant, seed, root, progress, fraction, cfg.steps2, cfg.boxes)
     from ..train.runs import load_run
 
     meta = {"row": var.display, "variant": variant, "seed": seed, "labeled_fraction": fraction,
@@ -217,6 +219,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--workers", type=int, default=None, help="rollout worker processes (default: 2)")
     parser.add_argument("--steps1", type=int, default=None, help="stage-1 steps (default: the preset's; more resumes)")
     parser.add_argument("--steps2", type=int, default=None, help="stage-2 steps (default: the preset's; more resumes)")
+    parser.add_argument("--boxes", action="store_true",
+                        help="stage 2 with stage 0's boxes in the state (train/grounding.py; an extension, not the "
+                             "paper; its runs get their own folders and checkpoints)")
     parser.add_argument("--out", default=None, help="report folder (default: outputs/experiment/<preset>)")
     parser.add_argument("--no-progress", action="store_true")
 
@@ -232,7 +237,8 @@ def main(args) -> int:
     from ..train.variants import get_variant
 
     preset = check_preset(args.preset or current_preset())
-    over = {"episodes": args.episodes, "workers": args.workers, "steps1": args.steps1, "steps2": args.steps2}
+    over = {"episodes": args.episodes, "workers": args.workers, "steps1": args.steps1, "steps2": args.steps2,
+            "boxes": True if args.boxes else None}
     for name in ("steps1", "steps2"):
         if over[name] is not None:
             check_int(f"--{name}", over[name], 1, 1_000_000)

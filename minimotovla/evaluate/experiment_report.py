@@ -14,6 +14,7 @@ import csv
 import io
 import json
 import math
+import re
 import shutil
 import time
 from pathlib import Path
@@ -30,13 +31,14 @@ PAPER = {"pi0": 56.8, "motovla-r": 65.6, "motovla-rh": 68.2, "tracks-2d": 64.2, 
          "cotrain": 47.9, "separate": 46.9}   # the paper's SIMPLER mean success (%) of each row
 
 
-def _load_runs(out: Path, steps_tag: str = "") -> dict:
-    """{row: {"main": [summary per seed], fraction: [...]}} from runs/<row>/seed<k>[_labeled<f>][<steps_tag>]/summary.json
-    (only the runs of this step setting; reference rows have none)."""
+def _load_runs(out: Path, tag: str = "") -> dict:
+    """{row: {"main": [summary per seed], fraction: [...]}} from runs/<row>/seed<k>[_labeled<f>][<tag>]/summary.json
+    (only the runs of this setting, :func:`run_tag`; reference rows have none)."""
     rows = {}
     for f in sorted((out / "runs").glob("*/seed*/summary.json")):
         ref = f.parent.parent.name in REFERENCE_ROWS
-        if not ref and (("_steps" in f.parent.name) != bool(steps_tag) or not f.parent.name.endswith(steps_tag)):
+        m = re.fullmatch(r"seed\d+(_labeled[0-9.e-]+)?(.*)", f.parent.name)
+        if not ref and (m is None or m.group(2) != tag):
             continue
         s = json.loads(f.read_text())
         key = "main" if "_labeled" not in f.parent.name else float(f.parent.name.split("_labeled")[1].split("_")[0])
@@ -176,7 +178,7 @@ def copy_loss_curves(rows: list, preset: str, out: Path) -> None:
 
 
 def write_report(out: Path, cfg, preset: str) -> Path:
-    runs = _load_runs(out, steps_tag(cfg))
+    runs = _load_runs(out, run_tag(cfg))
     rows = table_rows(runs, cfg.variants)
     atomic_write_text(out / "table.md", markdown(rows, cfg.episodes))
     atomic_write_text(out / "partial.md", partial_markdown(rows))
@@ -193,11 +195,11 @@ def write_report(out: Path, cfg, preset: str) -> Path:
     return out
 
 
-def steps_tag(cfg) -> str:
-    """The run-folder suffix of a step setting ("" for the preset's steps)."""
-    if cfg.steps1 is None and cfg.steps2 is None:
-        return ""
-    return f"_steps{cfg.steps1 or 'preset'}-{cfg.steps2 or 'preset'}"
+def run_tag(cfg) -> str:
+    """The run-folder suffix of a setting ("" for the preset's steps and the paper's stage 2): the steps,
+    then ``_boxes`` (stage 0's boxes in the state, ``train/grounding.py``)."""
+    steps = "" if cfg.steps1 is None and cfg.steps2 is None else f"_steps{cfg.steps1 or 'preset'}-{cfg.steps2 or 'preset'}"
+    return steps + ("_boxes" if getattr(cfg, "boxes", False) else "")
 
 
 def _demos_per_task(runs: dict) -> float:

@@ -58,6 +58,8 @@ class PredictorConfig:
     proprio_dim: int = 7     # q = (x, y, z, roll, pitch, yaw, gripper)
     action_dim: int = 7      # delta xyz, delta rpy, gripper closedness
     tau_max_freq: float = 100.0   # sinusoidal embedding of tau: frequencies 1..tau_max_freq (flow.py)
+    action_head: str = "linear"   # actions decoder: "linear" (pi0: Linear of each noise token) or "mlp" (predictor.py)
+    head_width: int = 256         # hidden width of the "mlp" action head (the privileged policy's width)
     norm_eps: float = 1e-6   # RMSNorm epsilon
 
 

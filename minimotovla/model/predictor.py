@@ -19,6 +19,7 @@ from .attention import Block, RMSNorm
 from .config import IO_KINDS, PredictorConfig
 
 X_PRED_MIN_DIVISOR = 0.1  # clouds and tracks: the divisor 1 - (1 - sigma_min) tau of the implied velocity, floored
+ACTION_HEADS = ("linear", "mlp")  # PredictorConfig.action_head
 
 
 def io_shapes(kind: str, cfg: PredictorConfig) -> tuple[tuple[int, ...], tuple[int, ...]]:
@@ -38,7 +39,9 @@ class IOSet(nn.Module):
     state token   = Linear(state flattened); clouds and tracks: each point's position and its
                     last change [p_{t-1}, p_{t-1} - p_{t-2}] (docs/deviations.md, "The state")
     noise token k = Linear(Swish(Linear([Linear(x_tau[k]) ; sinusoid(tau)])))
-    velocity[k]   = Linear(output of noise token k)                                  (actions)
+    velocity[k]   = Linear(output of noise token k)                         (actions, head "linear": pi0)
+    head "mlp" adds an MLP over the whole chunk that also reads the state and x_tau directly:
+    velocity      = Linear(h_k)_k + MLP([h_1 .. h_c ; state ; x_tau ; sinusoid(tau)])   (docs/deviations.md)
     points, tracks2d (docs/deviations.md), a clean-chunk estimate and the velocity it implies:
     x_hat[k,i]    = Linear(h_k)[i] + Linear(Swish(A h_k + B x_tau[k,i] + C state[i]))
     velocity      = (x_hat - (1 - sigma_min) x_tau) / max(1 - (1 - sigma_min) tau, 0.1)
@@ -66,6 +69,16 @@ class IOSet(nn.Module):
             d, ds = self.elem_shape[1], self.state_shape[1]
             self.point_h, self.point_x, self.point_s = nn.Linear(D, D), nn.Linear(d, D), nn.Linear(ds, D)
             self.point_out = nn.Linear(D, d)
+        self.head = self._mlp_head(s_dim, e_dim) if kind == "actions" and cfg.action_head != "linear" else None
+
+    def _mlp_head(self, s_dim: int, e_dim: int) -> nn.Sequential:
+        """The "mlp" action head: [h_1..h_c ; state ; x_tau ; sinusoid(tau)] -> the chunk's velocity."""
+        cfg = self.cfg
+        if cfg.action_head not in ACTION_HEADS:
+            raise ValueError(f"action_head must be one of {', '.join(ACTION_HEADS)}, got {cfg.action_head!r}")
+        c, D, W = cfg.chunk, cfg.width, cfg.head_width
+        return nn.Sequential(nn.Linear(c * D + s_dim + c * e_dim + D, W), nn.SiLU(), nn.Linear(W, W), nn.SiLU(),
+                             nn.Linear(W, W), nn.SiLU(), nn.Linear(W, c * e_dim))
 
     def check(self, state: torch.Tensor, x_tau: torch.Tensor) -> None:
         B, c = state.shape[0], self.cfg.chunk
@@ -93,6 +106,10 @@ class IOSet(nn.Module):
         clouds and tracks also need x_tau (B, c, n, d), the state (B, n, 2d) and tau (B,))."""
         B, c, _ = hidden.shape
         v = self.out(hidden).view(B, c, *self.elem_shape)
+        if self.head is not None:                                        # "mlp" action head
+            t = flow.sinusoidal_embedding(tau.to(hidden.dtype), self.cfg.width, self.cfg.tau_max_freq)  # (B, D)
+            z = torch.cat([hidden.reshape(B, -1), state.reshape(B, -1), x_tau.reshape(B, -1), t], 1)   # (B, c D + s + c e + D)
+            return v + self.head(z).view(B, c, *self.elem_shape)
         if not self.pointwise:
             return v
         a = self.point_h(hidden)[:, :, None] + self.point_x(x_tau) + self.point_s(state)[:, None]  # (B, c, n, D)

@@ -136,7 +136,8 @@ def load_stage0(path=None, preset: str | None = None):
     except (TypeError, KeyError, ValueError, AttributeError) as exc:
         raise BadInput(f"checkpoint {path} has a damaged config or vocabulary ({exc})") from exc
     if preset is not None:
-        diff = config_differences(ckpt["config"], stage0_config(preset, len(tok)).to_dict())
+        # cfg, not the raw dict: fields added since the file was saved take their defaults
+        diff = config_differences(cfg.to_dict(), stage0_config(preset, len(tok)).to_dict())
         if diff:
             raise BadInput(f"checkpoint {path} is not a {preset!r} stage-0 model; settings differ: " + "; ".join(diff[:5]))
     vlm = VLM(cfg.vlm)

@@ -11,8 +11,16 @@ copy kept in the stage-2 checkpoint) first answers ``detect <object>`` and ``det
             no target; an object not found keeps its last centre, 0.5 before the first)
     state = [normalise(q_{t-1}) ; (g_t - 0.5) / 0.25]                               (B, 7 + 4)
 
-Everything else (the KV cache h, the flow, the chunk) is unchanged; the same detector serves
-training (every labeled frame, once, before training) and rollouts (every decision).
+Everything else (the KV cache h, the flow, the chunk) is unchanged. Rollouts detect at every
+decision. The training frames' g_t come from one of two sources (``Stage2Settings.box_labels``):
+
+- ``simulator`` (default): the camera's projection of the object's and the target's true centres
+  (pixel centres at +0.5, as the boxes' edges count them), the labels a detector is trained to give;
+- ``detector``: the same detector's answers on the training frames (the first version).
+
+Why the simulator's: a policy trained on the detector's own noisy answers learns to trust the boxes
+less, and with 180 training scenes it memorises their errors; trained on true centres and run with
+the detector it did better (docs/experiments.md, "Why the image policies fail").
 """
 from __future__ import annotations
 
@@ -25,6 +33,7 @@ from .stage0_data import words
 from .stage0_eval import greedy_answers, parse_box
 
 N_BOX = 4                 # numbers g_t adds to the state
+LABELS = ("simulator", "detector")  # where the training frames' g_t come from (module docstring)
 CENTRE, SCALE = 0.5, 0.25  # g is normalised as (g - CENTRE) / SCALE
 _BY_INSTRUCTION = {t.instruction: t for t in TASKS.values()}
 
@@ -83,6 +92,28 @@ def episode_centres(vlm, tok, frames_uint8: np.ndarray, instruction: str, batch:
 def normalise(g) -> torch.Tensor:
     """(B, 4) centres -> the state's extra part, float32."""
     return (torch.as_tensor(np.asarray(g), dtype=torch.float32) - CENTRE) / SCALE
+
+
+def projected_centres(ep) -> np.ndarray:
+    """g_t of every frame of a recorded episode from the simulator (module docstring): (T, 4)."""
+    from ..geometry import project_world
+
+    task, (H, W) = TASKS[ep.task], ep.rgb.shape[1:3]
+    g = np.full((len(ep.body_pos), N_BOX), CENTRE)
+    for k, name in enumerate((task.obj, task.target)):
+        if name is not None:
+            uv, _ = project_world(ep.body_pos[:, ep.body_names.index(name)], ep.K, ep.T_world_cam)  # (T, 2) (u, v)
+            g[:, 2 * k], g[:, 2 * k + 1] = (uv[:, 1] + 0.5) / H, (uv[:, 0] + 0.5) / W
+    return g
+
+
+def simulator_centres(ds, progress: bool = False) -> list[np.ndarray]:
+    """g of every labeled episode of a stage-2 dataset from the simulator: list of (T, 4)."""
+    from tqdm import tqdm
+
+    from ..datasets.episode import load_episode
+
+    return [projected_centres(load_episode(p)) for p in tqdm(ds.paths, desc="true box centres", disable=not progress)]
 
 
 def dataset_centres(vlm, tok, ds, progress: bool = False) -> list[np.ndarray]:

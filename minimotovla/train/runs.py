@@ -116,7 +116,8 @@ def other_backbone(ckpt: dict, backbone: dict | None) -> str | None:
             f"not {backbone['file']} {backbone['sha256']}")
 
 
-LATER_SETTINGS = {"freeze_vlm": False, "boxes": False}  # settings added after runs were saved: such a run had this value
+# settings added after runs were saved: such a run had this value
+LATER_SETTINGS = {"freeze_vlm": False, "boxes": False, "head": "linear", "box_labels": None}
 
 
 def resume_state(path, resume: bool, model: MotoVLA, stage: int, variant: str, settings: dict,
@@ -130,7 +131,10 @@ def resume_state(path, resume: bool, model: MotoVLA, stage: int, variant: str, s
     if not path.exists():
         raise BadInput(f"--resume: no checkpoint {path} to resume from")
     ckpt = load_run(path, stage, variant)
-    diff = config_differences(ckpt["config"], model.cfg.to_dict())
+    try:                                       # through ModelConfig: fields added since take their defaults
+        diff = config_differences(ModelConfig.from_dict(ckpt["config"]).to_dict(), model.cfg.to_dict())
+    except (TypeError, KeyError, ValueError) as exc:
+        raise BadInput(f"--resume: checkpoint {path} has a damaged config ({exc})") from exc
     saved = {**LATER_SETTINGS, **ckpt["settings"]}
     diff += [d for d in config_differences(saved, settings) if not d.startswith("loop.steps:")]
     if diff:

@@ -244,7 +244,8 @@ def train_stage0(preset: str | None = None, steps: int | None = None, batch: int
         metrics = evaluate_vlm(vlm.cpu(), tok, held)
         vlm.to(device)
     settings = {"preset": preset, **{k: st[k] for k in ("steps", "batch", "per_image", "lr", "aux_weight", "pack",
-                                                        "loc_init", "loc_sigma", "schedule", "ref_weight")},
+                                                        "loc_init", "loc_sigma", "schedule", "ref_weight",
+                                                        "manip")},
                 "eval_split": eval_split,
                 "seed": seed, "train_seconds": train_s,
                 "train_seeds": [TRAIN_SEED_START, TRAIN_SEED_START + st["n_train"]],

@@ -12,6 +12,13 @@ prompt                   answer
 ``list objects``         ``red cube ; plate ; button`` (visible objects, table order)
 =======================  ==============================================================
 
+**Manipulation scenes.** In a share ``Stage0Settings.manip`` of the scenes (drawn per seed) the
+scripted robot expert first works on one of the in-domain tasks for a random number of control
+steps, so the arm hovers over, occludes, grasps and carries objects when the image is taken. Stage 0
+without them located objects to 1.6 px at an episode's start but to 4-7 px (median) once the gripper
+was near the object, the frames where a policy needs it most (docs/experiments.md, "Why the image
+policies fail"). Only images and boxes come from these scenes, never actions.
+
 Every object of the world (cup and button included, though no demonstration
 uses the cup) appears in the questions. Boxes come from the renderer's
 segmentation, so "visible" means at least ``MIN_PIXELS`` pixels of the
@@ -74,12 +81,14 @@ class Stage0Settings:
                               # linear decay to 10 % over the last 20 % of the steps)
     n_val: int = 0           # validation scenes (choosing settings; 0 = none)
     ref_weight: float = 1.0  # weight of the referring loss (image tokens point at the object the prompt names; 0 = off)
+    manip: float = 0.0       # share of scenes where the scripted expert first moves the arm (module docstring)
 
 
 STAGE0 = {
     "tiny": Stage0Settings(n_train=6, n_heldout=4, steps=3, batch=2, per_image=3, lr=1e-3),
     "smoke": Stage0Settings(n_train=16, n_heldout=6, steps=6, batch=4, per_image=3, lr=1e-3),
-    "classroom": Stage0Settings(n_train=1000, n_heldout=100, steps=2200, batch=8, per_image=4, lr=2e-3, n_val=100),
+    "classroom": Stage0Settings(n_train=1000, n_heldout=100, steps=2200, batch=8, per_image=4, lr=2e-3, n_val=100,
+                                manip=0.5),
 }
 
 
@@ -127,13 +136,41 @@ def _object_masks(world, seg_body) -> dict[str, np.ndarray]:
     return {o: body_root == world.model.body(o).id for o in object_names()}
 
 
-def render_scene(seed: int, render_size=(192, 192)) -> dict:
+MANIP_STREAM = 7070  # second key of a scene's manipulation draw (share, task, steps)
+MANIP_MAX_STEPS = 45  # the expert works at most this many control steps (it finishes pick-and-place in 21-43)
+
+
+def tasks_for_manip() -> list[str]:
+    """The tasks the expert works on in manipulation scenes: the in-domain (labeled) ones."""
+    from ..sim import tasks_for
+
+    return sorted(tasks_for("labeled"))
+
+
+def posed_world(seed: int, render_size, manip: float = 0.0):
+    """The world of scene ``seed``: with probability ``manip`` (drawn from the seed) the scripted expert
+    has first worked on a random in-domain task for 0..MANIP_MAX_STEPS control steps."""
+    from ..sim import build_world
+    from ..sim.expert import RobotExpert
+
+    rng = np.random.default_rng([int(seed), MANIP_STREAM])
+    if rng.random() >= manip:
+        return build_world(seed, image_size=render_size)
+    tasks = tasks_for_manip()
+    world = build_world(seed, tasks[int(rng.integers(len(tasks)))], image_size=render_size)
+    expert = RobotExpert(world, world.task, np.random.default_rng([int(seed), MANIP_STREAM, 1]))
+    for t in range(int(rng.integers(MANIP_MAX_STEPS + 1))):
+        if expert.done(world, t):
+            break
+        world.step(expert.act(world, t))
+    return world
+
+
+def render_scene(seed: int, render_size=(192, 192), manip: float = 0.0) -> dict:
     """One scene: rgb (H, W, 3) uint8; labels (H, W) int8 (0 background, j + 1 object j);
     per object: on the table, visible pixels, box (y0, x0, y1, x1) and projected centre (y, x),
-    both in [0, 1] of the image."""
-    from ..sim import build_world
-
-    world = build_world(seed, image_size=render_size)
+    both in [0, 1] of the image. ``manip``: :func:`posed_world`."""
+    world = posed_world(seed, render_size, manip)
     obs = world.render()
     H, W = render_size
     names = object_names()
@@ -153,13 +190,13 @@ def render_scene(seed: int, render_size=(192, 192)) -> dict:
             "centres": centres}
 
 
-def render_scenes(seeds, image_size: int, render_size=(192, 192), progress: bool = True) -> dict:
+def render_scenes(seeds, image_size: int, render_size=(192, 192), progress: bool = True, manip: float = 0.0) -> dict:
     """Render ``seeds`` and resize the images to the VLM input (as :func:`model.preprocess_image` does)."""
     from tqdm import tqdm
 
     out = {k: [] for k in ("rgb", "labels", "on_table", "pixels", "boxes", "centres")}
     for s in tqdm(list(seeds), desc="stage-0 scenes", disable=not progress, leave=False):
-        scene = render_scene(int(s), render_size)
+        scene = render_scene(int(s), render_size, manip)
         for k in out:
             out[k].append(scene[k])
     rgb = images_from_uint8(np.stack(out["rgb"]))                                       # (N, 3, H, W)
@@ -168,11 +205,12 @@ def render_scenes(seeds, image_size: int, render_size=(192, 192), progress: bool
     out = {k: np.stack(v) if k != "rgb" else v for k, v in out.items()}
     out["seeds"] = np.asarray(list(seeds), np.int64)
     out["render_size"] = np.asarray(render_size, np.int64)
+    out["manip"] = np.asarray(manip, np.float64)
     return out
 
 
 SCENE_SPLITS = ("train", "val", "heldout")  # training, choosing settings, the reported table
-CACHE_KEYS = {"rgb", "labels", "on_table", "pixels", "boxes", "centres", "seeds", "render_size"}
+CACHE_KEYS = {"rgb", "labels", "on_table", "pixels", "boxes", "centres", "seeds", "render_size", "manip"}
 
 
 def load_scenes(split: str, preset: str | None = None, image_size: int = 96, root=None,
@@ -192,12 +230,12 @@ def load_scenes(split: str, preset: str | None = None, image_size: int = 96, roo
             with np.load(path, allow_pickle=False) as f:
                 cached = {k: f[k] for k in f.files}
             if CACHE_KEYS <= set(cached) and np.array_equal(cached["seeds"], seeds) \
-                    and cached["rgb"].shape[1] == image_size:
+                    and cached["rgb"].shape[1] == image_size and float(cached["manip"]) == settings["manip"]:
                 return cached                                     # else stale (other seeds, size, no labels)
         except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:   # damaged: render again, say so
             print(f"note: stage-0 scene cache {path} is damaged ({type(exc).__name__}); rendering it again",
                   file=sys.stderr)
-    scenes = render_scenes(seeds, image_size, progress=progress)
+    scenes = render_scenes(seeds, image_size, progress=progress, manip=settings["manip"])
     with atomic_path(path) as tmp:
         np.savez_compressed(tmp, **scenes)
     return scenes

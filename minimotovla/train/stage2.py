@@ -45,6 +45,8 @@ class Stage2Settings:
     freeze_vision: bool = False                                 # keep the vision encoder fixed (paper: trains)
     freeze_vlm: bool = False                                    # keep the whole VLM fixed, train the Predictor only
     boxes: bool = False                                         # stage-0 box centres join the state (grounding.py)
+    box_labels: str = "simulator"                               # boxes: training frames' centres, "simulator" or "detector"
+    head: str = "linear"                                        # action decoder: "linear" (pi0) or "mlp" (predictor.py)
     val_fraction: float = 0.1                                   # labeled episodes held out per task
 
 
@@ -59,7 +61,8 @@ STAGE2 = {
 
 
 def stage2_settings(preset: str, freeze_vision: bool | None = None, freeze_vlm: bool | None = None,
-                    shift: int | None = None, boxes: bool | None = None, **loop) -> Stage2Settings:
+                    shift: int | None = None, boxes: bool | None = None, head: str | None = None,
+                    box_labels: str | None = None, **loop) -> Stage2Settings:
     """The preset's settings with the loop fields, the freezing and the augmentation shift overridden where given."""
     st = pick(STAGE2, preset)
     st = replace(st, loop=replace(st.loop, **{k: v for k, v in loop.items() if v is not None}))
@@ -69,24 +72,31 @@ def stage2_settings(preset: str, freeze_vision: bool | None = None, freeze_vlm: 
         st = replace(st, freeze_vlm=bool(freeze_vlm))
     if boxes is not None:
         st = replace(st, boxes=bool(boxes))
+    if head is not None:
+        st = replace(st, head=str(head))
+    if box_labels is not None:
+        if box_labels not in grounding.LABELS:
+            raise BadInput(f"box_labels must be one of {', '.join(grounding.LABELS)}, got {box_labels!r}")
+        st = replace(st, box_labels=str(box_labels))
     return st if freeze_vision is None else replace(st, freeze_vision=bool(freeze_vision))
 
 
 def build_stage2_model(var: Variant, stage1_ckpt: dict | None, stage0=None, preset=None, root=None,
-                       extra_state: int = 0):
+                       extra_state: int = 0, head: str = "linear"):
     """(MotoVLA for actions, tokenizer): the VLM and Predictor transformer of stage 1 (pi0: stage 0
     and fresh), *fresh* action encoders/decoders; ``cotrain`` also keeps stage 1's point io set.
-    ``extra_state``: numbers added to the proprioception (the boxes, ``grounding.py``)."""
+    ``extra_state``: numbers added to the proprioception (the boxes, ``grounding.py``); ``head``:
+    the action decoder (``PredictorConfig.action_head``)."""
     from .runs import model_from_run
 
     io = ("actions", var.io) if var.cotrain else ("actions",)
     if stage1_ckpt is None:                                               # pi0 (B)
         vlm, tok, cfg, _ = load_stage0(stage0_path(preset, stage0, root), preset)
-        model = MotoVLA(_with_state(cfg, extra_state), io)
+        model = MotoVLA(_with_state(cfg, extra_state, head), io)
         model.vlm.load_state_dict(vlm.state_dict())
         return model, tok
     s1, tok = model_from_run(stage1_ckpt, "stage 1", weights="best")
-    model = MotoVLA(_with_state(s1.cfg, extra_state), io)
+    model = MotoVLA(_with_state(s1.cfg, extra_state, head), io)
     model.vlm.load_state_dict(s1.vlm.state_dict())
     if not var.separate:                                                  # separate: a fresh tower
         own = {k: v for k, v in s1.predictor.state_dict().items() if not k.startswith("io.")}
@@ -96,9 +106,10 @@ def build_stage2_model(var: Variant, stage1_ckpt: dict | None, stage0=None, pres
     return model, tok
 
 
-def _with_state(cfg, extra: int):
-    """A copy of ``cfg`` whose action state has ``extra`` more numbers than q."""
-    return replace(cfg, predictor=replace(cfg.predictor, proprio_dim=cfg.predictor.proprio_dim + int(extra)))
+def _with_state(cfg, extra: int, head: str = "linear"):
+    """A copy of ``cfg`` whose action state has ``extra`` more numbers than q, with the action head ``head``."""
+    return replace(cfg, predictor=replace(cfg.predictor, proprio_dim=cfg.predictor.proprio_dim + int(extra),
+                                          action_head=head))
 
 
 def load_labeled(preset: str, image_size: int, val_fraction: float, root=None, progress: bool = False):
@@ -145,14 +156,15 @@ def train_stage2(preset: str | None = None, variant: str = "motovla-rh", seed: i
                  lr=None, device=None, resume: bool = False, progress: bool = True, root=None,
                  freeze_vision: bool | None = None, stage0=None, labeled_fraction: float = 1.0,
                  weights=None, decay=None, freeze_vlm: bool | None = None, shift: int | None = None,
-                 boxes: bool | None = None) -> dict:
+                 boxes: bool | None = None, head: str | None = None, box_labels: str | None = None) -> dict:
     """Train stage 2 of ``variant`` (from its stage-1 run; pi0: from stage 0); save ``<run>/stage2.pt``.
     ``labeled_fraction`` < 1 keeps that share of each task's training episodes (data-efficiency runs);
     ``weights``: the stage-1 run of that video mixture (``train --stage 1 --weights``); ``freeze_vlm``,
-    ``shift``: see :class:`Stage2Settings` and ``train/augment.py``."""
+    ``shift``, ``boxes``, ``box_labels``, ``head``: see :class:`Stage2Settings` and ``train/augment.py``."""
     preset = check_preset(preset or current_preset())
     var = get_variant(variant)
-    st = stage2_settings(preset, freeze_vision, freeze_vlm, shift, boxes, steps=steps, batch=batch, lr=lr, decay=decay)
+    st = stage2_settings(preset, freeze_vision, freeze_vlm, shift, boxes, head, box_labels, steps=steps, batch=batch,
+                         lr=lr, decay=decay)
     set_seed(seed)
     device = get_device(device)
     dist = init_dist(device)
@@ -163,7 +175,7 @@ def train_stage2(preset: str | None = None, variant: str = "motovla-rh", seed: i
         raise BadInput(f"stage 2 of {var.name!r} starts from stage 1: {s1_path} not found "
                        f"(python -m minimotovla train --stage 1 --variant {var.name} --seed {seed})")
     s1 = load_run(s1_path, stage=1, variant=var.name) if var.has_stage1 else None
-    model, tok = build_stage2_model(var, s1, stage0, preset, root, grounding.N_BOX if st.boxes else 0)
+    model, tok = build_stage2_model(var, s1, stage0, preset, root, grounding.N_BOX if st.boxes else 0, st.head)
     model.vlm.vision.requires_grad_(not st.freeze_vision)
     if st.freeze_vlm:
         model.vlm.requires_grad_(False)
@@ -171,12 +183,11 @@ def train_stage2(preset: str | None = None, variant: str = "motovla-rh", seed: i
     ds = load_labeled(preset, S, st.val_fraction, root, progress)
     keep_fraction(ds, labeled_fraction)
     detector = load_stage0(stage0_path(preset, stage0, root), preset) if st.boxes else None   # (vlm, tok, cfg, ckpt)
-    ds.boxes = grounding.dataset_centres(detector[0], detector[1], ds, progress) if st.boxes else None
+    ds.boxes = _box_labels(st, detector, ds, progress)
     stats = stage2_stats(ds)
     video = _cotrain_data(var, s1, preset, model, root, progress) if var.cotrain else None
     model.to(device)
-    tag = "" if labeled_fraction >= 1 else f"_labeled{labeled_fraction:g}"
-    path = run_dir(preset, run_name(var), seed, root) / f"stage2{tag}.pt"
+    path = run_dir(preset, run_name(var), seed, root) / stage2_file(labeled_fraction, st.boxes)
     val_rows = ds.split_index("val")[np.random.default_rng([54321]).permutation(len(ds.split_index("val")))]
     val = action_batch(ds, tok, stats, val_rows, range(min(st.loop.val_samples, len(val_rows))), 54321, 0,
                        replace(st.augment, enabled=False), device)
@@ -184,6 +195,7 @@ def train_stage2(preset: str | None = None, variant: str = "motovla-rh", seed: i
             "stats": stats.to_dict(), "points_stats": s1["stats"] if var.cotrain else None,
             "settings": {"preset": preset, "loop": st.loop.to_dict(), "augment": st.augment.to_dict(),
                          "freeze_vision": st.freeze_vision, "freeze_vlm": st.freeze_vlm, "boxes": st.boxes,
+                         "head": st.head, "box_labels": st.box_labels if st.boxes else None,
                          "labeled_fraction": labeled_fraction,
                          "val_fraction": st.val_fraction},
             "data": {"labeled": _labeled_meta(ds), **(s1["data"] if s1 else {})},
@@ -218,6 +230,21 @@ def train_stage2(preset: str | None = None, variant: str = "motovla-rh", seed: i
                 dist, progress, f"stage 2 {var.name}")
     return {"path": path, "state": state, "model": model, "tokenizer": tok, "stats": stats, "data": ds,
             "settings": st, "dist": dist}
+
+
+def stage2_file(labeled_fraction: float = 1.0, boxes: bool = False) -> str:
+    """A run's stage-2 checkpoint name, ``stage2[_labeled<f>][_boxes].pt``: a run with boxes in the state
+    never replaces the paper's."""
+    return "stage2" + ("" if labeled_fraction >= 1 else f"_labeled{labeled_fraction:g}") + ("_boxes" if boxes else "") + ".pt"
+
+
+def _box_labels(st: Stage2Settings, detector, ds, progress: bool):
+    """g of every training episode (``grounding.py``), or None without boxes."""
+    if not st.boxes:
+        return None
+    if st.box_labels == "simulator":
+        return grounding.simulator_centres(ds, progress)
+    return grounding.dataset_centres(detector[0], detector[1], ds, progress)
 
 
 def keep_fraction(ds, fraction: float) -> None:
