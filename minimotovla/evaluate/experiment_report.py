@@ -87,9 +87,13 @@ def _fmt(c) -> str:
     return f"{100 * c[0]:.1f} ± {100 * c[1]:.1f}"
 
 
-def markdown(rows: list, episodes: int) -> str:
+BOXES_NOTE = "trained rows: stage 2 with stage 0's boxes in the state (--boxes, an extension, not the paper)"
+
+
+def markdown(rows: list, episodes: int, note: str = "") -> str:
     head = "| row | " + " | ".join(c.replace("_", " ") for c in COLS) + " | paper (SIMPLER avg) | seeds |"
-    lines = [f"Success (%), mean ± s.e. over training seeds ({episodes} episodes per task and seed).", "",
+    lines = [f"Success (%), mean ± s.e. over training seeds ({episodes} episodes per task and seed)"
+             + (f"; {note}." if note else "."), "",
              head, "|" + "---|" * (len(COLS) + 3)]
     for r in rows:
         paper = f"{r['paper']:.1f}" if r["paper"] is not None else ""
@@ -129,7 +133,7 @@ def _save(fig, path: Path) -> None:
         fig.savefig(tmp, format="png")
 
 
-def bar_chart(rows: list, path: Path) -> None:
+def bar_chart(rows: list, path: Path, note: str = "") -> None:
     x = np.arange(len(rows))
     fig, ax = _figure((max(6, 0.9 * len(rows) + 2), 4))
     for k, (key, colour) in enumerate((("in-domain avg", "C0"), ("out-of-domain avg", "C1"))):
@@ -139,7 +143,7 @@ def bar_chart(rows: list, path: Path) -> None:
         ax.bar_label(bars, labels=[f"{v:.0f}" for v in m], fontsize=7, padding=2)   # a 0 % bar is visible as "0"
     ax.set_xticks(x, [r["row"] for r in rows], rotation=30, ha="right", fontsize=8)
     ax.set(ylabel="success (%)", ylim=(0, 110),
-           title="closed-loop success, % (trained rows: mean ± s.e. over seeds)")
+           title="closed-loop success, % (trained rows: mean ± s.e. over seeds)" + (f"\n{note}" if note else ""))
     ax.legend(fontsize=8)
     _save(fig, path)
 
@@ -180,17 +184,19 @@ def copy_loss_curves(rows: list, preset: str, out: Path) -> None:
 def write_report(out: Path, cfg, preset: str) -> Path:
     runs = _load_runs(out, run_tag(cfg))
     rows = table_rows(runs, cfg.variants)
-    atomic_write_text(out / "table.md", markdown(rows, cfg.episodes))
+    note = BOXES_NOTE if getattr(cfg, "boxes", False) else ""
+    atomic_write_text(out / "table.md", markdown(rows, cfg.episodes, note))
     atomic_write_text(out / "partial.md", partial_markdown(rows))
     write_csv(rows, out / "table.csv")
     if rows:
-        bar_chart(rows, out / "bars.png")
+        bar_chart(rows, out / "bars.png", "trained rows with stage 0's boxes (--boxes)" if note else "")
     demos = _demos_per_task(runs)
     eff = efficiency_plot(runs, out / "data_efficiency.png", demos) if cfg.fractions else {}
     copy_loss_curves([r for r in rows if r["key"] not in REFERENCE_ROWS], preset, out)
     results = {"preset": preset, "config": {k: list(v) if isinstance(v, tuple) else v for k, v in vars(cfg).items()},
                "rows": rows, "data_efficiency": eff, "git_revision": git_revision(),
-               "date": time.strftime("%Y-%m-%d"), "command": "python -m minimotovla experiment --preset " + preset}
+               "date": time.strftime("%Y-%m-%d"),
+               "command": "python -m minimotovla experiment --preset " + preset + (" --boxes" if note else "")}
     atomic_write_text(out / "results.json", json.dumps(results, indent=1))
     return out
 
