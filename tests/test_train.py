@@ -163,7 +163,7 @@ def test_stage2_with_the_vlm_frozen_reads_the_cache_and_trains_only_the_predicto
     assert {**LATER_SETTINGS, **resumed}["freeze_vlm"] is False
 
 
-def test_stage2_mlp_head_is_saved_its_policy_acts_and_a_linear_resume_is_refused(home, tmp_path):
+def test_stage2_mlp_head_has_its_own_file_its_policy_acts_and_resume_checks_settings(home, tmp_path):
     from minimotovla.train.policy import load_policy
     from minimotovla.utils import BadInput
 
@@ -171,12 +171,16 @@ def test_stage2_mlp_head_is_saved_its_policy_acts_and_a_linear_resume_is_refused
     out = s2.train_stage2("tiny", "pi0", root=other, steps=2, head="mlp", progress=False)
     ckpt = s2.load_run(out["path"])
     assert ckpt["settings"]["head"] == "mlp" and out["model"].predictor.io["actions"].head is not None
+    assert out["path"].name == "stage2_mlp.pt" == s2.stage2_file(1.0, False, "mlp")      # never the paper run's file
+    assert s2.stage2_file(0.5, True) == "stage2_labeled0.5_boxes.pt" and s2.stage2_file() == "stage2.pt"
     policy = load_policy(out["path"])
     assert policy.model.cfg.predictor.action_head == "mlp"
     assert torch.equal(policy.model.predictor.io["actions"].head[0].weight,
                        out["model"].predictor.io["actions"].head[0].weight)
+    with pytest.raises(BadInput, match="no checkpoint"):                 # the paper's head: its own file, not there
+        s2.train_stage2("tiny", "pi0", root=other, steps=3, resume=True, progress=False)
     with pytest.raises(BadInput, match="other settings"):
-        s2.train_stage2("tiny", "pi0", root=other, steps=3, resume=True, progress=False)   # the default head
+        s2.train_stage2("tiny", "pi0", root=other, steps=3, resume=True, head="mlp", freeze_vlm=True, progress=False)
     assert s2.stage2_settings("classroom").head == "linear"
     assert s2.stage2_settings("classroom", box_labels="detector").box_labels == "detector"
     with pytest.raises(BadInput, match="box_labels must be one of"):

@@ -187,7 +187,7 @@ def train_stage2(preset: str | None = None, variant: str = "motovla-rh", seed: i
     stats = stage2_stats(ds)
     video = _cotrain_data(var, s1, preset, model, root, progress) if var.cotrain else None
     model.to(device)
-    path = run_dir(preset, run_name(var), seed, root) / stage2_file(labeled_fraction, st.boxes)
+    path = run_dir(preset, run_name(var), seed, root) / stage2_file(labeled_fraction, st.boxes, st.head)
     val_rows = ds.split_index("val")[np.random.default_rng([54321]).permutation(len(ds.split_index("val")))]
     val = action_batch(ds, tok, stats, val_rows, range(min(st.loop.val_samples, len(val_rows))), 54321, 0,
                        replace(st.augment, enabled=False), device)
@@ -232,10 +232,11 @@ def train_stage2(preset: str | None = None, variant: str = "motovla-rh", seed: i
             "settings": st, "dist": dist}
 
 
-def stage2_file(labeled_fraction: float = 1.0, boxes: bool = False) -> str:
-    """A run's stage-2 checkpoint name, ``stage2[_labeled<f>][_boxes].pt``: a run with boxes in the state
-    never replaces the paper's."""
-    return "stage2" + ("" if labeled_fraction >= 1 else f"_labeled{labeled_fraction:g}") + ("_boxes" if boxes else "") + ".pt"
+def stage2_file(labeled_fraction: float = 1.0, boxes: bool = False, head: str = "linear") -> str:
+    """A run's stage-2 checkpoint name, ``stage2[_labeled<f>][_boxes][_<head>].pt``: a run with an extension
+    (boxes in the state, another action head) never replaces the paper's."""
+    return ("stage2" + ("" if labeled_fraction >= 1 else f"_labeled{labeled_fraction:g}") + ("_boxes" if boxes else "")
+            + ("" if head == "linear" else f"_{head}") + ".pt")
 
 
 def _box_labels(st: Stage2Settings, detector, ds, progress: bool):
