@@ -276,7 +276,9 @@ def test_config_round_trip_through_plain_dicts():
     cfg = model_config("classroom", 97)
     d = cfg.to_dict()
     assert ModelConfig.from_dict(d) == cfg
-    assert all(isinstance(v, (int, float)) for v in d["predictor"].values())
+    assert all(isinstance(v, (int, float, str)) for v in d["predictor"].values())   # plain: weights_only-safe
+    old = {**d, "predictor": {k: v for k, v in d["predictor"].items() if k not in ("action_head", "head_width")}}
+    assert ModelConfig.from_dict(old) == cfg                 # a config saved before the action head existed
 
 
 def test_paper_preset_counts_parameters_on_the_meta_device():
