@@ -13,6 +13,11 @@ is sized by a *preset*:
                   ``long`` row it uses the classroom one (:data:`BASE`), and the
                   datasets, lifted clouds and stage-0 backbone are the classroom
                   ones on disk. Its runs live in ``checkpoints/long/``.
+- ``frozen``    : the classroom data, model, stage 0 and stage 1; stage 2 keeps
+                  the VLM frozen, computes its KV cache of every training frame
+                  once (``train/prefix_cache.py``) and trains the Predictor alone
+                  for 24000 steps of 64, sixteen times the samples of ``long`` in
+                  about 21 min per policy. Runs in ``checkpoints/frozen/``.
 
 Modules keep their own preset tables (e.g. a dict ``{"tiny": ..., "smoke":
 ..., "classroom": ...}``) and ask :func:`current_preset` which one to use.
@@ -23,8 +28,9 @@ import os
 
 SMOKE_ENV = "MINIMOTOVLA_SMOKE"  # set to 1 to select the smoke preset everywhere
 PRESET_ENV = "MINIMOTOVLA_PRESET"  # optional explicit preset name (overrides the smoke switch)
-PRESETS = ("tiny", "smoke", "classroom", "long")
-BASE = {"long": "classroom"}  # a preset that shares another's data: tables without a row of their own use that one's
+PRESETS = ("tiny", "smoke", "classroom", "long", "frozen")
+# a preset that shares another's data: tables without a row of their own use that one's
+BASE = {"long": "classroom", "frozen": "classroom"}
 
 
 def is_smoke() -> bool:

@@ -15,7 +15,7 @@ def clean_env(monkeypatch):
 
 
 def test_the_four_presets():
-    assert PRESETS == ("tiny", "smoke", "classroom", "long")
+    assert PRESETS == ("tiny", "smoke", "classroom", "long", "frozen")
     assert (SMOKE_ENV, PRESET_ENV) == ("MINIMOTOVLA_SMOKE", "MINIMOTOVLA_PRESET")  # named in README and Makefile
 
 
@@ -57,7 +57,7 @@ def test_a_blank_explicit_preset_is_ignored(monkeypatch):
 
 def test_an_unknown_explicit_preset_is_a_clear_error(monkeypatch):
     monkeypatch.setenv(PRESET_ENV, "huge")
-    with pytest.raises(ValueError, match=r"^unknown preset 'huge'; expected one of tiny, smoke, classroom, long$"):
+    with pytest.raises(ValueError, match=r"^unknown preset 'huge'; expected one of tiny, smoke, classroom, long, frozen$"):
         current_preset()
 
 
@@ -70,7 +70,7 @@ def test_check_preset_returns_a_known_name(name):
 def test_check_preset_error_message(bad):
     with pytest.raises(ValueError) as info:
         check_preset(bad)
-    assert str(info.value) == f"unknown preset {bad!r}; expected one of tiny, smoke, classroom, long"
+    assert str(info.value) == f"unknown preset {bad!r}; expected one of tiny, smoke, classroom, long, frozen"
 
 
 def test_pick_uses_the_given_or_the_current_preset(monkeypatch):
@@ -89,7 +89,8 @@ def test_pick_with_a_missing_preset(monkeypatch):
         pick({"tiny": 1})
 
 
-def test_long_uses_its_own_row_or_the_classroom_one_and_the_classroom_data(tmp_path):
+@pytest.mark.parametrize("name", ["long", "frozen"])
+def test_long_and_frozen_use_their_own_row_or_the_classroom_one_and_the_classroom_data(tmp_path, name):
     from minimotovla.lifting.cli import lifted_dir
     from minimotovla.lifting.config import preset_config
     from minimotovla.model import model_config
@@ -99,18 +100,26 @@ def test_long_uses_its_own_row_or_the_classroom_one_and_the_classroom_data(tmp_p
     from minimotovla.train.stage1 import stage1_path
     from minimotovla.train.stage2 import stage2_settings
 
-    assert pick(TABLE, "long") == 100 and pick({**TABLE, "long": 7}, "long") == 7
-    assert presets.data_preset("long") == "classroom" and presets.data_preset("smoke") == "smoke"
-    assert dataset_dir("long", tmp_path) == tmp_path / "datasets" / "classroom"
-    assert lifted_dir("long", "human", preset_config("long"), tmp_path) == lifted_dir(
+    assert pick(TABLE, name) == 100 and pick({**TABLE, name: 7}, name) == 7
+    assert presets.data_preset(name) == "classroom" and presets.data_preset("smoke") == "smoke"
+    assert dataset_dir(name, tmp_path) == tmp_path / "datasets" / "classroom"
+    assert lifted_dir(name, "human", preset_config(name), tmp_path) == lifted_dir(
         "classroom", "human", preset_config("classroom"), tmp_path)
-    assert preset_config("long").n_queries == preset_config("classroom").n_queries == 4
-    assert checkpoint_path("long", 0, tmp_path) == checkpoint_path("classroom", 0, tmp_path)
-    assert shipped_stage0_path("long") == shipped_stage0_path("classroom")
-    assert model_config("long") == model_config("classroom")
-    assert stage1_path("long", "motovla-rh", 0, tmp_path) == run_dir("classroom", "motovla-rh", 0, tmp_path) / "stage1.pt"
-    assert run_dir("long", "pi0", 0, tmp_path) != run_dir("classroom", "pi0", 0, tmp_path)   # its stage 2 is its own
-    assert stage2_settings("long").loop.steps > stage2_settings("classroom").loop.steps
+    assert preset_config(name).n_queries == preset_config("classroom").n_queries == 4
+    assert checkpoint_path(name, 0, tmp_path) == checkpoint_path("classroom", 0, tmp_path)
+    assert shipped_stage0_path(name) == shipped_stage0_path("classroom")
+    assert model_config(name) == model_config("classroom")
+    assert stage1_path(name, "motovla-rh", 0, tmp_path) == run_dir("classroom", "motovla-rh", 0, tmp_path) / "stage1.pt"
+    assert run_dir(name, "pi0", 0, tmp_path) != run_dir("classroom", "pi0", 0, tmp_path)   # its stage 2 is its own
+    assert stage2_settings(name).loop.steps > stage2_settings("classroom").loop.steps
+
+
+def test_the_frozen_preset_trains_the_predictor_alone_from_a_cache_and_keeps_the_last_weights():
+    from minimotovla.train.stage2 import stage2_settings
+
+    st = stage2_settings("frozen")
+    assert st.freeze_vlm and st.cache_copies > 0 and st.keep == "final"
+    assert st.loop.steps * st.loop.batch == 16 * stage2_settings("long").loop.steps * stage2_settings("long").loop.batch
 
 
 def test_pick_with_an_unknown_preset():

@@ -265,6 +265,10 @@ def test_cli_errors_are_one_line(home, tmp_path):
                          (["--stage", "1", "--boxes"], "--boxes applies to stage 2 only"),
                          (["--stage", "1", "--head", "mlp"], "--head applies to stage 2 only"),
                          (["--stage", "2", "--box-labels", "detector"], "--box-labels needs --boxes"),
+                         (["--stage", "2", "--cache-copies", "2"], "--cache-copies needs --freeze-vlm"),
+                         (["--stage", "2", "--cache-copies", "-1", "--freeze-vlm"], "--cache-copies"),
+                         (["--stage", "1", "--cache-copies", "2", "--freeze-vlm"], "--cache-copies applies to stage 2"),
+                         (["--stage", "0", "--cache-copies", "2"], "apply to stages 1, 2 only"),
                          (["--stage", "0", "--box-labels", "detector"], "apply to stages 1, 2 only"),
                          (["--stage", "1", "--freeze-vision"], "--freeze-vision applies to stage 2 only"),
                          (["--stage", "0", "--freeze-vlm"], "apply to stages 1, 2 only"),
@@ -403,3 +407,68 @@ def test_fill_untracked_sets_each_lost_point_step_to_the_mean_of_the_tracked_one
             torch.testing.assert_close(out[bi, k][m], x[bi, k][m])              # tracked entries untouched
             for i in torch.nonzero(~m).flatten():
                 torch.testing.assert_close(out[bi, k, i], want)
+
+
+def test_prefix_cache_gives_the_loss_of_the_frozen_pass_and_its_copies_are_augmented_draws(home, tmp_path):
+    from minimotovla.train.augment import augment
+    from minimotovla.train.prefix_cache import AUG_STREAM, PrefixCache
+
+    other = _fresh_home(home, tmp_path / "home")
+    model, tok = s2.build_stage2_model(VARIANTS["pi0"], None, preset="tiny", root=other)
+    ds = s2.load_labeled("tiny", model.cfg.vlm.vision.image_size, 0.1, other)
+    rows, off = ds.split_index("train")[:6], s2.AugmentConfig(enabled=False)
+    b = s2.action_batch(ds, tok, s2.stage2_stats(ds), rows, range(6), 0, 0, off, "cpu")
+    model.eval()
+    cache = PrefixCache(model, tok, ds, rows, 1, off, seed=0, batch=4)           # two encoder batches
+    with torch.no_grad():
+        joint = float(s2.action_loss(model, b))
+        cached = float(s2.action_loss(model, {**b, "h": cache.get(np.arange(6), np.zeros(6, int))}, True))
+    assert cached == pytest.approx(joint, rel=1e-5, abs=1e-6)
+    aug = s2.AugmentConfig(shift=3)
+    two = PrefixCache(model, tok, ds, rows, 2, aug, seed=5)
+    j, k = 4, 1                                                                  # copy k of sample j, by hand
+    image = augment(b["image"][j:j + 1], [np.random.default_rng([5, k, j, AUG_STREAM])], aug)
+    tokens, valid = s2.tokens_for(tok, [b["instruction"][j]])
+    with torch.no_grad():
+        h = model.encode_prefix(image, tokens, valid)
+    got = two.get(np.array([j]), np.array([k]))
+    n = h.kv[0][0].shape[2]                    # image + its own prompt; the cache pads prompts to a common width
+    assert all(torch.allclose(g[..., :n, :], r, atol=1e-5) for gl, hl in zip(got.kv, h.kv) for g, r in zip(gl, hl))
+    assert not torch.allclose(two.get(np.array([j]), np.array([0])).kv[0][0][..., :n, :], got.kv[0][0][..., :n, :])
+
+
+def test_stage2_with_a_prefix_cache_trains_only_the_predictor_and_needs_a_frozen_vlm(home, tmp_path):
+    from minimotovla.utils import BadInput
+
+    other = _fresh_home(home, tmp_path / "home")
+    out = s2.train_stage2("tiny", "pi0", root=other, steps=3, freeze_vlm=True, cache_copies=2, progress=False)
+    start = s2.build_stage2_model(VARIANTS["pi0"], None, preset="tiny", root=other)[0].vlm.state_dict()
+    after = out["model"].vlm.state_dict()
+    assert all(torch.equal(after[k], start[k]) for k in start)
+    assert s2.load_run(out["path"])["settings"]["cache_copies"] == 2
+    with pytest.raises(BadInput, match="needs freeze_vlm"):
+        s2.train_stage2("tiny", "pi0", root=other, steps=3, cache_copies=2, progress=False)
+    with pytest.raises(BadInput, match="other settings"):           # a cached run is not resumed as an uncached one
+        s2.train_stage2("tiny", "pi0", root=other, steps=4, freeze_vlm=True, resume=True, progress=False)
+
+
+@pytest.mark.parametrize("keep", ["best", "final"])
+def test_fit_keeps_the_lowest_validation_loss_or_the_last_weights(keep):
+    from minimotovla.train.loop import LoopSettings, fit
+    from minimotovla.utils import BadInput
+
+    torch.manual_seed(0)
+    net, x = torch.nn.Linear(2, 1), torch.randn(16, 2)
+    y, y_val = x @ torch.tensor([[1.0], [-2.0]]), x @ torch.tensor([[0.5], [-1.0]])  # validation wants half way
+    st = LoopSettings(steps=60, batch=16, lr=0.05, warmup=1, val_every=5, val_samples=16)
+    state = fit(net, lambda step, ids: None, lambda m, b: ((m(x) - y) ** 2).mean(),
+                lambda m: ((m(x) - y_val) ** 2).mean(), st, 0, lambda m, o, s: None, progress=False, keep=keep)
+    h = state.history
+    assert h["val_loss"][-1] > min(h["val_loss"])                     # training went past the validation optimum
+    if keep == "best":
+        assert state.best_val == min(h["val_loss"]) and state.best_step < st.steps
+    else:
+        assert state.best_step == st.steps and state.best_val == h["val_loss"][-1]
+        assert all(torch.equal(v, net.state_dict()[k]) for k, v in state.best.items())
+    with pytest.raises(BadInput, match="keep must be one of"):
+        fit(net, None, None, None, st, 0, None, keep="last")

@@ -210,7 +210,7 @@ def _log_runtime(out: Path, seconds: float, cfg, preset) -> None:
 
 # ----------------------------------------------------------------------------- command line
 def add_arguments(parser) -> None:
-    parser.add_argument("--preset", default=None, help="tiny / smoke / classroom / long (default: the current preset)")
+    parser.add_argument("--preset", default=None, help="tiny / smoke / classroom / long / frozen (default: the current preset)")
     parser.add_argument("--variants", default=None, help="comma-separated variants (default: the preset's; all eight)")
     parser.add_argument("--seeds", default=None, help="comma-separated training seeds (default: 0,1,2)")
     parser.add_argument("--episodes", type=int, default=None, help="evaluation episodes per task (default: 24)")

@@ -107,7 +107,7 @@ def _paper() -> ModelConfig:
 
 MODEL_PRESETS = {"tiny": _tiny, "classroom": _classroom, "paper": _paper}
 RUN_TO_MODEL = {"tiny": "tiny", "smoke": "classroom", "classroom": "classroom",  # smoke: same net, fewer steps
-                "long": "classroom"}                                           # long: same net, longer stage 2
+                "long": "classroom", "frozen": "classroom"}                    # long, frozen: same net, other stage 2
 
 
 def model_config(preset: str, vocab_size: int | None = None) -> ModelConfig:

@@ -28,7 +28,8 @@ MAX_THREADS = 256
 MAX_AUX_WEIGHT = 100.0  # weight of the segmentation loss beside the answers' (the presets use 1)
 MAX_LOC_SIGMA = 64.0    # std of the soft location targets, in bins (there are 64 bins)
 MAX_SHIFT = 16          # --shift: pixels of random image shift at most (the classroom images are 96 px)
-STAGE12_ONLY = ("freeze_vlm", "freeze_vision", "shift", "boxes", "box_labels", "head")  # flags stage 0 refuses
+MAX_CACHE_COPIES = 64   # --cache-copies: augmented copies of the KV cache at most (each about 0.5 GB at the classroom size)
+STAGE12_ONLY = ("freeze_vlm", "freeze_vision", "shift", "boxes", "box_labels", "head", "cache_copies")  # flags stage 0 refuses
 STAGE0_ONLY = ("aux_weight", "ref_weight", "pack", "loc_init", "loc_sigma", "schedule")  # flags stages 1 / 2 refuse
 
 
@@ -64,7 +65,7 @@ def _main_stage12(args) -> int:
     else:
         out = train_stage2(**kw, freeze_vision=args.freeze_vision, labeled_fraction=args.labeled_fraction,
                            weights=args.weights, freeze_vlm=args.freeze_vlm, shift=args.shift, boxes=args.boxes,
-                           head=args.head, box_labels=args.box_labels)
+                           head=args.head, box_labels=args.box_labels, cache_copies=args.cache_copies)
     if not out["dist"].main:
         return 0
     s, h = out["state"], out["state"].history
@@ -82,7 +83,7 @@ STAGES = {0: _main_stage0, 1: _main_stage12, 2: _main_stage12}
 def add_arguments(parser) -> None:
     parser.add_argument("--stage", type=int, required=True, choices=[0, 1, 2],
                         help="0: VLM pretraining; 1: dynamics from videos; 2: actions from labeled demos")
-    parser.add_argument("--preset", default=None, help="tiny / smoke / classroom / long (default: the current preset)")
+    parser.add_argument("--preset", default=None, help="tiny / smoke / classroom / long / frozen (default: the current preset)")
     parser.add_argument("--steps", type=int, default=None, help="optimiser steps (default: the preset's)")
     parser.add_argument("--batch", type=int, default=None, help="images per batch (default: the preset's)")
     parser.add_argument("--lr", type=float, default=None, help="peak learning rate (default: the preset's)")
@@ -123,6 +124,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--head", default=None, choices=["linear", "mlp"],
                         help="stage 2: action decoder, linear (pi0; default) or an MLP that also reads the state "
                              "(model/predictor.py; an extension, not the paper)")
+    parser.add_argument("--cache-copies", type=int, default=None, metavar="K",
+                        help="stage 2 with --freeze-vlm: compute the VLM's KV cache of every training frame once, "
+                             "under K augmentation draws (train/prefix_cache.py; much faster; default 0: every step)")
     parser.add_argument("--shift", type=int, default=None, metavar="PX",
                         help="stage 2: largest random image shift of the augmentation, pixels (default: the preset's)")
     parser.add_argument("--labeled-fraction", type=float, default=1.0,
@@ -149,7 +153,8 @@ def check_args(args) -> None:
     elif args.decay is not None:
         raise BadInput("--decay applies to stages 1 and 2 (stage 0 has --schedule)")
     elif any(getattr(args, f) is not None for f in STAGE12_ONLY):
-        raise BadInput("--freeze-vlm / --freeze-vision / --shift / --boxes / --box-labels / --head apply to stages 1, 2 only")
+        raise BadInput("--freeze-vlm / --freeze-vision / --shift / --boxes / --box-labels / --head / --cache-copies "
+                       "apply to stages 1, 2 only")
     for name, value, hi in (("--aux-weight", args.aux_weight, MAX_AUX_WEIGHT), ("--loc-sigma", args.loc_sigma, MAX_LOC_SIGMA),
                             ("--ref-weight", args.ref_weight, MAX_AUX_WEIGHT)):
         if value is not None and not (math.isfinite(value) and 0 <= value <= hi):
@@ -187,11 +192,16 @@ def _check_stage12(args) -> None:
         raise BadInput(f"--labeled-fraction must be in (0, 1], got {args.labeled_fraction!r}")
     if args.shift is not None:
         check_int("--shift", args.shift, 0, MAX_SHIFT)
-    for flag, stage in (("freeze_vision", 2), ("shift", 2), ("boxes", 2), ("head", 2), ("box_labels", 2)):
+    for flag, stage in (("freeze_vision", 2), ("shift", 2), ("boxes", 2), ("head", 2), ("box_labels", 2),
+                        ("cache_copies", 2)):
         if getattr(args, flag) is not None and args.stage != stage:
             raise BadInput(f"--{flag.replace('_', '-')} applies to stage {stage} only")
     if args.box_labels is not None and not args.boxes:
         raise BadInput("--box-labels needs --boxes")
+    if args.cache_copies is not None:
+        check_int("--cache-copies", args.cache_copies, 0, MAX_CACHE_COPIES)
+        if args.cache_copies and not args.freeze_vlm:
+            raise BadInput("--cache-copies needs --freeze-vlm (a VLM that trains changes its KV cache every step)")
     given = [f for f in STAGE0_ONLY if getattr(args, f) not in (None, False)]
     if given:
         raise BadInput(f"--{given[0].replace('_', '-')} applies to stage 0 only")

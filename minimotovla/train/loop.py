@@ -21,7 +21,9 @@ of step s by a torch generator seeded with ``[seed, s, i]`` (:func:`sample_noise
 **Validation** (memorisation of training scenes is the failure to fight here): every
 ``val_every`` steps the loss on fixed samples of the validation episodes (fixed noise) is
 computed; the weights with the lowest validation loss are kept as ``best`` in the
-checkpoint, and policies use them (early stopping by selection).
+checkpoint, and policies use them (early stopping by selection). ``keep="final"`` keeps the
+last validated weights as ``best`` instead (chosen where closed-loop success said so,
+``train/stage2.py``); the validation loss is still recorded.
 """
 from __future__ import annotations
 
@@ -56,6 +58,7 @@ class LoopSettings:
 
 
 DECAYS = ("constant", "cosine")
+KEEPS = ("best", "final")  # fit(keep=): the weights saved as "best" (lowest validation loss) or the last ones
 
 
 def lr_at(step: int, lr: float, warmup: int, steps: int = 0, decay: str = "constant") -> float:
@@ -151,17 +154,21 @@ def trainable(model: torch.nn.Module) -> list:
 
 
 def fit(model, make_batch, loss_fn, val_loss, st: LoopSettings, seed: int, save, state: State | None = None,
-        optimizer_state: dict | None = None, dist: Dist | None = None, progress: bool = True, desc: str = "train"):
+        optimizer_state: dict | None = None, dist: Dist | None = None, progress: bool = True, desc: str = "train",
+        keep: str = "best"):
     """Train ``model`` for ``st.steps`` steps.
 
     make_batch(step, ids) -> the batch of global sample ids ``ids`` of step ``step``;
     loss_fn(model, batch) -> scalar (mean over the batch's samples, each weighing 1/len);
     val_loss(model) -> float on fixed validation samples; save(model, opt, state) writes
-    a resumable checkpoint (called every ``CKPT_EVERY`` steps and at the end, rank 0 only).
+    a resumable checkpoint (called every ``CKPT_EVERY`` steps and at the end, rank 0 only);
+    ``keep``: the weights saved as ``best``, "best" (lowest validation loss) or "final" (:data:`KEEPS`).
     Returns the final State.
     """
     from tqdm import tqdm
 
+    if keep not in KEEPS:
+        raise BadInput(f"keep must be one of {', '.join(KEEPS)}, got {keep!r}")
     dist, state = dist or Dist(), state or State()
     params = trainable(model)
     opt = torch.optim.AdamW(params, lr=st.lr, betas=(0.9, 0.95), weight_decay=st.weight_decay)
@@ -187,7 +194,7 @@ def fit(model, make_batch, loss_fn, val_loss, st: LoopSettings, seed: int, save,
         h["step"].append(step), h["loss"].append(_global_mean(loss.detach(), dist)), h["lr"].append(opt.param_groups[0]["lr"])
         state.step = step + 1
         if state.step % st.val_every == 0 or state.step == st.steps:
-            _validate(model, val_loss, state)
+            _validate(model, val_loss, state, keep == "final")
             bar.set_postfix(loss=f"{np.mean(h['loss'][-20:]):.3f}", val=f"{h['val_loss'][-1]:.3f}")
         if dist.main and (state.step % CKPT_EVERY == 0 or state.step == st.steps):
             state.seconds = time.perf_counter() - t0
@@ -207,13 +214,14 @@ def _global_mean(loss: torch.Tensor, dist: Dist) -> float:
     return float(loss)
 
 
-def _validate(model, val_loss, state: State) -> None:
+def _validate(model, val_loss, state: State, take: bool = False) -> None:
+    """The validation loss into the history; the weights become ``best`` if it is the lowest (or ``take``)."""
     model.eval()
     with torch.no_grad():
         v = float(val_loss(model))
     state.history["val_step"].append(state.step)
     state.history["val_loss"].append(v)
-    if v < state.best_val:
+    if v < state.best_val or take:
         state.best_val, state.best_step = v, state.step
         state.best = {k: t.detach().cpu().clone() for k, t in model.state_dict().items()}
 

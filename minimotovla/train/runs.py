@@ -117,7 +117,8 @@ def other_backbone(ckpt: dict, backbone: dict | None) -> str | None:
 
 
 # settings added after runs were saved: such a run had this value
-LATER_SETTINGS = {"freeze_vlm": False, "boxes": False, "head": "linear", "box_labels": None}
+LATER_SETTINGS = {"freeze_vlm": False, "boxes": False, "head": "linear", "box_labels": None,
+                  "cache_copies": 0, "keep": "best"}
 
 
 def resume_state(path, resume: bool, model: MotoVLA, stage: int, variant: str, settings: dict,

@@ -33,6 +33,7 @@ from . import grounding
 from .augment import AugmentConfig, augment
 from .checkpoint import backbone_id, load_stage0, stage0_path
 from .loop import LoopSettings, fit, init_dist, sample_noise, step_rng
+from .prefix_cache import PrefixCache
 from .runs import load_run, manifest_hash, resume_state, run_dir, run_name, save_run, tokens_for
 from .stage1 import stage1_path
 from .variants import Variant, get_variant
@@ -47,6 +48,8 @@ class Stage2Settings:
     boxes: bool = False                                         # stage-0 box centres join the state (grounding.py)
     box_labels: str = "simulator"                               # boxes: training frames' centres, "simulator" or "detector"
     head: str = "linear"                                        # action decoder: "linear" (pi0) or "mlp" (predictor.py)
+    keep: str = "best"                                          # weights policies use: lowest validation loss or "final"
+    cache_copies: int = 0                                       # freeze_vlm: h computed once, K augmented copies; 0: each step
     val_fraction: float = 0.1                                   # labeled episodes held out per task
 
 
@@ -57,12 +60,16 @@ STAGE2 = {
                                              val_samples=128)),
     # the classroom data and stage 1, five times the steps (docs/experiments.md, "The long preset")
     "long": Stage2Settings(LoopSettings(steps=3000, batch=32, lr=1e-3, warmup=100, val_every=100, val_samples=128)),
+    # the VLM frozen and its KV cache computed once (prefix_cache.py): the Predictor alone, 16x long's samples;
+    # the last weights, not the lowest validation loss (chosen on validation rollouts, docs/experiments.md)
+    "frozen": Stage2Settings(LoopSettings(steps=24000, batch=64, lr=1e-3, warmup=100, val_every=100, val_samples=128),
+                             freeze_vlm=True, cache_copies=4, keep="final"),
 }
 
 
 def stage2_settings(preset: str, freeze_vision: bool | None = None, freeze_vlm: bool | None = None,
                     shift: int | None = None, boxes: bool | None = None, head: str | None = None,
-                    box_labels: str | None = None, **loop) -> Stage2Settings:
+                    box_labels: str | None = None, cache_copies: int | None = None, **loop) -> Stage2Settings:
     """The preset's settings with the loop fields, the freezing and the augmentation shift overridden where given."""
     st = pick(STAGE2, preset)
     st = replace(st, loop=replace(st.loop, **{k: v for k, v in loop.items() if v is not None}))
@@ -78,6 +85,10 @@ def stage2_settings(preset: str, freeze_vision: bool | None = None, freeze_vlm: 
         if box_labels not in grounding.LABELS:
             raise BadInput(f"box_labels must be one of {', '.join(grounding.LABELS)}, got {box_labels!r}")
         st = replace(st, box_labels=str(box_labels))
+    if cache_copies is not None:
+        st = replace(st, cache_copies=int(cache_copies))
+    if st.cache_copies < 0 or (st.cache_copies and not st.freeze_vlm):
+        raise BadInput(f"cache_copies ({st.cache_copies}) must be >= 0 and needs freeze_vlm (a VLM that trains changes h)")
     return st if freeze_vision is None else replace(st, freeze_vision=bool(freeze_vision))
 
 
@@ -143,7 +154,9 @@ def action_loss(model: MotoVLA, b: dict, frozen_vlm: bool = False) -> torch.Tens
     """L_action of the module docstring (each sample weighs the same). ``frozen_vlm``: the VLM's
     prefix under no_grad, the Predictor from its cache (``MotoVLA.velocity``)."""
     x_tau = flow.noisy_sample(b["x"], b["eps"], b["tau"])                     # (B, c, 7)
-    if frozen_vlm:
+    if "h" in b:                                                             # the frozen VLM's h, cached
+        v = model.velocity(b["h"], b["state"], x_tau, b["tau"], "actions")
+    elif frozen_vlm:
         with torch.no_grad():
             h = model.encode_prefix(b["image"], b["tokens"], b["valid"])
         v = model.velocity(h, b["state"], x_tau, b["tau"], "actions")
@@ -156,15 +169,16 @@ def train_stage2(preset: str | None = None, variant: str = "motovla-rh", seed: i
                  lr=None, device=None, resume: bool = False, progress: bool = True, root=None,
                  freeze_vision: bool | None = None, stage0=None, labeled_fraction: float = 1.0,
                  weights=None, decay=None, freeze_vlm: bool | None = None, shift: int | None = None,
-                 boxes: bool | None = None, head: str | None = None, box_labels: str | None = None) -> dict:
+                 boxes: bool | None = None, head: str | None = None, box_labels: str | None = None,
+                 cache_copies: int | None = None) -> dict:
     """Train stage 2 of ``variant`` (from its stage-1 run; pi0: from stage 0); save ``<run>/stage2.pt``.
     ``labeled_fraction`` < 1 keeps that share of each task's training episodes (data-efficiency runs);
     ``weights``: the stage-1 run of that video mixture (``train --stage 1 --weights``); ``freeze_vlm``,
-    ``shift``, ``boxes``, ``box_labels``, ``head``: see :class:`Stage2Settings` and ``train/augment.py``."""
+    ``shift``, ``boxes``, ``box_labels``, ``head``, ``cache_copies``: see :class:`Stage2Settings` and ``train/augment.py``."""
     preset = check_preset(preset or current_preset())
     var = get_variant(variant)
-    st = stage2_settings(preset, freeze_vision, freeze_vlm, shift, boxes, head, box_labels, steps=steps, batch=batch,
-                         lr=lr, decay=decay)
+    st = stage2_settings(preset, freeze_vision, freeze_vlm, shift, boxes, head, box_labels, cache_copies,
+                         steps=steps, batch=batch, lr=lr, decay=decay)
     set_seed(seed)
     device = get_device(device)
     dist = init_dist(device)
@@ -196,6 +210,7 @@ def train_stage2(preset: str | None = None, variant: str = "motovla-rh", seed: i
             "settings": {"preset": preset, "loop": st.loop.to_dict(), "augment": st.augment.to_dict(),
                          "freeze_vision": st.freeze_vision, "freeze_vlm": st.freeze_vlm, "boxes": st.boxes,
                          "head": st.head, "box_labels": st.box_labels if st.boxes else None,
+                         "cache_copies": st.cache_copies, "keep": st.keep,
                          "labeled_fraction": labeled_fraction,
                          "val_fraction": st.val_fraction},
             "data": {"labeled": _labeled_meta(ds), **(s1["data"] if s1 else {})},
@@ -204,11 +219,17 @@ def train_stage2(preset: str | None = None, variant: str = "motovla-rh", seed: i
         meta.update(detector=detector[0].state_dict(), detector_config=detector[2].to_dict())
     state, opt_state = resume_state(path, resume, model, 2, var.name, meta["settings"], meta["backbone"])
     train_rows = ds.split_index("train")
+    cache = PrefixCache(model, tok, ds, train_rows, st.cache_copies, st.augment, seed, progress=progress) \
+        if st.cache_copies else None
 
     def make(step, ids):
         rng = step_rng(seed, step)
-        b = action_batch(ds, tok, stats, train_rows[rng.integers(len(train_rows), size=st.loop.batch)], ids,
-                         seed, step, st.augment, device)
+        pick = rng.integers(len(train_rows), size=st.loop.batch)           # the step's samples
+        b = action_batch(ds, tok, stats, train_rows[pick], ids, seed, step,
+                         st.augment if cache is None else replace(st.augment, enabled=False), device)
+        if cache is not None:                                             # h from the cache, a random copy each
+            copy, ids = rng.integers(cache.copies, size=st.loop.batch), np.asarray(list(ids))
+            b["h"] = cache.get(pick[ids], copy[ids], device)
         if video is not None:
             from .stage1 import points_batch
 
@@ -227,7 +248,7 @@ def train_stage2(preset: str | None = None, variant: str = "motovla-rh", seed: i
         save_run(path, m, tok, meta, opt, s, f"stage 2, {var.display}, seed {seed}")
 
     state = fit(model, make, loss, lambda m: float(action_loss(m, val, st.freeze_vlm)), st.loop, seed, save, state, opt_state,
-                dist, progress, f"stage 2 {var.name}")
+                dist, progress, f"stage 2 {var.name}", st.keep)
     return {"path": path, "state": state, "model": model, "tokenizer": tok, "stats": stats, "data": ds,
             "settings": st, "dist": dist}
 

@@ -1,0 +1,83 @@
+"""A frozen VLM's KV cache h of every training frame, computed once (stage 2 with ``--freeze-vlm``).
+
+When the VLM is frozen, stage 2 trains the Predictor alone, and the Predictor reads the VLM only
+through its per-layer keys and values h = [(k_l, v_l)]_l of the prefix (image + instruction,
+``MotoVLA.encode_prefix``). h of a frame depends on nothing that trains, so it can be computed
+once, before training, instead of at every step. The only thing that changes h between steps is
+the image augmentation (``train/augment.py``); the cache therefore keeps ``copies`` augmented
+versions of every frame, drawn once, and each training sample picks one of them at random::
+
+    h[k, j] = encode_prefix(augment(I_j, rng[seed, k, j]), l_j)      k < copies, j a training sample
+    step s, sample i:  j ~ U(training samples),  k ~ U(0 .. copies - 1)       (one rng per step)
+
+With augmentation off (or ``copies`` covering every draw) this is the same function as the joint
+pass of ``stage2.action_loss(frozen_vlm=True)``, only faster; with augmentation on it sees
+``copies`` draws per frame instead of a fresh one at every step (docs/deviations.md,
+"Stage 2 with the VLM frozen"). Memory: copies x samples x depth x 2 x L x head_dim floats
+(classroom: about 0.5 GB per copy).
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from ..datasets.stage2 import make_batch
+from ..model.attention import KVCache
+from .augment import AugmentConfig, augment
+from .runs import tokens_for
+
+AUG_STREAM = 3  # the augmentation generators of the cache: rng([seed, copy, sample, AUG_STREAM])
+
+
+class PrefixCache:
+    """h of ``rows`` (the training samples (N, 2) = episode, frame) under ``copies`` augmentation draws."""
+
+    def __init__(self, model, tok, ds, rows, copies: int, aug: AugmentConfig, seed: int, batch: int = 64,
+                 progress: bool = False):
+        from tqdm import tqdm
+
+        if copies < 1:
+            raise ValueError(f"a prefix cache needs at least one copy, got {copies}")
+        rows = np.asarray(rows, int).reshape(-1, 2)                                # (N, 2)
+        self.copies, self.n = int(copies), len(rows)
+        tokens, valid = tokens_for(tok, list(dict.fromkeys(ds.instructions)))      # one padding for all
+        self._width = tokens.shape[1]
+        kv, valids = [], []
+        model.eval()
+        with torch.no_grad():
+            for k in tqdm(range(self.copies), desc="VLM cache", disable=not progress, leave=False):
+                parts = [self._encode(model, tok, ds, rows, s, min(s + batch, self.n), k, aug, seed)
+                         for s in range(0, self.n, batch)]
+                kv.append([torch.cat([p[0][layer] for p in parts]) for layer in range(len(parts[0][0]))])
+                valids.append(torch.cat([p[1] for p in parts]))
+        # kv[k][l]: (N, 2, Hkv, L, hd) keys and values of layer l under copy k; stacked: (K, N, 2, Hkv, L, hd)
+        self.kv = [torch.stack([kv[k][layer] for k in range(self.copies)]) for layer in range(len(kv[0]))]
+        self.valid = valids[0]                                                     # (N, L): the same in every copy
+
+    def _encode(self, model, tok, ds, rows, a: int, b: int, k: int, aug: AugmentConfig, seed: int):
+        """Layers' stacked (k, v) (B, 2, Hkv, L, hd) and valid (B, L) of samples a..b under copy k."""
+        batch = make_batch(ds, rows[a:b])
+        image = augment(batch["image"], [np.random.default_rng([seed, k, j, AUG_STREAM]) for j in range(a, b)], aug)
+        tokens, valid = tokens_for(tok, batch["instruction"])
+        tokens, valid = _pad(tokens, self._width, 0), _pad(valid, self._width, False)  # (B, T) at the common width
+        h = model.encode_prefix(image.to(_device(model)), tokens.to(_device(model)), valid.to(_device(model)))
+        return [torch.stack([kk, vv], 1).cpu() for kk, vv in h.kv], h.valid.cpu()
+
+    def nbytes(self) -> int:
+        return sum(t.numel() * t.element_size() for t in self.kv) + self.valid.numel()
+
+    def get(self, j: np.ndarray, k: np.ndarray, device=None) -> KVCache:
+        """h of samples ``j`` (B,) under copies ``k`` (B,), as the KVCache ``MotoVLA.velocity`` reads."""
+        j, k = torch.as_tensor(np.asarray(j), dtype=torch.long), torch.as_tensor(np.asarray(k), dtype=torch.long)
+        kv = [(t[k, j, 0].to(device), t[k, j, 1].to(device)) for t in self.kv]    # per layer (B, Hkv, L, hd) x 2
+        valid = self.valid[j].to(device)                                           # (B, L)
+        return KVCache(kv, torch.zeros(valid.shape, dtype=torch.long, device=device), valid)
+
+
+def _pad(t: torch.Tensor, width: int, value) -> torch.Tensor:
+    """(B, T) padded at the end to (B, width)."""
+    return torch.nn.functional.pad(t, (0, width - t.shape[1]), value=value)
+
+
+def _device(model) -> torch.device:
+    return next(model.parameters()).device
