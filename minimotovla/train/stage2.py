@@ -136,11 +136,16 @@ def load_labeled(preset: str, image_size: int, val_fraction: float, root=None, p
     return ds
 
 
-def action_batch(ds, tok, stats: Stage2Stats, rows, ids, seed, step, aug: AugmentConfig, device) -> dict:
-    """The normalised stage-2 batch of global sample ids ``ids`` (rows: the step's global draw)."""
+def action_batch(ds, tok, stats: Stage2Stats, rows, ids, seed, step, aug: AugmentConfig, device,
+                 images: bool = True) -> dict:
+    """The normalised stage-2 batch of global sample ids ``ids`` (rows: the step's global draw);
+    ``images=False``: without image and prompt (the Predictor reads a cached h, ``prefix_cache.py``)."""
     b = make_batch(ds, [rows[i] for i in ids])
-    b["image"] = augment(b["image"], [np.random.default_rng([seed, step, i, 1]) for i in ids], aug)
-    b["tokens"], b["valid"] = tokens_for(tok, b["instruction"])
+    if images:
+        b["image"] = augment(b["image"], [np.random.default_rng([seed, step, i, 1]) for i in ids], aug)
+        b["tokens"], b["valid"] = tokens_for(tok, b["instruction"])
+    else:
+        del b["image"]
     b["state"] = stats.q.normalize(b["q_prev"])                              # (B, 7)
     if getattr(ds, "boxes", None) is not None:                                # (B, 7 + 4): grounding.py
         g = np.stack([ds.boxes[e][f] for e, f in np.asarray([rows[i] for i in ids]).reshape(-1, 2)])
@@ -225,8 +230,7 @@ def train_stage2(preset: str | None = None, variant: str = "motovla-rh", seed: i
     def make(step, ids):
         rng = step_rng(seed, step)
         pick = rng.integers(len(train_rows), size=st.loop.batch)           # the step's samples
-        b = action_batch(ds, tok, stats, train_rows[pick], ids, seed, step,
-                         st.augment if cache is None else replace(st.augment, enabled=False), device)
+        b = action_batch(ds, tok, stats, train_rows[pick], ids, seed, step, st.augment, device, images=cache is None)
         if cache is not None:                                             # h from the cache, a random copy each
             copy, ids = rng.integers(cache.copies, size=st.loop.batch), np.asarray(list(ids))
             b["h"] = cache.get(pick[ids], copy[ids], device)
