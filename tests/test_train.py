@@ -267,7 +267,7 @@ def test_cli_errors_are_one_line(home, tmp_path):
                          (["--stage", "2", "--box-labels", "detector"], "--box-labels needs --boxes"),
                          (["--stage", "2", "--cache-copies", "2"], "--cache-copies needs --freeze-vlm"),
                          (["--stage", "2", "--cache-copies", "-1", "--freeze-vlm"], "--cache-copies"),
-                         (["--stage", "1", "--cache-copies", "2", "--freeze-vlm"], "--cache-copies applies to stage 2"),
+                         (["--stage", "1", "--cache-copies", "2", "--no-freeze-vlm"], "--cache-copies needs --freeze-vlm"),
                          (["--stage", "0", "--cache-copies", "2"], "apply to stages 1, 2 only"),
                          (["--stage", "0", "--box-labels", "detector"], "apply to stages 1, 2 only"),
                          (["--stage", "1", "--freeze-vision"], "--freeze-vision applies to stage 2 only"),
@@ -411,7 +411,7 @@ def test_fill_untracked_sets_each_lost_point_step_to_the_mean_of_the_tracked_one
 
 def test_prefix_cache_gives_the_loss_of_the_frozen_pass_and_its_copies_are_augmented_draws(home, tmp_path):
     from minimotovla.train.augment import augment
-    from minimotovla.train.prefix_cache import AUG_STREAM, PrefixCache
+    from minimotovla.train.prefix_cache import AUG_STREAM, PrefixCache, stage2_frames
 
     other = _fresh_home(home, tmp_path / "home")
     model, tok = s2.build_stage2_model(VARIANTS["pi0"], None, preset="tiny", root=other)
@@ -419,13 +419,13 @@ def test_prefix_cache_gives_the_loss_of_the_frozen_pass_and_its_copies_are_augme
     rows, off = ds.split_index("train")[:6], s2.AugmentConfig(enabled=False)
     b = s2.action_batch(ds, tok, s2.stage2_stats(ds), rows, range(6), 0, 0, off, "cpu")
     model.eval()
-    cache = PrefixCache(model, tok, ds, rows, 1, off, seed=0, batch=4)           # two encoder batches
+    cache = PrefixCache(model, tok, 6, stage2_frames(ds, rows), ds.instructions, 1, off, seed=0, batch=4)  # 2 batches
     with torch.no_grad():
         joint = float(s2.action_loss(model, b))
         cached = float(s2.action_loss(model, {**b, "h": cache.get(np.arange(6), np.zeros(6, int))}, True))
     assert cached == pytest.approx(joint, rel=1e-5, abs=1e-6)
     aug = s2.AugmentConfig(shift=3)
-    two = PrefixCache(model, tok, ds, rows, 2, aug, seed=5)
+    two = PrefixCache(model, tok, 6, stage2_frames(ds, rows), ds.instructions, 2, aug, seed=5)
     j, k = 4, 1                                                                  # copy k of sample j, by hand
     image = augment(b["image"][j:j + 1], [np.random.default_rng([5, k, j, AUG_STREAM])], aug)
     tokens, valid = s2.tokens_for(tok, [b["instruction"][j]])
@@ -450,6 +450,46 @@ def test_stage2_with_a_prefix_cache_trains_only_the_predictor_and_needs_a_frozen
         s2.train_stage2("tiny", "pi0", root=other, steps=3, cache_copies=2, progress=False)
     with pytest.raises(BadInput, match="other settings"):           # a cached run is not resumed as an uncached one
         s2.train_stage2("tiny", "pi0", root=other, steps=4, freeze_vlm=True, resume=True, progress=False)
+
+
+def test_stage1_prefix_cache_gives_the_loss_of_the_joint_pass_for_a_two_dataset_mixture(home):
+    from minimotovla.train.prefix_cache import PrefixCache
+
+    var = VARIANTS["motovla-rh"]                                     # robot + human video: the cache spans both
+    model, tok = s1.build_stage1_model(var, preset="tiny", root=home)
+    data = s1.load_video_data("tiny", var, model.cfg.vlm.vision.image_size, model.cfg.predictor.n_points, home)
+    stats, sampler = s1.stage1_stats(data), s1.Stage1Sampler(data, var.weights, "train")
+    off = s1.AugmentConfig(enabled=False)
+    n, frames, instructions = s1.video_frames(sampler)
+    assert n == sum(len(r) for r in sampler.rows) and list(sampler.offsets()) == [0, len(sampler.rows[0]), n]
+    model.eval()
+    cache = PrefixCache(model, tok, n, frames, instructions, 1, off, seed=0, batch=3)
+    for step in range(3):                                            # several draws: both datasets appear
+        joint = s1.points_batch(sampler, tok, stats, step, range(6), 0, off, "cpu")
+        cached = s1.points_batch(sampler, tok, stats, step, range(6), 0, off, "cpu", cache=cache)
+        assert "image" not in cached and torch.equal(cached["x"], joint["x"])
+        with torch.no_grad():
+            want, got = float(s1.masked_points_loss(model, joint)), float(s1.masked_points_loss(model, cached))
+        assert got == pytest.approx(want, rel=1e-5, abs=1e-6)
+    rng, got = s1.step_rng(0, 5), sampler.draw(6, s1.step_rng(0, 5))   # the draw as it was before draw_index
+    want = [(int(d), sampler.rows[d][rng.integers(len(sampler.rows[d]))]) for d in rng.choice(2, size=6, p=sampler.p)]
+    assert all(d == e and np.array_equal(r, q) for (d, r), (e, q) in zip(got, want))
+
+
+def test_stage1_with_a_prefix_cache_trains_only_the_predictor_and_records_it(home, tmp_path):
+    from minimotovla.train.runs import load_run
+    from minimotovla.utils import BadInput
+
+    other = _fresh_home(home, tmp_path / "home")
+    out = s1.train_stage1("tiny", "motovla-rh", root=other, steps=3, cache_copies=2, progress=False)
+    s0 = torch.load(home / "checkpoints" / "tiny" / "stage0.pt", weights_only=True)["model"]
+    after = out["model"].vlm.state_dict()
+    assert all(torch.equal(after[k], s0[k]) for k in s0)
+    assert load_run(out["path"])["settings"]["cache_copies"] == 2 and out["state"].step == 3
+    with pytest.raises(BadInput, match="needs freeze_vlm"):
+        s1.train_stage1("tiny", "motovla-rh", root=other, steps=3, cache_copies=2, freeze_vlm=False, progress=False)
+    with pytest.raises(BadInput, match="other settings"):           # a cached run is not resumed as an uncached one
+        s1.train_stage1("tiny", "motovla-rh", root=other, steps=4, resume=True, progress=False)
 
 
 @pytest.mark.parametrize("keep", ["best", "final"])

@@ -232,8 +232,16 @@ class Stage1Sampler:
 
     def draw(self, B: int, rng: np.random.Generator) -> list:
         """(dataset index, sample row) for B elements."""
+        return [(d, self.rows[d][i]) for d, i in self.draw_index(B, rng)]
+
+    def draw_index(self, B: int, rng: np.random.Generator) -> list:
+        """(dataset index, position in that dataset's ``rows``) for B elements: the draw of :meth:`draw`."""
         which = rng.choice(len(self.datasets), size=B, p=self.p)   # (B,)
-        return [(int(d), self.rows[d][rng.integers(len(self.rows[d]))]) for d in which]
+        return [(int(d), int(rng.integers(len(self.rows[d])))) for d in which]
+
+    def offsets(self) -> np.ndarray:
+        """(N + 1,) where each dataset's rows start in the concatenation of all of them (``sample_id``)."""
+        return np.concatenate([[0], np.cumsum([len(r) for r in self.rows])]).astype(int)
 
     def batch(self, B: int, rng: np.random.Generator) -> dict:
         """One batch of B samples (as :func:`make_batch`, datasets mixed by weight)."""

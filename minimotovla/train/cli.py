@@ -61,7 +61,7 @@ def _main_stage12(args) -> int:
     kw = dict(preset=args.preset, variant=args.variant, seed=args.seed, steps=args.steps, batch=args.batch,
               lr=args.lr, device=args.device, resume=args.resume, progress=not args.no_progress, decay=args.decay)
     if args.stage == 1:
-        out = train_stage1(**kw, weights=args.weights, freeze_vlm=args.freeze_vlm)
+        out = train_stage1(**kw, weights=args.weights, freeze_vlm=args.freeze_vlm, cache_copies=args.cache_copies)
     else:
         out = train_stage2(**kw, freeze_vision=args.freeze_vision, labeled_fraction=args.labeled_fraction,
                            weights=args.weights, freeze_vlm=args.freeze_vlm, shift=args.shift, boxes=args.boxes,
@@ -125,8 +125,9 @@ def add_arguments(parser) -> None:
                         help="stage 2: action decoder, linear (pi0; default) or an MLP that also reads the state "
                              "(model/predictor.py; an extension, not the paper)")
     parser.add_argument("--cache-copies", type=int, default=None, metavar="K",
-                        help="stage 2 with --freeze-vlm: compute the VLM's KV cache of every training frame once, "
-                             "under K augmentation draws (train/prefix_cache.py; much faster; default 0: every step)")
+                        help="stage 1, or stage 2 with --freeze-vlm: compute the frozen VLM's KV cache of every "
+                             "training frame once, under K augmentation draws (train/prefix_cache.py; much faster; "
+                             "default 0: every step)")
     parser.add_argument("--shift", type=int, default=None, metavar="PX",
                         help="stage 2: largest random image shift of the augmentation, pixels (default: the preset's)")
     parser.add_argument("--labeled-fraction", type=float, default=1.0,
@@ -192,15 +193,15 @@ def _check_stage12(args) -> None:
         raise BadInput(f"--labeled-fraction must be in (0, 1], got {args.labeled_fraction!r}")
     if args.shift is not None:
         check_int("--shift", args.shift, 0, MAX_SHIFT)
-    for flag, stage in (("freeze_vision", 2), ("shift", 2), ("boxes", 2), ("head", 2), ("box_labels", 2),
-                        ("cache_copies", 2)):
+    for flag, stage in (("freeze_vision", 2), ("shift", 2), ("boxes", 2), ("head", 2), ("box_labels", 2)):
         if getattr(args, flag) is not None and args.stage != stage:
             raise BadInput(f"--{flag.replace('_', '-')} applies to stage {stage} only")
     if args.box_labels is not None and not args.boxes:
         raise BadInput("--box-labels needs --boxes")
     if args.cache_copies is not None:
         check_int("--cache-copies", args.cache_copies, 0, MAX_CACHE_COPIES)
-        if args.cache_copies and not args.freeze_vlm:
+        frozen = args.freeze_vlm if args.stage == 2 else args.freeze_vlm is not False   # stage 1 freezes it by default
+        if args.cache_copies and not frozen:
             raise BadInput("--cache-copies needs --freeze-vlm (a VLM that trains changes its KV cache every step)")
     given = [f for f in STAGE0_ONLY if getattr(args, f) not in (None, False)]
     if given:

@@ -1,6 +1,6 @@
-"""A frozen VLM's KV cache h of every training frame, computed once (stage 2 with ``--freeze-vlm``).
+"""A frozen VLM's KV cache h of every training frame, computed once (``--freeze-vlm --cache-copies K``).
 
-When the VLM is frozen, stage 2 trains the Predictor alone, and the Predictor reads the VLM only
+When the VLM is frozen, stage 1 or 2 trains the Predictor alone, and the Predictor reads the VLM only
 through its per-layer keys and values h = [(k_l, v_l)]_l of the prefix (image + instruction,
 ``MotoVLA.encode_prefix``). h of a frame depends on nothing that trains, so it can be computed
 once, before training, instead of at every step. The only thing that changes h between steps is
@@ -11,10 +11,14 @@ versions of every frame, drawn once, and each training sample picks one of them 
     step s, sample i:  j ~ U(training samples),  k ~ U(0 .. copies - 1)       (one rng per step)
 
 With augmentation off (or ``copies`` covering every draw) this is the same function as the joint
-pass of ``stage2.action_loss(frozen_vlm=True)``, only faster; with augmentation on it sees
+pass of ``stage2.action_loss(frozen_vlm=True)`` or ``stage1.masked_points_loss``, only faster; with augmentation on it sees
 ``copies`` draws per frame instead of a fresh one at every step (docs/deviations.md,
 "Stage 2 with the VLM frozen"). Memory: copies x samples x depth x 2 x L x head_dim floats
-(classroom: about 0.5 GB per copy).
+(classroom: about 0.5 GB per copy for stage 2's labeled frames, about twice that for stage 1's videos).
+
+A cache is built from a function ``frames(a, b)`` that returns the un-augmented images (B, 3, H, W)
+and instructions of samples a..b-1: :func:`stage2_frames` (labeled frames) and
+``stage1.video_frames`` (the stage-1 mixture).
 """
 from __future__ import annotations
 
@@ -30,35 +34,36 @@ AUG_STREAM = 3  # the augmentation generators of the cache: rng([seed, copy, sam
 
 
 class PrefixCache:
-    """h of ``rows`` (the training samples (N, 2) = episode, frame) under ``copies`` augmentation draws."""
+    """h of ``n`` training samples (``frames(a, b)``: their images and instructions) under ``copies``
+    augmentation draws; ``instructions``: every prompt the samples use (one padding width for all)."""
 
-    def __init__(self, model, tok, ds, rows, copies: int, aug: AugmentConfig, seed: int, batch: int = 64,
-                 progress: bool = False):
+    def __init__(self, model, tok, n: int, frames, instructions, copies: int, aug: AugmentConfig, seed: int,
+                 batch: int = 64, progress: bool = False):
         from tqdm import tqdm
 
         if copies < 1:
             raise ValueError(f"a prefix cache needs at least one copy, got {copies}")
-        rows = np.asarray(rows, int).reshape(-1, 2)                                # (N, 2)
-        self.copies, self.n = int(copies), len(rows)
-        tokens, valid = tokens_for(tok, list(dict.fromkeys(ds.instructions)))      # one padding for all
+        self.copies, self.n, self._frames = int(copies), int(n), frames
+        tokens, valid = tokens_for(tok, list(dict.fromkeys(instructions)))      # one padding for all
         self._width = tokens.shape[1]
         kv, valids = [], []
         model.eval()
         with torch.no_grad():
             for k in tqdm(range(self.copies), desc="VLM cache", disable=not progress, leave=False):
-                parts = [self._encode(model, tok, ds, rows, s, min(s + batch, self.n), k, aug, seed)
+                parts = [self._encode(model, tok, s, min(s + batch, self.n), k, aug, seed)
                          for s in range(0, self.n, batch)]
                 kv.append([torch.cat([p[0][layer] for p in parts]) for layer in range(len(parts[0][0]))])
                 valids.append(torch.cat([p[1] for p in parts]))
         # kv[k][l]: (N, 2, Hkv, L, hd) keys and values of layer l under copy k; stacked: (K, N, 2, Hkv, L, hd)
         self.kv = [torch.stack([kv[k][layer] for k in range(self.copies)]) for layer in range(len(kv[0]))]
         self.valid = valids[0]                                                     # (N, L): the same in every copy
+        self._frames = None                                                        # the data is not kept
 
-    def _encode(self, model, tok, ds, rows, a: int, b: int, k: int, aug: AugmentConfig, seed: int):
+    def _encode(self, model, tok, a: int, b: int, k: int, aug: AugmentConfig, seed: int):
         """Layers' stacked (k, v) (B, 2, Hkv, L, hd) and valid (B, L) of samples a..b under copy k."""
-        batch = make_batch(ds, rows[a:b])
-        image = augment(batch["image"], [np.random.default_rng([seed, k, j, AUG_STREAM]) for j in range(a, b)], aug)
-        tokens, valid = tokens_for(tok, batch["instruction"])
+        image, instructions = self._frames(a, b)
+        image = augment(image, [np.random.default_rng([seed, k, j, AUG_STREAM]) for j in range(a, b)], aug)
+        tokens, valid = tokens_for(tok, instructions)
         tokens, valid = _pad(tokens, self._width, 0), _pad(valid, self._width, False)  # (B, T) at the common width
         h = model.encode_prefix(image.to(_device(model)), tokens.to(_device(model)), valid.to(_device(model)))
         return [torch.stack([kk, vv], 1).cpu() for kk, vv in h.kv], h.valid.cpu()
@@ -72,6 +77,16 @@ class PrefixCache:
         kv = [(t[k, j, 0].to(device), t[k, j, 1].to(device)) for t in self.kv]    # per layer (B, Hkv, L, hd) x 2
         valid = self.valid[j].to(device)                                           # (B, L)
         return KVCache(kv, torch.zeros(valid.shape, dtype=torch.long, device=device), valid)
+
+
+def stage2_frames(ds, rows):
+    """``frames`` of the stage-2 samples ``rows`` ((N, 2) episode, frame) of a labeled dataset."""
+    rows = np.asarray(rows, int).reshape(-1, 2)                                    # (N, 2)
+
+    def frames(a: int, b: int):
+        batch = make_batch(ds, rows[a:b])
+        return batch["image"], batch["instruction"]
+    return frames
 
 
 def _pad(t: torch.Tensor, width: int, value) -> torch.Tensor:

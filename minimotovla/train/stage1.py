@@ -33,6 +33,7 @@ from ..utils import BadInput, get_device, set_seed
 from .augment import AugmentConfig, augment
 from .checkpoint import backbone_id, load_stage0, stage0_path
 from .loop import LoopSettings, fit, init_dist, sample_noise, step_rng
+from .prefix_cache import PrefixCache
 from .runs import lifted_config, resume_state, run_dir, run_name, save_run, tokens_for
 from .variants import Variant, get_variant
 
@@ -44,6 +45,8 @@ class Stage1Settings:
     val_fraction: float = 0.1                                   # episodes held out per task for validation
     freeze_vlm: bool = True                                     # the whole VLM stays at stage 0 and only the Predictor
                                                                 # learns (paper: only vision; docs/deviations.md)
+    cache_copies: int = 0                                       # freeze_vlm: h computed once, K augmented copies
+                                                                # (train/prefix_cache.py); 0: at every step
 
 
 STAGE1 = {
@@ -66,11 +69,17 @@ def stage1_path(preset: str, variant: str, seed: int, root=None) -> Path:
     return run_dir(stage1_preset(preset), variant, seed, root) / "stage1.pt"
 
 
-def stage1_settings(preset: str, freeze_vlm: bool | None = None, **loop) -> Stage1Settings:
-    """The preset's settings with loop fields (steps, batch, lr) and ``freeze_vlm`` overridden where not None."""
+def stage1_settings(preset: str, freeze_vlm: bool | None = None, cache_copies: int | None = None,
+                    **loop) -> Stage1Settings:
+    """The preset's settings with loop fields (steps, batch, lr), ``freeze_vlm`` and ``cache_copies``
+    overridden where not None."""
     st = pick(STAGE1, preset)
     st = replace(st, loop=replace(st.loop, **{k: v for k, v in loop.items() if v is not None}))
-    return st if freeze_vlm is None else replace(st, freeze_vlm=bool(freeze_vlm))
+    st = st if freeze_vlm is None else replace(st, freeze_vlm=bool(freeze_vlm))
+    st = st if cache_copies is None else replace(st, cache_copies=int(cache_copies))
+    if st.cache_copies < 0 or (st.cache_copies and not st.freeze_vlm):
+        raise BadInput(f"cache_copies ({st.cache_copies}) must be >= 0 and needs freeze_vlm (a VLM that trains changes h)")
+    return st
 
 
 def load_video_data(preset: str, variant: Variant, image_size: int, n_points: int, root=None,
@@ -115,22 +124,46 @@ def freeze_for_stage1(model: MotoVLA, freeze_vlm: bool = False) -> None:
 
 
 def points_batch(sampler: Stage1Sampler, tok, stats: Stage1Stats, step: int, ids, seed: int, aug: AugmentConfig,
-                 device, train: bool = True) -> dict:
-    """The normalised stage-1 batch of global sample ids ``ids`` of ``step`` (drawn from the step's rng)."""
+                 device, train: bool = True, cache: PrefixCache | None = None) -> dict:
+    """The normalised stage-1 batch of global sample ids ``ids`` of ``step`` (drawn from the step's rng).
+    With a ``cache`` (of :func:`video_frames`) the batch carries h from it (a random copy per sample)
+    instead of the image and prompt."""
     B = max(ids) + 1 if len(ids) else 0
-    rows = sampler.draw(B, step_rng(seed, step))                            # the same global draw on every rank
-    return _assemble([sampler.datasets[d] for d, _ in rows], [r for _, r in rows], ids, tok, stats, seed, step,
-                     aug if train else replace(aug, enabled=False), device)
+    rng = step_rng(seed, step)
+    where = sampler.draw_index(B, rng)                                       # the same global draw on every rank
+    rows = [(d, sampler.rows[d][i]) for d, i in where]
+    b = _assemble([sampler.datasets[d] for d, _ in rows], [r for _, r in rows], ids, tok, stats, seed, step,
+                  aug if train else replace(aug, enabled=False), device, images=cache is None)
+    if cache is not None:
+        start, copy, ids = sampler.offsets(), rng.integers(cache.copies, size=B), np.asarray(list(ids))
+        j = np.array([start[d] + i for d, i in where])                       # (B,) place in the cache
+        b["h"] = cache.get(j[ids], copy[ids], device)
+    return b
 
 
-def _assemble(datasets, rows, ids, tok, stats: Stage1Stats, seed, step, aug, device) -> dict:
+def video_frames(sampler: Stage1Sampler):
+    """``frames`` (``prefix_cache.py``) of every training sample of ``sampler``, dataset after dataset
+    (the order of :meth:`Stage1Sampler.offsets`): (n samples, frames, instructions)."""
+    items = [(ds, row) for ds, rows in zip(sampler.datasets, sampler.rows) for row in rows]
+
+    def frames(a: int, b: int):
+        parts = [make_batch(ds, [row]) for ds, row in items[a:b]]
+        return torch.cat([p["image"] for p in parts]), [p["instruction"][0] for p in parts]
+    instructions = [pc.instruction for ds in sampler.datasets for pc in ds.clouds]
+    return len(items), frames, instructions
+
+
+def _assemble(datasets, rows, ids, tok, stats: Stage1Stats, seed, step, aug, device, images: bool = True) -> dict:
     parts = [make_batch(datasets[i], [rows[i]]) for i in ids]
     b = {k: torch.cat([p[k] for p in parts]) for k in ("image", "p_prev", "target", "mask", "valid_prev", "dp_prev",
                                                        "valid_dp")}
     b["instruction"] = [p["instruction"][0] for p in parts]
-    rngs = [np.random.default_rng([seed, step, i, 1]) for i in ids]
-    b["image"] = augment(b["image"], rngs, aug)
-    b["tokens"], b["valid"] = tokens_for(tok, b["instruction"])
+    if images:
+        rngs = [np.random.default_rng([seed, step, i, 1]) for i in ids]
+        b["image"] = augment(b["image"], rngs, aug)
+        b["tokens"], b["valid"] = tokens_for(tok, b["instruction"])
+    else:
+        del b["image"]
     b["state"] = point_state(stats, b)                                              # (B, n, 2 D); lost points at 0
     b["x"] = fill_untracked(stats.changes.normalize(b["target"]), b["mask"])          # (B, c, n, D)
     b["eps"], b["tau"] = sample_noise(ids, b["x"].shape[1:], seed, step)
@@ -150,7 +183,10 @@ def fill_untracked(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
 def masked_points_loss(model: MotoVLA, b: dict, io: str = "points") -> torch.Tensor:
     """L_points of the module docstring: per-sample masked mean of the squared velocity error, then the batch mean."""
     x_tau = flow.noisy_sample(b["x"], b["eps"], b["tau"])                      # (B, c, n, D)
-    v = model.velocity_joint(b["image"], b["tokens"], b["valid"], b["state"], x_tau, b["tau"], io)
+    if "h" in b:                                                               # the frozen VLM's h, cached
+        v = model.velocity(b["h"], b["state"], x_tau, b["tau"], io)
+    else:
+        v = model.velocity_joint(b["image"], b["tokens"], b["valid"], b["state"], x_tau, b["tau"], io)
     err = ((v - flow.target_velocity(b["x"], b["eps"])) ** 2).mean(-1)         # (B, c, n)
     m = b["mask"].float()
     return ((err * m).flatten(1).sum(1) / m.flatten(1).sum(1).clamp(min=1)).mean()
@@ -173,8 +209,10 @@ def fixed_val_batch(sampler_val: Stage1Sampler, n: int, tok, stats, aug, device)
 
 def train_stage1(preset: str | None = None, variant: str = "motovla-rh", seed: int = 0, steps=None, batch=None,
                  lr=None, device=None, resume: bool = False, progress: bool = True, root=None, weights=None,
-                 stage0=None, decay=None, freeze_vlm: bool | None = None) -> dict:
-    """Train stage 1 of ``variant``; save ``<run>/stage1.pt`` (+ loss curve). Returns the run summary."""
+                 stage0=None, decay=None, freeze_vlm: bool | None = None, cache_copies: int | None = None) -> dict:
+    """Train stage 1 of ``variant``; save ``<run>/stage1.pt`` (+ loss curve). Returns the run summary.
+    ``cache_copies`` (needs a frozen VLM): the VLM's KV cache of every training sample computed once
+    (``train/prefix_cache.py``), the Predictor trained from it."""
     preset = stage1_preset(check_preset(preset or current_preset()))
     var = get_variant(variant)
     if not var.has_stage1:
@@ -183,7 +221,7 @@ def train_stage1(preset: str | None = None, variant: str = "motovla-rh", seed: i
         var = replace(var, weights=tuple(float(w) for w in weights))
     if freeze_vlm is None and var.separate:          # separation: the VLM is what carries stage 1 into stage 2
         freeze_vlm = False
-    st = stage1_settings(preset, freeze_vlm, steps=steps, batch=batch, lr=lr, decay=decay)
+    st = stage1_settings(preset, freeze_vlm, cache_copies, steps=steps, batch=batch, lr=lr, decay=decay)
     set_seed(seed)
     device = get_device(device)
     dist = init_dist(device)
@@ -199,14 +237,18 @@ def train_stage1(preset: str | None = None, variant: str = "motovla-rh", seed: i
     meta = {"stage": 1, "variant": var.name, "display": var.display, "io": [var.io], "seed": seed,
             "stats": stats.to_dict(), "settings": {"preset": preset, "loop": st.loop.to_dict(),
                                                    "augment": st.augment.to_dict(), "weights": list(var.weights),
-                                                   "freeze_vlm": st.freeze_vlm},
+                                                   "freeze_vlm": st.freeze_vlm, "cache_copies": st.cache_copies},
             "data": _data_meta(data), "backbone": backbone_id(stage0_path(preset, stage0, root))}
     state, opt_state = resume_state(path, resume, model, 1, var.name, meta["settings"], meta["backbone"])
+
+    cache = PrefixCache(model, tok, *video_frames(train_s), st.cache_copies, st.augment, seed,
+                        progress=progress) if st.cache_copies else None
 
     def save(m, opt, s):
         save_run(path, m, tok, meta, opt, s, f"stage 1, {var.display}, seed {seed}")
 
-    state = fit(model, lambda step, ids: points_batch(train_s, tok, stats, step, ids, seed, st.augment, device),
+    state = fit(model, lambda step, ids: points_batch(train_s, tok, stats, step, ids, seed, st.augment, device,
+                                                      cache=cache),
                 lambda m, b: masked_points_loss(m, b, var.io), lambda m: float(masked_points_loss(m, val, var.io)),
                 st.loop, seed, save, state, opt_state, dist, progress, f"stage 1 {var.name}")
     return {"path": path, "state": state, "model": model, "tokenizer": tok, "stats": stats, "data": data,

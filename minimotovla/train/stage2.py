@@ -33,7 +33,7 @@ from . import grounding
 from .augment import AugmentConfig, augment
 from .checkpoint import backbone_id, load_stage0, stage0_path
 from .loop import LoopSettings, fit, init_dist, sample_noise, step_rng
-from .prefix_cache import PrefixCache
+from .prefix_cache import PrefixCache, stage2_frames
 from .runs import load_run, manifest_hash, resume_state, run_dir, run_name, save_run, tokens_for
 from .stage1 import stage1_path
 from .variants import Variant, get_variant
@@ -224,8 +224,8 @@ def train_stage2(preset: str | None = None, variant: str = "motovla-rh", seed: i
         meta.update(detector=detector[0].state_dict(), detector_config=detector[2].to_dict())
     state, opt_state = resume_state(path, resume, model, 2, var.name, meta["settings"], meta["backbone"])
     train_rows = ds.split_index("train")
-    cache = PrefixCache(model, tok, ds, train_rows, st.cache_copies, st.augment, seed, progress=progress) \
-        if st.cache_copies else None
+    cache = PrefixCache(model, tok, len(train_rows), stage2_frames(ds, train_rows), ds.instructions, st.cache_copies,
+                        st.augment, seed, progress=progress) if st.cache_copies else None
 
     def make(step, ids):
         rng = step_rng(seed, step)
