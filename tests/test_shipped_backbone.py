@@ -29,7 +29,9 @@ def test_shipped_backbone_reproduces_its_recorded_held_out_numbers():
     torch.set_num_threads(2)
     vlm, tok, cfg, ckpt = load_stage0(SHIPPED, preset="classroom")
     recorded = ckpt["metrics"]
-    assert ckpt["settings"]["manip"] == stage0_settings("classroom")["manip"]   # today's recipe (manipulation scenes)
+    want = stage0_settings("classroom")                         # today's recipe, so the README's command regenerates it
+    assert ckpt["settings"]["manip"] == want["manip"] and ckpt["settings"]["steps"] == want["steps"]
+    assert ckpt["settings"]["train_seeds"][1] - ckpt["settings"]["train_seeds"][0] == want["n_train"]
     held = load_scenes("heldout", "classroom", cfg.vlm.vision.image_size, progress=False)  # rendered once, cached
     assert len(held["seeds"]) == recorded["n_scenes"]
     got = evaluate(vlm, tok, held)

@@ -87,7 +87,7 @@ class Stage0Settings:
 STAGE0 = {
     "tiny": Stage0Settings(n_train=6, n_heldout=4, steps=3, batch=2, per_image=3, lr=1e-3),
     "smoke": Stage0Settings(n_train=16, n_heldout=6, steps=6, batch=4, per_image=3, lr=1e-3),
-    "classroom": Stage0Settings(n_train=1000, n_heldout=100, steps=2200, batch=8, per_image=4, lr=2e-3, n_val=100,
+    "classroom": Stage0Settings(n_train=3000, n_heldout=100, steps=6600, batch=8, per_image=4, lr=2e-3, n_val=100,
                                 manip=0.5),
 }
 
