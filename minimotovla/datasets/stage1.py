@@ -240,7 +240,7 @@ class Stage1Sampler:
         return [(int(d), int(rng.integers(len(self.rows[d])))) for d in which]
 
     def offsets(self) -> np.ndarray:
-        """(N + 1,) where each dataset's rows start in the concatenation of all of them (``sample_id``)."""
+        """(N + 1,) where each dataset's rows start in the concatenation of all of them (the prefix cache's order)."""
         return np.concatenate([[0], np.cumsum([len(r) for r in self.rows])]).astype(int)
 
     def batch(self, B: int, rng: np.random.Generator) -> dict:
