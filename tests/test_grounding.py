@@ -68,11 +68,32 @@ def test_a_boxes_run_keeps_its_detector_and_its_policy_puts_the_centres_in_the_s
     pol = load_policy(out["path"])
     r = rollout_episode(pol, "red_cube_on_plate", 1_000_000, max_steps=8)
     assert r.steps == 8 and seen and seen[0] == ["put the red cube on the plate"] and pol.last_boxes.shape == (4,)
+    calls, states = len(seen), []
+    true = load_policy(out["path"], boxes_from="simulator")             # the ceiling: no detector, the true centres
+    monkeypatch.setattr(true.model, "sample", lambda *a, **k: states.append(a[3]) or torch.zeros(1, 4, 7))
+    rollout_episode(true, "red_cube_on_plate", 1_000_000, max_steps=4)
+    assert len(seen) == calls and len(states) == 1 and states[0].shape == (1, 7 + grounding.N_BOX)
+    with pytest.raises(BadInput, match="boxes_from"):
+        load_policy(out["path"], boxes_from="oracle")
     broken = dict(ckpt)
     del broken["detector"]
     torch.save(broken, tmp_path / "broken.pt")
     with pytest.raises(BadInput, match="detector"):
         load_policy(Path(tmp_path / "broken.pt"))
+
+
+def test_a_live_worlds_centres_are_its_recorded_episodes_first_labels(tiny_datasets):
+    """world_centres (rollouts) against projected_centres (training labels) of the same scene at its start."""
+    from minimotovla.datasets.episode import load_episode, read_manifest
+    from minimotovla.sim.world import build_world
+
+    folder = Path(tiny_datasets) / "labeled"
+    for row in read_manifest(folder)[:3]:
+        ep = load_episode(folder / row["file"])
+        H, W = ep.rgb.shape[1:3]
+        world = build_world(row["seed"], ep.task, image_size=(H, W))
+        np.testing.assert_allclose(grounding.world_centres(world, H, W)[0], grounding.projected_centres(ep)[0],
+                                   atol=1e-6)
 
 
 def test_true_centres_are_the_cameras_projection_inside_each_visible_cube(tiny_datasets):

@@ -42,6 +42,9 @@ def add_arguments(parser) -> None:
                         help="checkpoint policies: execute a sampled chunk (pi0) or the model's expected chunk")
     parser.add_argument("--position-noise", type=float, default=None, metavar="MM",
                         help="privileged policies: a perception error of MM millimetres (x, y std, per episode)")
+    parser.add_argument("--boxes-from", choices=["detector", "simulator"], default="detector",
+                        help="policies trained with boxes: detect them (default) or read the true centres from the "
+                             "simulator (a diagnostic: the ceiling with perfect boxes)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -61,9 +64,10 @@ def check_args(args):
         options = {"device": str(get_device(args.device))}
         options.update({} if args.act == "sample" else {"act": args.act})
         options.update({} if args.position_noise is None else {"noise_mm": args.position_noise})
+        options.update({} if args.boxes_from == "detector" else {"boxes_from": args.boxes_from})
         spec = PolicySpec.parse(args.policy, options)
-    elif args.position_noise is not None:
-        raise BadInput("--position-noise applies to a privileged checkpoint only")
+    elif args.position_noise is not None or args.boxes_from != "detector":
+        raise BadInput("--position-noise and --boxes-from apply to a checkpoint only")
     plan = prepare(spec, tasks, args.episodes, args.split, args.seed_start)
     out = Path(args.out) if args.out is not None else outputs_root() / "evaluate" / slug(plan.policy.name)
     return plan, check_writable_dir(out, "--out")

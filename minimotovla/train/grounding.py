@@ -107,6 +107,17 @@ def projected_centres(ep) -> np.ndarray:
     return g
 
 
+def world_centres(world, H: int, W: int) -> np.ndarray:
+    """g of a live world's task, as ``projected_centres`` labels a recorded frame: (1, 4). Only the
+    evaluator's ``--boxes-from simulator`` reads it (a policy's ceiling with perfect boxes)."""
+    task, g = world.task, np.full((1, N_BOX), CENTRE)
+    for k, name in enumerate((task.obj, task.target)):
+        if name is not None:
+            uv, _ = world.project(world.body_pose(name)[0][None])                # (1, 2) (u, v)
+            g[0, 2 * k], g[0, 2 * k + 1] = (uv[0, 1] + 0.5) / H, (uv[0, 0] + 0.5) / W
+    return g
+
+
 def simulator_centres(ds, progress: bool = False) -> list[np.ndarray]:
     """g of every labeled episode of a stage-2 dataset from the simulator: list of (T, 4)."""
     from tqdm import tqdm

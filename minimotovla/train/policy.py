@@ -11,6 +11,10 @@ is a deterministic function of (checkpoint, task, seed).
 at tau = 0 (``MotoVLA.expected``, ``flow.clean_estimate``; one Predictor pass, averaged over
 ``EXPECTED_NOISES`` noises), the network's own estimate of E[a | o]. pi0 executes samples; which
 of the two a policy here executes is a setting to choose on validation seeds (docs/deviations.md).
+
+A policy trained with boxes in the state (``grounding.py``) detects them with its stage-0 detector at every
+decision; ``boxes_from="simulator"`` gives it the camera's projection of the true centres instead (read from
+the simulator, never the policy's own eyes): a diagnostic, the policy's ceiling with perfect boxes.
 """
 from __future__ import annotations
 
@@ -25,16 +29,20 @@ from .runs import load_run, model_from_run, tokens_for
 
 SAMPLE_STEPS = 10  # Euler steps of the flow per decision (pi0: 10)
 ACTS = ("sample", "expected")  # what a decision executes: a sampled chunk (pi0) or the model's expected chunk
+BOXES_FROM = ("detector", "simulator")  # where a boxes policy's g_t comes from at rollout (module docstring)
 EXPECTED_NOISES = 4  # act="expected": noises the clean estimate is averaged over
 
 
 class ActionPolicy:
     """``reset(world, seed)`` then ``act(obs) -> (c, 7)`` actions (the evaluator's Policy interface)."""
 
-    def __init__(self, path, weights: str = "best", steps: int = SAMPLE_STEPS, device="cpu", act: str = "sample"):
+    def __init__(self, path, weights: str = "best", steps: int = SAMPLE_STEPS, device="cpu", act: str = "sample",
+                 boxes_from: str = "detector"):
         if act not in ACTS:
             raise BadInput(f"act must be one of {ACTS}, got {act!r}")
-        self.act_mode = act
+        if boxes_from not in BOXES_FROM:
+            raise BadInput(f"boxes_from must be one of {BOXES_FROM}, got {boxes_from!r}")
+        self.act_mode, self.boxes_from = act, boxes_from
         ckpt = load_run(path)
         if ckpt["stage"] != 2 or "actions" not in ckpt["io"]:
             raise BadInput(f"checkpoint {path} is a stage-{ckpt['stage']} model trained for {'/'.join(ckpt['io'])}, "
@@ -47,6 +55,8 @@ class ActionPolicy:
         self.used_seeds = {int(s) for d in ckpt["data"].values() for s in d.get("seeds", [])}
         self._cache, self.gen = {}, torch.Generator().manual_seed(0)
         self.detector = _detector(ckpt, path) if ckpt["settings"].get("boxes") else None
+        if boxes_from == "simulator" and self.detector is None:
+            raise BadInput(f"checkpoint {path} was trained without boxes: boxes_from applies to a boxes policy only")
         self.last_boxes = None
 
     def reset(self, world, seed: int) -> None:
@@ -64,10 +74,7 @@ class ActionPolicy:
         tokens, valid = self._tokens(obs["instruction"])
         state = self.stats.q.normalize(torch.as_tensor(np.asarray(obs["q"], np.float32))[None])  # (1, 7)
         if self.detector is not None:                                        # (1, 7 + 4): train/grounding.py
-            g = grounding.fill_missing(grounding.detect_centres(self.detector, self.tok, image, [obs["instruction"]]),
-                                       self.last_boxes)
-            self.last_boxes = g[-1]
-            state = torch.cat([state, grounding.normalise(g)], 1)
+            state = torch.cat([state, grounding.normalise(self._boxes(obs, image))], 1)
         c = self.model.cfg.predictor.chunk
         args = (image, tokens.to(self.device), valid.to(self.device), state.to(self.device))
         if self.act_mode == "expected":
@@ -78,6 +85,16 @@ class ActionPolicy:
             noise = torch.randn(1, c, self.model.cfg.predictor.action_dim, generator=self.gen)
             x = self.model.sample(*args, io="actions", steps=self.steps, noise=noise.to(self.device))  # (1, c, 7)
         return self.stats.decode_actions(x[0].cpu().double()).numpy()                     # (c, 7)
+
+
+    def _boxes(self, obs: dict, image: torch.Tensor) -> np.ndarray:
+        """g_t (1, 4): detected (a missing centre keeps the last one), or the simulator's (module docstring)."""
+        if self.boxes_from == "simulator":
+            return grounding.world_centres(obs["world"], *np.asarray(obs["image"]).shape[:2])
+        g = grounding.fill_missing(grounding.detect_centres(self.detector, self.tok, image, [obs["instruction"]]),
+                                   self.last_boxes)
+        self.last_boxes = g[-1]
+        return g
 
 
 def _detector(ckpt: dict, path):
@@ -94,21 +111,24 @@ def _detector(ckpt: dict, path):
 
 
 def load_policy(path, weights: str = "best", steps: int = SAMPLE_STEPS, device="cpu", act: str = "sample",
-                noise_mm: float | None = None):
+                noise_mm: float | None = None, boxes_from: str = "detector"):
     """The policy of a stage-2 checkpoint (or of a privileged one, ``train/privileged.py``);
     a stage-1 (points) or stage-0 checkpoint is refused. ``act``: "sample" or "expected" (module docstring);
-    ``noise_mm``: a privileged policy's position error (``PrivilegedPolicy``), refused for any other."""
+    ``noise_mm``: a privileged policy's position error (``PrivilegedPolicy``), refused for any other;
+    ``boxes_from``: "detector" or "simulator", a boxes policy's g_t at rollout (module docstring)."""
     if weights not in ("best", "final"):
         raise BadInput(f"weights must be 'best' or 'final', got {weights!r}")
     if act not in ACTS:
         raise BadInput(f"act must be one of {ACTS}, got {act!r}")
     if _is_privileged(path):
+        if boxes_from != "detector":
+            raise BadInput(f"{path}: boxes_from applies to a policy trained with boxes (a privileged one reads positions)")
         from .privileged import PrivilegedPolicy
 
         return PrivilegedPolicy(path, steps, noise_mm or 0.0)
     if noise_mm is not None:
         raise BadInput(f"{path}: a position error applies to a privileged policy only (it reads no positions)")
-    return ActionPolicy(path, weights, steps, device, act)
+    return ActionPolicy(path, weights, steps, device, act, boxes_from)
 
 
 def _is_privileged(path) -> bool:
