@@ -123,6 +123,10 @@ def test_cli_sweeps_writes_its_files_and_refuses_bad_input(privileged, tmp_path)
     assert not (tmp_path / "bad").exists()
     r = _cli(tmp_path, "evaluate", "expert", "--position-noise", "5", "--episodes", "1")
     assert r.returncode == 2 and "privileged" in r.stderr
+    r = _cli(tmp_path, "evaluate", "expert", "--boxes-from", "simulator", "--episodes", "1")
+    assert r.returncode == 2 and "boxes" in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    r = _cli(tmp_path, "evaluate", str(privileged), "--boxes-from", "simulator", "--episodes", "1")
+    assert r.returncode == 2 and "boxes" in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
     missing = _cli(tmp_path, "noise-sweep", str(tmp_path / "none.pt"))
     assert missing.returncode == 2 and "no such checkpoint" in missing.stderr
 

@@ -66,8 +66,10 @@ def check_args(args):
         options.update({} if args.position_noise is None else {"noise_mm": args.position_noise})
         options.update({} if args.boxes_from == "detector" else {"boxes_from": args.boxes_from})
         spec = PolicySpec.parse(args.policy, options)
-    elif args.position_noise is not None or args.boxes_from != "detector":
-        raise BadInput("--position-noise and --boxes-from apply to a checkpoint only")
+    elif args.position_noise is not None:
+        raise BadInput("--position-noise applies to a privileged checkpoint only")
+    elif args.boxes_from != "detector":
+        raise BadInput("--boxes-from applies to a checkpoint trained with boxes only")
     plan = prepare(spec, tasks, args.episodes, args.split, args.seed_start)
     out = Path(args.out) if args.out is not None else outputs_root() / "evaluate" / slug(plan.policy.name)
     return plan, check_writable_dir(out, "--out")
