@@ -27,6 +27,7 @@ import torch
 
 from ..datasets.stage2 import make_batch
 from ..model.attention import KVCache
+from ..utils import BadInput
 from .augment import AugmentConfig, augment
 from .runs import tokens_for
 
@@ -77,6 +78,12 @@ class PrefixCache:
         kv = [(t[k, j, 0].to(device), t[k, j, 1].to(device)) for t in self.kv]    # per layer (B, Hkv, L, hd) x 2
         valid = self.valid[j].to(device)                                           # (B, L)
         return KVCache(kv, torch.zeros(valid.shape, dtype=torch.long, device=device), valid)
+
+
+def check_copies(copies: int, freeze_vlm: bool) -> None:
+    """A stage's ``cache_copies`` setting: >= 0, and > 0 only with a frozen VLM (BadInput otherwise)."""
+    if copies < 0 or (copies and not freeze_vlm):
+        raise BadInput(f"cache_copies ({copies}) must be >= 0 and needs freeze_vlm (a VLM that trains changes h)")
 
 
 def stage2_frames(ds, rows):

@@ -33,7 +33,7 @@ from ..utils import BadInput, get_device, set_seed
 from .augment import AugmentConfig, augment
 from .checkpoint import backbone_id, load_stage0, stage0_path
 from .loop import LoopSettings, fit, init_dist, sample_noise, step_rng
-from .prefix_cache import PrefixCache
+from .prefix_cache import PrefixCache, check_copies
 from .runs import lifted_config, resume_state, run_dir, run_name, save_run, tokens_for
 from .variants import Variant, get_variant
 
@@ -77,8 +77,7 @@ def stage1_settings(preset: str, freeze_vlm: bool | None = None, cache_copies: i
     st = replace(st, loop=replace(st.loop, **{k: v for k, v in loop.items() if v is not None}))
     st = st if freeze_vlm is None else replace(st, freeze_vlm=bool(freeze_vlm))
     st = st if cache_copies is None else replace(st, cache_copies=int(cache_copies))
-    if st.cache_copies < 0 or (st.cache_copies and not st.freeze_vlm):
-        raise BadInput(f"cache_copies ({st.cache_copies}) must be >= 0 and needs freeze_vlm (a VLM that trains changes h)")
+    check_copies(st.cache_copies, st.freeze_vlm)
     return st
 
 

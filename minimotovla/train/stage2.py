@@ -33,7 +33,7 @@ from . import grounding
 from .augment import AugmentConfig, augment
 from .checkpoint import backbone_id, load_stage0, stage0_path
 from .loop import LoopSettings, fit, init_dist, sample_noise, step_rng
-from .prefix_cache import PrefixCache, stage2_frames
+from .prefix_cache import PrefixCache, check_copies, stage2_frames
 from .runs import load_run, manifest_hash, resume_state, run_dir, run_name, save_run, tokens_for
 from .stage1 import stage1_path
 from .variants import Variant, get_variant
@@ -87,8 +87,7 @@ def stage2_settings(preset: str, freeze_vision: bool | None = None, freeze_vlm: 
         st = replace(st, box_labels=str(box_labels))
     if cache_copies is not None:
         st = replace(st, cache_copies=int(cache_copies))
-    if st.cache_copies < 0 or (st.cache_copies and not st.freeze_vlm):
-        raise BadInput(f"cache_copies ({st.cache_copies}) must be >= 0 and needs freeze_vlm (a VLM that trains changes h)")
+    check_copies(st.cache_copies, st.freeze_vlm)
     return st if freeze_vision is None else replace(st, freeze_vision=bool(freeze_vision))
 
 
