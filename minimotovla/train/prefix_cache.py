@@ -47,18 +47,22 @@ class PrefixCache:
         self.copies, self.n, self._frames = int(copies), int(n), frames
         tokens, valid = tokens_for(tok, list(dict.fromkeys(instructions)))      # one padding for all
         self._width = tokens.shape[1]
-        kv, valids = [], []
+        self.kv, self.valid = None, None
         model.eval()
         with torch.no_grad():
             for k in tqdm(range(self.copies), desc="VLM cache", disable=not progress, leave=False):
-                parts = [self._encode(model, tok, s, min(s + batch, self.n), k, aug, seed)
-                         for s in range(0, self.n, batch)]
-                kv.append([torch.cat([p[0][layer] for p in parts]) for layer in range(len(parts[0][0]))])
-                valids.append(torch.cat([p[1] for p in parts]))
-        # kv[k][l]: (N, 2, Hkv, L, hd) keys and values of layer l under copy k; stacked: (K, N, 2, Hkv, L, hd)
-        self.kv = [torch.stack([kv[k][layer] for k in range(self.copies)]) for layer in range(len(kv[0]))]
-        self.valid = valids[0]                                                     # (N, L): the same in every copy
+                for s in range(0, self.n, batch):
+                    self._store(k, s, *self._encode(model, tok, s, min(s + batch, self.n), k, aug, seed))
         self._frames = None                                                        # the data is not kept
+
+    def _store(self, k: int, a: int, layers: list, valid: torch.Tensor) -> None:
+        """Write one batch's h (samples a.., copy k) in place: memory for the cache alone, no stacked copy."""
+        if self.kv is None:  # self.kv[l]: (K, N, 2, Hkv, L, hd) keys and values of layer l; valid (N, L)
+            self.kv = [torch.empty((self.copies, self.n, *t.shape[1:]), dtype=t.dtype) for t in layers]
+            self.valid = torch.empty((self.n, valid.shape[1]), dtype=valid.dtype)
+        for cache, t in zip(self.kv, layers):
+            cache[k, a:a + len(t)] = t
+        self.valid[a:a + len(valid)] = valid                                       # the same in every copy
 
     def _encode(self, model, tok, a: int, b: int, k: int, aug: AugmentConfig, seed: int):
         """Layers' stacked (k, v) (B, 2, Hkv, L, hd) and valid (B, L) of samples a..b under copy k."""
