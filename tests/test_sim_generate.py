@@ -69,6 +69,30 @@ def test_more_labeled_demos_keep_the_presets_own_and_add_the_next_seeds(tiny_dat
         p.name for p in tiny_datasets.iterdir())
 
 
+def test_a_preset_with_more_labeled_demos_gets_its_own_folder_and_keeps_the_shared_one(tiny_datasets, tmp_path,
+                                                                                     monkeypatch):
+    import shutil
+
+    from minimotovla.sim import generate
+    from minimotovla.train.stage2 import load_labeled
+
+    root = tmp_path / "own"
+    shutil.copytree(tiny_datasets, root / "datasets" / "tiny")
+    shared = root / "datasets" / "tiny" / "labeled"
+    before = sorted((p.name, p.stat().st_mtime_ns) for p in shared.iterdir())
+    monkeypatch.setitem(generate.LABELED, "tiny", 2)
+    own = generate.labeled_dir("tiny", root)
+    assert own == root / "datasets" / "tiny" / "labeled_2"
+    ensure_datasets(preset="tiny", root=root, datasets=["labeled"])
+    assert sorted((p.name, p.stat().st_mtime_ns) for p in shared.iterdir()) == before     # untouched
+    rows, first = read_manifest(own), {r["task"]: r["seed"] for r in read_manifest(shared)}
+    tasks = task_list(PRESETS["tiny"], "labeled")
+    assert sorted(r["task"] for r in rows) == sorted(tasks * 2)
+    assert all(min(r["seed"] for r in rows if r["task"] == t) == first[t] for t in tasks)  # the shared ones first
+    ds = load_labeled("tiny", 32, 0.5, root)
+    assert [os.path.dirname(p) for p in ds.paths] == [str(own)] * len(rows)
+
+
 def test_bad_files_and_folders_give_clear_errors(tiny_datasets, tmp_path):
     with pytest.raises(EpisodeError, match="not found"):
         episode_paths(tmp_path / "no_such_dataset")

@@ -98,7 +98,7 @@ def ensure_stage(stage: int, preset: str, variant: str, seed: int, root=None, pr
 
 
 def ensure_privileged(preset: str, seed: int, root=None) -> Path:
-    from ..sim.generate import dataset_dir, ensure_datasets
+    from ..sim.generate import ensure_datasets, labeled_dir
     from ..train.privileged import PRIVILEGED, train_privileged
     from ..train.runs import run_dir
 
@@ -106,7 +106,7 @@ def ensure_privileged(preset: str, seed: int, root=None) -> Path:
     if not path.exists():
         ensure_datasets(preset=preset, root=root, datasets=("labeled",))
         path.parent.mkdir(parents=True, exist_ok=True)
-        train_privileged(dataset_dir(preset, root) / "labeled", path, pick(PRIVILEGED, preset), seed)
+        train_privileged(labeled_dir(preset, root), path, pick(PRIVILEGED, preset), seed)
     return path
 
 

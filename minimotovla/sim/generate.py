@@ -78,9 +78,23 @@ PRESETS = {
 }
 
 
+# presets that share another's data (presets.BASE) but train stage 2 on more labeled demos per task: the
+# first ones are the shared set's own (same seeds); they live beside it in labeled_<n>. frozen: three times
+# the classroom's 50, chosen on validation rollouts (docs/experiments.md, "The frozen preset")
+LABELED = {"frozen": 150}
+
+
 def dataset_dir(preset: str | None = None, root: str | Path | None = None) -> Path:
     """``root/datasets/<preset>`` (root defaults to ``outputs_root()``; ``long`` uses the classroom data)."""
     return Path(root or outputs_root()) / "datasets" / data_preset(preset)
+
+
+def labeled_dir(preset: str | None = None, root: str | Path | None = None) -> Path:
+    """The labeled demos stage 2 of ``preset`` trains on: ``dataset_dir/labeled``, or ``labeled_<n>`` for a
+    preset of :data:`LABELED` (stage 1's robot videos stay the shared ``labeled``)."""
+    preset = check_preset(preset or current_preset())
+    n = LABELED.get(preset)
+    return dataset_dir(preset, root) / ("labeled" if n is None else f"labeled_{n}")
 
 
 WORLD_SOURCES = ("arm.py", "scene.py", "textures.py", "tasks.py", "world.py", "render.py", "ik.py",
@@ -249,10 +263,14 @@ def ensure_datasets(preset: str | None = None, root: str | Path | None = None,
     """Generate whatever is missing of ``datasets`` for ``preset``; return ``root/datasets/<preset>``.
     ``workers`` processes render in parallel (default: ``DEFAULT_WORKERS``). ``labeled_per_task``
     asks for that many labeled demos per task instead of the preset's (the first ones are the
-    preset's own, same seeds): stage 2 then trains on all of them, so use another ``root``."""
+    preset's own, same seeds): stage 2 then trains on all of them, so use another ``root``. A preset of
+    :data:`LABELED` gets its own labeled set (``labeled_dir``)."""
     workers = DEFAULT_WORKERS if workers is None else int(workers)
     preset = check_preset(preset or current_preset())
     cfg, out = config_for(preset), dataset_dir(preset, root)
+    folders = {name: out / name for name in datasets}
+    if labeled_per_task is None and preset in LABELED and "labeled" in folders:
+        labeled_per_task, folders["labeled"] = LABELED[preset], labeled_dir(preset, root)
     if labeled_per_task is not None:
         cfg = replace(cfg, per_task={**cfg.per_task, "labeled": int(labeled_per_task)})
     unknown = set(datasets) - set(DATASETS)
@@ -264,7 +282,7 @@ def ensure_datasets(preset: str | None = None, root: str | Path | None = None,
         progress = tqdm(desc=f"generate {preset}", unit="ep")
     pool = ProcessPoolExecutor(workers, mp_context=get_context("spawn")) if workers > 1 else None
     try:
-        generate_datasets({name: out / name for name in datasets}, cfg, force=force, pool=pool, progress=progress)
+        generate_datasets(folders, cfg, force=force, pool=pool, progress=progress)
     finally:
         if pool:
             pool.shutdown()
@@ -284,12 +302,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="labeled demos per task instead of the preset's (more data: use another --out)")
 
 
-def summary(folder: Path, datasets) -> str:
-    """Kept / failed counts per dataset and task, success rates, frames and sizes."""
+def summary(folder: Path, datasets, folders: dict | None = None) -> str:
+    """Kept / failed counts per dataset and task, success rates, frames and sizes (``folders``: a dataset's
+    own folder where it is not ``folder / name``)."""
     lines = []
     for name in datasets:
-        data = json.loads((folder / name / MANIFEST).read_text())
-        lines.append(f"{name}:")
+        where = (folders or {}).get(name, folder / name)
+        data = json.loads((where / MANIFEST).read_text())
+        lines.append(f"{name}:" if where == folder / name else f"{name} ({where.name}):")
         for task in data["config"]["tasks"]:
             kept = [r for r in data["episodes"] if r["task"] == task]
             failed = [r for r in data["failed"] if r["task"] == task]
@@ -320,7 +340,9 @@ def main(args) -> int:
     out = ensure_datasets(args.preset, args.out, datasets, force=args.force, workers=args.workers, show_progress=True,
                           labeled_per_task=args.labeled_per_task)
     seconds = time.perf_counter() - t0
-    print(summary(out, datasets))
+    preset = check_preset(args.preset or current_preset())
+    own = {"labeled": labeled_dir(preset, args.out)} if preset in LABELED and args.labeled_per_task is None else {}
+    print(summary(out, datasets, own))
     print(f"wrote {out} in {seconds:.1f} s ({args.workers} worker(s))")
     return 0
 
@@ -331,5 +353,5 @@ def episode_paths(folder: str | Path) -> list[Path]:
     return [Path(folder) / r["file"] for r in read_manifest(folder)]
 
 
-__all__ = ["GenConfig", "PRESETS", "ensure_datasets", "generate_dataset", "run_episode", "seed_for",
+__all__ = ["GenConfig", "LABELED", "PRESETS", "ensure_datasets", "labeled_dir", "generate_dataset", "run_episode", "seed_for",
            "dataset_dir", "episode_paths"]

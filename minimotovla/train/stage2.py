@@ -123,10 +123,10 @@ def _with_state(cfg, extra: int, head: str = "linear"):
 
 
 def load_labeled(preset: str, image_size: int, val_fraction: float, root=None, progress: bool = False):
-    from ..sim.generate import dataset_dir, ensure_datasets
+    from ..sim.generate import ensure_datasets, labeled_dir
 
     ensure_datasets(preset=preset, root=root, datasets=("labeled",))
-    ds = load_stage2(dataset_dir(preset, root) / "labeled", Stage2Config(val_fraction=val_fraction))
+    ds = load_stage2(labeled_dir(preset, root), Stage2Config(val_fraction=val_fraction))
     ds.frames = FrameCache(10**6, image_size)
     preload(ds.frames, ds.paths, ds.seeds, progress, "labeled frames")
     if not len(ds.split_index("train")) or not len(ds.split_index("val")):
