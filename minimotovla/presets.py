@@ -13,11 +13,13 @@ is sized by a *preset*:
                   ``long`` row it uses the classroom one (:data:`BASE`), and the
                   datasets, lifted clouds and stage-0 backbone are the classroom
                   ones on disk. Its runs live in ``checkpoints/long/``.
-- ``frozen``    : the classroom data, model, stage 0 and stage 1; stage 2 keeps
-                  the VLM frozen, computes its KV cache of every training frame
+- ``frozen``    : the classroom model, stage 0, stage 1 and its videos; stage 2
+                  trains on 150 labeled demos per task instead of 50 (the
+                  classroom's first; ``sim/generate.py: LABELED``), keeps the
+                  VLM frozen, computes its KV cache of every training frame
                   once (``train/prefix_cache.py``) and trains the Predictor alone
-                  for 24000 steps of 64, sixteen times the samples of ``long`` in
-                  about 21 min per policy. Runs in ``checkpoints/frozen/``.
+                  for 24000 steps of 64, sixteen times the samples of ``long``,
+                  in about 30-40 min per policy. Runs in ``checkpoints/frozen/``.
 
 Modules keep their own preset tables (e.g. a dict ``{"tiny": ..., "smoke":
 ..., "classroom": ...}``) and ask :func:`current_preset` which one to use.
