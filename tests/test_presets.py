@@ -112,6 +112,11 @@ def test_long_and_frozen_use_their_own_row_or_the_classroom_one_and_the_classroo
     assert stage1_path(name, "motovla-rh", 0, tmp_path) == run_dir("classroom", "motovla-rh", 0, tmp_path) / "stage1.pt"
     assert run_dir(name, "pi0", 0, tmp_path) != run_dir("classroom", "pi0", 0, tmp_path)   # its stage 2 is its own
     assert stage2_settings(name).loop.steps > stage2_settings("classroom").loop.steps
+    from minimotovla.sim.generate import LABELED, labeled_dir
+
+    own = {"long": "labeled", "frozen": f"labeled_{LABELED.get('frozen')}"}[name]     # frozen: its own labeled set
+    assert labeled_dir(name, tmp_path) == tmp_path / "datasets" / "classroom" / own
+    assert labeled_dir("classroom", tmp_path) == tmp_path / "datasets" / "classroom" / "labeled"
 
 
 def test_the_frozen_preset_trains_the_predictor_alone_from_a_cache_and_keeps_the_last_weights():
