@@ -353,5 +353,5 @@ def episode_paths(folder: str | Path) -> list[Path]:
     return [Path(folder) / r["file"] for r in read_manifest(folder)]
 
 
-__all__ = ["GenConfig", "LABELED", "PRESETS", "ensure_datasets", "labeled_dir", "generate_dataset", "run_episode", "seed_for",
-           "dataset_dir", "episode_paths"]
+__all__ = ["GenConfig", "LABELED", "PRESETS", "ensure_datasets", "labeled_dir", "generate_dataset", "run_episode",
+           "seed_for", "dataset_dir", "episode_paths"]

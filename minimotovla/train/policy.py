@@ -86,7 +86,6 @@ class ActionPolicy:
             x = self.model.sample(*args, io="actions", steps=self.steps, noise=noise.to(self.device))  # (1, c, 7)
         return self.stats.decode_actions(x[0].cpu().double()).numpy()                     # (c, 7)
 
-
     def _boxes(self, obs: dict, image: torch.Tensor) -> np.ndarray:
         """g_t (1, 4): detected (a missing centre keeps the last one), or the simulator's (module docstring)."""
         if self.boxes_from == "simulator":

@@ -14,7 +14,8 @@ With augmentation off (or ``copies`` covering every draw) this is the same funct
 pass of ``stage2.action_loss(frozen_vlm=True)`` or ``stage1.masked_points_loss``, only faster; with augmentation on it sees
 ``copies`` draws per frame instead of a fresh one at every step (docs/deviations.md,
 "Stage 2 with the VLM frozen"). Memory: copies x samples x depth x 2 x L x head_dim floats
-(classroom: about 0.5 GB per copy for stage 2's labeled frames, about twice that for stage 1's videos).
+(classroom: about 0.5 GB per copy for stage 2's labeled frames, about twice that for stage 1's videos; the
+frozen preset's 150 labeled demos per task: about 1.5 GB per copy, a run's peak 6.4-7.8 GB with 4 copies).
 
 A cache is built from a function ``frames(a, b)`` that returns the un-augmented images (B, 3, H, W)
 and instructions of samples a..b-1: :func:`stage2_frames` (labeled frames) and
