@@ -257,6 +257,15 @@ def _pending_jobs(folder, dataset, cfg, rows, n) -> list[tuple]:
     return jobs
 
 
+def dataset_folders(preset: str, root, datasets, labeled_per_task: int | None = None) -> dict:
+    """dataset name -> the folder ``ensure_datasets`` fills: ``dataset_dir / name``, except a :data:`LABELED`
+    preset's labeled set (``labeled_dir``) when no explicit ``labeled_per_task`` is asked for."""
+    folders = {name: dataset_dir(preset, root) / name for name in datasets}
+    if labeled_per_task is None and preset in LABELED and "labeled" in folders:
+        folders["labeled"] = labeled_dir(preset, root)
+    return folders
+
+
 def ensure_datasets(preset: str | None = None, root: str | Path | None = None,
                     datasets=DATASETS, force: bool = False, workers: int | None = None,
                     show_progress: bool = False, labeled_per_task: int | None = None) -> Path:
@@ -268,9 +277,9 @@ def ensure_datasets(preset: str | None = None, root: str | Path | None = None,
     workers = DEFAULT_WORKERS if workers is None else int(workers)
     preset = check_preset(preset or current_preset())
     cfg, out = config_for(preset), dataset_dir(preset, root)
-    folders = {name: out / name for name in datasets}
+    folders = dataset_folders(preset, root, datasets, labeled_per_task)
     if labeled_per_task is None and preset in LABELED and "labeled" in folders:
-        labeled_per_task, folders["labeled"] = LABELED[preset], labeled_dir(preset, root)
+        labeled_per_task = LABELED[preset]
     if labeled_per_task is not None:
         cfg = replace(cfg, per_task={**cfg.per_task, "labeled": int(labeled_per_task)})
     unknown = set(datasets) - set(DATASETS)
@@ -341,8 +350,7 @@ def main(args) -> int:
                           labeled_per_task=args.labeled_per_task)
     seconds = time.perf_counter() - t0
     preset = check_preset(args.preset or current_preset())
-    own = {"labeled": labeled_dir(preset, args.out)} if preset in LABELED and args.labeled_per_task is None else {}
-    print(summary(out, datasets, own))
+    print(summary(out, datasets, dataset_folders(preset, args.out, datasets, args.labeled_per_task)))
     print(f"wrote {out} in {seconds:.1f} s ({args.workers} worker(s))")
     return 0
 
