@@ -121,7 +121,7 @@ def _dist(pred, target, mask, scale: float) -> float:
 
 
 def stage1_checks(ckpt: dict, path, n: int = 256, root=None) -> dict:
-    from .stage1 import fill_untracked, load_video_data
+    from .stage1 import load_video_data
     from .variants import get_variant
 
     model, tok = model_from_run(ckpt, path)
@@ -134,41 +134,52 @@ def stage1_checks(ckpt: dict, path, n: int = 256, root=None) -> dict:
     for ds in data:
         rows = ds.split_index("val")
         rows = rows[_val_rows(len(rows), n)]
-        if not len(rows):
-            continue
-        from ..datasets.stage1 import make_batch
+        if len(rows):
+            out["datasets"][ds.name] = score_stage1(model, tok, var, stats, ds, rows)
+    return out
 
-        b = make_batch(ds, rows)
-        target, mask = b["target"].numpy(), b["mask"].numpy()
-        state = point_state(stats, b)                                                 # (N, n, 2 D)
-        res = {"samples": len(rows), "episodes": int(len(set(rows[:, 0])))}
-        for key, instr in (("model", b["instruction"]), ("swapped_instruction", [swapped(s) for s in b["instruction"]])):
+
+def score_stage1(model, tok, var, stats, ds, rows, full: bool = True) -> dict:
+    """Stage 1's errors on the samples ``rows`` ((N, 3) episode, frame, block) of ``ds``, beside the two
+    baselines and with a swapped instruction (module docstring). ``full=False``: the expected future and the
+    baselines only (no sampled chunks, no sampler path), about a fifth of the work."""
+    from ..datasets.stage1 import make_batch
+    from .stage1 import fill_untracked
+
+    unit, scale = ("mm", 1000.0) if var.io == "points" else ("px", 1.0)
+    b = make_batch(ds, rows)
+    target, mask = b["target"].numpy(), b["mask"].numpy()
+    state = point_state(stats, b)                                                     # (N, n, 2 D)
+    res = {"samples": len(rows), "episodes": int(len(set(rows[:, 0])))}
+    for key, instr in (("model", b["instruction"]), ("swapped_instruction", [swapped(s) for s in b["instruction"]])):
+        if full:
             xs = [stats.changes.denormalize(sample_chunks(model, tok, b["image"], instr, state, var.io, seed=k)).numpy()
                   for k in range(MEAN_OF)]
             res[f"{key}_{unit}"] = _dist(xs[0], target, mask, scale)
             res[f"{key}_mean_of_{MEAN_OF}_{unit}"] = _dist(np.mean(xs, 0), target, mask, scale)
             res[f"{key}_centroid_{unit}"] = _centroid_dist(np.mean(xs, 0), target, mask, scale)
-            ex = np.mean([stats.changes.denormalize(sample_chunks(model, tok, b["image"], instr, state, var.io,
-                                                                  seed=k, expected=True)).numpy()
-                          for k in range(MEAN_OF)], 0)                               # (N, c, n, D)
-            res[f"{key}_expected_{unit}"] = _dist(ex, target, mask, scale)
-            res[f"{key}_expected_centroid_{unit}"] = _centroid_dist(ex, target, mask, scale)
+        ex = np.mean([stats.changes.denormalize(sample_chunks(model, tok, b["image"], instr, state, var.io,
+                                                              seed=k, expected=True)).numpy()
+                      for k in range(MEAN_OF)], 0)                                   # (N, c, n, D)
+        res[f"{key}_expected_{unit}"] = _dist(ex, target, mask, scale)
+        res[f"{key}_expected_centroid_{unit}"] = _centroid_dist(ex, target, mask, scale)
+    if full:
         x_true = fill_untracked(stats.changes.normalize(b["target"]), b["mask"])      # (N, c, n, D), as in training
         res["sampler_path"] = sampler_path(model, tok, b, state, x_true, var.io,
                                            lambda x: stats.changes.denormalize(x).numpy(),
                                            lambda p: round(_dist(p, target, mask, scale), 2))
-        vel = np.stack([velocity_baseline(ds, e, f, bl) for e, f, bl in rows])
-        for key, pred in (("constant_position", np.zeros_like(target)), ("constant_velocity", vel)):
-            res[f"{key}_{unit}"] = _dist(pred, target, mask, scale)
-            res[f"{key}_centroid_{unit}"] = _centroid_dist(pred, target, mask, scale)
-        best = min(res[f"constant_position_{unit}"], res[f"constant_velocity_{unit}"])
-        res["beats_both_baselines"] = bool(res[f"model_expected_{unit}"] < best)
+    vel = np.stack([velocity_baseline(ds, e, f, bl) for e, f, bl in rows])
+    for key, pred in (("constant_position", np.zeros_like(target)), ("constant_velocity", vel)):
+        res[f"{key}_{unit}"] = _dist(pred, target, mask, scale)
+        res[f"{key}_centroid_{unit}"] = _centroid_dist(pred, target, mask, scale)
+    best = min(res[f"constant_position_{unit}"], res[f"constant_velocity_{unit}"])
+    res["beats_both_baselines"] = bool(res[f"model_expected_{unit}"] < best)
+    res["language_used"] = bool(res[f"model_expected_{unit}"] < res[f"swapped_instruction_expected_{unit}"])
+    if full:
         res["sample_beats_both_baselines"] = bool(res[f"model_{unit}"] < best)
         res[f"mean_of_{MEAN_OF}_beats_both_baselines"] = bool(res[f"model_mean_of_{MEAN_OF}_{unit}"] < best)
-        res["language_used"] = bool(res[f"model_expected_{unit}"] < res[f"swapped_instruction_expected_{unit}"])
         res["language_used_by_samples"] = bool(res[f"model_{unit}"] < res[f"swapped_instruction_{unit}"])
-        out["datasets"][ds.name] = res
-    return out
+    return res
 
 
 DIMS = ("dx", "dy", "dz", "droll", "dpitch", "dyaw", "gripper")

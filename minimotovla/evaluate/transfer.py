@@ -1,0 +1,203 @@
+"""``python -m minimotovla transfer STAGE1 [STAGE1 ...]``: does stage 1 predict a motion it saw done
+only by *another* embodiment? The cross-embodiment probe, before any action is learned.
+
+MotoVLA's claim on ``push_button`` is a chain of two links: stage 1 watches a *hand* press the
+button, and after stage 2 the *gripper* presses it. Closed-loop success measures the whole chain.
+The first link can be measured alone. Record the scripted robot expert doing every task on
+validation scenes (``evaluate/seeds.py``'s ``val`` range: no stage ever trained on them), lift the
+videos exactly as stage 1's robot videos are lifted, and ask each stage-1 checkpoint for the
+gripper's future cloud. Per task and embodiment (the scorer of ``train/offline.py``):
+
+- the error of the model's expected future, mean distance over valid point-steps (mm),
+- beside the two baselines, *constant position* and *constant velocity*, and their ratio
+  ``model / best baseline`` (below 1: the model knows where the points go; lower is better),
+- the same with a swapped instruction (another task's): ``swap - model`` > 0 means the
+  instruction moves the prediction towards the truth.
+
+Reading: MotoVLA (R) never saw ``push_button``; MotoVLA (R + H) saw it as a hand only. If (R + H)'s
+ratio on the *robot's* presses is clearly below (R)'s, the hand's motion reached the gripper inside
+stage 1; if not, the embodiment gap already stops it here, whatever stage 2 does. ``knock_over_can``
+(seen in robot video by both) and ``red_cube_in_cup`` (seen by neither) are the two references; the
+``human`` rows show the hand's own presses, the motion (R + H) was trained on.
+
+The probe's episodes and clouds are cached under ``<outputs>/transfer/<data preset>/`` (a second run
+reuses them); the report goes to ``--out`` (``transfer.json`` and ``transfer.md``).
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from ..presets import data_preset
+from ..sim import TASKS
+from ..utils import BadInput, atomic_write_text, check_int, outputs_root
+
+EMBODIMENTS = ("robot", "human")
+DATASET_OF = {"robot": "unlabeled", "human": "human"}   # the generator's dataset that records each embodiment
+MAX_EPISODES = 100                                        # probe episodes per task and embodiment, at most
+
+
+def probe_tasks(embodiment: str, tasks=None) -> list[str]:
+    """The tasks (default: all) the embodiment's demonstrator can do (the hand cannot knock a can over)."""
+    from ..sim.human import supported_tasks
+
+    can = list(TASKS) if embodiment == "robot" else supported_tasks()
+    return [t for t in can if tasks is None or t in tasks]
+
+
+def probe_root(preset: str, root=None) -> Path:
+    return Path(root or outputs_root()) / "transfer" / data_preset(preset)
+
+
+def record_probe(folder: Path, embodiment: str, tasks, episodes: int, preset: str) -> list[dict]:
+    """``episodes`` successful demonstrations per task on validation scenes, in ``folder`` (a dataset
+    folder with its manifest, as ``sim/generate.py`` writes them); episodes already there are kept."""
+    from ..sim.generate import _job, _prepare, _write_manifest, config_for
+    from .seeds import task_seeds
+
+    dataset, cfg = DATASET_OF[embodiment], config_for(data_preset(preset))
+    cfg_json, rows = _prepare(dataset, cfg, folder, force=False)
+    cfg_json.update(tasks=list(tasks), per_task=episodes, seeds="validation (evaluate/seeds.py)")
+    for task in tasks:
+        done = {r["seed"]: r for r in rows if r["task"] == task}
+        for seed in task_seeds(task, 2 * episodes + 2, "val"):
+            if sum(r["success"] for r in done.values()) >= episodes:
+                break
+            if seed not in done:
+                done[seed] = _job((str(folder), dataset, task, seed, list(cfg.image_size), cfg.max_steps))
+                rows.append(done[seed])
+                _write_manifest(folder, rows, cfg_json)                       # after every episode: resumable
+    _write_manifest(folder, rows, cfg_json)
+    return [r for r in rows if r["success"] and r["task"] in tasks]
+
+
+def probe_data(preset: str, var, embodiment: str, tasks, episodes: int, image_size: int, n_points: int, root=None):
+    """The probe's stage-1 dataset of one embodiment, lifted as ``var``'s videos are (cached)."""
+    from ..datasets.split import FrameCache, preload
+    from ..datasets.stage1 import Stage1Config, load_stage1
+    from ..lifting.cli import lift_dataset
+    from ..train.runs import lifted_config
+
+    base = probe_root(preset, root)
+    episodes_dir = base / "episodes" / embodiment
+    record_probe(episodes_dir, embodiment, tasks, episodes, preset)
+    cfg = lifted_config(preset, var, n_points)
+    lifted = base / "lifted" / embodiment / cfg.variant()
+    lift_dataset(episodes_dir, lifted, cfg, progress=False)
+    ds = load_stage1(lifted, episodes_dir, Stage1Config(io=var.io), name=embodiment)
+    ds.frames = FrameCache(10**6, image_size)
+    preload(ds.frames, ds.episode_paths, [pc.seed for pc in ds.clouds], False, f"{embodiment} frames")
+    return ds
+
+
+def task_rows(ds, task: str, n: int) -> np.ndarray:
+    """Up to ``n`` samples (episode, frame, block) of ``task``'s episodes, a fixed random choice."""
+    rows = ds.index[[ds.clouds[e].task == task for e in ds.index[:, 0]]] if len(ds.index) else ds.index
+    keep = np.sort(np.random.default_rng(0).permutation(len(rows))[:n])
+    return rows[keep]
+
+
+def seen_as(var, task: str) -> str:
+    """Which of ``var``'s stage-1 videos show ``task``: "robot", "human", both, or "-"."""
+    shown = [{"unlabeled": "robot", "labeled": "robot", "human": "human"}[d] for d in var.stage1 if d in TASKS[task].datasets]
+    return " + ".join(dict.fromkeys(shown)) or "-"
+
+
+def probe_checkpoint(path, embodiments, episodes: int, samples: int, root=None, tasks=None) -> dict:
+    """Every probe number of one stage-1 checkpoint: embodiment -> task -> ``score_stage1``'s dict."""
+    from ..datasets.stage1 import Stage1Stats
+    from ..train.offline import score_stage1
+    from ..train.runs import load_run, model_from_run
+    from ..train.variants import get_variant
+
+    ckpt = load_run(path)                                    # refuses a missing / corrupt / stage-0 file
+    if ckpt["stage"] != 1:
+        raise BadInput(f"{path}: a stage-{ckpt['stage']} checkpoint; the probe scores stage 1 (a stage1.pt)")
+    model, tok = model_from_run(ckpt, path)
+    model.eval()
+    var, stats, preset = get_variant(ckpt["variant"]), Stage1Stats.from_dict(ckpt["stats"]), ckpt["settings"]["preset"]
+    out = {"checkpoint": str(path), "variant": var.name, "display": var.display, "seed": ckpt["seed"],
+           "preset": preset, "git_revision": ckpt["git_revision"], "stage1_videos": list(var.stage1), "scores": {}}
+    for emb in embodiments:
+        names = probe_tasks(emb, tasks)
+        if not names:
+            continue
+        ds = probe_data(preset, var, emb, names, episodes, model.cfg.vlm.vision.image_size,
+                        model.cfg.predictor.n_points, root)
+        out["scores"][emb] = {t: {**score_stage1(model, tok, var, stats, ds, rows, full=False), "seen_as": seen_as(var, t)}
+                              for t in names if len(rows := task_rows(ds, t, samples))}
+    return out
+
+
+def ratio(res: dict, unit: str = "mm") -> float:
+    """Model error over the better of the two baselines (below 1: better than both)."""
+    return res[f"model_expected_{unit}"] / min(res[f"constant_position_{unit}"], res[f"constant_velocity_{unit}"])
+
+
+def markdown(report: dict) -> str:
+    """One row per (checkpoint, embodiment, task): errors, ratio, the swapped instruction's effect."""
+    lines = ["| row | seed | embodiment | task | stage 1 saw it as | model (mm) | constant position | constant velocity "
+             "| ratio to best baseline | swapped instruction (mm) | swap - model |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for c in report["checkpoints"]:
+        unit = "px" if c["variant"] == "tracks-2d" else "mm"
+        for emb, tasks in c["scores"].items():
+            for t, r in tasks.items():
+                m, s = r[f"model_expected_{unit}"], r[f"swapped_instruction_expected_{unit}"]
+                lines.append(f"| {c['display']} | {c['seed']} | {emb} | {t} | {r['seen_as']} | {m:.1f} | "
+                             f"{r[f'constant_position_{unit}']:.1f} | {r[f'constant_velocity_{unit}']:.1f} | "
+                             f"{ratio(r, unit):.3f} | {s:.1f} | {s - m:+.2f} |")
+    return "\n".join(lines) + "\n"
+
+
+def run_transfer(paths, out: Path, embodiments=EMBODIMENTS, episodes: int = 8, samples: int = 64, root=None,
+                 tasks=None) -> dict:
+    """Probe every checkpoint; write ``out/transfer.json`` and ``out/transfer.md``; return the report."""
+    from ..utils import git_revision
+
+    report = {"episodes_per_task": episodes, "samples_per_task": samples, "git_revision": git_revision(),
+              "seeds": "validation range, evaluate/seeds.py: task_seeds(task, k, 'val')",
+              "checkpoints": [probe_checkpoint(p, embodiments, episodes, samples, root, tasks) for p in paths]}
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out / "transfer.json", json.dumps(report, indent=1))
+    atomic_write_text(out / "transfer.md", markdown(report))
+    return report
+
+
+# ----------------------------------------------------------------------------- command line
+def add_arguments(parser) -> None:
+    parser.add_argument("checkpoints", nargs="+", help="stage1.pt files (outputs/checkpoints/<preset>/<variant>/seed<k>/)")
+    parser.add_argument("--episodes", type=int, default=8, help="probe episodes per task and embodiment")
+    parser.add_argument("--samples", type=int, default=64, help="samples scored per task")
+    parser.add_argument("--tasks", default=None, help="comma-separated tasks (default: every task each embodiment can do)")
+    parser.add_argument("--embodiments", default="robot,human", help="robot, human or both (comma-separated)")
+    parser.add_argument("--out", default=None, help="report folder (default: outputs/transfer/report)")
+    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+
+
+def main(args) -> int:
+    import torch
+
+    from ..utils import check_writable_dir
+
+    check_int("--episodes", args.episodes, 1, MAX_EPISODES)
+    check_int("--samples", args.samples, 1, 100_000)
+    embodiments = [e.strip() for e in args.embodiments.split(",") if e.strip()]
+    if not embodiments or any(e not in EMBODIMENTS for e in embodiments):
+        raise BadInput(f"--embodiments: a comma-separated subset of {', '.join(EMBODIMENTS)}, got {args.embodiments!r}")
+    tasks = [t.strip() for t in args.tasks.split(",") if t.strip()] if args.tasks else None
+    unknown = [t for t in tasks or () if t not in TASKS]
+    if unknown or tasks == []:
+        raise BadInput(f"--tasks: unknown task {unknown[0] if unknown else args.tasks!r}; known tasks: {', '.join(TASKS)}")
+    out = Path(args.out) if args.out else outputs_root() / "transfer" / "report"
+    check_writable_dir(out)
+    if args.threads:
+        check_int("--threads", args.threads, 1, 256)
+        torch.set_num_threads(args.threads)
+    report = run_transfer([Path(p) for p in args.checkpoints], out, tuple(embodiments), args.episodes, args.samples,
+                          tasks=tasks)
+    print(markdown(report))
+    print(f"wrote {out / 'transfer.json'} and {out / 'transfer.md'}")
+    return 0

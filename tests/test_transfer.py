@@ -1,0 +1,101 @@
+"""The cross-embodiment probe (evaluate/transfer.py) on the tiny preset.
+
+References: the probe's scenes against the seed ranges of evaluate/seeds.py and the datasets' seeds;
+the constant-position baseline against the mean length of the true changes, computed from the
+lifted clouds by hand; which videos show a task against the task table; a second run against the
+first (nothing recorded again)."""
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from minimotovla.evaluate import transfer as tr
+from minimotovla.evaluate.seeds import task_seeds
+from minimotovla.train.variants import VARIANTS
+
+ROOT = Path(__file__).resolve().parents[1]
+TASKS = ("push_button", "knock_over_can")
+
+
+@pytest.fixture(scope="module")
+def probed(tiny_datasets, tmp_path_factory):
+    """(home, stage-1 checkpoint of MotoVLA (R + H), report) of one probe on two tasks."""
+    from minimotovla.train.stage0 import train_stage0
+    from minimotovla.train.stage1 import train_stage1
+
+    home = Path(tiny_datasets).parents[1]
+    torch.set_num_threads(1)
+    train_stage0("tiny", root=home, progress=False)
+    ckpt = train_stage1("tiny", "motovla-rh", seed=5, steps=2, root=home, progress=False)["path"]
+    out = tmp_path_factory.mktemp("transfer")
+    return home, ckpt, tr.run_transfer([ckpt], out, episodes=1, samples=4, root=home, tasks=TASKS), out
+
+
+def test_probe_scenes_are_validation_scenes_no_dataset_uses(probed, tiny_datasets):
+    home, _, _, _ = probed
+    data_seeds = {r["seed"] for d in ("labeled", "unlabeled", "human")
+                  for r in json.loads((Path(tiny_datasets) / d / "manifest.json").read_text())["episodes"]}
+    for emb in tr.EMBODIMENTS:
+        rows = json.loads((tr.probe_root("tiny", home) / "episodes" / emb / "manifest.json").read_text())["episodes"]
+        assert {r["task"] for r in rows} == set(tr.probe_tasks(emb, TASKS))         # the hand has no can to knock
+        for r in rows:
+            assert r["seed"] in task_seeds(r["task"], 4, "val") and r["seed"] not in data_seeds
+            assert r["embodiment"] == emb
+
+
+def test_scores_baseline_and_what_stage_1_saw(probed):
+    home, ckpt, report, out = probed
+    from minimotovla.datasets.stage1 import make_batch
+    from minimotovla.train.runs import load_run, model_from_run
+
+    c = report["checkpoints"][0]
+    assert set(c["scores"]) == {"robot", "human"} and set(c["scores"]["human"]) == {"push_button"}
+    assert c["scores"]["robot"]["push_button"]["seen_as"] == "human"     # (R + H) saw the button pressed by a hand
+    assert c["scores"]["robot"]["knock_over_can"]["seen_as"] == "robot"
+    assert tr.seen_as(VARIANTS["motovla-r"], "push_button") == "-" and tr.seen_as(VARIANTS["motovla-rh"],
+                                                                                    "red_cube_in_cup") == "-"
+    cfg = model_from_run(load_run(ckpt), ckpt)[0].cfg
+    ds = tr.probe_data("tiny", VARIANTS["motovla-rh"], "robot", TASKS, 1, cfg.vlm.vision.image_size,
+                       cfg.predictor.n_points, home)
+    rows = tr.task_rows(ds, "push_button", 4)
+    b = make_batch(ds, rows)
+    by_hand = 1000 * np.linalg.norm(b["target"].numpy(), axis=-1)[b["mask"].numpy()].mean()   # no change predicted
+    r = c["scores"]["robot"]["push_button"]
+    assert r["samples"] == len(rows) and r["constant_position_mm"] == pytest.approx(by_hand, rel=1e-5)
+    assert np.isfinite(r["model_expected_mm"]) and tr.ratio(r) > 0
+    assert (out / "transfer.md").read_text().count("| push_button |") == 2                  # robot and human rows
+
+
+def test_a_second_probe_records_and_lifts_nothing_again(probed):
+    home, ckpt, _, _ = probed
+    base = tr.probe_root("tiny", home)
+    files = sorted(base.rglob("*.npz"))
+    stamps = [p.stat().st_mtime_ns for p in files]
+    tr.run_transfer([ckpt], base.parent / "again", ("robot",), episodes=1, samples=2, root=home, tasks=TASKS)
+    assert sorted(base.rglob("*.npz")) == files and [p.stat().st_mtime_ns for p in files] == stamps
+
+
+def _cli(*args, home=None):
+    env = {**os.environ, "MINIMOTOVLA_HOME": str(home)} if home else os.environ
+    return subprocess.run([sys.executable, "-m", "minimotovla", "transfer", *args], capture_output=True, text=True,
+                          cwd=ROOT, env=env, timeout=300)
+
+
+def test_the_command_refuses_bad_input_with_one_line(probed, tmp_path):
+    home, ckpt, _, _ = probed
+    from minimotovla.train.stage2 import train_stage2
+
+    stage2 = train_stage2("tiny", "pi0", seed=5, steps=1, root=home, progress=False)["path"]
+    for args, msg in (((str(stage2),), "stage-2 checkpoint"), ((str(tmp_path / "none.pt"),), ""),
+                      ((str(ckpt), "--tasks", "fly"), "unknown task 'fly'"),
+                      ((str(ckpt), "--embodiments", "robot,cat"), "--embodiments"),
+                      ((str(ckpt), "--episodes", "0"), "--episodes")):
+        r = _cli(*args, "--out", str(tmp_path / "out"), home=home)
+        assert r.returncode == 2 and r.stderr.startswith("error:") and msg in r.stderr, (args, r.stderr)
+        assert len(r.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "out" / "transfer.json").exists()
