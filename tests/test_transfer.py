@@ -68,7 +68,11 @@ def test_scores_baseline_and_what_stage_1_saw(probed):
     r = c["scores"]["robot"]["push_button"]
     assert r["samples"] == len(rows) and r["constant_position_mm"] == pytest.approx(by_hand, rel=1e-5)
     assert np.isfinite(r["model_expected_mm"]) and tr.ratio(r) > 0
-    assert (out / "transfer.md").read_text().count("| push_button |") == 2                  # robot and human rows
+    md = (out / "transfer.md").read_text()
+    assert md.count("| robot | push_button |") == md.count("| human | push_button |") == 1     # one row per checkpoint
+    two = {"checkpoints": [c, {**c, "seed": 6, "scores": {"robot": {"push_button": {**r, "model_expected_mm": 0.0}}}}]}
+    mean, se, n = tr.summary(two)[("MotoVLA (R + H)", "robot")]["push_button"]
+    assert n == 2 and mean == pytest.approx(tr.ratio(r) / 2) and se == pytest.approx(tr.ratio(r) / 2)  # std/sqrt(2)
 
 
 def test_a_second_probe_records_and_lifts_nothing_again(probed):

@@ -136,13 +136,40 @@ def ratio(res: dict, unit: str = "mm") -> float:
     return res[f"model_expected_{unit}"] / min(res[f"constant_position_{unit}"], res[f"constant_velocity_{unit}"])
 
 
+def _unit(c: dict) -> str:
+    return "px" if c["variant"] == "tracks-2d" else "mm"
+
+
+def summary(report: dict) -> dict:
+    """(variant, embodiment) -> task -> (mean, s.e., seeds) of the ratio over the checkpoints (training seeds)."""
+    groups: dict = {}
+    for c in report["checkpoints"]:
+        for emb, tasks in c["scores"].items():
+            for t, r in tasks.items():
+                groups.setdefault((c["display"], emb), {}).setdefault(t, []).append(ratio(r, _unit(c)))
+    return {k: {t: (float(np.mean(v)), float(np.std(v, ddof=1) / np.sqrt(len(v))) if len(v) > 1 else 0.0, len(v))
+                for t, v in tasks.items()} for k, tasks in groups.items()}
+
+
+def summary_markdown(report: dict) -> str:
+    """The ratio to the best baseline, mean ± s.e. over training seeds: a row per (variant, embodiment)."""
+    tasks = list(TASKS)
+    lines = ["| row | videos of | " + " | ".join(tasks) + " | seeds |", "|---|---|" + "---|" * (len(tasks) + 1)]
+    for (row, emb), cells in summary(report).items():
+        vals = [f"{cells[t][0]:.3f} ± {cells[t][1]:.3f}" if t in cells else "" for t in tasks]
+        lines.append(f"| {row} | {emb} | " + " | ".join(vals) + f" | {max(n for _, _, n in cells.values())} |")
+    return "\n".join(lines) + "\n"
+
+
 def markdown(report: dict) -> str:
-    """One row per (checkpoint, embodiment, task): errors, ratio, the swapped instruction's effect."""
-    lines = ["| row | seed | embodiment | task | stage 1 saw it as | model (mm) | constant position | constant velocity "
+    """The summary, then one row per (checkpoint, embodiment, task): errors, ratio, the swapped instruction."""
+    lines = ["Stage 1's expected future against the better of the two baselines (ratio; below 1: better than both; "
+             "mean ± s.e. over training seeds):", "", summary_markdown(report), "Per checkpoint:", "",
+             "| row | seed | embodiment | task | stage 1 saw it as | model (mm) | constant position | constant velocity "
              "| ratio to best baseline | swapped instruction (mm) | swap - model |",
              "|---|---|---|---|---|---|---|---|---|---|---|"]
     for c in report["checkpoints"]:
-        unit = "px" if c["variant"] == "tracks-2d" else "mm"
+        unit = _unit(c)
         for emb, tasks in c["scores"].items():
             for t, r in tasks.items():
                 m, s = r[f"model_expected_{unit}"], r[f"swapped_instruction_expected_{unit}"]
