@@ -103,3 +103,27 @@ def test_the_command_refuses_bad_input_with_one_line(probed, tmp_path):
         assert r.returncode == 2 and r.stderr.startswith("error:") and msg in r.stderr, (args, r.stderr)
         assert len(r.stderr.strip().splitlines()) == 1
     assert not (tmp_path / "out" / "transfer.json").exists()
+
+
+def test_graft_takes_every_weight_of_stage_2_but_stage_1s_io(probed):
+    """After the graft the Predictor's transformer and the VLM are the stage-2 run's, bit for bit, and the
+    point encoder/decoder stage 1's; a stage-1 file is refused as the stage-2 run."""
+    from minimotovla.train.runs import load_run, model_from_run
+    from minimotovla.train.stage2 import train_stage2
+    from minimotovla.utils import BadInput
+
+    home, ckpt, _, _ = probed
+    stage2 = train_stage2("tiny", "motovla-rh", seed=5, steps=1, root=home, progress=False)["path"]
+    model, _ = model_from_run(load_run(ckpt), ckpt)
+    io_before = {k: v.clone() for k, v in model.state_dict().items() if k.startswith("predictor.io.")}
+    trunk_before = {k: v.clone() for k, v in model.state_dict().items() if k.startswith("predictor.blocks.")}
+    run = tr.graft(model, stage2)
+    theirs = run["best"] if run.get("best") else run["model"]
+    for k, v in model.state_dict().items():
+        ref = io_before[k] if k.startswith("predictor.io.") else theirs[k]
+        assert torch.equal(v, ref), k
+    assert any(not torch.equal(trunk_before[k], theirs[k]) for k in trunk_before)    # the graft changed weights
+    with pytest.raises(BadInput, match="stage-1 checkpoint, not a stage2.pt"):
+        tr.graft(model, ckpt)
+    with pytest.raises(BadInput, match="one stage-2 run per stage-1 checkpoint"):
+        tr.run_transfer([ckpt, ckpt], home / "x", after=[stage2], root=home)

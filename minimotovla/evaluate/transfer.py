@@ -105,8 +105,32 @@ def seen_as(var, task: str) -> str:
     return " + ".join(dict.fromkeys(shown)) or "-"
 
 
-def probe_checkpoint(path, embodiments, episodes: int, samples: int, root=None, tasks=None) -> dict:
-    """Every probe number of one stage-1 checkpoint: embodiment -> task -> ``score_stage1``'s dict."""
+def graft(model, stage2_path) -> dict:
+    """Load every weight of a stage-2 run into ``model`` but its IO sets (``predictor.io.*``): the stage-2
+    network, its VLM and the Predictor's transformer, read through stage 1's point encoder and decoder. What
+    is left of stage 1's motion after stage 2 trained the same transformer on actions. Returns the run."""
+    import torch
+
+    from ..train.runs import load_run
+
+    ckpt = load_run(stage2_path)
+    if ckpt["stage"] != 2:
+        raise BadInput(f"--after: {stage2_path} is a stage-{ckpt['stage']} checkpoint, not a stage2.pt")
+    sd = ckpt["best"] if ckpt.get("best") else ckpt["model"]
+    own = model.state_dict()
+    trunk = {k: v for k, v in sd.items() if not k.startswith("predictor.io.")}
+    bad = sorted(set(trunk) ^ {k for k in own if not k.startswith("predictor.io.")})
+    bad += [k for k in trunk if k in own and own[k].shape != trunk[k].shape]
+    if bad:
+        raise BadInput(f"--after: {stage2_path} is another architecture than the stage-1 run ({bad[0]})")
+    with torch.no_grad():
+        model.load_state_dict({**own, **trunk})
+    return ckpt
+
+
+def probe_checkpoint(path, embodiments, episodes: int, samples: int, root=None, tasks=None, after=None) -> dict:
+    """Every probe number of one stage-1 checkpoint: embodiment -> task -> ``score_stage1``'s dict.
+    ``after``: a stage-2 run whose weights replace all but stage 1's IO sets first (:func:`graft`)."""
     from ..datasets.stage1 import Stage1Stats
     from ..train.offline import score_stage1
     from ..train.runs import load_run, model_from_run
@@ -116,10 +140,15 @@ def probe_checkpoint(path, embodiments, episodes: int, samples: int, root=None, 
     if ckpt["stage"] != 1:
         raise BadInput(f"{path}: a stage-{ckpt['stage']} checkpoint; the probe scores stage 1 (a stage1.pt)")
     model, tok = model_from_run(ckpt, path)
-    model.eval()
     var, stats, preset = get_variant(ckpt["variant"]), Stage1Stats.from_dict(ckpt["stats"]), ckpt["settings"]["preset"]
     out = {"checkpoint": str(path), "variant": var.name, "display": var.display, "seed": ckpt["seed"],
            "preset": preset, "git_revision": ckpt["git_revision"], "stage1_videos": list(var.stage1), "scores": {}}
+    if after is not None:
+        run = graft(model, after)
+        other = run.get("display", run["variant"])
+        out.update(after=str(after), display=f"{var.display} after stage 2" if run["variant"] == var.name
+                   else f"{var.display}'s IO on {other}'s stage 2")
+    model.eval()
     for emb in embodiments:
         names = probe_tasks(emb, tasks)
         if not names:
@@ -180,13 +209,18 @@ def markdown(report: dict) -> str:
 
 
 def run_transfer(paths, out: Path, embodiments=EMBODIMENTS, episodes: int = 8, samples: int = 64, root=None,
-                 tasks=None) -> dict:
-    """Probe every checkpoint; write ``out/transfer.json`` and ``out/transfer.md``; return the report."""
+                 tasks=None, after=None) -> dict:
+    """Probe every checkpoint (``after``: a stage-2 run per checkpoint, grafted first); write
+    ``out/transfer.json`` and ``out/transfer.md``; return the report."""
+    after = list(after) if after else [None] * len(paths)
+    if len(after) != len(paths):
+        raise BadInput(f"--after: one stage-2 run per stage-1 checkpoint, got {len(after)} for {len(paths)}")
     from ..utils import git_revision
 
     report = {"episodes_per_task": episodes, "samples_per_task": samples, "git_revision": git_revision(),
               "seeds": "validation range, evaluate/seeds.py: task_seeds(task, k, 'val')",
-              "checkpoints": [probe_checkpoint(p, embodiments, episodes, samples, root, tasks) for p in paths]}
+              "checkpoints": [probe_checkpoint(p, embodiments, episodes, samples, root, tasks, a)
+                              for p, a in zip(paths, after)]}
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out / "transfer.json", json.dumps(report, indent=1))
     atomic_write_text(out / "transfer.md", markdown(report))
@@ -198,6 +232,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("checkpoints", nargs="+", help="stage1.pt files (outputs/checkpoints/<preset>/<variant>/seed<k>/)")
     parser.add_argument("--episodes", type=int, default=8, help="probe episodes per task and embodiment")
     parser.add_argument("--samples", type=int, default=64, help="samples scored per task")
+    parser.add_argument("--after", nargs="+", default=None,
+                        help="stage2.pt runs, one per checkpoint: score their weights through stage 1's IO (forgetting)")
     parser.add_argument("--tasks", default=None, help="comma-separated tasks (default: every task each embodiment can do)")
     parser.add_argument("--embodiments", default="robot,human", help="robot, human or both (comma-separated)")
     parser.add_argument("--out", default=None, help="report folder (default: outputs/transfer/report)")
@@ -224,7 +260,7 @@ def main(args) -> int:
         check_int("--threads", args.threads, 1, 256)
         torch.set_num_threads(args.threads)
     report = run_transfer([Path(p) for p in args.checkpoints], out, tuple(embodiments), args.episodes, args.samples,
-                          tasks=tasks)
+                          tasks=tasks, after=[Path(a) for a in args.after] if args.after else None)
     print(markdown(report))
     print(f"wrote {out / 'transfer.json'} and {out / 'transfer.md'}")
     return 0
