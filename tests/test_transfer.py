@@ -70,6 +70,7 @@ def test_scores_baseline_and_what_stage_1_saw(probed):
     assert np.isfinite(r["model_expected_mm"]) and tr.ratio(r) > 0
     md = (out / "transfer.md").read_text()
     assert md.count("| robot | push_button |") == md.count("| human | push_button |") == 1     # one row per checkpoint
+    assert {p.name for p in out.glob("*.png")} == {"transfer_robot.png", "transfer_human.png"}
     two = {"checkpoints": [c, {**c, "seed": 6, "scores": {"robot": {"push_button": {**r, "model_expected_mm": 0.0}}}}]}
     mean, se, n = tr.summary(two)[("MotoVLA (R + H)", "robot")]["push_button"]
     assert n == 2 and mean == pytest.approx(tr.ratio(r) / 2) and se == pytest.approx(tr.ratio(r) / 2)  # std/sqrt(2)

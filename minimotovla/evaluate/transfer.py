@@ -190,6 +190,26 @@ def summary_markdown(report: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def ratio_chart(report: dict, path: Path, embodiment: str = "robot") -> None:
+    """Grouped bars: the ratio per task, one bar per row probed on ``embodiment``'s videos (mean ± s.e.)."""
+    from .experiment_report import _figure, _save
+
+    groups = {row: cells for (row, emb), cells in summary(report).items() if emb == embodiment}
+    tasks = probe_tasks(embodiment)
+    x, w = np.arange(len(tasks)), 0.8 / max(len(groups), 1)
+    fig, ax = _figure((max(7, 1.2 * len(tasks) + 2), 4))
+    for k, (row, cells) in enumerate(groups.items()):
+        m = [cells[t][0] if t in cells else np.nan for t in tasks]
+        e = [cells[t][1] if t in cells else 0.0 for t in tasks]
+        ax.bar(x + (k - (len(groups) - 1) / 2) * w, m, w, yerr=e, capsize=2, label=row)
+    ax.axhline(1.0, color="k", lw=0.8, ls="--")
+    ax.set_xticks(x, tasks, rotation=20, ha="right", fontsize=8)
+    ax.set(ylabel="model / best baseline (lower is better)",
+           title=f"stage 1's expected future on the {embodiment}'s demonstrations (below the line: beats both baselines)")
+    ax.legend(fontsize=7)
+    _save(fig, path)
+
+
 def markdown(report: dict) -> str:
     """The summary, then one row per (checkpoint, embodiment, task): errors, ratio, the swapped instruction."""
     lines = ["Stage 1's expected future against the better of the two baselines (ratio; below 1: better than both; "
@@ -224,6 +244,8 @@ def run_transfer(paths, out: Path, embodiments=EMBODIMENTS, episodes: int = 8, s
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out / "transfer.json", json.dumps(report, indent=1))
     atomic_write_text(out / "transfer.md", markdown(report))
+    for emb in {e for c in report["checkpoints"] for e in c["scores"]}:
+        ratio_chart(report, out / f"transfer_{emb}.png", emb)
     return report
 
 
