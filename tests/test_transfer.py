@@ -69,8 +69,13 @@ def test_scores_baseline_and_what_stage_1_saw(probed):
     assert r["samples"] == len(rows) and r["constant_position_mm"] == pytest.approx(by_hand, rel=1e-5)
     assert np.isfinite(r["model_expected_mm"]) and tr.ratio(r) > 0
     md = (out / "transfer.md").read_text()
-    assert md.count("| robot | push_button |") == md.count("| human | push_button |") == 1     # one row per checkpoint
+    assert md.count("| 5 | robot | push_button |") == md.count("| 5 | human | push_button |") == 1   # one per checkpoint
     assert {p.name for p in out.glob("*.png")} == {"transfer_robot.png", "transfer_human.png"}
+    pc = next(pc for pc in ds.clouds if pc.task == "push_button")
+    gt = pc.points_gt if pc.points_gt is not None else pc.points
+    speed = 1000 * np.mean([np.linalg.norm(gt[t + 1] - gt[t], axis=1).mean() for t in range(pc.T - 1)])
+    assert r["motion"] == pytest.approx({"episodes": 1, "steps": pc.T, "speed_mm_per_step": speed,
+                                         "valid_fraction": pc.valid.mean()}, rel=1e-6)
     two = {"checkpoints": [c, {**c, "seed": 6, "scores": {"robot": {"push_button": {**r, "model_expected_mm": 0.0}}}}]}
     mean, se, n = tr.summary(two)[("MotoVLA (R + H)", "robot")]["push_button"]
     assert n == 2 and mean == pytest.approx(tr.ratio(r) / 2) and se == pytest.approx(tr.ratio(r) / 2)  # std/sqrt(2)

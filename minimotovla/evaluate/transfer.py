@@ -99,6 +99,18 @@ def task_rows(ds, task: str, n: int) -> np.ndarray:
     return rows[keep]
 
 
+def motion_stats(ds, task: str) -> dict:
+    """What the demonstrations of ``task`` look like: episodes, steps per episode, how fast the true points
+    move (mm per 0.2 s step, the simulator's ``points_gt``; the lifted ones where it is missing) and the share
+    of tracked point-steps. The embodiment gap in numbers: a hand slower or longer than the gripper."""
+    clouds = [pc for pc in ds.clouds if pc.task == task]
+    speed = [1000 * np.linalg.norm(np.diff(pc.points if pc.points_gt is None else pc.points_gt, axis=0), axis=-1).mean()
+             for pc in clouds if pc.T > 1]
+    return {"episodes": len(clouds), "steps": float(np.mean([pc.T for pc in clouds])) if clouds else 0.0,
+            "speed_mm_per_step": float(np.mean(speed)) if speed else 0.0,
+            "valid_fraction": float(np.mean([pc.valid.mean() for pc in clouds])) if clouds else 0.0}
+
+
 def seen_as(var, task: str) -> str:
     """Which of ``var``'s stage-1 videos show ``task``: "robot", "human", both, or "-"."""
     shown = [{"unlabeled": "robot", "labeled": "robot", "human": "human"}[d] for d in var.stage1 if d in TASKS[task].datasets]
@@ -155,7 +167,8 @@ def probe_checkpoint(path, embodiments, episodes: int, samples: int, root=None, 
             continue
         ds = probe_data(preset, var, emb, names, episodes, model.cfg.vlm.vision.image_size,
                         model.cfg.predictor.n_points, root)
-        out["scores"][emb] = {t: {**score_stage1(model, tok, var, stats, ds, rows, full=False), "seen_as": seen_as(var, t)}
+        out["scores"][emb] = {t: {**score_stage1(model, tok, var, stats, ds, rows, full=False), "seen_as": seen_as(var, t),
+                                  "motion": motion_stats(ds, t)}
                               for t in names if len(rows := task_rows(ds, t, samples))}
     return out
 
@@ -210,10 +223,23 @@ def ratio_chart(report: dict, path: Path, embodiment: str = "robot") -> None:
     _save(fig, path)
 
 
+def motion_markdown(report: dict) -> str:
+    """``motion_stats`` of every (embodiment, task) the first checkpoint was probed on."""
+    lines = ["| videos of | task | episodes | steps | speed (mm / step) | tracked |", "|---|---|---|---|---|---|"]
+    for emb, tasks in (report["checkpoints"][0]["scores"] if report["checkpoints"] else {}).items():
+        for t, r in tasks.items():
+            m = r["motion"]
+            lines.append(f"| {emb} | {t} | {m['episodes']} | {m['steps']:.1f} | {m['speed_mm_per_step']:.1f} | "
+                         f"{100 * m['valid_fraction']:.0f} % |")
+    return "\n".join(lines) + "\n"
+
+
 def markdown(report: dict) -> str:
     """The summary, then one row per (checkpoint, embodiment, task): errors, ratio, the swapped instruction."""
     lines = ["Stage 1's expected future against the better of the two baselines (ratio; below 1: better than both; "
-             "mean ± s.e. over training seeds):", "", summary_markdown(report), "Per checkpoint:", "",
+             "mean ± s.e. over training seeds):", "", summary_markdown(report),
+             "The probe's demonstrations (steps of 0.2 s; speed of the true points; tracked share of point-steps):", "",
+             motion_markdown(report), "Per checkpoint:", "",
              "| row | seed | embodiment | task | stage 1 saw it as | model (mm) | constant position | constant velocity "
              "| ratio to best baseline | swapped instruction (mm) | swap - model |",
              "|---|---|---|---|---|---|---|---|---|---|---|"]
