@@ -123,12 +123,12 @@ def graft(model, stage2_path) -> dict:
     is left of stage 1's motion after stage 2 trained the same transformer on actions. Returns the run."""
     import torch
 
-    from ..train.runs import load_run
+    from ..train.runs import load_run, run_weights
 
     ckpt = load_run(stage2_path)
     if ckpt["stage"] != 2:
         raise BadInput(f"--after: {stage2_path} is a stage-{ckpt['stage']} checkpoint, not a stage2.pt")
-    sd = ckpt["best"] if ckpt.get("best") else ckpt["model"]
+    sd = run_weights(ckpt)                                   # the weights its policy acts with
     own = model.state_dict()
     trunk = {k: v for k, v in sd.items() if not k.startswith("predictor.io.")}
     bad = sorted(set(trunk) ^ {k for k in own if not k.startswith("predictor.io.")})

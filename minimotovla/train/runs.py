@@ -101,9 +101,14 @@ def model_from_run(ckpt: dict, path, weights: str = "best") -> tuple[MotoVLA, To
         model = MotoVLA(cfg, tuple(ckpt["io"]))
     except (TypeError, KeyError, ValueError, AttributeError) as exc:
         raise BadInput(f"checkpoint {path} has a damaged config ({exc})") from exc
-    sd = ckpt["best"] if weights == "best" and ckpt.get("best") else ckpt["model"]
-    _load_weights(model, sd, path)
+    _load_weights(model, run_weights(ckpt, weights), path)
     return model, tok
+
+
+def run_weights(ckpt: dict, weights: str = "best") -> dict:
+    """The state dict policies use: ``best`` (the weights ``keep`` chose: lowest validation loss, or the last
+    ones) where the run saved them, else the last ones; ``final``: always the last ones."""
+    return ckpt["best"] if weights == "best" and ckpt.get("best") else ckpt["model"]
 
 
 def other_backbone(ckpt: dict, backbone: dict | None) -> str | None:
