@@ -15,7 +15,7 @@ import torch
 
 from minimotovla.train import stage1 as s1
 from minimotovla.train import stage2 as s2
-from minimotovla.train.variants import VARIANTS
+from minimotovla.train.variants import VARIANTS, stage1_variant
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -93,7 +93,8 @@ def test_stage2_action_loss_falls_on_a_fixed_batch(home):
 def test_stage2_keeps_stage1_transformer_bit_exactly_and_resets_io(home, name):
     var = VARIANTS[name]
     s1.train_stage1("tiny", name, root=home, progress=False)
-    ck = s2.load_run(s1.run_dir("tiny", name, 0, home) / "stage1.pt", 1, name)
+    own = stage1_variant(var).name                                      # co-training: (R + H)'s run
+    ck = s2.load_run(s1.run_dir("tiny", own, 0, home) / "stage1.pt", 1, own)
     model, _ = s2.build_stage2_model(var, ck, preset="tiny", root=home)
     best = ck["best"]
     vlm = {k: v for k, v in model.state_dict().items() if k.startswith("vlm.")}
@@ -104,6 +105,19 @@ def test_stage2_keeps_stage1_transformer_bit_exactly_and_resets_io(home, name):
     assert "predictor.io.actions.out.weight" not in best                # the action io set is new
     if var.cotrain:                                                     # cotrain keeps the point io set
         assert torch.equal(model.state_dict()["predictor.io.points.out.weight"], best["predictor.io.points.out.weight"])
+
+
+def test_cotraining_trains_and_starts_from_the_rh_stage1_run(home, tmp_path):
+    """Co-training changes stage 2 only: its stage 1 is MotoVLA (R + H)'s, one run on disk, and stage 2 loads it."""
+    other = _fresh_home(home, tmp_path / "home")
+    out = s1.train_stage1("tiny", "cotrain", root=other, progress=False)
+    assert out["path"] == s1.stage1_path("tiny", "motovla-rh", 0, other)
+    assert not s1.run_dir("tiny", "cotrain", 0, other).exists()
+    assert s2.load_run(out["path"])["variant"] == "motovla-rh"
+    after = s2.train_stage2("tiny", "cotrain", root=other, progress=False)
+    assert after["path"].parent == s1.run_dir("tiny", "cotrain", 0, other)
+    assert s2.load_run(after["path"])["data"]["unlabeled"] == s2.load_run(out["path"])["data"]["unlabeled"]
+    assert stage1_variant(VARIANTS["motovla-r"]) is VARIANTS["motovla-r"]   # the others keep their own
 
 
 def test_stage1_frozen_vision_is_unchanged_after_steps(home):

@@ -155,7 +155,10 @@ def run_variant(variant: str, seed: int, cfg: ExperimentConfig, preset: str, out
             return done
         print(f"note: {target}: {stale}; training and evaluating it again")
         again = True
-    p1 = ensure_stage(1, preset, variant, seed, root, progress, steps=cfg.steps1) if var.has_stage1 else None
+    from ..train.variants import stage1_variant
+
+    p1 = ensure_stage(1, preset, stage1_variant(var).name, seed, root, progress, steps=cfg.steps1) \
+        if var.has_stage1 else None                                     # co-training: (R + H)'s stage-1 run
     p2 = ensure_stage(2, preset, variant, seed, root, progress, fraction, cfg.steps2, cfg.boxes)
     from ..train.runs import load_run
 

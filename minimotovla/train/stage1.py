@@ -35,7 +35,7 @@ from .checkpoint import backbone_id, load_stage0, stage0_path
 from .loop import LoopSettings, fit, init_dist, sample_noise, step_rng
 from .prefix_cache import PrefixCache, check_copies
 from .runs import lifted_config, resume_state, run_dir, run_name, save_run, tokens_for
-from .variants import Variant, get_variant
+from .variants import Variant, get_variant, stage1_variant
 
 
 @dataclass(frozen=True)
@@ -209,7 +209,8 @@ def fixed_val_batch(sampler_val: Stage1Sampler, n: int, tok, stats, aug, device)
 def train_stage1(preset: str | None = None, variant: str = "motovla-rh", seed: int = 0, steps=None, batch=None,
                  lr=None, device=None, resume: bool = False, progress: bool = True, root=None, weights=None,
                  stage0=None, decay=None, freeze_vlm: bool | None = None, cache_copies: int | None = None) -> dict:
-    """Train stage 1 of ``variant``; save ``<run>/stage1.pt`` (+ loss curve). Returns the run summary.
+    """Train stage 1 of ``variant``; save ``<run>/stage1.pt`` (+ loss curve). Returns the run summary. A variant
+    that shares another's stage 1 (``variants.stage1_variant``: co-training) trains that run.
     ``cache_copies`` (needs a frozen VLM): the VLM's KV cache of every training sample computed once
     (``train/prefix_cache.py``), the Predictor trained from it."""
     preset = stage1_preset(check_preset(preset or current_preset()))
@@ -218,6 +219,9 @@ def train_stage1(preset: str | None = None, variant: str = "motovla-rh", seed: i
         raise BadInput(f"variant {variant!r} has no stage 1 (pi0 (B) trains stage 2 only from the stage-0 VLM)")
     if weights is not None:
         var = replace(var, weights=tuple(float(w) for w in weights))
+    if var.shares_stage1 and progress:
+        print(f"stage 1 of {var.name} is {var.shares_stage1}'s (the same videos and loss): training that run")
+    var = stage1_variant(var)
     if freeze_vlm is None and var.separate:          # separation: the VLM is what carries stage 1 into stage 2
         freeze_vlm = False
     st = stage1_settings(preset, freeze_vlm, cache_copies, steps=steps, batch=batch, lr=lr, decay=decay)

@@ -36,7 +36,7 @@ from .loop import LoopSettings, fit, init_dist, sample_noise, step_rng
 from .prefix_cache import PrefixCache, check_copies, stage2_frames
 from .runs import load_run, manifest_hash, resume_state, run_dir, run_name, save_run, tokens_for
 from .stage1 import stage1_path
-from .variants import Variant, get_variant
+from .variants import Variant, get_variant, stage1_variant
 
 
 @dataclass(frozen=True)
@@ -188,11 +188,12 @@ def train_stage2(preset: str | None = None, variant: str = "motovla-rh", seed: i
     dist = init_dist(device)
     if weights is not None:
         var = replace(var, weights=tuple(float(w) for w in weights))
-    s1_path = stage1_path(preset, run_name(var), seed, root)
+    s1_var = stage1_variant(var)                                       # co-training starts from (R + H)'s run
+    s1_path = stage1_path(preset, run_name(s1_var), seed, root)
     if var.has_stage1 and not s1_path.exists():
         raise BadInput(f"stage 2 of {var.name!r} starts from stage 1: {s1_path} not found "
-                       f"(python -m minimotovla train --stage 1 --variant {var.name} --seed {seed})")
-    s1 = load_run(s1_path, stage=1, variant=var.name) if var.has_stage1 else None
+                       f"(python -m minimotovla train --stage 1 --variant {s1_var.name} --seed {seed})")
+    s1 = load_run(s1_path, stage=1, variant=s1_var.name) if var.has_stage1 else None
     model, tok = build_stage2_model(var, s1, stage0, preset, root, grounding.N_BOX if st.boxes else 0, st.head)
     model.vlm.vision.requires_grad_(not st.freeze_vision)
     if st.freeze_vlm:

@@ -17,11 +17,12 @@ and the ablation table; docs/method.md)::
 **separate**, in this version: the stage-1 VLM (which learned from the videos) is kept and
 a *fresh* Predictor tower learns the actions; the stage-1 dynamics Predictor is kept frozen
 in the checkpoint but is not attended to (the paper's separated predictors share only the
-VLM, too); docs/deviations.md.
+VLM, too); docs/deviations.md. **cotrain** changes stage 2 only, so its stage 1 is MotoVLA (R + H)'s
+run (:func:`stage1_variant`), trained once for both rows.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 from ..utils import BadInput
 
@@ -37,6 +38,7 @@ class Variant:
     sampling: str = "mask"              # where the points are: "mask" (hand/gripper) or "grid" (whole image)
     cotrain: bool = False               # stage 2 adds the stage-1 point loss on the videos
     separate: bool = False              # stage 2 trains a fresh Predictor tower (the stage-1 one is kept aside)
+    shares_stage1: str = ""             # the variant whose stage-1 run this one starts from ("": its own)
 
     @property
     def has_stage1(self) -> bool:
@@ -50,7 +52,7 @@ VARIANTS = {v.name: v for v in [
     Variant("tracks-2d", "2D tracks", io="tracks2d"),
     Variant("points-32", "32 points", n_points=32),
     Variant("grid", "grid", sampling="grid"),
-    Variant("cotrain", "co-training", cotrain=True),
+    Variant("cotrain", "co-training", cotrain=True, shares_stage1="motovla-rh"),   # stage 1 is (R + H)'s
     Variant("separate", "separation", separate=True),
 ]}
 
@@ -61,6 +63,15 @@ def get_variant(name: str) -> Variant:
     if name not in VARIANTS:
         raise BadInput(f"unknown variant {name!r}; expected one of {', '.join(VARIANTS)}")
     return VARIANTS[name]
+
+
+def stage1_variant(var: Variant) -> Variant:
+    """The variant whose stage-1 run ``var`` trains and starts from, with ``var``'s mixture weights: ``var``
+    itself, or the one it shares stage 1 with (co-training changes stage 2 only: same videos, same loss, so
+    its stage 1 *is* MotoVLA (R + H)'s and is trained once for both)."""
+    if not var.shares_stage1:
+        return var
+    return replace(get_variant(var.shares_stage1), weights=var.weights)
 
 
 def variant_help() -> str:
