@@ -246,3 +246,25 @@ def test_the_report_reads_only_the_runs_of_its_own_setting(tmp_path):
         got = _load_runs(tmp_path, tag)
         assert {k: sorted(s["name"] for s in v) for k, v in got["pi0"].items()} == runs, tag
         assert got["expert"]["main"][0]["name"] == "expert"                       # reference rows in every report
+
+
+def test_efficiency_plot_puts_each_run_at_the_demos_stage2_kept(tmp_path):
+    """x of a data-efficiency point = the training episodes per task that ``keep_fraction`` really kept."""
+    from types import SimpleNamespace
+
+    from minimotovla.evaluate.experiment_report import efficiency_plot
+    from minimotovla.train.stage2 import keep_fraction
+
+    n, tasks = 135, ["a", "b"]                                       # training episodes per task, + 1 val each
+    instr = [t for t in tasks for _ in range(n + 1)]
+    val = np.array([i % (n + 1) == n for i in range(len(instr))])
+    for f in (0.25, 0.5, 1 / 135, 1e-4):
+        ds = SimpleNamespace(paths=instr, instructions=instr, seeds=np.arange(len(instr)), val_episode=val,
+                             index=np.stack([np.arange(len(instr)), np.zeros(len(instr), int)], 1))
+        keep_fraction(ds, f)
+        kept = len({e for e in ds.index[:, 0] if instr[e] == "a" and not val[e]})
+        summary = {"means": {"in_domain": {"success": 0.5, "se": 0.1}}}
+        pts = efficiency_plot({"pi0": {f: [summary], "main": [summary, summary]}}, tmp_path / "e.png", n)["pi0"]
+        assert [p["demos_per_task"] for p in pts] == [kept, n], f
+        assert pts[1]["seeds"] == 2 and pts[0]["mean"] == 0.5
+    assert (tmp_path / "e.png").stat().st_size > 5000

@@ -149,6 +149,7 @@ def bar_chart(rows: list, path: Path, note: str = "") -> None:
 
 
 def efficiency_plot(runs: dict, path: Path, demos_per_task: float) -> dict:
+    from ..train.stage2 import kept_episodes
     from ..train.variants import VARIANTS
 
     points = {}
@@ -157,7 +158,7 @@ def efficiency_plot(runs: dict, path: Path, demos_per_task: float) -> dict:
         if name not in runs:
             continue
         fr = sorted(k for k in runs[name] if k != "main") + (["main"] if "main" in runs[name] else [])
-        xs = [demos_per_task * (1.0 if f == "main" else f) for f in fr]
+        xs = [kept_episodes(round(demos_per_task), 1.0 if f == "main" else f) for f in fr]   # as stage 2 kept
         cells = [_cell(runs[name][f], lambda s: s["means"]["in_domain"]["success"],
                        lambda s: s["means"]["in_domain"]["se"]) for f in fr]
         points[name] = [{"demos_per_task": x, "mean": c[0], "se": c[1], "seeds": c[2]} for x, c in zip(xs, cells)]

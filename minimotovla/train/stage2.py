@@ -282,8 +282,13 @@ def keep_fraction(ds, fraction: float) -> None:
     drop = np.zeros(len(ds.paths), bool)
     for instr in sorted(set(ds.instructions)):
         train = [e for e in np.argsort(ds.seeds) if ds.instructions[e] == instr and not ds.val_episode[e]]
-        drop[train[max(1, int(round(fraction * len(train)))):]] = True
+        drop[train[kept_episodes(len(train), fraction):]] = True
     ds.index = ds.index[~drop[ds.index[:, 0]]]
+
+
+def kept_episodes(n: int, fraction: float) -> int:
+    """How many of a task's ``n`` training episodes ``keep_fraction`` keeps: round(fraction x n), at least one."""
+    return n if fraction >= 1 else max(1, int(round(fraction * n)))
 
 
 def _cotrain_data(var, s1, preset, model, root, progress):
