@@ -54,23 +54,12 @@ def probe_root(preset: str, root=None) -> Path:
 def record_probe(folder: Path, embodiment: str, tasks, episodes: int, preset: str) -> list[dict]:
     """``episodes`` successful demonstrations per task on validation scenes, in ``folder`` (a dataset
     folder with its manifest, as ``sim/generate.py`` writes them); episodes already there are kept."""
-    from ..sim.generate import _job, _prepare, _write_manifest, config_for
+    from ..sim.generate import config_for, record_on_seeds
     from .seeds import task_seeds
 
-    dataset, cfg = DATASET_OF[embodiment], config_for(data_preset(preset))
-    cfg_json, rows = _prepare(dataset, cfg, folder, force=False)
-    cfg_json.update(tasks=list(tasks), per_task=episodes, seeds="validation (evaluate/seeds.py)")
-    for task in tasks:
-        done = {r["seed"]: r for r in rows if r["task"] == task}
-        for seed in task_seeds(task, 2 * episodes + 2, "val"):
-            if sum(r["success"] for r in done.values()) >= episodes:
-                break
-            if seed not in done:
-                done[seed] = _job((str(folder), dataset, task, seed, list(cfg.image_size), cfg.max_steps))
-                rows.append(done[seed])
-                _write_manifest(folder, rows, cfg_json)                       # after every episode: resumable
-    _write_manifest(folder, rows, cfg_json)
-    return [r for r in rows if r["success"] and r["task"] in tasks]
+    seeds = {task: task_seeds(task, 2 * episodes + 2, "val") for task in tasks}
+    return record_on_seeds(folder, DATASET_OF[embodiment], config_for(data_preset(preset)), seeds, episodes,
+                           {"seeds": "validation (evaluate/seeds.py)"})
 
 
 def probe_data(preset: str, var, embodiment: str, tasks, episodes: int, image_size: int, n_points: int, root=None):

@@ -244,6 +244,26 @@ def generate_dataset(dataset: str, cfg: GenConfig, folder: Path, force: bool = F
     return generate_datasets({dataset: folder}, cfg, force, pool, progress)[dataset]
 
 
+def record_on_seeds(folder: Path, dataset: str, cfg: GenConfig, seeds: dict, per_task: int, note: dict) -> list[dict]:
+    """A dataset folder (episodes + manifest, as :func:`generate_dataset` writes) of ``per_task`` successful
+    episodes per task, each task's scenes tried in the order of ``seeds[task]`` (seeds of another range than
+    the datasets', e.g. validation scenes); ``note`` is added to the manifest's config. Resumable: episodes
+    already there are kept, and the manifest is written after every episode. The successful rows."""
+    cfg_json, rows = _prepare(dataset, cfg, Path(folder), force=False)
+    cfg_json.update(note, tasks=list(seeds), per_task=per_task)
+    for task, order in seeds.items():
+        done = {r["seed"]: r for r in rows if r["task"] == task}
+        for seed in order:
+            if sum(r["success"] for r in done.values()) >= per_task:
+                break
+            if seed not in done:
+                done[seed] = _job((str(folder), dataset, task, int(seed), list(cfg.image_size), cfg.max_steps))
+                rows.append(done[seed])
+                _write_manifest(Path(folder), rows, cfg_json)
+    _write_manifest(Path(folder), rows, cfg_json)
+    return [r for r in rows if r["success"] and r["task"] in seeds]
+
+
 def _pending_jobs(folder, dataset, cfg, rows, n) -> list[tuple]:
     """Next seeds to try: per task, as many as successes are still missing (within 2n+2 tries)."""
     jobs = []
