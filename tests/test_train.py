@@ -466,6 +466,20 @@ def test_stage2_with_a_prefix_cache_trains_only_the_predictor_and_needs_a_frozen
         s2.train_stage2("tiny", "pi0", root=other, steps=4, freeze_vlm=True, resume=True, progress=False)
 
 
+def test_cotraining_with_a_prefix_cache_takes_the_video_h_from_a_cache_too(home, tmp_path, monkeypatch):
+    """A frozen VLM and cache_copies: the point loss's batches carry cached h (no image), the VLM stays put."""
+    other = _fresh_home(home, tmp_path / "home")
+    s1.train_stage1("tiny", "cotrain", root=other, progress=False)
+    seen, real = [], s1.points_batch
+    monkeypatch.setattr(s1, "points_batch", lambda *a, **k: seen.append(real(*a, **k)) or seen[-1])
+    out = s2.train_stage2("tiny", "cotrain", root=other, steps=3, freeze_vlm=True, cache_copies=2, progress=False)
+    assert len(seen) == 3 and all("h" in b and "image" not in b for b in seen)
+    start = s2.load_run(s1.stage1_path("tiny", "motovla-rh", 0, other))["best"]
+    after = out["model"].state_dict()
+    assert all(torch.equal(after[k], start[k]) for k in start if k.startswith("vlm."))
+    assert np.isfinite(out["state"].history["loss"]).all()
+
+
 def test_stage1_prefix_cache_gives_the_loss_of_the_joint_pass_for_a_two_dataset_mixture(home):
     from minimotovla.train.prefix_cache import PrefixCache
 

@@ -226,6 +226,7 @@ def train_stage2(preset: str | None = None, variant: str = "motovla-rh", seed: i
     train_rows = ds.split_index("train")
     cache = PrefixCache(model, tok, len(train_rows), stage2_frames(ds, train_rows), ds.instructions, st.cache_copies,
                         st.augment, seed, progress=progress) if st.cache_copies else None
+    video_cache = _video_cache(model, tok, video, st, seed, progress) if cache is not None else None
 
     def make(step, ids):
         rng = step_rng(seed, step)
@@ -237,7 +238,8 @@ def train_stage2(preset: str | None = None, variant: str = "motovla-rh", seed: i
         if video is not None:
             from .stage1 import points_batch
 
-            b["points"] = points_batch(video[0], tok, video[1], step, ids, seed + 1, st.augment, device)
+            b["points"] = points_batch(video[0], tok, video[1], step, ids, seed + 1, st.augment, device,
+                                       cache=video_cache)
         return b
 
     def loss(m, b):
@@ -299,6 +301,16 @@ def _cotrain_data(var, s1, preset, model, root, progress):
     from ..datasets.stage1 import Stage1Sampler
 
     return Stage1Sampler(data, var.weights, "train"), Stage1Stats.from_dict(s1["stats"])
+
+
+def _video_cache(model, tok, video, st: Stage2Settings, seed: int, progress: bool):
+    """Co-training with a frozen VLM: h of every training *video* sample too, computed once (as stage 1's
+    ``cache_copies``), so that the point loss costs a Predictor pass per step, not a VLM pass; None without it."""
+    if video is None:
+        return None
+    from .stage1 import video_frames
+
+    return PrefixCache(model, tok, *video_frames(video[0]), st.cache_copies, st.augment, seed + 1, progress=progress)
 
 
 def _labeled_meta(ds) -> dict:
