@@ -268,3 +268,20 @@ def test_efficiency_plot_puts_each_run_at_the_demos_stage2_kept(tmp_path):
         assert [p["demos_per_task"] for p in pts] == [kept, n], f
         assert pts[1]["seeds"] == 2 and pts[0]["mean"] == 0.5
     assert (tmp_path / "e.png").stat().st_size > 5000
+
+
+def test_a_second_experiment_call_does_not_train_references_it_has_evaluated(tmp_path, monkeypatch):
+    """A report folder whose privileged summary is there (say, copied from a committed report) needs no
+    privileged checkpoint: nothing is trained; a damaged summary is trained and evaluated again."""
+    from minimotovla.evaluate import experiment as ex
+
+    calls = []
+    monkeypatch.setattr(ex, "ensure_privileged", lambda preset, seed, root=None: calls.append(seed) or "ckpt")
+    monkeypatch.setattr(ex, "evaluate_once", lambda out, spec, *a, **k: calls.append(str(out.name)))
+    cfg = ex.experiment_config("tiny", seeds=(0, 1), references=("privileged",))
+    (tmp_path / "runs/privileged/seed0").mkdir(parents=True)
+    (tmp_path / "runs/privileged/seed0/summary.json").write_text(json.dumps({"row": "privileged"}))
+    (tmp_path / "runs/privileged/seed1").mkdir(parents=True)
+    (tmp_path / "runs/privileged/seed1/summary.json").write_text("{truncated")
+    ex.run_references(cfg, "tiny", tmp_path)
+    assert calls == [1, "seed1"]

@@ -175,9 +175,20 @@ def run_references(cfg: ExperimentConfig, preset: str, out: Path, root=None, pro
         if name in cfg.references:
             evaluate_once(out / "runs" / name / "seed0", spec, cfg, list(TASKS), {"row": name, "seed": 0}, progress)
     for seed in cfg.seeds if "privileged" in cfg.references else ():
+        target = out / "runs" / "privileged" / f"seed{seed}"
+        if _readable(target / "summary.json"):
+            continue                            # evaluated already: its checkpoint is not needed (nor trained)
         path = ensure_privileged(preset, seed, root)
-        evaluate_once(out / "runs" / "privileged" / f"seed{seed}", PolicySpec("checkpoint", str(path)), cfg,
-                      list(TASKS), {"row": "privileged", "seed": seed}, progress)
+        evaluate_once(target, PolicySpec("checkpoint", str(path)), cfg, list(TASKS),
+                      {"row": "privileged", "seed": seed}, progress)
+
+
+def _readable(path: Path) -> bool:
+    """``path`` holds a summary that parses (a damaged one is evaluated again by ``evaluate_once``)."""
+    try:
+        return isinstance(json.loads(path.read_text()), dict)
+    except (OSError, ValueError):
+        return False
 
 
 def run_experiment(preset: str | None = None, out=None, root=None, progress: bool = True,
