@@ -285,3 +285,19 @@ def test_a_second_experiment_call_does_not_train_references_it_has_evaluated(tmp
     (tmp_path / "runs/privileged/seed1/summary.json").write_text("{truncated")
     ex.run_references(cfg, "tiny", tmp_path)
     assert calls == [1, "seed1"]
+
+
+def test_the_data_efficiency_report_rebuilds_from_summaries_without_checkpoints(tmp_path):
+    """The committed summaries alone (checkpoints gone, as on a fresh clone) rebuild the plot: the main runs'
+    ``labeled_per_task`` gives x; without it and without the checkpoint, one clear error."""
+    import pytest
+
+    from minimotovla.evaluate.experiment_report import _demos_per_task
+    from minimotovla.utils import BadInput
+
+    gone = str(tmp_path / "no_such_checkpoint.pt")
+    main = {"checkpoint": gone, "means": {"in_domain": {"success": 0.5, "se": 0.1}}}
+    assert _demos_per_task({"pi0": {"main": [dict(main, labeled_per_task=135)]}}) == 135
+    with pytest.raises(BadInput, match="labeled_per_task"):
+        _demos_per_task({"pi0": {"main": [main]}})
+    assert _demos_per_task({"expert": {"main": [main]}}) == 1.0                     # no trained row: no plot anyway

@@ -143,7 +143,7 @@ def run_variant(variant: str, seed: int, cfg: ExperimentConfig, preset: str, out
     from ..train.variants import get_variant
 
     var = get_variant(variant)
-    from .experiment_report import run_tag
+    from .experiment_report import labeled_per_task, run_tag
 
     tag = ("" if fraction >= 1 else f"_labeled{fraction:g}") + run_tag(cfg)
     target = out / "runs" / variant / f"seed{seed}{tag}"
@@ -163,7 +163,8 @@ def run_variant(variant: str, seed: int, cfg: ExperimentConfig, preset: str, out
     from ..train.runs import load_run
 
     meta = {"row": var.display, "variant": variant, "seed": seed, "labeled_fraction": fraction,
-            "checkpoint": str(p2), "train_seconds": _train_seconds(p1, p2), "backbone": load_run(p2).get("backbone")}
+            "checkpoint": str(p2), "train_seconds": _train_seconds(p1, p2), "backbone": load_run(p2).get("backbone"),
+            "labeled_per_task": labeled_per_task(p2)}
     return evaluate_once(target, PolicySpec("checkpoint", str(p2)), cfg, tasks or list(TASKS), meta, progress,
                          again=again)
 

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from ..sim import TASKS
-from ..utils import atomic_path, atomic_write_text, git_revision
+from ..utils import BadInput, atomic_path, atomic_write_text, git_revision
 from .report import IN_DOMAIN, OUT_OF_DOMAIN
 
 REFERENCE_ROWS = {"privileged": "privileged (object poses)", "expert": "scripted expert (ceiling)",
@@ -209,12 +209,27 @@ def run_tag(cfg) -> str:
     return steps + ("_boxes" if getattr(cfg, "boxes", False) else "")
 
 
-def _demos_per_task(runs: dict) -> float:
-    """Labeled training episodes per in-domain task of the main runs (from a stage-2 checkpoint's data)."""
+def labeled_per_task(checkpoint) -> float:
+    """Labeled *training* episodes per in-domain task a stage-2 checkpoint's data held, before
+    ``--fractions`` kept part of them (validation episodes left out)."""
     from ..train.runs import load_run
 
-    for name in ("motovla-rh", "pi0"):
-        for s in runs.get(name, {}).get("main", []):
-            d = load_run(s["checkpoint"])["data"]["labeled"]
-            return (d["episodes"] - len(d["val_seeds"])) / len(IN_DOMAIN)
+    d = load_run(checkpoint)["data"]["labeled"]
+    return (d["episodes"] - len(d["val_seeds"])) / len(IN_DOMAIN)
+
+
+def _demos_per_task(runs: dict) -> float:
+    """Labeled training episodes per in-domain task of the main runs: from their summaries (the experiment
+    writes ``labeled_per_task`` there), else from a stage-2 checkpoint that is still there; a report rebuilt
+    from committed summaries needs no checkpoint."""
+    mains = [s for name in ("motovla-rh", "pi0") for s in runs.get(name, {}).get("main", [])]
+    for s in mains:
+        if s.get("labeled_per_task"):
+            return float(s["labeled_per_task"])
+    for s in mains:
+        if Path(s.get("checkpoint", "")).is_file():
+            return labeled_per_task(s["checkpoint"])
+    if mains:
+        raise BadInput("the data-efficiency plot needs the labeled demos per task of the main runs: their summaries "
+                       "have no labeled_per_task and their checkpoints are gone")
     return 1.0
