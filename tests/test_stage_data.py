@@ -6,6 +6,7 @@ import sys
 
 import numpy as np
 import pytest
+import torch
 
 from minimotovla.datasets.episode import write_manifest
 from minimotovla.datasets.pointcloud import DynamicPointCloud, save_pointcloud
@@ -183,6 +184,24 @@ def test_stage2_actions_reproduce_q_through_the_simulator(tiny_datasets):
     s = make_batch2(ds, [[0, 2]])
     np.testing.assert_allclose(s["q_prev"][0].numpy(), ep.q[2], atol=1e-6)
     np.testing.assert_allclose(s["actions"][0].numpy(), ep.actions[2:6], atol=1e-6)
+
+
+def test_stage2_batch_without_images_reads_no_frame_and_equals_the_full_one(tiny_datasets):
+    """``images=False`` (a cached h): the same states and actions, and not a frame read."""
+    ds = load_stage2(tiny_datasets / "labeled")
+    rows = [[0, 2], [1, 0], [0, 5]]
+    full = make_batch2(ds, rows)
+    assert full["image"].shape[:2] == (3, 3)
+
+    class NoFrames:
+        def get(self, *a):
+            raise AssertionError("a frame was read")
+
+    ds.frames = NoFrames()
+    lean = make_batch2(ds, rows, images=False)
+    assert "image" not in lean and lean["instruction"] == full["instruction"]
+    for k in ("q_prev", "actions"):
+        assert torch.equal(lean[k], full[k]), k
 
 
 def test_stage2_stats_equal_numpy_and_gripper_is_fixed(tiny_datasets):

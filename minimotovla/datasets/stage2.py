@@ -137,10 +137,12 @@ def stage2_stats(ds: Stage2Dataset) -> Stage2Stats:
     return Stage2Stats(qs, acts)
 
 
-def make_batch(ds: Stage2Dataset, rows) -> dict:
+def make_batch(ds: Stage2Dataset, rows, images: bool = True) -> dict:
     """Torch batch of the samples ``rows`` ((B, 2) episode, f)::
 
         image (B, 3, H, W) float [0, 1]; instruction list[str]; q_prev (B, 7); actions (B, c, 7)
+
+    ``images=False``: no ``image`` and no frame read (a Predictor on a cached h, ``train/prefix_cache.py``).
     """
     import torch
 
@@ -149,12 +151,14 @@ def make_batch(ds: Stage2Dataset, rows) -> dict:
     rows = np.asarray(rows, int).reshape(-1, 2)               # (B, 2)
     if not len(rows):
         raise BadInput("make_batch needs at least one sample")
-    rgb = np.stack([ds.frames.get(ds.paths[e], ds.seeds[e])[f] for e, f in rows])  # (B, H, W, 3)
     samples = [sample_arrays(ds, e, f) for e, f in rows]
-    return {"image": images_from_uint8(rgb),                   # (B, 3, H, W)
-            "instruction": [ds.instructions[e] for e, _ in rows],
-            "q_prev": torch.from_numpy(np.stack([s["q_prev"] for s in samples])),      # (B, 7)
-            "actions": torch.from_numpy(np.stack([s["actions"] for s in samples]))}    # (B, c, 7)
+    b = {"instruction": [ds.instructions[e] for e, _ in rows],
+         "q_prev": torch.from_numpy(np.stack([s["q_prev"] for s in samples])),      # (B, 7)
+         "actions": torch.from_numpy(np.stack([s["actions"] for s in samples]))}    # (B, c, 7)
+    if images:
+        rgb = np.stack([ds.frames.get(ds.paths[e], ds.seeds[e])[f] for e, f in rows])  # (B, H, W, 3)
+        b["image"] = images_from_uint8(rgb)                   # (B, 3, H, W)
+    return b
 
 
 def sample_batch(ds: Stage2Dataset, B: int, rng: np.random.Generator, split: str = "train") -> dict:

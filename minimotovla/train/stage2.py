@@ -139,12 +139,10 @@ def action_batch(ds, tok, stats: Stage2Stats, rows, ids, seed, step, aug: Augmen
                  images: bool = True) -> dict:
     """The normalised stage-2 batch of global sample ids ``ids`` (rows: the step's global draw);
     ``images=False``: without image and prompt (the Predictor reads a cached h, ``prefix_cache.py``)."""
-    b = make_batch(ds, [rows[i] for i in ids])
+    b = make_batch(ds, [rows[i] for i in ids], images)
     if images:
         b["image"] = augment(b["image"], [np.random.default_rng([seed, step, i, 1]) for i in ids], aug)
         b["tokens"], b["valid"] = tokens_for(tok, b["instruction"])
-    else:
-        del b["image"]
     b["state"] = stats.q.normalize(b["q_prev"])                              # (B, 7)
     if getattr(ds, "boxes", None) is not None:                                # (B, 7 + 4): grounding.py
         g = np.stack([ds.boxes[e][f] for e, f in np.asarray([rows[i] for i in ids]).reshape(-1, 2)])
