@@ -162,10 +162,15 @@ def efficiency_plot(runs: dict, path: Path, demos_per_task: float) -> dict:
         cells = [_cell(runs[name][f], lambda s: s["means"]["in_domain"]["success"],
                        lambda s: s["means"]["in_domain"]["se"]) for f in fr]
         points[name] = [{"demos_per_task": x, "mean": c[0], "se": c[1], "seeds": c[2]} for x, c in zip(xs, cells)]
-        ax.errorbar(xs, [100 * c[0] for c in cells], [100 * c[1] for c in cells], marker="o", capsize=3,
-                    label=VARIANTS[name].display)
+        line = ax.errorbar(xs, [100 * c[0] for c in cells], [100 * c[1] for c in cells], marker="o", capsize=3,
+                           label=VARIANTS[name].display)
+        for x, c in zip(xs, cells):                                   # how many training seeds each point holds
+            ax.annotate(f"{c[2]} seed{'s' * (c[2] != 1)}", (x, 100 * c[0]), textcoords="offset points",
+                        xytext=(6, -12 if name == "motovla-rh" else 6), fontsize=7, color=line[0].get_color())
     ax.set(xlabel="labeled demonstrations per in-domain task (training split)", ylabel="in-domain success (%)",
-           ylim=(0, 100), title="data efficiency")
+           ylim=(0, 100))
+    ax.set_title("data efficiency\n(bars: s.e. over seeds; of one seed, over its episodes)", fontsize=9)
+    ax.margins(x=0.15)                                                # room for the seed labels
     ax.legend(fontsize=8)
     _save(fig, path)
     return points
