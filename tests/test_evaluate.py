@@ -301,3 +301,19 @@ def test_the_data_efficiency_report_rebuilds_from_summaries_without_checkpoints(
     with pytest.raises(BadInput, match="labeled_per_task"):
         _demos_per_task({"pi0": {"main": [main]}})
     assert _demos_per_task({"expert": {"main": [main]}}) == 1.0                     # no trained row: no plot anyway
+
+
+def test_a_report_without_fractions_needs_no_demos_per_task(tmp_path):
+    """``--fractions none``: the report is written even when the main runs' summaries carry no
+    ``labeled_per_task`` and their checkpoints are gone (only the efficiency plot needs it)."""
+    from minimotovla.evaluate.experiment import experiment_config
+    from minimotovla.evaluate.experiment_report import write_report
+
+    cell = {"success": 0.5, "se": 0.1, "n": 4, "reached": 1.0, "touched": 1.0, "grasped": 0.5, "moved_right": 0.5,
+            "moved_wrong": 0.0}
+    summary = {"row": "pi0 (B)", "seed": 0, "checkpoint": str(tmp_path / "gone.pt"),
+               "tasks": {t: dict(cell) for t in TASKS}, "means": {"in_domain": cell, "out_of_domain": cell}}
+    (tmp_path / "runs/pi0/seed0").mkdir(parents=True)
+    (tmp_path / "runs/pi0/seed0/summary.json").write_text(json.dumps(summary))
+    write_report(tmp_path, experiment_config("tiny", fractions=(), references=()), "tiny")
+    assert "pi0 (B)" in (tmp_path / "table.md").read_text() and not (tmp_path / "data_efficiency.png").exists()

@@ -196,8 +196,7 @@ def write_report(out: Path, cfg, preset: str) -> Path:
     write_csv(rows, out / "table.csv")
     if rows:
         bar_chart(rows, out / "bars.png", "trained rows with stage 0's boxes (--boxes)" if note else "")
-    demos = _demos_per_task(runs)
-    eff = efficiency_plot(runs, out / "data_efficiency.png", demos) if cfg.fractions else {}
+    eff = efficiency_plot(runs, out / "data_efficiency.png", _demos_per_task(runs)) if cfg.fractions else {}
     copy_loss_curves([r for r in rows if r["key"] not in REFERENCE_ROWS], preset, out)
     results = {"preset": preset, "config": {k: list(v) if isinstance(v, tuple) else v for k, v in vars(cfg).items()},
                "rows": rows, "data_efficiency": eff, "git_revision": git_revision(),
