@@ -162,9 +162,10 @@ def run_variant(variant: str, seed: int, cfg: ExperimentConfig, preset: str, out
     p2 = ensure_stage(2, preset, variant, seed, root, progress, fraction, cfg.steps2, cfg.boxes)
     from ..train.runs import load_run
 
+    run = load_run(p2)
     meta = {"row": var.display, "variant": variant, "seed": seed, "labeled_fraction": fraction,
-            "checkpoint": str(p2), "train_seconds": _train_seconds(p1, p2), "backbone": load_run(p2).get("backbone"),
-            "labeled_per_task": labeled_per_task(p2)}
+            "checkpoint": str(p2), "train_seconds": _train_seconds(p1, p2), "backbone": run.get("backbone"),
+            "labeled_per_task": labeled_per_task(run)}
     return evaluate_once(target, PolicySpec("checkpoint", str(p2)), cfg, tasks or list(TASKS), meta, progress,
                          again=again)
 

@@ -213,12 +213,10 @@ def run_tag(cfg) -> str:
     return steps + ("_boxes" if getattr(cfg, "boxes", False) else "")
 
 
-def labeled_per_task(checkpoint) -> float:
-    """Labeled *training* episodes per in-domain task a stage-2 checkpoint's data held, before
-    ``--fractions`` kept part of them (validation episodes left out)."""
-    from ..train.runs import load_run
-
-    d = load_run(checkpoint)["data"]["labeled"]
+def labeled_per_task(run: dict) -> float:
+    """Labeled *training* episodes per in-domain task a stage-2 run's data held (``run``: its loaded
+    checkpoint, ``train/runs.load_run``), before ``--fractions`` kept part of them (validation left out)."""
+    d = run["data"]["labeled"]
     return (d["episodes"] - len(d["val_seeds"])) / len(IN_DOMAIN)
 
 
@@ -232,7 +230,9 @@ def _demos_per_task(runs: dict) -> float:
             return float(s["labeled_per_task"])
     for s in mains:
         if Path(s.get("checkpoint", "")).is_file():
-            return labeled_per_task(s["checkpoint"])
+            from ..train.runs import load_run
+
+            return labeled_per_task(load_run(s["checkpoint"]))
     if mains:
         raise BadInput("the data-efficiency plot needs the labeled demos per task of the main runs: their summaries "
                        "have no labeled_per_task and their checkpoints are gone")
