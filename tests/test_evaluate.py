@@ -317,3 +317,24 @@ def test_a_report_without_fractions_needs_no_demos_per_task(tmp_path):
     (tmp_path / "runs/pi0/seed0/summary.json").write_text(json.dumps(summary))
     write_report(tmp_path, experiment_config("tiny", fractions=(), references=()), "tiny")
     assert "pi0 (B)" in (tmp_path / "table.md").read_text() and not (tmp_path / "data_efficiency.png").exists()
+
+
+def test_the_runtime_is_logged_before_the_report_and_a_damaged_log_is_kept(tmp_path, monkeypatch):
+    """A report that fails (say, a plot that needs a missing file) keeps the call's wall time in runtime.json;
+    a runtime.json that is not a JSON list is one clear error and is left byte for byte as it was."""
+    from minimotovla.evaluate import experiment as ex
+    from minimotovla.evaluate import experiment_report
+
+    def failing_report(*a, **k):
+        raise BadInput("the report failed")
+
+    monkeypatch.setattr(experiment_report, "write_report", failing_report)
+    cfg = ex.experiment_config("tiny", variants=(), seeds=(), fractions=(), references=())
+    with pytest.raises(BadInput, match="the report failed"):
+        ex.run_experiment("tiny", tmp_path, cfg=cfg)
+    rows = read_json(tmp_path / "runtime.json")
+    assert len(rows) == 1 and rows[0]["preset"] == "tiny" and rows[0]["seconds_this_call"] >= 0
+    (tmp_path / "runtime.json").write_text('{"not": "a list"}')
+    with pytest.raises(BadInput, match="not a readable JSON list"):
+        ex.run_experiment("tiny", tmp_path, cfg=cfg)
+    assert (tmp_path / "runtime.json").read_text() == '{"not": "a list"}'

@@ -211,14 +211,20 @@ def run_experiment(preset: str | None = None, out=None, root=None, progress: boo
             for v in [v for v in ("pi0", "motovla-rh") if v in cfg.variants]:
                 run_variant(v, seed, cfg, preset, out, root, progress, frac, tasks=IN_DOMAIN)
     run_references(cfg, preset, out, root, progress)
-    report = write_report(out, cfg, preset)
-    _log_runtime(out, time.perf_counter() - t0, cfg, preset)
-    return report
+    _log_runtime(out, time.perf_counter() - t0, cfg, preset)   # first: a report that fails keeps this call's time
+    return write_report(out, cfg, preset)
 
 
 def _log_runtime(out: Path, seconds: float, cfg, preset) -> None:
+    """Append this call's wall time to ``out/runtime.json``; a log that is not a JSON list is left as it is."""
     log = out / "runtime.json"
-    rows = json.loads(log.read_text()) if log.exists() else []
+    try:
+        rows = json.loads(log.read_text()) if log.exists() else []
+    except (OSError, ValueError):
+        rows = None
+    if not isinstance(rows, list):
+        raise BadInput(f"{log} is not a readable JSON list; the runs' summaries are written: move the file away "
+                       "and run the command again to write the report")
     rows.append({"seconds_this_call": seconds, "preset": preset, "config": asdict(cfg),
                  "date": time.strftime("%Y-%m-%d %H:%M:%S")})
     atomic_write_text(log, json.dumps(rows, indent=1))
