@@ -13,6 +13,7 @@ from minimotovla.datasets.pointcloud import DynamicPointCloud, save_pointcloud
 from minimotovla.datasets.split import episode_split, split_key
 from minimotovla.datasets.stage1 import (
     Stage1Config,
+    Stage1Dataset,
     Stage1Sampler,
     load_stage1,
     make_batch,
@@ -68,6 +69,42 @@ def test_stage1_targets_and_mask_match_the_cloud_arrays(tmp_path):
             assert s["valid_dp"][i] == ok
             want = pc.points[f, i] - pc.points[f - 1, i] if ok else np.zeros(3)
             np.testing.assert_allclose(s["dp_prev"][i], want, atol=1e-6)
+
+
+def test_a_pace_of_two_is_the_video_at_every_second_frame_and_a_half_step_interpolates(tmp_path):
+    """``pace = 2`` gives the samples of the same clouds subsampled at stride 2 (a second way: slicing); a
+    fractional pace interpolates linearly, so on a cloud that moves at constant velocity the changes are
+    exactly pace x the per-frame velocity, valid only where both frames around a time are."""
+    lifted, episodes = _synthetic(tmp_path, "human", n_eps=2, T=15)
+    paced = load_stage1(lifted, episodes, Stage1Config(c=3, min_valid=0.5, val_fraction=0, pace=2.0))
+    compared = 0
+    for e, pc in enumerate(paced.clouds):
+        f0 = [f for f in range(pc.T - 6) if f % 2 == 0]      # frames f with f + 2 c < T, on the even grid
+        sub = load_stage1(lifted, episodes, Stage1Config(c=3, min_valid=0.5, val_fraction=0))
+        sub.clouds[e].points, sub.clouds[e].valid = pc.points[::2].copy(), pc.valid[::2].copy()
+        sub.clouds[e].tracks_2d = pc.tracks_2d[::2].copy()
+        for f in f0:
+            if [e, f, 0] not in paced.index.tolist():
+                continue
+            a, b = sample_arrays(paced, e, f, 0), sample_arrays(sub, e, f // 2, 0)
+            for k in a:
+                np.testing.assert_array_equal(a[k], b[k], err_msg=f"{k} at frame {f}")
+            compared += 1
+        assert max(paced.index[paced.index[:, 0] == e][:, 1]) <= pc.T - 1 - 6   # every future time exists
+    assert compared >= 4
+    pc = paced.clouds[0]
+    vel = np.arange(1, 4, dtype=np.float32) * 0.01            # (3,) metres per frame
+    pc.points = (pc.points[:1] + np.arange(pc.T, dtype=np.float32)[:, None, None] * vel).astype(np.float32)
+    pc.valid = np.ones_like(pc.valid)
+    pc.valid[7, 0] = False                                    # point 0 lost at frame 7 alone
+    half = Stage1Dataset("h", Stage1Config(c=3, pace=1.5), [pc], [None], np.zeros(1, bool), np.zeros((0, 3), int))
+    s = sample_arrays(half, 0, 3, 0)                          # times 4.5, 6, 7.5 and 1.5 (the last change)
+    for k in range(3):
+        np.testing.assert_allclose(s["target"][k, 1:], np.broadcast_to(1.5 * (k + 1) * vel, (pc.n - 1, 3)),
+                                   atol=1e-6)
+    assert s["mask"][:, 0].tolist() == [True, True, False]   # 7.5 lies between frames 7 and 8
+    np.testing.assert_allclose(s["dp_prev"], np.broadcast_to(1.5 * vel, (pc.n, 3)), atol=1e-6)
+    assert sample_arrays(half, 0, 1, 0)["valid_dp"].sum() == 0   # 1 - 1.5 < 0: no last change yet
 
 
 def test_point_state_is_the_normalised_cloud_and_last_change_with_lost_points_at_zero(tmp_path):

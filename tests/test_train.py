@@ -16,6 +16,7 @@ import torch
 from minimotovla.train import stage1 as s1
 from minimotovla.train import stage2 as s2
 from minimotovla.train.variants import VARIANTS, stage1_variant
+from minimotovla.utils import BadInput
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -268,6 +269,25 @@ def test_resume_refuses_other_settings_and_bad_checkpoints(home, tmp_path):
         s2.load_run(bad)
 
 
+def test_a_paced_stage1_is_its_own_run_reads_the_human_videos_paced_and_stage2_starts_from_it(home, tmp_path,
+                                                                                                monkeypatch):
+    """``--human-pace 1.5``: the run folder ``motovla-rh_pace1.5`` (the 1:1 run untouched), the human dataset cut
+    with pace 1.5 and the robot one with 1, the setting recorded; stage 2 (and co-training) of that pace finds it."""
+    other = _fresh_home(home, tmp_path / "home")
+    paces, load = [], s1.load_stage1
+    monkeypatch.setattr(s1, "load_stage1", lambda *a, name=None: paces.append((name, a[2].pace)) or load(*a, name=name))
+    out = s1.train_stage1("tiny", "motovla-rh", root=other, progress=False, human_pace=1.5)
+    assert out["path"] == s1.stage1_path("tiny", "motovla-rh_pace1.5", 0, other)
+    assert not s1.stage1_path("tiny", "motovla-rh", 0, other).exists()
+    assert paces == [("unlabeled", 1.0), ("human", 1.5)]
+    assert s2.load_run(out["path"])["settings"]["human_pace"] == 1.5
+    after = s2.train_stage2("tiny", "cotrain", root=other, progress=False, human_pace=1.5)
+    assert after["path"].parent == s1.run_dir("tiny", "cotrain_pace1.5", 0, other)
+    assert paces[-2:] == [("unlabeled", 1.0), ("human", 1.5)]               # co-training reads them paced too
+    with pytest.raises(BadInput, match="starts from stage 1"):
+        s2.train_stage2("tiny", "motovla-rh", root=other, progress=False, human_pace=2.0)
+
+
 def test_cli_errors_are_one_line(home, tmp_path):
     env = {**os.environ, "MINIMOTOVLA_HOME": str(home), "PYTHONPATH": str(ROOT)}
     for args, needle in [(["--stage", "2", "--variant", "nope"], "unknown variant"),
@@ -288,7 +308,10 @@ def test_cli_errors_are_one_line(home, tmp_path):
                          (["--stage", "0", "--freeze-vlm"], "apply to stages 1, 2 only"),
                          (["--stage", "0", "--freeze-vision"], "apply to stages 1, 2 only"),
                          (["--stage", "1", "--ref-weight", "1"], "--ref-weight applies to stage 0 only"),
-                         (["--stage", "2", "--variant", "pi0", "--pack"], "--pack applies to stage 0 only")]:
+                         (["--stage", "2", "--variant", "pi0", "--pack"], "--pack applies to stage 0 only"),
+                         (["--stage", "1", "--human-pace", "nan"], "--human-pace must be"),
+                         (["--stage", "1", "--variant", "motovla-r", "--human-pace", "1.5"], "no human videos"),
+                         (["--stage", "0", "--human-pace", "1.5"], "apply to stages 1, 2 only")]:
         r = subprocess.run([sys.executable, "-m", "minimotovla", "train", "--preset", "tiny", *args],
                            capture_output=True, text=True, env=env, timeout=120)
         assert r.returncode == 2 and needle in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr

@@ -32,6 +32,12 @@ frame f uses the block whose query frame is nearest to the middle of its window,
 points (default a quarter) is not in the index: with most points lost, the state token is
 mostly hold-filled coordinates and the targets mostly masked.
 
+**Pace** (``Stage1Config.pace``, default 1: the frames as recorded). A sample reads its clouds at
+times f, f + pace, ..., f + c pace and its last change from f - pace, linearly interpolated between the two
+frames around each time (valid where both are): ``pace = 1.5`` plays a video 1.5 times faster, so a hand that
+takes about 1.5x the robot's steps for the same task (``results/transfer/README.md``) moves at the gripper's
+pace. The image stays frame f. An extension for the embodiment gap, not the paper (docs/deviations.md).
+
 **io.** ``"points"`` gives 3D clouds (n, 3) and changes in metres; ``"tracks2d"`` gives the
 pixel tracks ``DynamicPointCloud.tracks_2d`` (n, 2) and their changes in pixels (the 2D
 ablation). The lifted variants of the other ablations (``points-32``: n = 32, ``grid``)
@@ -70,6 +76,7 @@ class Stage1Config:
     val_fraction: float = 0.1      # share of each task's episodes held out for validation (whole episodes)
     split_seed: int = 0            # seed of the episode split (datasets/split.py)
     cache_episodes: int = 64       # RGB videos of this many episodes kept in memory by the batch function
+    pace: float = 1.0              # recorded frames per step of a sample: 1 as recorded, 1.5 plays 1.5x faster
 
     def validate(self) -> Stage1Config:
         check_int("c", self.c, 1, 64)
@@ -79,6 +86,7 @@ class Stage1Config:
         check_float("val_fraction", self.val_fraction, -1e-12, 0.9)
         check_int("split_seed", self.split_seed, 0, 2**32 - 1)
         check_int("cache_episodes", self.cache_episodes, 1, 100_000)
+        check_float("pace", self.pace, 0.1, 8.0)
         return self
 
 
@@ -126,8 +134,8 @@ def blocks(pc) -> tuple[np.ndarray, int]:
 def sample_index(pc, cfg: Stage1Config, episode: int = 0) -> np.ndarray:
     """(S, 3) int rows (episode, f, block) of the valid samples of one cloud (module docstring)."""
     qf, n = blocks(pc)
-    f = np.arange(max(pc.T - cfg.c, 0))                     # (F,) frames with c future frames
-    block = np.argmin(np.abs(qf[None, :] - (f[:, None] + cfg.c / 2)), axis=1)  # (F,) nearest query frame
+    f = np.arange(max(int(np.floor(pc.T - 1 - cfg.c * cfg.pace + 1e-9)) + 1, 0))  # (F,) frames whose c future times exist
+    block = np.argmin(np.abs(qf[None, :] - (f[:, None] + cfg.c * cfg.pace / 2)), axis=1)  # (F,) nearest query frame
     valid = pc.valid.reshape(pc.T, len(qf), n)              # (T, k, n)
     n_valid = valid[f, block].sum(-1) if len(f) else np.zeros(0)  # (F,) valid points of the current cloud
     keep = n_valid >= cfg.min_valid * n
@@ -137,16 +145,28 @@ def sample_index(pc, cfg: Stage1Config, episode: int = 0) -> np.ndarray:
 def sample_arrays(ds: Stage1Dataset, e: int, f: int, b: int) -> dict:
     """One sample as numpy arrays: p_prev (n, D), target (c, n, D), mask (c, n), valid_prev (n,),
     dp_prev (n, D) the last change p_f - p_{f-1} (0 where untracked), valid_dp (n,)."""
-    pc, c = ds.clouds[e], ds.cfg.c
+    pc, c, pace = ds.clouds[e], ds.cfg.c, ds.cfg.pace
     _, n = blocks(pc)
     p = pc.points if ds.cfg.io == "points" else pc.tracks_2d  # (T, k n, D)
     p = p[:, b * n:(b + 1) * n].astype(np.float32)           # (T, n, D): this block
     v = pc.valid[:, b * n:(b + 1) * n]                       # (T, n)
-    mask = v[f][None] & v[f + 1:f + 1 + c]                   # (c, n): valid at f and at f+1+k
-    target = (p[f + 1:f + 1 + c] - p[f][None]) * mask[..., None]  # (c, n, D); masked entries are 0
-    valid_dp = v[f] & v[f - 1] if f > 0 else np.zeros_like(v[f])  # (n,): tracked at f-1 and at f
-    dp = (p[f] - p[max(f - 1, 0)]) * valid_dp[:, None]             # (n, D): the last change, 0 where untracked
+    p_next, v_next = at_times(p, v, f + pace * np.arange(1, c + 1))  # (c, n, D), (c, n): times f + pace (k+1)
+    mask = v[f][None] & v_next                               # (c, n): valid at f and at f + pace (k+1)
+    target = (p_next - p[f][None]) * mask[..., None]         # (c, n, D); masked entries are 0
+    p_last, v_last = at_times(p, v, np.array([f - pace])) if f - pace >= -1e-9 else (p[f][None], v[f][None] & False)
+    valid_dp = v[f] & v_last[0]                              # (n,): tracked at f - pace and at f
+    dp = (p[f] - p_last[0]) * valid_dp[:, None]              # (n, D): the last change, 0 where untracked
     return {"p_prev": p[f], "target": target, "mask": mask, "valid_prev": v[f], "dp_prev": dp, "valid_dp": valid_dp}
+
+
+def at_times(p: np.ndarray, v: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Points at fractional frame times ``t`` (K,): linear between frames floor(t) and floor(t) + 1, valid where
+    both are (where t is a whole frame, that frame alone): ((K, n, D), (K, n)). ``p`` (T, n, D), ``v`` (T, n)."""
+    i0 = np.floor(t + 1e-9).astype(int)                      # (K,) the frame at or before each time
+    a = np.clip(t - i0, 0.0, 1.0).astype(np.float32)         # (K,) how far towards the next frame
+    i1 = np.minimum(i0 + (a > 1e-6), len(p) - 1)             # (K,) the next frame (itself for a whole frame)
+    pts = (1 - a)[:, None, None] * p[i0] + a[:, None, None] * p[i1]  # (K, n, D)
+    return pts, v[i0] & v[i1]
 
 
 @dataclass

@@ -29,7 +29,8 @@ MAX_AUX_WEIGHT = 100.0  # weight of the segmentation loss beside the answers' (t
 MAX_LOC_SIGMA = 64.0    # std of the soft location targets, in bins (there are 64 bins)
 MAX_SHIFT = 16          # --shift: pixels of random image shift at most (the classroom images are 96 px)
 MAX_CACHE_COPIES = 64   # --cache-copies: augmented copies of the KV cache at most (each about 0.5 GB at the classroom size)
-STAGE12_ONLY = ("freeze_vlm", "freeze_vision", "shift", "boxes", "box_labels", "head", "cache_copies")  # flags stage 0 refuses
+STAGE12_ONLY = ("freeze_vlm", "freeze_vision", "shift", "boxes", "box_labels", "head", "cache_copies",
+                "human_pace")  # flags stage 0 refuses
 STAGE0_ONLY = ("aux_weight", "ref_weight", "pack", "loc_init", "loc_sigma", "schedule")  # flags stages 1 / 2 refuse
 
 
@@ -61,11 +62,13 @@ def _main_stage12(args) -> int:
     kw = dict(preset=args.preset, variant=args.variant, seed=args.seed, steps=args.steps, batch=args.batch,
               lr=args.lr, device=args.device, resume=args.resume, progress=not args.no_progress, decay=args.decay)
     if args.stage == 1:
-        out = train_stage1(**kw, weights=args.weights, freeze_vlm=args.freeze_vlm, cache_copies=args.cache_copies)
+        out = train_stage1(**kw, weights=args.weights, freeze_vlm=args.freeze_vlm, cache_copies=args.cache_copies,
+                           human_pace=args.human_pace)
     else:
         out = train_stage2(**kw, freeze_vision=args.freeze_vision, labeled_fraction=args.labeled_fraction,
                            weights=args.weights, freeze_vlm=args.freeze_vlm, shift=args.shift, boxes=args.boxes,
-                           head=args.head, box_labels=args.box_labels, cache_copies=args.cache_copies)
+                           head=args.head, box_labels=args.box_labels, cache_copies=args.cache_copies,
+                           human_pace=args.human_pace)
     if not out["dist"].main:
         return 0
     s, h = out["state"], out["state"].history
@@ -111,6 +114,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--weights", default=None,
                         help="stage 1: mixture weights of the variant's video datasets, e.g. 1,1 (robot, human); "
                              "stage 2: start from the stage-1 run of those weights")
+    parser.add_argument("--human-pace", type=float, default=None, metavar="X",
+                        help="stage 1: read the human videos at X frames per step (1.5: the hand at the gripper's "
+                             "pace; an extension, datasets/stage1.py); stage 2: start from that stage-1 run")
     parser.add_argument("--freeze-vision", action=argparse.BooleanOptionalAction, default=None,
                         help="stage 2: keep the vision encoder fixed (default: the preset's; the paper trains it)")
     parser.add_argument("--freeze-vlm", action=argparse.BooleanOptionalAction, default=None,
@@ -155,7 +161,7 @@ def check_args(args) -> None:
         raise BadInput("--decay applies to stages 1 and 2 (stage 0 has --schedule)")
     elif any(getattr(args, f) is not None for f in STAGE12_ONLY):
         raise BadInput("--freeze-vlm / --freeze-vision / --shift / --boxes / --box-labels / --head / --cache-copies "
-                       "apply to stages 1, 2 only")
+                       "/ --human-pace apply to stages 1, 2 only")
     for name, value, hi in (("--aux-weight", args.aux_weight, MAX_AUX_WEIGHT), ("--loc-sigma", args.loc_sigma, MAX_LOC_SIGMA),
                             ("--ref-weight", args.ref_weight, MAX_AUX_WEIGHT)):
         if value is not None and not (math.isfinite(value) and 0 <= value <= hi):
@@ -189,6 +195,11 @@ def _check_stage12(args) -> None:
             raise BadInput(f"--weights needs {len(var.stage1)} non-negative numbers with a positive sum "
                            f"(one per dataset of {args.variant}: {', '.join(var.stage1)}), got {args.weights!r}")
         args.weights = w
+    if args.human_pace is not None:
+        if not (math.isfinite(args.human_pace) and 0.1 <= args.human_pace <= 8):
+            raise BadInput(f"--human-pace must be a number in [0.1, 8], got {args.human_pace!r}")
+        if "human" not in var.stage1:
+            raise BadInput(f"--human-pace: variant {args.variant!r} trains on no human videos")
     if not (math.isfinite(args.labeled_fraction) and 0 < args.labeled_fraction <= 1):
         raise BadInput(f"--labeled-fraction must be in (0, 1], got {args.labeled_fraction!r}")
     if args.shift is not None:

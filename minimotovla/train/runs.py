@@ -37,13 +37,17 @@ def run_dir(preset: str, variant: str, seed: int, root=None) -> Path:
 
 def run_name(variant) -> str:
     """The run folder of a variant: its name, plus ``_w<weights>`` when the mixture weights are not its own
-    (``train --stage 1 --weights 1,3`` never overwrites the 1:1 run)."""
+    (``train --stage 1 --weights 1,3`` never overwrites the 1:1 run) and ``_pace<x>`` when the human videos
+    are read at another pace (``train --human-pace 1.5``)."""
     from .variants import get_variant
 
-    own = get_variant(variant.name).weights
-    if tuple(variant.weights) == tuple(own):
-        return variant.name
-    return variant.name + "_w" + "-".join(f"{w:g}" for w in variant.weights)
+    own = get_variant(variant.name)
+    name = variant.name
+    if tuple(variant.weights) != tuple(own.weights):
+        name += "_w" + "-".join(f"{w:g}" for w in variant.weights)
+    if variant.human_pace != own.human_pace:
+        name += f"_pace{variant.human_pace:g}"
+    return name
 
 
 def lifted_config(preset: str, variant, n_points: int):

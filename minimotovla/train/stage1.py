@@ -91,7 +91,8 @@ def load_video_data(preset: str, variant: Variant, image_size: int, n_points: in
     out = []
     for name in variant.stage1:
         lifted = ensure_lifted(preset, name, lifted_config(preset, variant, n_points), root=root, progress=progress)
-        ds = load_stage1(lifted, dataset_dir(preset, root) / name, cfg, name=name)
+        paced = replace(cfg, pace=variant.human_pace) if name == "human" else cfg   # the robot's as recorded
+        ds = load_stage1(lifted, dataset_dir(preset, root) / name, paced, name=name)
         ds.frames = FrameCache(10**6, image_size)                   # whole videos, at the VLM's size
         preload(ds.frames, ds.episode_paths, [pc.seed for pc in ds.clouds], progress, f"{name} frames")
         kept = len(ds.split_index("train"))
@@ -191,6 +192,11 @@ def masked_points_loss(model: MotoVLA, b: dict, io: str = "points") -> torch.Ten
     return ((err * m).flatten(1).sum(1) / m.flatten(1).sum(1).clamp(min=1)).mean()
 
 
+def _pace_setting(var: Variant) -> dict:
+    """``{"human_pace": x}`` for a run whose human videos are paced (the runs from before it keep their settings)."""
+    return {"human_pace": var.human_pace} if var.human_pace != 1.0 else {}
+
+
 def val_sampler(data, weights) -> Stage1Sampler:
     """The validation mixture (a dataset without validation episodes, as in tiny sets, is left out)."""
     w = [wi if len(ds.split_index("val")) else 0.0 for ds, wi in zip(data, weights)]
@@ -208,9 +214,11 @@ def fixed_val_batch(sampler_val: Stage1Sampler, n: int, tok, stats, aug, device)
 
 def train_stage1(preset: str | None = None, variant: str = "motovla-rh", seed: int = 0, steps=None, batch=None,
                  lr=None, device=None, resume: bool = False, progress: bool = True, root=None, weights=None,
-                 stage0=None, decay=None, freeze_vlm: bool | None = None, cache_copies: int | None = None) -> dict:
+                 stage0=None, decay=None, freeze_vlm: bool | None = None, cache_copies: int | None = None,
+                 human_pace: float | None = None) -> dict:
     """Train stage 1 of ``variant``; save ``<run>/stage1.pt`` (+ loss curve). Returns the run summary. A variant
     that shares another's stage 1 (``variants.stage1_variant``: co-training) trains that run.
+    ``human_pace``: the human videos read at that many frames per step (``datasets/stage1.py``, "Pace").
     ``cache_copies`` (needs a frozen VLM): the VLM's KV cache of every training sample computed once
     (``train/prefix_cache.py``), the Predictor trained from it."""
     preset = stage1_preset(check_preset(preset or current_preset()))
@@ -219,6 +227,8 @@ def train_stage1(preset: str | None = None, variant: str = "motovla-rh", seed: i
         raise BadInput(f"variant {variant!r} has no stage 1 (pi0 (B) trains stage 2 only from the stage-0 VLM)")
     if weights is not None:
         var = replace(var, weights=tuple(float(w) for w in weights))
+    if human_pace is not None:
+        var = replace(var, human_pace=float(human_pace))
     if var.shares_stage1 and progress:
         print(f"stage 1 of {var.name} is {var.shares_stage1}'s (the same videos and loss): training that run")
     var = stage1_variant(var)
@@ -240,7 +250,8 @@ def train_stage1(preset: str | None = None, variant: str = "motovla-rh", seed: i
     meta = {"stage": 1, "variant": var.name, "display": var.display, "io": [var.io], "seed": seed,
             "stats": stats.to_dict(), "settings": {"preset": preset, "loop": st.loop.to_dict(),
                                                    "augment": st.augment.to_dict(), "weights": list(var.weights),
-                                                   "freeze_vlm": st.freeze_vlm, "cache_copies": st.cache_copies},
+                                                   "freeze_vlm": st.freeze_vlm, "cache_copies": st.cache_copies,
+                                                   **_pace_setting(var)},
             "data": _data_meta(data), "backbone": backbone_id(stage0_path(preset, stage0, root))}
     state, opt_state = resume_state(path, resume, model, 1, var.name, meta["settings"], meta["backbone"])
 

@@ -172,10 +172,11 @@ def train_stage2(preset: str | None = None, variant: str = "motovla-rh", seed: i
                  freeze_vision: bool | None = None, stage0=None, labeled_fraction: float = 1.0,
                  weights=None, decay=None, freeze_vlm: bool | None = None, shift: int | None = None,
                  boxes: bool | None = None, head: str | None = None, box_labels: str | None = None,
-                 cache_copies: int | None = None) -> dict:
+                 cache_copies: int | None = None, human_pace: float | None = None) -> dict:
     """Train stage 2 of ``variant`` (from its stage-1 run; pi0: from stage 0); save ``<run>/stage2.pt``.
     ``labeled_fraction`` < 1 keeps that share of each task's training episodes (data-efficiency runs);
-    ``weights``: the stage-1 run of that video mixture (``train --stage 1 --weights``); ``freeze_vlm``,
+    ``weights``, ``human_pace``: the stage-1 run of that video mixture or pace (``train --stage 1 --weights``,
+    ``--human-pace``); ``freeze_vlm``,
     ``shift``, ``boxes``, ``box_labels``, ``head``, ``cache_copies``: see :class:`Stage2Settings` and ``train/augment.py``."""
     preset = check_preset(preset or current_preset())
     var = get_variant(variant)
@@ -186,6 +187,8 @@ def train_stage2(preset: str | None = None, variant: str = "motovla-rh", seed: i
     dist = init_dist(device)
     if weights is not None:
         var = replace(var, weights=tuple(float(w) for w in weights))
+    if human_pace is not None:
+        var = replace(var, human_pace=float(human_pace))
     s1_var = stage1_variant(var)                                       # co-training starts from (R + H)'s run
     s1_path = stage1_path(preset, run_name(s1_var), seed, root)
     if var.has_stage1 and not s1_path.exists():

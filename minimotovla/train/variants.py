@@ -39,6 +39,8 @@ class Variant:
     cotrain: bool = False               # stage 2 adds the stage-1 point loss on the videos
     separate: bool = False              # stage 2 trains a fresh Predictor tower (the stage-1 one is kept aside)
     shares_stage1: str = ""             # the variant whose stage-1 run this one starts from ("": its own)
+    human_pace: float = 1.0             # stage 1 reads the human videos at this many frames per step (1: as
+                                        # recorded; `train --human-pace`, an extension: datasets/stage1.py)
 
     @property
     def has_stage1(self) -> bool:
@@ -68,10 +70,10 @@ def get_variant(name: str) -> Variant:
 def stage1_variant(var: Variant) -> Variant:
     """The variant whose stage-1 run ``var`` trains and starts from, with ``var``'s mixture weights: ``var``
     itself, or the one it shares stage 1 with (co-training changes stage 2 only: same videos, same loss, so
-    its stage 1 *is* MotoVLA (R + H)'s and is trained once for both)."""
+    its stage 1 *is* MotoVLA (R + H)'s and is trained once for both; ``var``'s human pace too)."""
     if not var.shares_stage1:
         return var
-    return replace(get_variant(var.shares_stage1), weights=var.weights)
+    return replace(get_variant(var.shares_stage1), weights=var.weights, human_pace=var.human_pace)
 
 
 def variant_help() -> str:
