@@ -133,3 +133,19 @@ def test_graft_takes_every_weight_of_stage_2_but_stage_1s_io(probed):
         tr.graft(model, ckpt)
     with pytest.raises(BadInput, match="one stage-2 run per stage-1 checkpoint"):
         tr.run_transfer([ckpt, ckpt], home / "x", after=[stage2], root=home)
+
+
+def test_a_paced_stage1_is_probed_on_the_hand_at_its_pace_and_reported_as_its_own_row(probed, monkeypatch):
+    """A ``--human-pace 1.5`` run: the hand's probe videos read at 1.5 frames per step (as that stage 1 read
+    them), the robot's as recorded; its row is not averaged with the unpaced run's."""
+    from minimotovla.datasets import stage1 as d1
+    from minimotovla.train.stage1 import train_stage1
+
+    home, ckpt, _, out = probed
+    paced = train_stage1("tiny", "motovla-rh", seed=5, steps=2, root=home, progress=False, human_pace=1.5)["path"]
+    paces, load = [], d1.load_stage1
+    monkeypatch.setattr(d1, "load_stage1", lambda *a, name=None: paces.append((name, a[2].pace)) or load(*a, name=name))
+    report = tr.run_transfer([ckpt, paced], out / "paced", episodes=1, samples=4, root=home, tasks=TASKS)
+    assert paces == [("robot", 1.0), ("human", 1.0), ("robot", 1.0), ("human", 1.5)]
+    assert [c["display"] for c in report["checkpoints"]] == ["MotoVLA (R + H)", "MotoVLA (R + H), human pace 1.5"]
+    assert {row for row, _ in tr.summary(report)} == {"MotoVLA (R + H)", "MotoVLA (R + H), human pace 1.5"}

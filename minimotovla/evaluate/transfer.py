@@ -26,6 +26,7 @@ reuses them); the report goes to ``--out`` (``transfer.json`` and ``transfer.md`
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -63,7 +64,8 @@ def record_probe(folder: Path, embodiment: str, tasks, episodes: int, preset: st
 
 
 def probe_data(preset: str, var, embodiment: str, tasks, episodes: int, image_size: int, n_points: int, root=None):
-    """The probe's stage-1 dataset of one embodiment, lifted as ``var``'s videos are (cached)."""
+    """The probe's stage-1 dataset of one embodiment, lifted as ``var``'s videos are (cached); the hand's
+    videos read at ``var.human_pace``, as that stage 1 read them (``train --human-pace``), the robot's as recorded."""
     from ..datasets.split import FrameCache, preload
     from ..datasets.stage1 import Stage1Config, load_stage1
     from ..lifting.cli import lift_dataset
@@ -75,7 +77,8 @@ def probe_data(preset: str, var, embodiment: str, tasks, episodes: int, image_si
     cfg = lifted_config(preset, var, n_points)
     lifted = base / "lifted" / embodiment / cfg.variant()
     lift_dataset(episodes_dir, lifted, cfg, progress=False)
-    ds = load_stage1(lifted, episodes_dir, Stage1Config(io=var.io), name=embodiment)
+    pace = var.human_pace if embodiment == "human" else 1.0
+    ds = load_stage1(lifted, episodes_dir, Stage1Config(io=var.io, pace=pace), name=embodiment)
     ds.frames = FrameCache(10**6, image_size)
     preload(ds.frames, ds.episode_paths, [pc.seed for pc in ds.clouds], False, f"{embodiment} frames")
     return ds
@@ -141,14 +144,16 @@ def probe_checkpoint(path, embodiments, episodes: int, samples: int, root=None, 
     if ckpt["stage"] != 1:
         raise BadInput(f"{path}: a stage-{ckpt['stage']} checkpoint; the probe scores stage 1 (a stage1.pt)")
     model, tok = model_from_run(ckpt, path)
-    var, stats, preset = get_variant(ckpt["variant"]), Stage1Stats.from_dict(ckpt["stats"]), ckpt["settings"]["preset"]
-    out = {"checkpoint": str(path), "variant": var.name, "display": var.display, "seed": ckpt["seed"],
+    var = replace(get_variant(ckpt["variant"]), human_pace=float(ckpt["settings"].get("human_pace", 1.0)))
+    stats, preset = Stage1Stats.from_dict(ckpt["stats"]), ckpt["settings"]["preset"]
+    display = var.display + (f", human pace {var.human_pace:g}" if var.human_pace != 1.0 else "")
+    out = {"checkpoint": str(path), "variant": var.name, "display": display, "seed": ckpt["seed"],
            "preset": preset, "git_revision": ckpt["git_revision"], "stage1_videos": list(var.stage1), "scores": {}}
     if after is not None:
         run = graft(model, after)
         other = run.get("display", run["variant"])
-        out.update(after=str(after), display=f"{var.display} after stage 2" if run["variant"] == var.name
-                   else f"{var.display}'s IO on {other}'s stage 2")
+        out.update(after=str(after), display=f"{display} after stage 2" if run["variant"] == var.name
+                   else f"{display}'s IO on {other}'s stage 2")
     model.eval()
     for emb in embodiments:
         names = probe_tasks(emb, tasks)
