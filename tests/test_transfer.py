@@ -149,3 +149,24 @@ def test_a_paced_stage1_is_probed_on_the_hand_at_its_pace_and_reported_as_its_ow
     assert paces == [("robot", 1.0), ("human", 1.0), ("robot", 1.0), ("human", 1.5)]
     assert [c["display"] for c in report["checkpoints"]] == ["MotoVLA (R + H)", "MotoVLA (R + H), human pace 1.5"]
     assert {row for row, _ in tr.summary(report)} == {"MotoVLA (R + H)", "MotoVLA (R + H), human pace 1.5"}
+
+
+def test_a_cotraining_run_is_read_through_the_point_io_it_trained_in_stage_2(probed):
+    """Co-training keeps the point loss in stage 2, so its stage-2 point IO set is the one its network was trained
+    with: the graft takes it (every weight of the run, the action IO aside); its row says so."""
+    from minimotovla.train.runs import load_run, model_from_run
+    from minimotovla.train.stage2 import train_stage2
+
+    home, ckpt, _, out = probed
+    stage2 = train_stage2("tiny", "cotrain", seed=5, steps=2, root=home, progress=False)["path"]
+    model, _ = model_from_run(load_run(ckpt), ckpt)
+    before = {k: v.clone() for k, v in model.state_dict().items() if k.startswith("predictor.io.")}
+    run = tr.graft(model, stage2)
+    theirs = run["best"] if run.get("best") else run["model"]
+    assert run["io_from"] == "stage 2"
+    for k, v in model.state_dict().items():
+        assert torch.equal(v, theirs[k]), k
+    assert any(not torch.equal(before[k], theirs[k]) for k in before)        # stage 2 moved the point IO
+    report = tr.run_transfer([ckpt], out / "cotrain", ("robot",), episodes=1, samples=2, root=home, tasks=TASKS,
+                             after=[stage2])
+    assert report["checkpoints"][0]["display"] == "co-training after stage 2 (its point IO)"

@@ -112,10 +112,13 @@ def seen_as(var, task: str) -> str:
 def graft(model, stage2_path) -> dict:
     """Load every weight of a stage-2 run into ``model`` but its IO sets (``predictor.io.*``): the stage-2
     network, its VLM and the Predictor's transformer, read through stage 1's point encoder and decoder. What
-    is left of stage 1's motion after stage 2 trained the same transformer on actions. Returns the run."""
+    is left of stage 1's motion after stage 2 trained the same transformer on actions. A co-training run kept
+    training that point IO set in stage 2 (its point loss), so it is read through its own (``io_from`` of the
+    returned run says which). Returns the run."""
     import torch
 
     from ..train.runs import load_run, run_weights
+    from ..train.variants import VARIANTS
 
     ckpt = load_run(stage2_path)
     if ckpt["stage"] != 2:
@@ -123,12 +126,16 @@ def graft(model, stage2_path) -> dict:
     sd = run_weights(ckpt)                                   # the weights its policy acts with
     own = model.state_dict()
     trunk = {k: v for k, v in sd.items() if not k.startswith("predictor.io.")}
+    var = VARIANTS.get(ckpt["variant"])
+    ckpt["io_from"] = "stage 2" if var is not None and var.cotrain else "stage 1"
+    io = {k: v for k, v in sd.items() if k.startswith("predictor.io.") and k in own} if ckpt["io_from"] == "stage 2" else {}
     bad = sorted(set(trunk) ^ {k for k in own if not k.startswith("predictor.io.")})
-    bad += [k for k in trunk if k in own and own[k].shape != trunk[k].shape]
+    bad += [k for k in trunk | io if k in own and own[k].shape != sd[k].shape]
+    bad += [k for k in own if k.startswith("predictor.io.") and io and k not in io]   # a partial point IO set
     if bad:
         raise BadInput(f"--after: {stage2_path} is another architecture than the stage-1 run ({bad[0]})")
     with torch.no_grad():
-        model.load_state_dict({**own, **trunk})
+        model.load_state_dict({**own, **trunk, **io})
     return ckpt
 
 
@@ -152,8 +159,11 @@ def probe_checkpoint(path, embodiments, episodes: int, samples: int, root=None, 
     if after is not None:
         run = graft(model, after)
         other = run.get("display", run["variant"])
-        out.update(after=str(after), display=f"{display} after stage 2" if run["variant"] == var.name
-                   else f"{display}'s IO on {other}'s stage 2")
+        if run["io_from"] == "stage 2":                       # co-training: its own point IO, trained on in stage 2
+            shown = f"{other} after stage 2 (its point IO)"
+        else:
+            shown = f"{display} after stage 2" if run["variant"] == var.name else f"{display}'s IO on {other}'s stage 2"
+        out.update(after=str(after), io_from=run["io_from"], display=shown)
     model.eval()
     for emb in embodiments:
         names = probe_tasks(emb, tasks)
