@@ -144,7 +144,8 @@ def sample_index(pc, cfg: Stage1Config, episode: int = 0) -> np.ndarray:
 
 def sample_arrays(ds: Stage1Dataset, e: int, f: int, b: int) -> dict:
     """One sample as numpy arrays: p_prev (n, D), target (c, n, D), mask (c, n), valid_prev (n,),
-    dp_prev (n, D) the last change p_f - p_{f-1} (0 where untracked), valid_dp (n,)."""
+    dp_prev (n, D) the last change p_f - p_{f-1} (0 where untracked), valid_dp (n,). With a pace the
+    times f + pace (k + 1) and f - pace (module docstring, "Pace")."""
     pc, c, pace = ds.clouds[e], ds.cfg.c, ds.cfg.pace
     _, n = blocks(pc)
     p = pc.points if ds.cfg.io == "points" else pc.tracks_2d  # (T, k n, D)
@@ -153,8 +154,8 @@ def sample_arrays(ds: Stage1Dataset, e: int, f: int, b: int) -> dict:
     p_next, v_next = at_times(p, v, f + pace * np.arange(1, c + 1))  # (c, n, D), (c, n): times f + pace (k+1)
     mask = v[f][None] & v_next                               # (c, n): valid at f and at f + pace (k+1)
     target = (p_next - p[f][None]) * mask[..., None]         # (c, n, D); masked entries are 0
-    p_last, v_last = at_times(p, v, np.array([f - pace])) if f - pace >= -1e-9 else (p[f][None], v[f][None] & False)
-    valid_dp = v[f] & v_last[0]                              # (n,): tracked at f - pace and at f
+    p_last, v_last = at_times(p, v, np.array([max(f - pace, 0.0)]))  # (1, n, D), (1, n): time f - pace
+    valid_dp = v[f] & v_last[0] & (f - pace >= -1e-9)        # (n,): tracked at f - pace and at f (none before 0)
     dp = (p[f] - p_last[0]) * valid_dp[:, None]              # (n, D): the last change, 0 where untracked
     return {"p_prev": p[f], "target": target, "mask": mask, "valid_prev": v[f], "dp_prev": dp, "valid_dp": valid_dp}
 
