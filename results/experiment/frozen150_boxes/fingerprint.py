@@ -52,5 +52,19 @@ def fingerprint(home: Path) -> dict:
     return out
 
 
+def missing(home: Path) -> list[str]:
+    # the folders fingerprint() reads that hold no episode
+    folders = [home / "datasets" / "classroom" / d for d in ("labeled", "labeled_150", "unlabeled", "human")]
+    folders += [home / "lifted" / "classroom" / d / LIFTED for d in ("labeled", "unlabeled", "human")]
+    return [str(f) for f in folders if not any(f.glob("ep_*.npz"))]
+
+
 if __name__ == "__main__":
+    if len(sys.argv) != 2:
+        print("error: usage: fingerprint.py HOME (the MINIMOTOVLA_HOME holding the classroom data)", file=sys.stderr)
+        sys.exit(2)
+    gaps = missing(Path(sys.argv[1]))
+    if gaps:
+        print(f"error: no episodes in {', '.join(gaps)}", file=sys.stderr)
+        sys.exit(2)
     print(json.dumps(fingerprint(Path(sys.argv[1])), indent=1))
