@@ -16,6 +16,7 @@ import hashlib
 import json
 import platform
 import sys
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -28,10 +29,13 @@ def digest(files, keys) -> dict:
     # one SHA-256 per array name over the files in name order (absent arrays hash nothing)
     h = {k: hashlib.sha256() for k in keys}
     for f in files:
-        with np.load(f) as z:
-            for k in keys:
-                if k in z.files:
-                    h[k].update(np.ascontiguousarray(z[k]).tobytes())
+        try:
+            with np.load(f) as z:
+                for k in keys:
+                    if k in z.files:
+                        h[k].update(np.ascontiguousarray(z[k]).tobytes())
+        except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:   # name the bad file
+            raise ValueError(f"{f} is not a readable npz ({e})") from e
     return {k: v.hexdigest()[:16] for k, v in h.items()}
 
 
@@ -46,8 +50,11 @@ def fingerprint(home: Path) -> dict:
         out[f"datasets/{d}"] = {"files": len(files), **digest(files, EPISODE_KEYS)}
     for d in ("labeled", "unlabeled", "human"):
         files = sorted((home / "lifted" / "classroom" / d / LIFTED).glob("ep_*.npz"))
-        with np.load(files[0]) as z:
-            keys = sorted(k for k in z.files if k != "meta_json")   # meta_json holds timings
+        try:
+            with np.load(files[0]) as z:
+                keys = sorted(k for k in z.files if k != "meta_json")   # meta_json holds timings
+        except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
+            raise ValueError(f"{files[0]} is not a readable npz ({e})") from e
         out[f"lifted/{d}"] = {"files": len(files), **digest(files, keys)}
     return out
 
@@ -67,4 +74,9 @@ if __name__ == "__main__":
     if gaps:
         print(f"error: no episodes in {', '.join(gaps)}", file=sys.stderr)
         sys.exit(2)
-    print(json.dumps(fingerprint(Path(sys.argv[1])), indent=1))
+    try:
+        result = fingerprint(Path(sys.argv[1]))
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:   # a truncated or corrupt npz
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(2)
+    print(json.dumps(result, indent=1))
