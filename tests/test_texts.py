@@ -1,0 +1,74 @@
+"""The project's texts describe the project, not the process that made it.
+
+A reader of the README, the docs, a results folder, a notebook or a docstring should learn what the project
+is and what it measured, never which round of work produced it. The scan below reads every committed text
+(Markdown, notebooks, Python, the small JSON/CSV result files) and fails on words that narrate the process.
+Identifiers such as ``start_new_session`` or pytest's ``scope="session"`` are code, not prose, and are allowed.
+"""
+from __future__ import annotations
+
+import re
+import subprocess
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+# words that narrate how the project was made (case-insensitive)
+PROCESS_WORDS = [
+    r"\bsessions?\b",
+    r"\bissues?\b",
+    r"\b(first|second|third|fourth|fifth|sixth|seventh|eighth|ninth|tenth|eleventh|twelfth|thirteenth|"
+    r"fourteenth|fifteenth)\s+(session|round|pass of work)\b",
+    r"\bround of work\b",
+    r"\bclosing note\b",
+]
+# code that contains such a word without being prose about the process
+ALLOWED = [
+    r"start_new_session",
+    r"scope\s*=\s*[\"']session[\"']",
+    r"requests\.Session",
+]
+TEXT_SUFFIXES = {".md", ".py", ".ipynb", ".json", ".csv", ".txt", ".toml", ".yml", ".cfg"}
+SKIP = {"tests/test_texts.py"}  # this file names the words it looks for
+
+
+def committed_texts() -> list[Path]:
+    """Every tracked (and not yet ignored, untracked) text file of the repository."""
+    out = subprocess.run(["git", "ls-files", "--cached", "--others", "--exclude-standard"], cwd=ROOT,
+                         capture_output=True, text=True, check=True).stdout.split()
+    return [ROOT / f for f in out if Path(f).suffix in TEXT_SUFFIXES and f not in SKIP and (ROOT / f).is_file()]
+
+
+def process_words(text: str) -> list[str]:
+    """The process words in ``text`` (after removing allowed identifiers), each with a little context."""
+    for pattern in ALLOWED:
+        text = re.sub(pattern, " ", text)
+    hits = []
+    for pattern in PROCESS_WORDS:
+        for m in re.finditer(pattern, text, flags=re.IGNORECASE):
+            hits.append(text[max(0, m.start() - 40): m.end() + 40].replace("\n", " "))
+    return hits
+
+
+def test_the_scan_finds_process_words_and_spares_identifiers():
+    assert process_words("measured in the fifth session (see the issue)")
+    assert process_words("Latest: the second round of work")
+    assert not process_words("subprocess.Popen(cmd, start_new_session=True)")
+    assert not process_words('@pytest.fixture(scope="session")')
+    assert not process_words("the robot's episode, measured 2026-12-17")
+
+
+def test_no_text_narrates_how_the_project_was_made():
+    if not (ROOT / ".git").exists():
+        pytest.skip("not a git checkout")
+    bad = []
+    for path in committed_texts():
+        try:
+            text = path.read_text(encoding="utf-8")
+        except UnicodeDecodeError:
+            continue
+        for hit in process_words(text):
+            bad.append(f"{path.relative_to(ROOT)}: ...{hit}...")
+    assert not bad, f"{len(bad)} places narrate the process, e.g.:\n" + "\n".join(bad[:40])
