@@ -24,6 +24,7 @@ COMMANDS = {
     "generate": ("minimotovla.sim.generate", "generate the labeled robot, unlabeled robot and human datasets"),
     "lift": ("minimotovla.lifting.cli", "turn episodes into dynamic point clouds"),
     "data-report": ("minimotovla.data_report", "how many stage-1/2 samples the datasets give, valid point-steps, hand share"),
+    "fingerprint": ("minimotovla.datasets.fingerprint", "content hashes of the datasets and lifted clouds, to compare machines"),
     "view": ("minimotovla.viewer.server", "open an episode / lifted dataset / result folder in the 3D viewer"),
     "train": ("minimotovla.train.cli", "train a stage (0: VLM pretraining, 1: dynamics, 2: actions)"),
     "evaluate": ("minimotovla.evaluate.cli", "closed-loop rollouts of a policy (expert, random, checkpoint): success per task"),
@@ -34,6 +35,7 @@ COMMANDS = {
     "vlm-report": ("minimotovla.train.vlm_report", "held-out table of a stage-0 VLM beside the blind baseline, and a probe"),
     "bench": ("minimotovla.bench", "speed figures: parameters, sampling latency, throughput"),
     "exercises": ("minimotovla.exercises", "write student copies of the notebooks (solutions stubbed)"),
+    "report": ("minimotovla.evaluate.results_page", "write the results page (docs/results.md) from the committed result files"),
 }
 
 
