@@ -231,7 +231,7 @@ def step_evaluate(ctx: DemoContext) -> list[Path]:
 
 # ----------------------------------------------------------------------------- the list of steps
 
-STEPS = [  # (name, function) in the order they run; later issues append here
+STEPS = [  # (name, function) in the order they run
     ("flow_matching", step_flow_matching),
     ("world", step_world),
     ("lift", step_lift),

@@ -1,7 +1,7 @@
 """Shared pytest fixtures.
 
 ``tiny_datasets``: the three datasets of the ``tiny`` preset (labeled robot,
-unlabeled robot, human), generated once per test session into a temporary
+unlabeled robot, human), generated once per pytest run into a temporary
 folder; the fixture is that ``datasets/tiny`` folder, with ``labeled/``,
 ``unlabeled/`` and ``human/`` inside (see ``minimotovla.sim.generate``).
 
