@@ -72,3 +72,39 @@ def test_no_text_narrates_how_the_project_was_made():
         for hit in process_words(text):
             bad.append(f"{path.relative_to(ROOT)}: ...{hit}...")
     assert not bad, f"{len(bad)} places narrate the process, e.g.:\n" + "\n".join(bad[:40])
+
+
+def readme_results_rows() -> dict[str, list[str]]:
+    """The rows of the README's headline table (section "Results"): row name -> its cells."""
+    text = (ROOT / "README.md").read_text(encoding="utf-8")
+    section = text.split("## Results", 1)[1].split("\n## ", 1)[0]
+    rows = {}
+    for line in section.splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if line.startswith("| ") and len(cells) > 2 and cells[0] != "row":
+            rows[cells[0]] = cells[1:]
+    return rows
+
+
+def test_the_readme_table_is_the_committed_one():
+    """Every cell of the README's headline table is the committed results.json's mean ± s.e., in %,
+    and agrees with table.csv (a second file written from the same numbers, rounded to 4 decimals)."""
+    import csv
+    import json
+
+    folder = ROOT / "results/experiment/frozen150_boxes"
+    committed = {r["row"]: r for r in json.loads((folder / "results.json").read_text())["rows"]}
+    with open(folder / "table.csv", newline="") as f:
+        table = {r["row"]: r for r in csv.DictReader(f)}
+    rows = readme_results_rows()
+    assert len(rows) >= 6, "the README's results table has gone"
+    columns = ["red_cube_on_plate", "green_cube_in_basket", "blue_cube_on_towel", "stack_red_on_yellow",
+               "in-domain avg", "knock_over_can", "push_button", "red_cube_in_cup", "out-of-domain avg"]
+    for name, cells in rows.items():
+        assert name in committed, f"README row {name!r} is not in results.json"
+        want = [f"{100 * committed[name][c][0]:.1f} ± {100 * committed[name][c][1]:.1f}" for c in columns]
+        assert cells[:len(columns)] == want, f"README row {name!r} differs from results.json"
+        for c in columns:
+            assert abs(committed[name][c][0] - float(table[name][c + " mean"])) < 1e-4, f"{name}, {c}: table.csv"
+        paper = committed[name].get("paper")
+        assert cells[len(columns)] == ("" if paper is None else f"{paper:.1f}"), f"{name}: the paper's number"
