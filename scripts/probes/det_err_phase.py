@@ -1,10 +1,10 @@
-"""Probe (research script, kept as run on 2026-12-17, second session): box-centre error of the detector on every
-classroom labeled frame, for the task's object and its target, by fifth of the episode, against the camera's
-projection of the true centre (what the policy is trained on) and against the box of the visible pixels (what
-stage 0 is trained to answer). Needs the detector's centres from ``boxes_mlp.py build`` ($BOXES) and the true
-ones from ``boxes_mlp.py truth2d`` ($TRUTH). Results: ../README.md, section 6.
+"""Probe (research script, run on 2026-12-17; kept as run, only this header changed): box-centre error of
+the detector on every classroom labeled frame, for the task's object and its target, by fifth of the episode,
+against the camera's projection of the true centre (what the policy is trained on) and against the box of the
+visible pixels (what stage 0 is trained to answer). Needs the detector's centres from ``boxes_mlp.py build``
+($BOXES) and the true ones from ``boxes_mlp.py truth2d`` ($TRUTH). Results: results/readout/README.md, section 6.
 
-    MINIMOTOVLA_HOME=... BOXES=.../boxes.npz TRUTH=.../truth2d.npz python results/readout/probes/det_err_phase.py
+    MINIMOTOVLA_HOME=... BOXES=.../boxes.npz TRUTH=.../truth2d.npz python scripts/probes/det_err_phase.py
 """
 import os
 

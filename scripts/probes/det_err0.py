@@ -1,5 +1,9 @@
-"""Probe (research script, kept as run on 2026-12-17): first-frame detector error per task, object and
-target, with its bias and spread (px of 96). Needs boxes.npz, truth2d.npz and starts.npy of ``boxes_mlp.py``."""
+"""Probe (research script, run on 2026-12-17; kept as run, only this header and the PROBE_DIR paths added):
+first-frame detector error per task, object and target, with its bias and spread (px of 96). Needs boxes.npz,
+truth2d.npz and starts.npy of ``boxes_mlp.py`` in $PROBE_DIR.
+
+    MINIMOTOVLA_HOME=... PROBE_DIR=... python scripts/probes/det_err0.py
+"""
 import os
 from pathlib import Path
 

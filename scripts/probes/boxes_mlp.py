@@ -1,18 +1,19 @@
-"""Probe (research script, kept as it was run on 2026-12-17 with this header and the PROBE_DIR paths added; not part of the package): the privileged
-policy's recipe (train/privileged.py: a flow-matching MLP, 12000 steps of 64) fed box centres in image
-coordinates instead of true positions in metres. Which inputs let an MLP succeed?
+"""Probe (research script, run on 2026-12-17; kept as run, only this header and the PROBE_DIR paths added; not
+part of the package): the privileged policy's recipe (train/privileged.py: a flow-matching MLP, 12000 steps of 64)
+fed box centres in image coordinates instead of true positions in metres. Which inputs let an MLP succeed?
 
     export MINIMOTOVLA_HOME=...           # with the classroom datasets;  PROBE_DIR: outputs/probes by default
     export S0PATH=data/stage0_classroom.pt   # the detector (the backbone of 2026-12-08: git show e4c9843:data/stage0_classroom.pt)
-    python results/readout/probes/boxes_mlp.py build  $PROBE_DIR/boxes.npz     # detector centres of every labeled frame
-    python results/readout/probes/boxes_mlp.py starts x                        # first sample of each episode
-    python results/readout/probes/boxes_mlp.py truth2d $PROBE_DIR/boxes.npz $PROBE_DIR/truth2d.npz   # true centres
-    python results/readout/probes/boxes_mlp.py train  FEATURES.npz OUT.pt [latch]   # latch: first frame's centres
-    python results/readout/probes/boxes_mlp.py eval   OUT.pt [latch | truth | truthlatch]
+    python scripts/probes/boxes_mlp.py build  $PROBE_DIR/boxes.npz     # detector centres of every labeled frame
+    python scripts/probes/boxes_mlp.py truth2d $PROBE_DIR/boxes.npz $PROBE_DIR/truth2d.npz   # true centres
+      (truth2d also writes $PROBE_DIR/starts.npy, the first sample of each episode, which latch reads)
+    python scripts/probes/boxes_mlp.py train  FEATURES.npz OUT.pt [latch]   # latch: first frame's centres
+    python scripts/probes/boxes_mlp.py eval   OUT.pt [latch | truth | truthlatch]
       (no flag: the detector at every decision; latch: the detector once, at the first decision;
        truth: the camera's projection of the true centres at every decision; truthlatch: that, once)
 
-Evaluation: validation seeds (from 2,000,000), 12 episodes per in-domain task. Results: ../README.md, section 3.
+Evaluation: validation seeds (from 2,000,000), 12 episodes per in-domain task. Results: results/readout/README.md,
+section 3; numbers in results/readout/probes/results.json ("mlp_probes").
 """
 import os
 from pathlib import Path

@@ -1,6 +1,11 @@
-"""Probe (research script, kept as run on 2026-12-17): the detector's box centre of the task's object on
-every classroom labeled frame against the camera's projection of its true centre, by phase of the episode.
-Needs $PROBE_DIR/boxes.npz from ``boxes_mlp.py build`` (run it once per backbone). Results: ../README.md."""
+"""Probe (research script, run on 2026-12-17; kept as run, only this header and the PROBE_DIR paths added):
+the detector's box centre of the task's object on every classroom labeled frame against the camera's projection
+of its true centre, by phase of the episode. Needs $PROBE_DIR/boxes.npz from ``boxes_mlp.py build`` (run it once
+per backbone). Results: results/readout/README.md, section 3; numbers in results/readout/probes/results.json
+("detector_error_px96_by_phase").
+
+    MINIMOTOVLA_HOME=... PROBE_DIR=... python scripts/probes/det_err.py
+"""
 import os
 from pathlib import Path
 

@@ -1,13 +1,13 @@
-"""Probe (research script, kept as it was run on 2026-12-17, second session, with this header and the import
-path changed; not part of the package): the MLP of boxes_mlp.py, trained on true box centres, with another budget
+"""Probe (research script, run on 2026-12-17; kept as run, only this header and the import path changed; not
+part of the package): the MLP of boxes_mlp.py, trained on true box centres, with another budget
 (steps x batch) or with Gaussian noise of NOISE_PX pixels added to the training centres; run with the shipped
 detector at every decision (validation seeds, 12 episodes per in-domain task).
 
     export MINIMOTOVLA_HOME=...   PROBE_DIR=...   # truth2d.npz from boxes_mlp.py (see its docstring)
-    python results/readout/probes/mlp_budget.py STEPS BATCH NOISE_PX OUT.pt
+    python scripts/probes/mlp_budget.py STEPS BATCH NOISE_PX OUT.pt
     (run: 3000 32 0; 12000 64 2.0; 24000 64 0)
 
-Results: probes/results.json ("mlp_budget_probes"), ../README.md section 5.
+Results: results/readout/probes/results.json ("mlp_budget_probes"), results/readout/README.md, section 5.
 """
 import os
 import sys
