@@ -3,7 +3,7 @@ part of the package): the privileged policy's recipe (train/privileged.py: a flo
 fed box centres in image coordinates instead of true positions in metres. Which inputs let an MLP succeed?
 
     export MINIMOTOVLA_HOME=...           # with the classroom datasets;  PROBE_DIR: outputs/probes by default
-    export S0PATH=data/stage0_classroom.pt   # the detector (the backbone of 2026-12-08: git show e4c9843:data/stage0_classroom.pt)
+    export S0PATH=data/stage0_classroom.pt   # the detector (the backbone 30e2b711 of 2026-12-15: git show e4c9843:data/stage0_classroom.pt)
     python scripts/probes/boxes_mlp.py build  $PROBE_DIR/boxes.npz     # detector centres of every labeled frame
     python scripts/probes/boxes_mlp.py truth2d $PROBE_DIR/boxes.npz $PROBE_DIR/truth2d.npz   # true centres
       (truth2d also writes $PROBE_DIR/starts.npy, the first sample of each episode, which latch reads)
