@@ -185,6 +185,33 @@ def outputs_root() -> Path:
     return path
 
 
+def recorded_path(path) -> str:
+    """``path`` as a result file records it: relative to the project's home (``$MINIMOTOVLA_HOME``) when it
+    lies there, else relative to the repository, else as given. So a summary means the same on every machine."""
+    path = Path(path)
+    if not path.is_absolute():
+        return str(path)
+    for base in (outputs_root(), repo_root()):
+        if base is not None:
+            try:
+                return str(path.resolve().relative_to(base.resolve()))
+            except ValueError:
+                pass
+    return str(path)
+
+
+def resolve_recorded(path) -> Path:
+    """The file a recorded path names (:func:`recorded_path`'s inverse): absolute as is, else under the home,
+    else under the repository."""
+    path = Path(path)
+    if path.is_absolute():
+        return path
+    home = outputs_root() / path
+    if home.exists() or repo_root() is None:
+        return home
+    return repo_root() / path
+
+
 def git_revision() -> str:
     """Short git revision of the checkout, or ``"unknown"``."""
     root = repo_root()

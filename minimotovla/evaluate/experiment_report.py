@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from ..sim import TASKS
-from ..utils import BadInput, atomic_path, atomic_write_text, git_revision
+from ..utils import BadInput, atomic_path, atomic_write_text, git_revision, resolve_recorded
 from .report import IN_DOMAIN, OUT_OF_DOMAIN
 
 REFERENCE_ROWS = {"privileged": "privileged (object poses)", "expert": "scripted expert (ceiling)",
@@ -229,10 +229,10 @@ def _demos_per_task(runs: dict) -> float:
         if s.get("labeled_per_task"):
             return float(s["labeled_per_task"])
     for s in mains:
-        if Path(s.get("checkpoint", "")).is_file():
+        if s.get("checkpoint") and resolve_recorded(s["checkpoint"]).is_file():
             from ..train.runs import load_run
 
-            return labeled_per_task(load_run(s["checkpoint"]))
+            return labeled_per_task(load_run(resolve_recorded(s["checkpoint"])))
     if mains:
         raise BadInput("the data-efficiency plot needs the labeled demos per task of the main runs: their summaries "
                        "have no labeled_per_task and their checkpoints are gone")

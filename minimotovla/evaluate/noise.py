@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from ..sim import TASKS
-from ..utils import BadInput, atomic_path, check_int, check_writable_dir, outputs_root
+from ..utils import BadInput, atomic_path, check_int, check_writable_dir, outputs_root, recorded_path
 from .policy import PolicySpec
 from .report import IN_DOMAIN
 from .runner import MAX_WORKERS, evaluate
@@ -72,7 +72,7 @@ def sweep(path, levels=DEFAULT_MM, tasks=IN_DOMAIN, episodes: int = 24, split: s
                      "success_se": m["se"], "grasped": m["grasped"], "reached": m["reached"],
                      "tasks": {t: summary["tasks"][t]["success"] for t in tasks}, "seeds": summary["seeds"],
                      "git_revision": summary["git_revision"], "seconds": summary["seconds"]})
-    return {"checkpoint": str(path), "split": split, "episodes": episodes, "tasks": list(tasks), "levels": rows,
+    return {"checkpoint": recorded_path(path), "split": split, "episodes": episodes, "tasks": list(tasks), "levels": rows,
             "mm_per_px": pixel_scale_mm(tasks, rows[0]["seeds"]), "image_side": VLM_IMAGE}
 
 

@@ -24,7 +24,7 @@ from multiprocessing import get_context
 
 from ..sim import TASKS
 from ..sim.world import DEFAULT_IMAGE_SIZE
-from ..utils import BadInput, check_int, check_writable_dir, git_revision
+from ..utils import BadInput, check_int, check_writable_dir, git_revision, recorded_path
 from . import files
 from .policy import Policy, PolicySpec
 from .report import summarise
@@ -145,6 +145,8 @@ def run_plan(plan: EvalPlan, workers: int = 2, record_videos: int = 2, out_dir=N
     seconds = time.perf_counter() - t0
     spec = plan.spec.to_dict() if isinstance(plan.spec, PolicySpec) else {"kind": "instance",
                                                                           "class": type(plan.spec).__name__}
+    if spec.get("path"):
+        spec["path"] = recorded_path(spec["path"])                    # relative to the home: the same on every machine
     summary = {"policy": {"name": model, **spec}, "split": plan.split, "seeds": plan.seeds,
                "max_steps": plan.max_steps, "image_size": list(plan.image_size), "workers": workers,
                "git_revision": git_revision(), "date": datetime.now(timezone.utc).isoformat(timespec="seconds"),
@@ -154,7 +156,7 @@ def run_plan(plan: EvalPlan, workers: int = 2, record_videos: int = 2, out_dir=N
         summary["video_note"] = "WebM (VP8) writing failed with this OpenCV; the videos are MP4 (mp4v)"
     if out_dir is not None:
         files.write_tables(out_dir, rows, summary, model)
-    return {**summary, "episodes": rows, "out_dir": None if out_dir is None else str(out_dir)}
+    return {**summary, "episodes": rows, "out_dir": None if out_dir is None else recorded_path(out_dir)}
 
 
 def evaluate(spec, tasks, episodes: int, workers: int = 2, split: str = "eval", seed_start: int | None = None,

@@ -33,7 +33,7 @@ import numpy as np
 
 from ..presets import data_preset
 from ..sim import TASKS
-from ..utils import BadInput, atomic_write_text, check_int, outputs_root
+from ..utils import BadInput, atomic_write_text, check_int, outputs_root, recorded_path
 
 EMBODIMENTS = ("robot", "human")
 DATASET_OF = {"robot": "unlabeled", "human": "human"}   # the generator's dataset that records each embodiment
@@ -154,7 +154,7 @@ def probe_checkpoint(path, embodiments, episodes: int, samples: int, root=None, 
     var = replace(get_variant(ckpt["variant"]), human_pace=float(ckpt["settings"].get("human_pace", 1.0)))
     stats, preset = Stage1Stats.from_dict(ckpt["stats"]), ckpt["settings"]["preset"]
     display = var.display + (f", human pace {var.human_pace:g}" if var.human_pace != 1.0 else "")
-    out = {"checkpoint": str(path), "variant": var.name, "display": display, "seed": ckpt["seed"],
+    out = {"checkpoint": recorded_path(path), "variant": var.name, "display": display, "seed": ckpt["seed"],
            "preset": preset, "git_revision": ckpt["git_revision"], "stage1_videos": list(var.stage1), "scores": {}}
     if after is not None:
         run = graft(model, after)
@@ -163,7 +163,7 @@ def probe_checkpoint(path, embodiments, episodes: int, samples: int, root=None, 
             shown = f"{other} after stage 2 (its point IO)"
         else:
             shown = f"{display} after stage 2" if run["variant"] == var.name else f"{display}'s IO on {other}'s stage 2"
-        out.update(after=str(after), io_from=run["io_from"], display=shown)
+        out.update(after=recorded_path(after), io_from=run["io_from"], display=shown)
     model.eval()
     for emb in embodiments:
         names = probe_tasks(emb, tasks)
