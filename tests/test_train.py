@@ -66,15 +66,58 @@ def test_stage1_loss_falls_on_a_fixed_batch(home, name):
     assert min(losses[-5:]) < 0.5 * losses[0], losses
 
 
+# what stage 1 of each variant predicts (train/variants.py): points per cloud n, coordinates D, point sampling
+STAGE1_TARGET = {"motovla-r": (16, 3, "mask"), "motovla-rh": (16, 3, "mask"), "tracks-2d": (16, 2, "mask"),
+                 "points-32": (32, 3, "mask"), "grid": (16, 3, "grid"), "cotrain": (16, 3, "mask"),
+                 "separate": (16, 3, "mask")}            # tiny: n = 16 (model/config.py: _tiny) unless the variant sets it
+
+
 @pytest.mark.parametrize("name", list(VARIANTS))
-def test_every_variant_trains_both_stages(home, name):
+def test_every_variant_trains_both_stages_on_its_own_targets(home, name):
+    from minimotovla.lifting.pipeline import grid_pixels
+    from minimotovla.sim.generate import config_for
+
     var = VARIANTS[name]
     if var.has_stage1:
-        s1.train_stage1("tiny", name, root=home, progress=False)
+        out1 = s1.train_stage1("tiny", name, root=home, progress=False)
+        n, D, sampling = STAGE1_TARGET[name]
+        b = s1.points_batch(s1.Stage1Sampler(out1["data"], stage1_variant(var).weights, "train"), out1["tokenizer"],
+                            out1["stats"], 0, range(2), 0, s1.AugmentConfig(), "cpu")
+        assert b["x"].shape == (2, out1["model"].cfg.predictor.chunk, n, D) and b["state"].shape == (2, n, 2 * D)
+        assert out1["model"].cfg.predictor.n_points == n and set(out1["model"].predictor.io) == {var.io}
+        for ds in out1["data"]:
+            for pc in ds.clouds:
+                assert pc.sampling == sampling
+                if sampling == "grid":                                       # the query pixels lie on the grid
+                    H, W = config_for("tiny").image_size
+                    np.testing.assert_array_equal(pc.tracks_2d[pc.query_frame, :n], grid_pixels(H, W, n))
     out = s2.train_stage2("tiny", name, root=home, progress=False)
     assert out["path"].exists() and out["path"].with_name("stage2_loss.png").stat().st_size > 1000
     h = out["state"].history
     assert len(h["loss"]) == s2.STAGE2["tiny"].loop.steps and np.isfinite(h["loss"]).all()
+    assert "actions" in out["model"].predictor.io and (var.io in out["model"].predictor.io) == var.cotrain
+
+
+def test_the_command_line_and_the_python_api_train_the_same_weights(home, tmp_path, monkeypatch):
+    """The same runs through ``python -m minimotovla train`` (in this process) and through ``train_stage1``,
+    ``train_stage2`` with a settings object: the checkpoints agree bit for bit (stage 1 from a prefix cache;
+    stage 2 with boxes, a frozen VLM, a prefix cache and half the labeled demos)."""
+    from minimotovla.__main__ import main
+
+    cli_home, api_home = _fresh_home(home, tmp_path / "cli"), _fresh_home(home, tmp_path / "api")
+    monkeypatch.setenv("MINIMOTOVLA_HOME", str(cli_home))
+    for line in (["--stage", "1", "--cache-copies", "2"],
+                 ["--stage", "2", "--boxes", "--freeze-vlm", "--cache-copies", "2", "--labeled-fraction", "0.5"]):
+        assert main(["train", "--preset", "tiny", "--variant", "motovla-rh", "--steps", "2", "--no-progress",
+                     *line]) == 0
+    s1.train_stage1("tiny", "motovla-rh", steps=2, root=api_home, progress=False,
+                    settings=s1.stage1_settings("tiny", "motovla-rh", cache_copies=2))
+    s2.train_stage2("tiny", "motovla-rh", steps=2, root=api_home, progress=False,
+                    settings=s2.stage2_settings("tiny", boxes=True, freeze_vlm=True, cache_copies=2, labeled_fraction=0.5))
+    for rel in ("stage1.pt", "stage2_labeled0.5_boxes.pt"):
+        a, b = (torch.load(h / "checkpoints/tiny/motovla-rh/seed0" / rel, weights_only=True) for h in (cli_home, api_home))
+        assert a["settings"] == b["settings"] and a["history"]["loss"] == b["history"]["loss"]
+        assert a["model"].keys() == b["model"].keys() and all(torch.equal(a["model"][k], b["model"][k]) for k in a["model"])
 
 
 def test_stage2_action_loss_falls_on_a_fixed_batch(home):
@@ -341,16 +384,21 @@ def test_ddp_two_processes_match_one_with_the_same_global_batch(home, tmp_path):
     assert np.allclose(homes["one"]["history"]["loss"], homes["two"]["history"]["loss"], rtol=1e-4)  # global loss
 
 
-def test_an_untrained_policy_scores_zero_and_a_points_checkpoint_is_refused(home):
-    """A stage-2 checkpoint after one step, through the evaluator; the stage-1 checkpoint is not a policy."""
+def test_an_untrained_policy_fails_where_the_expert_succeeds_and_a_points_checkpoint_is_refused(home):
+    """A stage-2 checkpoint after one step and the scripted expert, through the same evaluator on the same
+    seeds: the expert solves every episode in the step limit (about 22-29 of 40 steps), the untrained
+    policy grasps nothing; the stage-1 checkpoint is not a policy."""
     from minimotovla.evaluate.policy import PolicySpec
     from minimotovla.evaluate.runner import evaluate
     from minimotovla.utils import BadInput
 
     out = s2.train_stage2("tiny", "pi0", seed=5, steps=1, root=home, progress=False)
-    summary = evaluate(PolicySpec("checkpoint", str(out["path"])), ["red_cube_on_plate", "stack_red_on_yellow"],
-                       episodes=2, workers=1, record_videos=0, progress=False, max_steps=20)
-    assert summary["means"]["all"]["success"] == 0.0 and summary["means"]["all"]["grasped"] == 0.0
+    run = dict(tasks=["red_cube_on_plate", "stack_red_on_yellow"], episodes=2, workers=1, record_videos=0,
+               progress=False, max_steps=40)
+    expert, untrained = (evaluate(spec, **run)["means"]["all"]
+                         for spec in (PolicySpec("expert"), PolicySpec("checkpoint", str(out["path"]))))
+    assert expert["n"] == untrained["n"] == 4
+    assert expert["success"] == 1.0 and untrained["success"] == 0.0 and untrained["grasped"] == 0.0
     s1.train_stage1("tiny", "motovla-rh", root=home, progress=False)
     with pytest.raises(BadInput, match="not a policy"):
         PolicySpec("checkpoint", str(s1.run_dir("tiny", "motovla-rh", 0, home) / "stage1.pt")).build()

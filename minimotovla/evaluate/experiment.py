@@ -15,6 +15,7 @@ chosen here: they were fixed on the validation seed range (docs/experiments.md).
 """
 from __future__ import annotations
 
+import argparse
 import json
 import time
 from dataclasses import asdict, dataclass, replace
@@ -37,7 +38,8 @@ class ExperimentConfig:
     references: tuple = ("expert", "privileged", "random")  # reference rows to add (ceiling, perception solved, floor)
     steps1: int | None = None  # stage-1 steps (None: the preset's STAGE1); more than a run has: it is resumed
     steps2: int | None = None  # stage-2 steps (None: the preset's STAGE2)
-    boxes: bool = False        # stage 2 with stage 0's boxes in the state (train/grounding.py; an extension, not the paper)
+    boxes: bool | None = None  # stage 2 with stage 0's boxes in the state (train/grounding.py; an extension, not the
+                               # paper); None: the preset's (train/stage2.py: STAGE2, on at frozen)
 
 
 ALL = ("pi0", "motovla-r", "motovla-rh", "tracks-2d", "points-32", "grid", "cotrain", "separate")
@@ -49,13 +51,21 @@ EXPERIMENT = {
 
 
 def experiment_config(preset: str, **overrides) -> ExperimentConfig:
-    return replace(pick(EXPERIMENT, preset), **{k: v for k, v in overrides.items() if v is not None})
+    """The preset's row of :data:`EXPERIMENT` with the overrides that are not None, ``boxes`` resolved."""
+    return resolved(replace(pick(EXPERIMENT, preset), **{k: v for k, v in overrides.items() if v is not None}), preset)
+
+
+def resolved(cfg: ExperimentConfig, preset: str) -> ExperimentConfig:
+    """``cfg`` with ``boxes`` None replaced by the preset's stage-2 setting (the frozen preset: on)."""
+    from ..train.stage2 import stage2_settings
+
+    return cfg if cfg.boxes is not None else replace(cfg, boxes=stage2_settings(preset).boxes)
 
 
 # ----------------------------------------------------------------------------- training (resumable)
 def _complete(path: Path, steps: int | None, preset: str, root=None) -> bool | None:
     """True: a checkpoint with ``steps`` steps done (None: its own target); False: one with fewer;
-    None: none, or one trained from another stage-0 backbone than today's (said in a ``note:``)."""
+    None: none, or one trained from another stage-0 backbone than the one in use (said in a ``note:``)."""
     if not path.exists():
         return None
     from ..train.runs import load_run
@@ -70,7 +80,7 @@ def _complete(path: Path, steps: int | None, preset: str, root=None) -> bool | N
 
 def _stale(record: dict, preset: str, root=None) -> str | None:
     """Why a run (its checkpoint or its evaluation summary) must be done again: it started from
-    another stage-0 backbone than today's; None if not (or if either is unknown)."""
+    another stage-0 backbone than the one in use; None if not (or if either is unknown)."""
     from ..train.checkpoint import backbone_id, stage0_path
     from ..train.runs import other_backbone
 
@@ -83,17 +93,17 @@ def ensure_stage(stage: int, preset: str, variant: str, seed: int, root=None, pr
     """Train (or resume, or skip) one stage of one run to ``steps`` (None: the preset's); the checkpoint path.
     ``boxes``: stage 2 with stage 0's boxes in the state (its own checkpoint file)."""
     from ..train.runs import run_dir
-    from ..train.stage1 import stage1_path, train_stage1
-    from ..train.stage2 import stage2_file, train_stage2
+    from ..train.stage1 import stage1_path, stage1_settings, train_stage1
+    from ..train.stage2 import stage2_file, stage2_settings, train_stage2
 
     path = stage1_path(preset, variant, seed, root) if stage == 1 else \
         run_dir(preset, variant, seed, root) / stage2_file(fraction, boxes)
     done = _complete(path, steps, preset, root)
     if done:
         return path
-    kw = dict(preset=preset, variant=variant, seed=seed, root=root, progress=progress, resume=done is False,
-              steps=steps)
-    (train_stage1(**kw) if stage == 1 else train_stage2(**kw, labeled_fraction=fraction, boxes=boxes or None))
+    train, settings = (train_stage1, stage1_settings(preset, variant)) if stage == 1 else \
+        (train_stage2, stage2_settings(preset, labeled_fraction=fraction, boxes=bool(boxes)))
+    train(preset, variant, seed, steps, root=root, progress=progress, resume=done is False, settings=settings)
     return path
 
 
@@ -200,7 +210,8 @@ def run_experiment(preset: str | None = None, out=None, root=None, progress: boo
     from .experiment_report import write_report
 
     preset = check_preset(preset or current_preset())
-    cfg = replace(cfg or experiment_config(preset), **{k: v for k, v in overrides.items() if v is not None})
+    cfg = resolved(replace(cfg or experiment_config(preset), **{k: v for k, v in overrides.items() if v is not None}),
+                   preset)
     out = Path(out or outputs_root() / "experiment" / preset)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
@@ -241,9 +252,10 @@ def add_arguments(parser) -> None:
     parser.add_argument("--workers", type=int, default=None, help="rollout worker processes (default: 2)")
     parser.add_argument("--steps1", type=int, default=None, help="stage-1 steps (default: the preset's; more resumes)")
     parser.add_argument("--steps2", type=int, default=None, help="stage-2 steps (default: the preset's; more resumes)")
-    parser.add_argument("--boxes", action="store_true",
+    parser.add_argument("--boxes", action=argparse.BooleanOptionalAction, default=None,
                         help="stage 2 with stage 0's boxes in the state (train/grounding.py; an extension, not the "
-                             "paper; its runs get their own folders and checkpoints)")
+                             "paper; its runs get their own folders and checkpoints; default: the preset's, on at "
+                             "frozen; --no-boxes turns them off)")
     parser.add_argument("--out", default=None, help="report folder (default: outputs/experiment/<preset>)")
     parser.add_argument("--no-progress", action="store_true")
 
@@ -260,7 +272,7 @@ def main(args) -> int:
 
     preset = check_preset(args.preset or current_preset())
     over = {"episodes": args.episodes, "workers": args.workers, "steps1": args.steps1, "steps2": args.steps2,
-            "boxes": True if args.boxes else None}
+            "boxes": args.boxes}
     for name in ("steps1", "steps2"):
         if over[name] is not None:
             check_int(f"--{name}", over[name], 1, 1_000_000)

@@ -56,19 +56,19 @@ def _main_stage0(args) -> int:
 
 
 def _main_stage12(args) -> int:
-    from .stage1 import train_stage1
-    from .stage2 import train_stage2
+    from .stage1 import stage1_settings, train_stage1
+    from .stage2 import stage2_settings, train_stage2
 
-    kw = dict(preset=args.preset, variant=args.variant, seed=args.seed, steps=args.steps, batch=args.batch,
-              lr=args.lr, device=args.device, resume=args.resume, progress=not args.no_progress, decay=args.decay)
+    common = dict(decay=args.decay, weights=args.weights, freeze_vlm=args.freeze_vlm, cache_copies=args.cache_copies,
+                  human_pace=args.human_pace)                   # None: the preset's
     if args.stage == 1:
-        out = train_stage1(**kw, weights=args.weights, freeze_vlm=args.freeze_vlm, cache_copies=args.cache_copies,
-                           human_pace=args.human_pace)
+        train, st = train_stage1, stage1_settings(args.preset, args.variant, **common)
     else:
-        out = train_stage2(**kw, freeze_vision=args.freeze_vision, labeled_fraction=args.labeled_fraction,
-                           weights=args.weights, freeze_vlm=args.freeze_vlm, shift=args.shift, boxes=args.boxes,
-                           head=args.head, box_labels=args.box_labels, cache_copies=args.cache_copies,
-                           human_pace=args.human_pace)
+        train, st = train_stage2, stage2_settings(args.preset, **common, freeze_vision=args.freeze_vision,
+                                                  labeled_fraction=args.labeled_fraction, shift=args.shift,
+                                                  boxes=args.boxes, head=args.head, box_labels=args.box_labels)
+    out = train(args.preset, args.variant, args.seed, args.steps, args.batch, args.lr, args.device, args.resume,
+                not args.no_progress, settings=st)
     if not out["dist"].main:
         return 0
     s, h = out["state"], out["state"].history
@@ -83,64 +83,73 @@ def _main_stage12(args) -> int:
 STAGES = {0: _main_stage0, 1: _main_stage12, 2: _main_stage12}
 
 
+GROUPS = ("the method", "stage 0 recipe", "extensions and research knobs", "run control")  # train --help
+
+
 def add_arguments(parser) -> None:
-    parser.add_argument("--stage", type=int, required=True, choices=[0, 1, 2],
+    method, stage0, extra, run = (parser.add_argument_group(title) for title in GROUPS)
+    method.add_argument("--stage", type=int, required=True, choices=[0, 1, 2],
                         help="0: VLM pretraining; 1: dynamics from videos; 2: actions from labeled demos")
-    parser.add_argument("--preset", default=None, help="tiny / smoke / classroom / long / frozen (default: the current preset)")
-    parser.add_argument("--steps", type=int, default=None, help="optimiser steps (default: the preset's)")
-    parser.add_argument("--batch", type=int, default=None, help="images per batch (default: the preset's)")
-    parser.add_argument("--lr", type=float, default=None, help="peak learning rate (default: the preset's)")
-    parser.add_argument("--seed", type=int, default=0, help="training seed")
-    parser.add_argument("--aux-weight", type=float, default=None,
-                        help="stage 0: weight of the per-patch segmentation loss (0 = off; default: the preset's)")
-    parser.add_argument("--ref-weight", type=float, default=None,
-                        help="stage 0: weight of the referring loss (image tokens point at the named object; "
-                             "0 = off; default: the preset's)")
-    parser.add_argument("--pack", action="store_true",
-                        help="stage 0: packed rows (image tokens see no prompt in training; "
-                             "needs --aux-weight 0 --ref-weight 0)")
-    parser.add_argument("--loc-init", action=argparse.BooleanOptionalAction, default=None,
-                        help="stage 0: smooth initial embeddings of the location tokens (default: the preset's)")
-    parser.add_argument("--loc-sigma", type=float, default=None,
-                        help="stage 0: soft location targets, std in bins (0 = one-hot; default: the preset's)")
-    parser.add_argument("--schedule", default=None, choices=["cosine", "wsd"],
-                        help="stage 0: learning rate after warm-up (default: the preset's)")
-    parser.add_argument("--decay", default=None, choices=list(DECAYS),
-                        help="stages 1, 2: learning rate after warm-up, constant (the paper's; default) or cosine to 10 %%")
-    parser.add_argument("--eval-split", default="heldout", choices=["heldout", "val"],
-                        help="stage 0: scenes of the report printed after training (val: choosing settings)")
-    parser.add_argument("--variant", default="motovla-rh", help="stages 1, 2: " + variant_help())
-    parser.add_argument("--resume", action="store_true", help="stages 1, 2: continue the run's checkpoint exactly")
-    parser.add_argument("--weights", default=None,
-                        help="stage 1: mixture weights of the variant's video datasets, e.g. 1,1 (robot, human); "
-                             "stage 2: start from the stage-1 run of those weights")
-    parser.add_argument("--human-pace", type=float, default=None, metavar="X",
-                        help="stage 1: read the human videos at X frames per step (1.5: the hand at the gripper's "
-                             "pace; an extension, datasets/stage1.py); stage 2: start from that stage-1 run")
-    parser.add_argument("--freeze-vision", action=argparse.BooleanOptionalAction, default=None,
-                        help="stage 2: keep the vision encoder fixed (default: the preset's; the paper trains it)")
-    parser.add_argument("--freeze-vlm", action=argparse.BooleanOptionalAction, default=None,
-                        help="stages 1, 2: keep the whole VLM as it starts, train only the Predictor (default: the preset's)")
-    parser.add_argument("--boxes", action=argparse.BooleanOptionalAction, default=None,
-                        help="stage 2: stage 0's box centres of the task's objects join the state "
-                             "(train/grounding.py; an extension, not the paper)")
-    parser.add_argument("--box-labels", default=None, choices=["simulator", "detector"],
-                        help="stage 2 with --boxes: the training frames' centres from the simulator (default) or "
-                             "from the detector's answers")
-    parser.add_argument("--head", default=None, choices=["linear", "mlp"],
-                        help="stage 2: action decoder, linear (pi0; default) or an MLP that also reads the state "
-                             "(model/predictor.py; an extension, not the paper)")
-    parser.add_argument("--cache-copies", type=int, default=None, metavar="K",
-                        help="stage 1, or stage 2 with --freeze-vlm: compute the frozen VLM's KV cache of every "
-                             "training frame once, under K augmentation draws (train/prefix_cache.py; much faster; "
-                             "default 0: every step)")
-    parser.add_argument("--shift", type=int, default=None, metavar="PX",
-                        help="stage 2: largest random image shift of the augmentation, pixels (default: the preset's)")
-    parser.add_argument("--labeled-fraction", type=float, default=1.0,
+    method.add_argument("--variant", default="motovla-rh", help="stages 1, 2: " + variant_help())
+    method.add_argument("--preset", default=None,
+                        help="tiny / smoke / classroom / long / frozen (default: the current preset)")
+    method.add_argument("--steps", type=int, default=None, help="optimiser steps (default: the preset's)")
+    method.add_argument("--batch", type=int, default=None, help="images per batch (default: the preset's)")
+    method.add_argument("--lr", type=float, default=None, help="peak learning rate (default: the preset's)")
+    method.add_argument("--seed", type=int, default=0, help="training seed")
+    method.add_argument("--labeled-fraction", type=float, default=1.0,
                         help="stage 2: share of each task's labeled training episodes (data-efficiency runs)")
-    parser.add_argument("--device", default=None, help="cpu (default), cuda, auto")
-    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+    stage0.add_argument("--aux-weight", type=float, default=None,
+                        help="weight of the per-patch segmentation loss (0 = off; default: the preset's)")
+    stage0.add_argument("--ref-weight", type=float, default=None,
+                        help="weight of the referring loss (image tokens point at the named object; "
+                             "0 = off; default: the preset's)")
+    stage0.add_argument("--pack", action="store_true",
+                        help="packed rows (image tokens see no prompt in training; needs --aux-weight 0 --ref-weight 0)")
+    stage0.add_argument("--loc-init", action=argparse.BooleanOptionalAction, default=None,
+                        help="smooth initial embeddings of the location tokens (default: the preset's)")
+    stage0.add_argument("--loc-sigma", type=float, default=None,
+                        help="soft location targets, std in bins (0 = one-hot; default: the preset's)")
+    stage0.add_argument("--schedule", default=None, choices=["cosine", "wsd"],
+                        help="learning rate after warm-up: cosine to 10 %% (the preset's) or wsd, constant then a "
+                             "linear decay over the last 20 %% (an alternative; train/stage0.py: lr_at)")
+    stage0.add_argument("--eval-split", default="heldout", choices=["heldout", "val"],
+                        help="scenes of the report printed after training (val: choosing settings)")
+
+    extra.add_argument("--freeze-vlm", action=argparse.BooleanOptionalAction, default=None,
+                       help="stages 1, 2: keep the whole VLM as it starts, train only the Predictor "
+                            "(default: the preset's; stage 1 freezes it, --no-freeze-vlm is the paper's stage 1)")
+    extra.add_argument("--freeze-vision", action=argparse.BooleanOptionalAction, default=None,
+                       help="stage 2: keep the vision encoder fixed (default: the preset's; the paper trains it)")
+    extra.add_argument("--cache-copies", type=int, default=None, metavar="K",
+                       help="stage 1, or stage 2 with --freeze-vlm: compute the frozen VLM's KV cache of every "
+                            "training frame once, under K augmentation draws (train/prefix_cache.py; much faster; "
+                            "default: the preset's, 0: every step)")
+    extra.add_argument("--decay", default=None, choices=list(DECAYS),
+                       help="stages 1, 2: learning rate after warm-up, constant (the paper's; default) or cosine to 10 %%")
+    extra.add_argument("--shift", type=int, default=None, metavar="PX",
+                       help="stage 2: largest random image shift of the augmentation, pixels (default: the preset's)")
+    extra.add_argument("--weights", default=None,
+                       help="stage 1: mixture weights of the variant's video datasets, e.g. 1,1 (robot, human); "
+                            "stage 2: start from the stage-1 run of those weights")
+    extra.add_argument("--human-pace", type=float, default=None, metavar="X",
+                       help="stage 1: read the human videos at X frames per step (1.5: the hand at the gripper's "
+                            "pace; an extension, datasets/stage1.py); stage 2: start from that stage-1 run")
+    extra.add_argument("--boxes", action=argparse.BooleanOptionalAction, default=None,
+                       help="stage 2: stage 0's box centres of the task's objects join the state "
+                            "(train/grounding.py; an extension, not the paper; default: the preset's, on at frozen)")
+    extra.add_argument("--box-labels", default=None, choices=["simulator", "detector"],
+                       help="stage 2 with --boxes: the training frames' centres from the simulator (default) or "
+                            "from the detector's answers")
+    extra.add_argument("--head", default=None, choices=["linear", "mlp"],
+                       help="stage 2: action decoder, linear (pi0; default) or an MLP that also reads the state "
+                            "(model/predictor.py; an extension, not the paper)")
+
+    run.add_argument("--resume", action="store_true", help="stages 1, 2: continue the run's checkpoint exactly")
+    run.add_argument("--device", default=None, help="cpu (default), cuda, auto")
+    run.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
+    run.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
 def check_args(args) -> None:
@@ -207,16 +216,28 @@ def _check_stage12(args) -> None:
     for flag, stage in (("freeze_vision", 2), ("shift", 2), ("boxes", 2), ("head", 2), ("box_labels", 2)):
         if getattr(args, flag) is not None and args.stage != stage:
             raise BadInput(f"--{flag.replace('_', '-')} applies to stage {stage} only")
-    if args.box_labels is not None and not args.boxes:
+    preset = _preset_settings(args)                                   # what a flag left out means
+    if args.box_labels is not None and not (preset.boxes if args.boxes is None else args.boxes):
         raise BadInput("--box-labels needs --boxes")
     if args.cache_copies is not None:
         check_int("--cache-copies", args.cache_copies, 0, MAX_CACHE_COPIES)
-        frozen = args.freeze_vlm if args.stage == 2 else args.freeze_vlm is not False   # stage 1 freezes it by default
+        frozen = preset.freeze_vlm if args.freeze_vlm is None else args.freeze_vlm
         if args.cache_copies and not frozen:
             raise BadInput("--cache-copies needs --freeze-vlm (a VLM that trains changes its KV cache every step)")
     given = [f for f in STAGE0_ONLY if getattr(args, f) not in (None, False)]
     if given:
         raise BadInput(f"--{given[0].replace('_', '-')} applies to stage 0 only")
+
+
+def _preset_settings(args):
+    """The preset's Stage1Settings or Stage2Settings of the run ``args`` asks for (no flag applied)."""
+    if args.stage == 1:
+        from .stage1 import stage1_settings
+
+        return stage1_settings(args.preset, args.variant)
+    from .stage2 import stage2_settings
+
+    return stage2_settings(args.preset)
 
 
 def main(args) -> int:

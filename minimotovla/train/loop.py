@@ -30,7 +30,7 @@ from __future__ import annotations
 import copy
 import os
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 
 import numpy as np
@@ -61,6 +61,19 @@ DECAYS = ("constant", "cosine")
 KEEPS = ("best", "final")  # fit(keep=): the weights saved as "best" (lowest validation loss) or the last ones
 
 
+def with_overrides(st, **overrides):
+    """``st`` (``Stage1Settings``, ``Stage2Settings``) with every override that is not None: a field of its
+    own, of its ``loop`` (:class:`LoopSettings`: ``steps``, ``batch``, ``lr``, ``decay``, ...) or ``shift``
+    (``st.augment.shift``, the largest random image shift in pixels). An unknown name is a TypeError."""
+    given = {k: v for k, v in overrides.items() if v is not None}
+    own = {f.name for f in fields(st)} - {"loop", "augment"}
+    loop = {f.name for f in fields(LoopSettings)}
+    unknown = sorted(set(given) - own - loop - {"shift"})
+    if unknown:
+        raise TypeError(f"{type(st).__name__} has no setting {', '.join(unknown)}")
+    augment = replace(st.augment, shift=int(given["shift"])) if "shift" in given else st.augment
+    return replace(st, loop=replace(st.loop, **{k: v for k, v in given.items() if k in loop}), augment=augment,
+                   **{k: v for k, v in given.items() if k in own})
 def lr_at(step: int, lr: float, warmup: int, steps: int = 0, decay: str = "constant") -> float:
     """Linear warm-up over ``warmup`` steps, then constant (the paper's schedule), or with
     ``decay="cosine"``: lr * (0.1 + 0.9 * (1 + cos(pi * f)) / 2), f = (step - warmup) / (steps - 1 - warmup),

@@ -9,10 +9,19 @@ flow matching on chunks of future point-cloud changes (docs/method.md, section 7
                         / (3 sum_{k,i} m_{b,k,i}) ]
 
 m is the validity mask (a point counts at step k only where it is tracked at t-1 and there);
-each sample weighs the same (a sample whose mask is empty adds 0). The vision encoder is
-frozen (the paper's choice); the VLM decoder, the projector and the Predictor train. The
-data is a mixture of datasets, drawn per sample by weight (R: unlabeled robot video;
-R + H: plus human video, 1:1), with image augmentation (``train/augment.py``).
+each sample weighs the same (a sample whose mask is empty adds 0). The data is a mixture of
+datasets, drawn per sample by weight (R: unlabeled robot video; R + H: plus human video, 1:1),
+with image augmentation (``train/augment.py``).
+
+What trains: the paper freezes the vision encoder only, so the VLM decoder, the projector and the
+Predictor learn from the videos (``freeze_vlm=False``, ``train --no-freeze-vlm``). This project's
+default freezes the whole VLM and trains the Predictor alone (``Stage1Settings.freeze_vlm = True``;
+``separate`` keeps the paper's choice, its VLM is what carries stage 1 into stage 2): both are
+measured at the classroom preset in ``results/stage1/`` (``offline_motovla-rh_decoder_trained.json``,
+``offline_motovla-rh_frozen_vlm.json``; docs/deviations.md).
+
+:func:`train_stage1` is the method top to bottom: data, model, loss, loop, checkpoint; the frozen
+VLM's KV cache computed once (``cache_copies``, ``prefix_cache.py``) is the one extension.
 
 ``python -m minimotovla train --stage 1 --variant motovla-rh`` (``train/cli.py``).
 """
@@ -32,21 +41,44 @@ from ..presets import check_preset, current_preset, pick
 from ..utils import BadInput, get_device, set_seed
 from .augment import AugmentConfig, augment
 from .checkpoint import backbone_id, load_stage0, stage0_path
-from .loop import LoopSettings, fit, init_dist, sample_noise, step_rng
+from .loop import LoopSettings, fit, init_dist, sample_noise, step_rng, with_overrides
 from .prefix_cache import PrefixCache, check_copies
 from .runs import lifted_config, resume_state, run_dir, run_name, save_run, tokens_for
-from .variants import Variant, get_variant, stage1_variant
+from .variants import Variant, get_variant, stage1_variant, with_videos
 
 
 @dataclass(frozen=True)
 class Stage1Settings:
-    loop: LoopSettings                                          # steps, batch, lr, warm-up, validation
-    augment: AugmentConfig = field(default_factory=AugmentConfig)  # image augmentation
-    val_fraction: float = 0.1                                   # episodes held out per task for validation
-    freeze_vlm: bool = True                                     # the whole VLM stays at stage 0 and only the Predictor
-                                                                # learns (paper: only vision; docs/deviations.md)
-    cache_copies: int = 0                                       # freeze_vlm: h computed once, K augmented copies
-                                                                # (train/prefix_cache.py); 0: at every step
+    """Every setting of a stage-1 run but the preset, variant, seed and device (:func:`stage1_settings`)."""
+
+    # the method (docs/method.md, section 7)
+    loop: LoopSettings                                  # steps, batch, lr, warm-up, validation, lr decay
+    augment: AugmentConfig = field(default_factory=AugmentConfig)  # image augmentation (train/augment.py)
+    val_fraction: float = 0.1                           # episodes held out per task for validation
+    freeze_vlm: bool = True                             # True: the whole VLM stays at stage 0, the Predictor
+                                                        # learns alone (this project); False: the decoder and
+                                                        # projector train too (the paper); module docstring
+    weights: tuple | None = None                        # mixture weights of the variant's video datasets (None:
+                                                        # the variant's, 1:1); other weights: a run of their own
+    stage0: str | None = None                           # the stage-0 checkpoint to start from (None: the
+                                                        # preset's backbone, train/checkpoint.py: find_stage0)
+
+    # research knob: speed
+    cache_copies: int = 0                               # freeze_vlm: h of every training sample computed once,
+                                                        # under K augmentation draws (prefix_cache.py); 0: each step
+
+    # extension, not the paper
+    human_pace: float | None = None                     # the human videos read at this many frames per step
+                                                        # (datasets/stage1.py, "Pace"; None: as recorded)
+
+    def __post_init__(self):
+        check_copies(self.cache_copies, self.freeze_vlm)
+
+    def record(self, preset: str, var: Variant) -> dict:
+        """The settings a checkpoint records (and ``--resume`` compares); ``var``: the run's variant."""
+        return {"preset": preset, "loop": self.loop.to_dict(), "augment": self.augment.to_dict(),
+                "weights": list(var.weights), "freeze_vlm": self.freeze_vlm, "cache_copies": self.cache_copies,
+                **_pace_setting(var)}
 
 
 STAGE1 = {
@@ -69,21 +101,31 @@ def stage1_path(preset: str, variant: str, seed: int, root=None) -> Path:
     return run_dir(stage1_preset(preset), variant, seed, root) / "stage1.pt"
 
 
-def stage1_settings(preset: str, freeze_vlm: bool | None = None, cache_copies: int | None = None,
-                    **loop) -> Stage1Settings:
-    """The preset's settings with loop fields (steps, batch, lr), ``freeze_vlm`` and ``cache_copies``
-    overridden where not None."""
+def stage1_settings(preset: str, variant: str | None = None, **overrides) -> Stage1Settings:
+    """The preset's row of :data:`STAGE1` (``presets.pick``) with ``overrides``: fields of
+    :class:`Stage1Settings`, of its ``loop`` (steps, batch, lr, decay, ...) or ``shift`` (None keeps one).
+    For the ``separate`` variant ``freeze_vlm`` is False unless given: its VLM carries stage 1 into stage 2."""
     st = pick(STAGE1, preset)
-    st = replace(st, loop=replace(st.loop, **{k: v for k, v in loop.items() if v is not None}))
-    st = st if freeze_vlm is None else replace(st, freeze_vlm=bool(freeze_vlm))
-    st = st if cache_copies is None else replace(st, cache_copies=int(cache_copies))
-    check_copies(st.cache_copies, st.freeze_vlm)
-    return st
+    if variant is not None and get_variant(variant).separate:
+        st = replace(st, freeze_vlm=False)
+    return with_overrides(st, **overrides)
+
+
+def stage1_run_variant(variant: str, st: Stage1Settings, progress: bool = False) -> Variant:
+    """The variant whose stage-1 run trains: ``variant`` with ``st``'s video mixture and pace, or the one
+    it shares stage 1 with (co-training changes stage 2 only: MotoVLA (R + H)'s run)."""
+    var = get_variant(variant)
+    if not var.has_stage1:
+        raise BadInput(f"variant {variant!r} has no stage 1 (pi0 (B) trains stage 2 only from the stage-0 VLM)")
+    var = with_videos(var, st.weights, st.human_pace)
+    if var.shares_stage1 and progress:
+        print(f"stage 1 of {var.name} is {var.shares_stage1}'s (the same videos and loss): training that run")
+    return stage1_variant(var)
 
 
 def load_video_data(preset: str, variant: Variant, image_size: int, n_points: int, root=None,
                     val_fraction: float = 0.1, progress: bool = False) -> list:
-    """The stage-1 datasets of a variant (lifted as the variant needs; lifted now if missing)."""
+    """The stage-1 datasets of a variant (lifted as the variant needs; lifted first where missing)."""
     from ..lifting.cli import ensure_lifted
     from ..sim.generate import dataset_dir
 
@@ -114,10 +156,10 @@ def build_stage1_model(variant: Variant, stage0=None, preset: str | None = None,
     return model, tok
 
 
-def freeze_for_stage1(model: MotoVLA, freeze_vlm: bool = False) -> None:
+def freeze_for_stage1(model: MotoVLA, freeze_vlm: bool = True) -> None:
     """The vision encoder is frozen in stage 1 (the paper); so is the unused segmentation head.
-    ``freeze_vlm``: the decoder, projector and embeddings too, so the VLM stage 2 starts from is
-    stage 0's, exactly as pi0 (B)'s (``Stage1Settings.freeze_vlm``)."""
+    ``freeze_vlm`` (the default, ``Stage1Settings.freeze_vlm``): the decoder, projector and embeddings
+    too, so the VLM stage 2 starts from is stage 0's, exactly as pi0 (B)'s; False: the paper's choice."""
     model.vlm.freeze_vision(True)
     if freeze_vlm:
         model.vlm.requires_grad_(False)
@@ -213,32 +255,19 @@ def fixed_val_batch(sampler_val: Stage1Sampler, n: int, tok, stats, aug, device)
 
 
 def train_stage1(preset: str | None = None, variant: str = "motovla-rh", seed: int = 0, steps=None, batch=None,
-                 lr=None, device=None, resume: bool = False, progress: bool = True, root=None, weights=None,
-                 stage0=None, decay=None, freeze_vlm: bool | None = None, cache_copies: int | None = None,
-                 human_pace: float | None = None) -> dict:
-    """Train stage 1 of ``variant``; save ``<run>/stage1.pt`` (+ loss curve). Returns the run summary. A variant
-    that shares another's stage 1 (``variants.stage1_variant``: co-training) trains that run.
-    ``human_pace``: the human videos read at that many frames per step (``datasets/stage1.py``, "Pace").
-    ``cache_copies`` (needs a frozen VLM): the VLM's KV cache of every training sample computed once
-    (``train/prefix_cache.py``), the Predictor trained from it."""
+                 lr=None, device=None, resume: bool = False, progress: bool = True, root=None,
+                 settings: Stage1Settings | None = None, **overrides) -> dict:
+    """Train stage 1 of ``variant``; save ``<run>/stage1.pt`` (+ loss curve). A variant that shares another's
+    stage 1 (co-training, ``variants.stage1_variant``) trains that run. ``settings``: the rest (default: the
+    preset's for ``variant``, :func:`stage1_settings`); ``overrides``: fields of it replaced, e.g.
+    ``human_pace=1.5``. Returns the run (path, state, model, tokenizer, stats, data, settings, dist)."""
     preset = stage1_preset(check_preset(preset or current_preset()))
-    var = get_variant(variant)
-    if not var.has_stage1:
-        raise BadInput(f"variant {variant!r} has no stage 1 (pi0 (B) trains stage 2 only from the stage-0 VLM)")
-    if weights is not None:
-        var = replace(var, weights=tuple(float(w) for w in weights))
-    if human_pace is not None:
-        var = replace(var, human_pace=float(human_pace))
-    if var.shares_stage1 and progress:
-        print(f"stage 1 of {var.name} is {var.shares_stage1}'s (the same videos and loss): training that run")
-    var = stage1_variant(var)
-    if freeze_vlm is None and var.separate:          # separation: the VLM is what carries stage 1 into stage 2
-        freeze_vlm = False
-    st = stage1_settings(preset, freeze_vlm, cache_copies, steps=steps, batch=batch, lr=lr, decay=decay)
+    st = with_overrides(settings or stage1_settings(preset, variant), steps=steps, batch=batch, lr=lr, **overrides)
+    var = stage1_run_variant(variant, st, progress)
     set_seed(seed)
     device = get_device(device)
     dist = init_dist(device)
-    model, tok = build_stage1_model(var, stage0, preset, root)
+    model, tok = build_stage1_model(var, st.stage0, preset, root)
     freeze_for_stage1(model, st.freeze_vlm)
     data = load_video_data(preset, var, model.cfg.vlm.vision.image_size, model.cfg.predictor.n_points, root,
                            st.val_fraction, progress)
@@ -248,15 +277,11 @@ def train_stage1(preset: str | None = None, variant: str = "motovla-rh", seed: i
     path = stage1_path(preset, run_name(var), seed, root)
     val = fixed_val_batch(val_s, st.loop.val_samples, tok, stats, st.augment, device)
     meta = {"stage": 1, "variant": var.name, "display": var.display, "io": [var.io], "seed": seed,
-            "stats": stats.to_dict(), "settings": {"preset": preset, "loop": st.loop.to_dict(),
-                                                   "augment": st.augment.to_dict(), "weights": list(var.weights),
-                                                   "freeze_vlm": st.freeze_vlm, "cache_copies": st.cache_copies,
-                                                   **_pace_setting(var)},
-            "data": _data_meta(data), "backbone": backbone_id(stage0_path(preset, stage0, root))}
+            "stats": stats.to_dict(), "settings": st.record(preset, var), "data": _data_meta(data),
+            "backbone": backbone_id(stage0_path(preset, st.stage0, root))}
     state, opt_state = resume_state(path, resume, model, 1, var.name, meta["settings"], meta["backbone"])
-
     cache = PrefixCache(model, tok, *video_frames(train_s), st.cache_copies, st.augment, seed,
-                        progress=progress) if st.cache_copies else None
+                        progress=progress) if st.cache_copies else None      # h of every sample, computed once
 
     def save(m, opt, s):
         save_run(path, m, tok, meta, opt, s, f"stage 1, {var.display}, seed {seed}")

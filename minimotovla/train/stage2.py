@@ -9,9 +9,15 @@ fresh Predictor); the ``actions`` encoders/decoders are *fresh* (docs/method.md,
 Everything trains (the paper's choice; ``freeze_vision`` measures the frozen encoder, ``freeze_vlm``
 the whole VLM frozen: then its prefix runs without gradients and the Predictor reads its KV cache h,
 the same function as the joint pass, about twice as fast here). The
-``cotrain`` variant adds stage 1's loss on the video data, L = L_points + L_action; the
+``cotrain`` variant adds stage 1's loss on the videos, L = L_points + L_action; the
 ``separate`` variant trains a fresh Predictor tower for the actions (``train/variants.py``).
 Action and state normalisation (training split) is stored in the checkpoint.
+
+:func:`train_stage2` is the method top to bottom: data, model, loss, loop, checkpoint. The
+extensions are the helpers below it, each switched by a field of :class:`Stage2Settings` or by the
+variant: stage 0's boxes in the state (:func:`add_boxes`, ``grounding.py``), the frozen VLM's KV
+cache computed once (:func:`step_batches`, ``prefix_cache.py``), co-training on the videos
+(:func:`cotrain_data`) and the separate tower (:func:`build_stage2_model`).
 
 ``python -m minimotovla train --stage 2 --variant motovla-rh`` (``train/cli.py``).
 """
@@ -24,33 +30,70 @@ import torch
 
 from .. import flow
 from ..datasets.split import FrameCache, preload
-from ..datasets.stage1 import Stage1Stats
+from ..datasets.stage1 import Stage1Sampler, Stage1Stats
 from ..datasets.stage2 import Stage2Config, Stage2Stats, load_stage2, make_batch, stage2_stats
 from ..model import MotoVLA
+from ..model.predictor import ACTION_HEADS
 from ..presets import check_preset, current_preset, pick
 from ..utils import BadInput, get_device, set_seed
-from . import grounding
+from . import grounding, stage1
 from .augment import AugmentConfig, augment
 from .checkpoint import backbone_id, load_stage0, stage0_path
-from .loop import LoopSettings, fit, init_dist, sample_noise, step_rng
+from .loop import KEEPS, LoopSettings, fit, init_dist, sample_noise, step_rng, with_overrides
 from .prefix_cache import PrefixCache, check_copies, stage2_frames
 from .runs import load_run, manifest_hash, resume_state, run_dir, run_name, save_run, tokens_for
-from .stage1 import stage1_path
-from .variants import Variant, get_variant, stage1_variant
+from .variants import Variant, get_variant, stage1_variant, with_videos
 
 
 @dataclass(frozen=True)
 class Stage2Settings:
-    loop: LoopSettings                                          # steps, batch, lr, warm-up, validation
-    augment: AugmentConfig = field(default_factory=AugmentConfig)  # image augmentation
-    freeze_vision: bool = False                                 # keep the vision encoder fixed (paper: trains)
-    freeze_vlm: bool = False                                    # keep the whole VLM fixed, train the Predictor only
-    boxes: bool = False                                         # stage-0 box centres join the state (grounding.py)
-    box_labels: str = "simulator"                               # boxes: training frames' centres, "simulator" or "detector"
-    head: str = "linear"                                        # action decoder: "linear" (pi0) or "mlp" (predictor.py)
-    keep: str = "best"                                          # weights policies use: lowest validation loss or "final"
-    cache_copies: int = 0                                       # freeze_vlm: h computed once, K augmented copies; 0: each step
-    val_fraction: float = 0.1                                   # labeled episodes held out per task
+    """Every setting of a stage-2 run but the preset, variant, seed and device (:func:`stage2_settings`)."""
+
+    # the method: pi0's recipe for the action expert (docs/method.md, section 8)
+    loop: LoopSettings                                  # steps, batch, lr, warm-up, validation, lr decay
+    augment: AugmentConfig = field(default_factory=AugmentConfig)  # image augmentation (train/augment.py)
+    val_fraction: float = 0.1                           # labeled episodes held out per task
+    labeled_fraction: float = 1.0                       # share of each task's training episodes kept, the first
+                                                        # by seed (data-efficiency runs; 1: all)
+    keep: str = "best"                                  # weights policies use: "best" (lowest validation loss)
+                                                        # or "final" (the last)
+    stage0: str | None = None                           # pi0 (B), boxes: the stage-0 checkpoint (None: the
+                                                        # preset's backbone, train/checkpoint.py: find_stage0)
+    weights: tuple | None = None                        # start from the stage-1 run of these video mixture
+                                                        # weights (train --stage 1 --weights; None: the variant's)
+
+    # research knobs: what trains (the paper: everything)
+    freeze_vision: bool = False                         # keep the vision encoder fixed
+    freeze_vlm: bool = False                            # keep the whole VLM fixed, train the Predictor only
+    cache_copies: int = 0                               # freeze_vlm: h of every training frame computed once,
+                                                        # under K augmentation draws (prefix_cache.py); 0: each step
+
+    # extensions, not the paper (docs/deviations.md)
+    boxes: bool = False                                 # stage-0 box centres join the state (grounding.py)
+    box_labels: str = "simulator"                       # boxes: the training frames' centres, "simulator" or
+                                                        # "detector" (its answers)
+    head: str = "linear"                                # action decoder: "linear" (pi0) or "mlp" (predictor.py)
+    human_pace: float | None = None                     # start from the stage-1 run whose human videos were read
+                                                        # at this pace (datasets/stage1.py; None: as recorded)
+
+    def __post_init__(self):
+        if self.box_labels not in grounding.LABELS:
+            raise BadInput(f"box_labels must be one of {', '.join(grounding.LABELS)}, got {self.box_labels!r}")
+        if self.head not in ACTION_HEADS:
+            raise BadInput(f"head must be one of {', '.join(ACTION_HEADS)}, got {self.head!r}")
+        if self.keep not in KEEPS:
+            raise BadInput(f"keep must be one of {', '.join(KEEPS)}, got {self.keep!r}")
+        if not 0 < self.labeled_fraction <= 1:
+            raise BadInput(f"labeled_fraction must be in (0, 1], got {self.labeled_fraction}")
+        check_copies(self.cache_copies, self.freeze_vlm)
+
+    def record(self, preset: str) -> dict:
+        """The settings a checkpoint records (and ``--resume`` compares)."""
+        return {"preset": preset, "loop": self.loop.to_dict(), "augment": self.augment.to_dict(),
+                "freeze_vision": self.freeze_vision, "freeze_vlm": self.freeze_vlm, "boxes": self.boxes,
+                "head": self.head, "box_labels": self.box_labels if self.boxes else None,
+                "cache_copies": self.cache_copies, "keep": self.keep, "labeled_fraction": self.labeled_fraction,
+                "val_fraction": self.val_fraction}
 
 
 STAGE2 = {
@@ -60,35 +103,72 @@ STAGE2 = {
                                              val_samples=128)),
     # the classroom data and stage 1, five times the steps (docs/experiments.md, "The long preset")
     "long": Stage2Settings(LoopSettings(steps=3000, batch=32, lr=1e-3, warmup=100, val_every=100, val_samples=128)),
-    # the VLM frozen and its KV cache computed once (prefix_cache.py): the Predictor alone, 16x long's samples;
-    # the last weights, not the lowest validation loss (chosen on validation rollouts, docs/experiments.md)
+    # the headline experiment (results/experiment/frozen150_boxes/): the VLM frozen and its KV cache computed
+    # once (prefix_cache.py), the Predictor alone, 16x long's samples; the last weights, not the lowest
+    # validation loss (chosen on validation rollouts, docs/experiments.md); stage 0's boxes in the state
     "frozen": Stage2Settings(LoopSettings(steps=24000, batch=64, lr=1e-3, warmup=100, val_every=100, val_samples=128),
-                             freeze_vlm=True, cache_copies=4, keep="final"),
+                             keep="final", freeze_vlm=True, cache_copies=4, boxes=True),
 }
 
 
-def stage2_settings(preset: str, freeze_vision: bool | None = None, freeze_vlm: bool | None = None,
-                    shift: int | None = None, boxes: bool | None = None, head: str | None = None,
-                    box_labels: str | None = None, cache_copies: int | None = None, **loop) -> Stage2Settings:
-    """The preset's settings with the loop fields, the freezing and the augmentation shift overridden where given."""
-    st = pick(STAGE2, preset)
-    st = replace(st, loop=replace(st.loop, **{k: v for k, v in loop.items() if v is not None}))
-    if shift is not None:
-        st = replace(st, augment=replace(st.augment, shift=int(shift)))
-    if freeze_vlm is not None:
-        st = replace(st, freeze_vlm=bool(freeze_vlm))
-    if boxes is not None:
-        st = replace(st, boxes=bool(boxes))
-    if head is not None:
-        st = replace(st, head=str(head))
-    if box_labels is not None:
-        if box_labels not in grounding.LABELS:
-            raise BadInput(f"box_labels must be one of {', '.join(grounding.LABELS)}, got {box_labels!r}")
-        st = replace(st, box_labels=str(box_labels))
-    if cache_copies is not None:
-        st = replace(st, cache_copies=int(cache_copies))
-    check_copies(st.cache_copies, st.freeze_vlm)
-    return st if freeze_vision is None else replace(st, freeze_vision=bool(freeze_vision))
+def stage2_settings(preset: str, **overrides) -> Stage2Settings:
+    """The preset's row of :data:`STAGE2` (``presets.pick``) with ``overrides``: fields of
+    :class:`Stage2Settings`, of its ``loop`` (steps, batch, lr, decay, ...) or ``shift`` (None keeps one)."""
+    return with_overrides(pick(STAGE2, preset), **overrides)
+
+
+def train_stage2(preset: str | None = None, variant: str = "motovla-rh", seed: int = 0, steps=None, batch=None,
+                 lr=None, device=None, resume: bool = False, progress: bool = True, root=None,
+                 settings: Stage2Settings | None = None, **overrides) -> dict:
+    """Train stage 2 of ``variant`` (from its stage-1 run; pi0 (B): from stage 0); save ``<run>/stage2.pt``
+    (:func:`stage2_file`). ``settings``: the rest (default: the preset's, :func:`stage2_settings`);
+    ``overrides``: fields of it replaced, e.g. ``boxes=True``. Returns the run (path, state, model, ...)."""
+    preset = check_preset(preset or current_preset())
+    st = with_overrides(settings or stage2_settings(preset), steps=steps, batch=batch, lr=lr, **overrides)
+    set_seed(seed)
+    device = get_device(device)
+    dist = init_dist(device)
+    var = with_videos(get_variant(variant), st.weights, st.human_pace)
+    s1 = stage1_run(var, preset, seed, root)                                 # None for pi0 (B)
+    model, tok = build_stage2_model(var, s1, st.stage0, preset, root, grounding.N_BOX if st.boxes else 0, st.head)
+    freeze_for_stage2(model, st)
+    ds = load_labeled(preset, model.cfg.vlm.vision.image_size, st.val_fraction, root, progress)
+    keep_fraction(ds, st.labeled_fraction)
+    detector = add_boxes(ds, st, preset, root, progress)                    # None without boxes
+    stats = stage2_stats(ds)
+    video = cotrain_data(var, s1, preset, model, root, progress) if var.cotrain else None
+    model.to(device)
+    path = run_dir(preset, run_name(var), seed, root) / stage2_file(st.labeled_fraction, st.boxes, st.head)
+    val = val_batch(ds, tok, stats, st, device)
+    meta = run_meta(var, seed, preset, st, model, stats, ds, s1, detector, root)
+    state, opt_state = resume_state(path, resume, model, 2, var.name, meta["settings"], meta["backbone"])
+    batches = step_batches(model, tok, ds, stats, st, seed, device, video, progress)
+
+    def loss(m, b):                                   # L_action, + L_points on the videos when co-training
+        out = action_loss(m, b, st.freeze_vlm)
+        return out + stage1.masked_points_loss(m, b["points"], var.io) if "points" in b else out
+
+    def save(m, opt, s):
+        save_run(path, m, tok, meta, opt, s, f"stage 2, {var.display}, seed {seed}")
+
+    state = fit(model, batches, loss, lambda m: float(action_loss(m, val, st.freeze_vlm)), st.loop, seed, save,
+                state, opt_state, dist, progress, f"stage 2 {var.name}", st.keep)
+    return {"path": path, "state": state, "model": model, "tokenizer": tok, "stats": stats, "data": ds,
+            "settings": st, "dist": dist}
+
+
+# ----------------------------------------------------------------------------- the main path's parts
+def stage1_run(var: Variant, preset: str, seed: int, root=None) -> dict | None:
+    """The stage-1 checkpoint stage 2 of ``var`` starts from (co-training: MotoVLA (R + H)'s run); None
+    for a variant without stage 1 (pi0 (B))."""
+    if not var.has_stage1:
+        return None
+    s1_var = stage1_variant(var)
+    path = stage1.stage1_path(preset, run_name(s1_var), seed, root)
+    if not path.exists():
+        raise BadInput(f"stage 2 of {var.name!r} starts from stage 1: {path} not found "
+                       f"(python -m minimotovla train --stage 1 --variant {s1_var.name} --seed {seed})")
+    return load_run(path, stage=1, variant=s1_var.name)
 
 
 def build_stage2_model(var: Variant, stage1_ckpt: dict | None, stage0=None, preset=None, root=None,
@@ -116,6 +196,13 @@ def build_stage2_model(var: Variant, stage1_ckpt: dict | None, stage0=None, pres
     return model, tok
 
 
+def freeze_for_stage2(model: MotoVLA, st: Stage2Settings) -> None:
+    """Everything trains but what ``st`` freezes: the vision encoder, or the whole VLM."""
+    model.vlm.vision.requires_grad_(not st.freeze_vision)
+    if st.freeze_vlm:
+        model.vlm.requires_grad_(False)
+
+
 def _with_state(cfg, extra: int, head: str = "linear"):
     """A copy of ``cfg`` whose action state has ``extra`` more numbers than q, with the action head ``head``."""
     return replace(cfg, predictor=replace(cfg.predictor, proprio_dim=cfg.predictor.proprio_dim + int(extra),
@@ -123,6 +210,7 @@ def _with_state(cfg, extra: int, head: str = "linear"):
 
 
 def load_labeled(preset: str, image_size: int, val_fraction: float, root=None, progress: bool = False):
+    """The labeled set of ``preset`` (generated if missing), split, its frames preloaded at ``image_size``."""
     from ..sim.generate import ensure_datasets, labeled_dir
 
     ensure_datasets(preset=preset, root=root, datasets=("labeled",))
@@ -152,6 +240,13 @@ def action_batch(ds, tok, stats: Stage2Stats, rows, ids, seed, step, aug: Augmen
     return {k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in b.items()}
 
 
+def val_batch(ds, tok, stats: Stage2Stats, st: Stage2Settings, device) -> dict:
+    """The same validation samples (and noise) at every validation, without augmentation."""
+    rows = ds.split_index("val")[np.random.default_rng([54321]).permutation(len(ds.split_index("val")))]
+    return action_batch(ds, tok, stats, rows, range(min(st.loop.val_samples, len(rows))), 54321, 0,
+                        replace(st.augment, enabled=False), device)
+
+
 def action_loss(model: MotoVLA, b: dict, frozen_vlm: bool = False) -> torch.Tensor:
     """L_action of the module docstring (each sample weighs the same). ``frozen_vlm``: the VLM's
     prefix under no_grad, the Predictor from its cache (``MotoVLA.velocity``)."""
@@ -167,97 +262,40 @@ def action_loss(model: MotoVLA, b: dict, frozen_vlm: bool = False) -> torch.Tens
     return ((v - flow.target_velocity(b["x"], b["eps"])) ** 2).flatten(1).mean(1).mean()
 
 
-def train_stage2(preset: str | None = None, variant: str = "motovla-rh", seed: int = 0, steps=None, batch=None,
-                 lr=None, device=None, resume: bool = False, progress: bool = True, root=None,
-                 freeze_vision: bool | None = None, stage0=None, labeled_fraction: float = 1.0,
-                 weights=None, decay=None, freeze_vlm: bool | None = None, shift: int | None = None,
-                 boxes: bool | None = None, head: str | None = None, box_labels: str | None = None,
-                 cache_copies: int | None = None, human_pace: float | None = None) -> dict:
-    """Train stage 2 of ``variant`` (from its stage-1 run; pi0: from stage 0); save ``<run>/stage2.pt``.
-    ``labeled_fraction`` < 1 keeps that share of each task's training episodes (data-efficiency runs);
-    ``weights``, ``human_pace``: the stage-1 run of that video mixture or pace (``train --stage 1 --weights``,
-    ``--human-pace``); ``freeze_vlm``,
-    ``shift``, ``boxes``, ``box_labels``, ``head``, ``cache_copies``: see :class:`Stage2Settings` and ``train/augment.py``."""
-    preset = check_preset(preset or current_preset())
-    var = get_variant(variant)
-    st = stage2_settings(preset, freeze_vision, freeze_vlm, shift, boxes, head, box_labels, cache_copies,
-                         steps=steps, batch=batch, lr=lr, decay=decay)
-    set_seed(seed)
-    device = get_device(device)
-    dist = init_dist(device)
-    if weights is not None:
-        var = replace(var, weights=tuple(float(w) for w in weights))
-    if human_pace is not None:
-        var = replace(var, human_pace=float(human_pace))
-    s1_var = stage1_variant(var)                                       # co-training starts from (R + H)'s run
-    s1_path = stage1_path(preset, run_name(s1_var), seed, root)
-    if var.has_stage1 and not s1_path.exists():
-        raise BadInput(f"stage 2 of {var.name!r} starts from stage 1: {s1_path} not found "
-                       f"(python -m minimotovla train --stage 1 --variant {s1_var.name} --seed {seed})")
-    s1 = load_run(s1_path, stage=1, variant=s1_var.name) if var.has_stage1 else None
-    model, tok = build_stage2_model(var, s1, stage0, preset, root, grounding.N_BOX if st.boxes else 0, st.head)
-    model.vlm.vision.requires_grad_(not st.freeze_vision)
-    if st.freeze_vlm:
-        model.vlm.requires_grad_(False)
-    S = model.cfg.vlm.vision.image_size
-    ds = load_labeled(preset, S, st.val_fraction, root, progress)
-    keep_fraction(ds, labeled_fraction)
-    detector = load_stage0(stage0_path(preset, stage0, root), preset) if st.boxes else None   # (vlm, tok, cfg, ckpt)
-    ds.boxes = _box_labels(st, detector, ds, progress)
-    stats = stage2_stats(ds)
-    video = _cotrain_data(var, s1, preset, model, root, progress) if var.cotrain else None
-    model.to(device)
-    path = run_dir(preset, run_name(var), seed, root) / stage2_file(labeled_fraction, st.boxes, st.head)
-    val_rows = ds.split_index("val")[np.random.default_rng([54321]).permutation(len(ds.split_index("val")))]
-    val = action_batch(ds, tok, stats, val_rows, range(min(st.loop.val_samples, len(val_rows))), 54321, 0,
-                       replace(st.augment, enabled=False), device)
+def run_meta(var: Variant, seed: int, preset: str, st: Stage2Settings, model, stats, ds, s1, detector,
+             root=None) -> dict:
+    """What the checkpoint keeps besides the weights: the run, its normalisation, settings, data and
+    backbone; with boxes also the detector (the policy detects with this very VLM)."""
     meta = {"stage": 2, "variant": var.name, "display": var.display, "io": list(model.predictor.io), "seed": seed,
             "stats": stats.to_dict(), "points_stats": s1["stats"] if var.cotrain else None,
-            "settings": {"preset": preset, "loop": st.loop.to_dict(), "augment": st.augment.to_dict(),
-                         "freeze_vision": st.freeze_vision, "freeze_vlm": st.freeze_vlm, "boxes": st.boxes,
-                         "head": st.head, "box_labels": st.box_labels if st.boxes else None,
-                         "cache_copies": st.cache_copies, "keep": st.keep,
-                         "labeled_fraction": labeled_fraction,
-                         "val_fraction": st.val_fraction},
-            "data": {"labeled": _labeled_meta(ds), **(s1["data"] if s1 else {})},
-            "backbone": s1.get("backbone") if s1 else backbone_id(stage0_path(preset, stage0, root))}
-    if detector is not None:                                   # the policy detects with this very VLM
+            "settings": st.record(preset), "data": {"labeled": _labeled_meta(ds), **(s1["data"] if s1 else {})},
+            "backbone": s1.get("backbone") if s1 else backbone_id(stage0_path(preset, st.stage0, root))}
+    if detector is not None:
         meta.update(detector=detector[0].state_dict(), detector_config=detector[2].to_dict())
-    state, opt_state = resume_state(path, resume, model, 2, var.name, meta["settings"], meta["backbone"])
-    train_rows = ds.split_index("train")
-    cache = PrefixCache(model, tok, len(train_rows), stage2_frames(ds, train_rows), ds.instructions, st.cache_copies,
+    return meta
+
+
+def step_batches(model, tok, ds, stats, st: Stage2Settings, seed: int, device, video=None, progress=False):
+    """``make_batch(step, ids)`` of :func:`loop.fit`: the step's labeled samples (:func:`action_batch`).
+    With ``cache_copies`` their h comes from a :class:`PrefixCache` built here (a random copy each);
+    co-training adds the step's video batch under ``"points"`` (its h cached too)."""
+    rows = ds.split_index("train")
+    cache = PrefixCache(model, tok, len(rows), stage2_frames(ds, rows), ds.instructions, st.cache_copies,
                         st.augment, seed, progress=progress) if st.cache_copies else None
     video_cache = _video_cache(model, tok, video, st, seed, progress) if cache is not None else None
 
     def make(step, ids):
         rng = step_rng(seed, step)
-        pick = rng.integers(len(train_rows), size=st.loop.batch)           # the step's samples
-        b = action_batch(ds, tok, stats, train_rows[pick], ids, seed, step, st.augment, device, images=cache is None)
+        drawn = rng.integers(len(rows), size=st.loop.batch)               # the step's samples
+        b = action_batch(ds, tok, stats, rows[drawn], ids, seed, step, st.augment, device, images=cache is None)
         if cache is not None:                                             # h from the cache, a random copy each
             copy, ids = rng.integers(cache.copies, size=st.loop.batch), np.asarray(list(ids))
-            b["h"] = cache.get(pick[ids], copy[ids], device)
+            b["h"] = cache.get(drawn[ids], copy[ids], device)
         if video is not None:
-            from .stage1 import points_batch
-
-            b["points"] = points_batch(video[0], tok, video[1], step, ids, seed + 1, st.augment, device,
-                                       cache=video_cache)
+            b["points"] = stage1.points_batch(video[0], tok, video[1], step, ids, seed + 1, st.augment, device,
+                                              cache=video_cache)
         return b
-
-    def loss(m, b):
-        out = action_loss(m, b, st.freeze_vlm)
-        if "points" in b:
-            from .stage1 import masked_points_loss
-
-            out = out + masked_points_loss(m, b["points"], var.io)
-        return out
-
-    def save(m, opt, s):
-        save_run(path, m, tok, meta, opt, s, f"stage 2, {var.display}, seed {seed}")
-
-    state = fit(model, make, loss, lambda m: float(action_loss(m, val, st.freeze_vlm)), st.loop, seed, save, state, opt_state,
-                dist, progress, f"stage 2 {var.name}", st.keep)
-    return {"path": path, "state": state, "model": model, "tokenizer": tok, "stats": stats, "data": ds,
-            "settings": st, "dist": dist}
+    return make
 
 
 def stage2_file(labeled_fraction: float = 1.0, boxes: bool = False, head: str = "linear") -> str:
@@ -267,13 +305,20 @@ def stage2_file(labeled_fraction: float = 1.0, boxes: bool = False, head: str = 
             + ("" if head == "linear" else f"_{head}") + ".pt")
 
 
-def _box_labels(st: Stage2Settings, detector, ds, progress: bool):
-    """g of every training episode (``grounding.py``), or None without boxes."""
+# ----------------------------------------------------------------------------- extensions
+def add_boxes(ds, st: Stage2Settings, preset: str, root=None, progress: bool = False):
+    """Boxes in the state (``grounding.py``): ``ds.boxes``, g of every frame of every episode (``box_labels``:
+    from the simulator or from the detector's answers), and the detector, the stage-0 VLM (vlm, tok, cfg,
+    ckpt) the policy detects with. Without boxes ``ds.boxes`` and the returned detector are None."""
+    ds.boxes = None
     if not st.boxes:
         return None
+    detector = load_stage0(stage0_path(preset, st.stage0, root), preset)
     if st.box_labels == "simulator":
-        return grounding.simulator_centres(ds, progress)
-    return grounding.dataset_centres(detector[0], detector[1], ds, progress)
+        ds.boxes = grounding.simulator_centres(ds, progress)
+    else:
+        ds.boxes = grounding.dataset_centres(detector[0], detector[1], ds, progress)
+    return detector
 
 
 def keep_fraction(ds, fraction: float) -> None:
@@ -294,13 +339,10 @@ def kept_episodes(n: int, fraction: float) -> int:
     return n if fraction >= 1 else max(1, int(round(fraction * n)))
 
 
-def _cotrain_data(var, s1, preset, model, root, progress):
-    from .stage1 import load_video_data
-
-    data = load_video_data(preset, var, model.cfg.vlm.vision.image_size, model.cfg.predictor.n_points, root,
-                           progress=progress)
-    from ..datasets.stage1 import Stage1Sampler
-
+def cotrain_data(var: Variant, s1: dict, preset: str, model, root=None, progress: bool = False):
+    """Co-training: (sampler of the stage-1 videos' training samples, their normalisation as stage 1 had it)."""
+    data = stage1.load_video_data(preset, var, model.cfg.vlm.vision.image_size, model.cfg.predictor.n_points, root,
+                                  progress=progress)
     return Stage1Sampler(data, var.weights, "train"), Stage1Stats.from_dict(s1["stats"])
 
 
@@ -309,12 +351,11 @@ def _video_cache(model, tok, video, st: Stage2Settings, seed: int, progress: boo
     ``cache_copies``), so that the point loss costs a Predictor pass per step, not a VLM pass; None without it."""
     if video is None:
         return None
-    from .stage1 import video_frames
-
-    return PrefixCache(model, tok, *video_frames(video[0]), st.cache_copies, st.augment, seed + 1, progress=progress)
+    return PrefixCache(model, tok, *stage1.video_frames(video[0]), st.cache_copies, st.augment, seed + 1, progress=progress)
 
 
 def _labeled_meta(ds) -> dict:
+    """Episodes, samples, seeds and the manifest hash of the labeled set a run saw."""
     tasks = [str(i) for i in ds.instructions]
     return {"episodes": len(ds.paths), "train_samples": len(ds.split_index("train")),
             "val_samples": len(ds.split_index("val")), "seeds": [int(s) for s in ds.seeds],

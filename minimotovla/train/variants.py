@@ -59,12 +59,21 @@ VARIANTS = {v.name: v for v in [
 ]}
 
 
-
 def get_variant(name: str) -> Variant:
     """The variant called ``name``, or one clear error listing them."""
     if name not in VARIANTS:
         raise BadInput(f"unknown variant {name!r}; expected one of {', '.join(VARIANTS)}")
     return VARIANTS[name]
+
+
+def with_videos(var: Variant, weights=None, human_pace: float | None = None) -> Variant:
+    """``var`` with other stage-1 mixture ``weights`` and human ``pace`` where given (None: its own); such a
+    run has a folder of its own (``runs.run_name``: ``_w<weights>``, ``_pace<x>``)."""
+    if weights is not None:
+        var = replace(var, weights=tuple(float(w) for w in weights))
+    if human_pace is not None:
+        var = replace(var, human_pace=float(human_pace))
+    return var
 
 
 def stage1_variant(var: Variant) -> Variant:
