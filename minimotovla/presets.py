@@ -1,28 +1,28 @@
 """Presets and the one smoke switch.
 
-Every loop in the project (training steps, dataset sizes, evaluation episodes)
-is sized by a *preset*:
+Every loop in the project (training steps, dataset sizes, evaluation episodes) is sized by a
+*preset*; :func:`current_preset` says which one is in force.
 
-- ``tiny``      : unit tests, seconds.
-- ``smoke``     : CI notebooks; selected by the environment variable
-                  ``MINIMOTOVLA_SMOKE=1`` (``make test`` sets it). Every
-                  notebook runs in well under a minute.
-- ``classroom`` : the default; the real (small) result a student should see.
-- ``long``      : the classroom data, model, stage 0 and stage 1, with a longer
-                  stage 2 (``train/stage2.py: STAGE2``); where a table has no
-                  ``long`` row it uses the classroom one (:data:`BASE`), and the
-                  datasets, lifted clouds and stage-0 backbone are the classroom
-                  ones on disk. Its runs live in ``checkpoints/long/``.
-- ``frozen``    : the classroom model, stage 0, stage 1 and its videos; stage 2
-                  trains on 150 labeled demos per task instead of 50 (the
-                  classroom's first; ``sim/generate.py: LABELED``), keeps the
-                  VLM frozen, computes its KV cache of every training frame
-                  once (``train/prefix_cache.py``) and trains the Predictor alone
-                  for 24000 steps of 64, sixteen times the samples of ``long``,
-                  in about 30-40 min per policy. Runs in ``checkpoints/frozen/``.
+============= ============================================== =============================================
+preset        what it is for                                 what differs
+============= ============================================== =============================================
+``tiny``      unit tests                                     the tiny network (``model/config.py``), seconds
+``smoke``     CI notebooks (``MINIMOTOVLA_SMOKE=1``,         the classroom network, a few steps of
+              ``make test``)                                 everything, each notebook in under a minute
+``classroom`` the default: ``make demo``, the notebooks      the real (small) result a student should see
+``long``      historical: the runs in ``results/archive/``   the classroom's, with stage 2 five times as
+              and ``results/readout/``                       long (``train/stage2.py: STAGE2``)
+``frozen``    the headline experiment                        the classroom's data and stage 1; stage 2 on 150
+              (``results/experiment/frozen150_boxes/``)      demos per task (``sim/generate.py: LABELED``),
+                                                             the VLM frozen, its KV cache computed once,
+                                                             24000 x 64 samples, stage 0's boxes in the state
+============= ============================================== =============================================
 
-Modules keep their own preset tables (e.g. a dict ``{"tiny": ..., "smoke":
-..., "classroom": ...}``) and ask :func:`current_preset` which one to use.
+Modules keep their own preset tables (a dict ``{"tiny": ..., "smoke": ..., "classroom": ...}``) and
+look their row up with :func:`pick`. ``long`` and ``frozen`` share the classroom's data, lifted clouds,
+stage-0 backbone and network: a table without a row of their own gives the classroom's (:data:`BASE`),
+and their runs live in ``checkpoints/long/`` and ``checkpoints/frozen/``. The model presets (``tiny``,
+``classroom``, ``paper``) are ``model/config.py``'s; ``RUN_TO_MODEL`` there maps each run preset to one.
 """
 from __future__ import annotations
 

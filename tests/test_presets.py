@@ -14,8 +14,44 @@ def clean_env(monkeypatch):
     monkeypatch.delenv(PRESET_ENV, raising=False)
 
 
-def test_the_four_presets():
-    assert PRESETS == ("tiny", "smoke", "classroom", "long", "frozen")
+def _preset_tables():
+    """Every module-level table of the package keyed by run presets (a dict literal with a "tiny" key):
+    (module, name), found in the source, so a table added to the package is checked without being listed here."""
+    import ast
+    from pathlib import Path
+
+    pkg = Path(presets.__file__).parent
+    for path in sorted(pkg.rglob("*.py")):
+        for node in ast.parse(path.read_text()).body:
+            if isinstance(node, ast.Assign) and isinstance(node.value, ast.Dict) and any(
+                    isinstance(k, ast.Constant) and k.value == "tiny" for k in node.value.keys):
+                module = ".".join(path.relative_to(pkg.parent).with_suffix("").parts).removesuffix(".__init__")
+                yield module, node.targets[0].id
+
+
+MODEL_TABLES = {("minimotovla.model.config", "MODEL_PRESETS"), ("minimotovla.model.config", "RUN_TO_MODEL")}
+
+
+def test_every_preset_resolves_in_every_preset_table_of_the_package():
+    """A run preset without a row falls back to its BASE's (pick); every run preset has a model (RUN_TO_MODEL)."""
+    import importlib
+
+    from minimotovla.model.config import MODEL_PRESETS, RUN_TO_MODEL, model_config
+
+    tables = sorted(set(_preset_tables()))
+    assert {("minimotovla.train.stage1", "STAGE1"), ("minimotovla.train.stage2", "STAGE2"),
+            ("minimotovla.sim.generate", "PRESETS"), ("minimotovla.evaluate.experiment", "EXPERIMENT")} <= set(tables)
+    for module, name in tables:
+        if (module, name) in MODEL_TABLES:
+            continue
+        table = getattr(importlib.import_module(module), name)
+        for preset in PRESETS:
+            row = pick(table, preset)
+            assert row is table[preset if preset in table else presets.BASE[preset]], (module, name, preset)
+    assert set(RUN_TO_MODEL) == set(PRESETS) and set(RUN_TO_MODEL.values()) <= set(MODEL_PRESETS)
+    for preset in PRESETS:
+        assert model_config(preset) == model_config(RUN_TO_MODEL[preset])
+    assert set(presets.BASE) <= set(PRESETS) and set(presets.BASE.values()) <= set(PRESETS) - set(presets.BASE)
     assert (SMOKE_ENV, PRESET_ENV) == ("MINIMOTOVLA_SMOKE", "MINIMOTOVLA_PRESET")  # named in README and Makefile
 
 
@@ -119,11 +155,11 @@ def test_long_and_frozen_use_their_own_row_or_the_classroom_one_and_the_classroo
     assert labeled_dir("classroom", tmp_path) == tmp_path / "datasets" / "classroom" / "labeled"
 
 
-def test_the_frozen_preset_trains_the_predictor_alone_from_a_cache_and_keeps_the_last_weights():
+def test_the_frozen_preset_trains_the_predictor_alone_from_a_cache_with_boxes_and_keeps_the_last_weights():
     from minimotovla.train.stage2 import stage2_settings
 
     st = stage2_settings("frozen")
-    assert st.freeze_vlm and st.cache_copies > 0 and st.keep == "final"
+    assert st.freeze_vlm and st.cache_copies > 0 and st.keep == "final" and st.boxes
     assert st.loop.steps * st.loop.batch == 16 * stage2_settings("long").loop.steps * stage2_settings("long").loop.batch
 
 
