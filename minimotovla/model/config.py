@@ -21,7 +21,8 @@ class VisionConfig:
     depth: int = 2           # number of ViT blocks
     n_heads: int = 4         # ViT attention heads
     mlp_dim: int = 256       # ViT MLP hidden width (GELU)
-    stem: str = "patch"      # "patch": linear patch embedding (SigLIP); "conv": small conv stem; "resnet": residual conv stem
+    stem: str = "patch"      # "patch": linear patch embedding (SigLIP; tiny, paper); "resnet": residual conv stem
+                             # (classroom; docs/deviations.md, "Residual convolutional stem")
     pos_init: str = "random"  # start of the learned positions: "random" N(0, 0.02) (SigLIP); "sincos" 2D sinusoids
     aux_cells: int = 3       # the per-patch segmentation head splits each patch into aux_cells x aux_cells cells
     aux_classes: int = 0     # classes of that head (objects + background; stage 0 sets it); 0 = no head

@@ -1,7 +1,7 @@
 """The tiny PaliGemma-like VLM: a SigLIP-like vision encoder + a Gemma-like decoder.
 
-- :class:`VisionEncoder` -- SigLIP-like ViT: patches (a linear map, or a small
-  conv / residual conv stem, :class:`ResNetStem`) -> learned absolute positions ->
+- :class:`VisionEncoder` -- SigLIP-like ViT: patches (a linear map, or a residual
+  conv stem, :class:`ResNetStem`) -> learned absolute positions ->
   pre-LayerNorm blocks (GELU MLP) -> final LayerNorm; optionally a per-patch
   segmentation head (:meth:`VisionEncoder.aux_logits`, stage 0's auxiliary loss).
 - :class:`VLM` -- PaliGemma-like: a linear projector maps the patch features
@@ -71,20 +71,16 @@ class ViTBlock(nn.Module):
 
 
 def _stem(cfg: VisionConfig) -> nn.Module:
-    """Image -> (B, width, S/patch, S/patch). "patch": SigLIP's linear patch embedding;
-    "conv": two stride-2 3x3 convolutions then a patch/4 patchify (early convolutions help
-    small ViTs trained from scratch; Xiao et al. 2021), the same token grid; "resnet": the
-    same downsampling with a pre-activation residual block at each resolution (:class:`ResNetStem`)."""
+    """Image -> (B, width, S/patch, S/patch). "patch": SigLIP's linear patch embedding; "resnet": two
+    stride-2 3x3 convolutions, each followed by a pre-activation residual block, then a patch/4 patchify,
+    the same token grid (early convolutions help small ViTs trained from scratch; Xiao et al. 2021;
+    :class:`ResNetStem`)."""
     if cfg.stem == "patch":
         return nn.Conv2d(3, cfg.width, cfg.patch_size, stride=cfg.patch_size)
-    if cfg.stem not in ("conv", "resnet") or cfg.patch_size % 4:
-        raise ValueError(f"stem must be 'patch', 'conv' or 'resnet' (conv/resnet need patch_size % 4 == 0), "
+    if cfg.stem != "resnet" or cfg.patch_size % 4:
+        raise ValueError(f"stem must be 'patch' or 'resnet' (resnet needs patch_size % 4 == 0), "
                          f"got {cfg.stem!r}, patch_size {cfg.patch_size}")
-    if cfg.stem == "resnet":
-        return ResNetStem(cfg.width, cfg.patch_size)
-    w, k = cfg.width, cfg.patch_size // 4
-    return nn.Sequential(nn.Conv2d(3, w // 4, 3, 2, 1), nn.GELU(), nn.Conv2d(w // 4, w // 2, 3, 2, 1), nn.GELU(),
-                         nn.Conv2d(w // 2, w, k, stride=k))
+    return ResNetStem(cfg.width, cfg.patch_size)
 
 
 def _norm(channels: int) -> nn.GroupNorm:

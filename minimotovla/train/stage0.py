@@ -55,12 +55,18 @@ from .stage0_data import (
 )
 from .stage0_eval import evaluate as evaluate_vlm
 
-SCHEDULES = ("cosine", "wsd")
+SCHEDULES = ("cosine", "wsd")  # cosine: every preset; wsd: an alternative (lr_at)
 
 
 def lr_at(step: int, total: int, lr: float, warmup: int, schedule: str = "cosine") -> float:
     """Linear warm-up, then ``cosine`` decay to 10 % of ``lr``, or ``wsd`` (warm-up, stable,
-    decay): constant ``lr`` until the last 20 % of the steps, then linear decay to 10 %."""
+    decay): constant ``lr`` until the last 20 % of the steps, then linear decay to 10 %.
+
+    ``wsd`` was measured once, on the 2200-step recipe without the referring loss at training seed 2,
+    whose answers sat on a plateau while the cosine rate fell: it did not fix the boxes (100 validation
+    scenes: box centre error 10.3 px and IoU > 0.5 for 25 %, revision 53ffd51, against 8.9 px and 30 %
+    with cosine, revision 84fb3b0; ``results/stage0/val_wsd_seed2.json``, ``val_recipe2200_seed2.json``;
+    docs/deviations.md)."""
     if step < warmup:
         return lr * (step + 1) / warmup
     if schedule == "wsd":

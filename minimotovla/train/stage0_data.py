@@ -78,7 +78,7 @@ class Stage0Settings:
     loc_init: bool = True    # location tokens start with smooth embeddings (neighbouring bins alike); False: random
     loc_sigma: float = 1.0   # soft location targets: std (in bins) of a Gaussian over the bins; 0 = one-hot
     schedule: str = "cosine"  # learning rate after warm-up: "cosine" decay to 10 %, or "wsd" (constant, then a
-                              # linear decay to 10 % over the last 20 % of the steps)
+                              # linear decay to 10 % over the last 20 % of the steps; measured: stage0.lr_at)
     n_val: int = 0           # validation scenes (choosing settings; 0 = none)
     ref_weight: float = 1.0  # weight of the referring loss (image tokens point at the object the prompt names; 0 = off)
     manip: float = 0.0       # share of scenes where the scripted expert first moves the arm (module docstring)
