@@ -1,13 +1,50 @@
-"""The bench runs and reports every figure the model issue asks for (no timing asserted)."""
+"""The bench's figures (minimotovla/bench.py) agree with each other and with the models they describe."""
+import pytest
+
 from minimotovla.bench import format_table, run_bench
 
 
-def test_bench_reports_every_figure():
-    r = run_bench("tiny", threads=1, repeats=2, batch=2)
-    assert r["parameters"]["paper"]["predictor_transformer"] > 250e6  # about 300M, built on the meta device
-    s = r["sampling"]
-    assert s["cached_ms"] > 0 and s["uncached_ms"] > 0 and abs(s["ratio"] - s["cached_ms"] / s["uncached_ms"]) < 1e-9
+@pytest.fixture(scope="module")
+def bench():
+    return run_bench("tiny", threads=1, repeats=3, batch=2)
+
+
+def test_parameter_counts_are_the_models_own_and_their_parts_add_up(bench):
+    from minimotovla.model import MotoVLA, model_config
+    from minimotovla.train.stage0_data import build_tokenizer
+
+    tok = build_tokenizer()
+    for name in ("tiny", "classroom"):
+        p, model = bench["parameters"][name], MotoVLA(model_config(name, len(tok)))
+        assert p["total"] == sum(t.numel() for t in model.parameters())
+        assert p["vlm_total"] == sum(t.numel() for t in model.vlm.parameters())
+        assert p["vision_encoder"] + p["vlm_decoder"] == p["vlm_total"]
+        assert p["vlm_total"] + p["predictor_transformer"] + p["predictor_io"] == p["total"]
+    paper = bench["parameters"]["paper"]
+    assert 250e6 < paper["predictor_transformer"] < 350e6          # about 300M, built on the meta device
+    assert paper["vlm_total"] + paper["predictor_transformer"] + paper["predictor_io"] == paper["total"]
+
+
+def test_sampling_with_the_kv_cache_is_faster_and_the_ratio_is_of_the_two(bench):
+    s = bench["sampling"]
+    assert s["cached_min_ms"] < s["uncached_min_ms"]                # the prefix once instead of at every step
+    assert s["ratio"] == pytest.approx(s["cached_ms"] / s["uncached_ms"], rel=1e-12) and s["ratio"] < 1
+    assert s["cached_min_ms"] <= s["cached_ms"] <= s["cached_p90_ms"]
+
+
+def test_throughput_step_time_and_flop_rate_agree(bench):
+    peak = bench["matmul_gflops"] * 1e9
     for stage in ("stage0", "stage1", "stage2"):
-        t = r["training"][stage]
-        assert t["samples_per_s"] > 0 and 0 < t["fraction_of_matmul_peak"] < 1
-    assert "with KV cache" in format_table(r)
+        t = bench["training"][stage]
+        assert t["samples_per_s"] * t["step_ms"] / 1e3 == pytest.approx(t["batch"]) and t["batch"] == 2
+        rate = t["gflop_per_step"] * 1e9 / (t["step_ms"] / 1e3)
+        assert t["fraction_of_matmul_peak"] == pytest.approx(rate / peak) and 0 < t["fraction_of_matmul_peak"] < 1
+    for r in bench["rollouts"].values():
+        assert r["steps_per_s"] >= r["episodes_per_s"] > 0                # every episode takes one step at least
+
+
+def test_the_table_shows_the_figures(bench):
+    table = format_table(bench)
+    s = bench["sampling"]
+    assert f"{s['cached_ms']:8.2f} ms" in table and f"{s['ratio']:8.3f}" in table
+    assert f"{bench['parameters']['paper']['total']:>16,}" in table

@@ -32,10 +32,18 @@ def test_environment_yml_matches_pyproject():
     assert _pyproject_pins() == _conda_pins()
 
 
-def test_torch_and_mujoco_pinned():
+def test_the_installed_packages_are_the_pinned_versions():
+    """Every dependency of pyproject.toml is pinned (==), environment.yml pins the same, and the
+    environment running the tests has exactly those versions (a local build tag such as +cpu aside)."""
+    from importlib.metadata import version
+
     pins = _pyproject_pins()
-    assert pins["torch"] == "torch==2.13.0"
-    assert pins["mujoco"] == "mujoco==4.0.1"
+    assert {"torch", "mujoco", "numpy"} <= set(pins)
+    for name, pin in pins.items():
+        assert "==" in pin, f"{pin}: not pinned"
+        wanted = pin.split("==", 1)[1]
+        assert version(name).split("+")[0] == wanted, f"{name} {version(name)} installed, pyproject pins {wanted}"
+        assert _conda_pins().get(name) == pin, f"environment.yml: {_conda_pins().get(name)} against {pin}"
 
 
 @pytest.mark.parametrize("nb", sorted((ROOT / "notebooks").glob("*.ipynb")), ids=lambda p: p.name)
@@ -46,12 +54,25 @@ def test_notebook_committed_without_outputs(nb):
     assert not dirty, f"{nb.name}: cells {dirty} have outputs; clear them before committing"
 
 
-def test_cli_help_lists_commands(capsys):
-    from minimotovla.__main__ import COMMANDS, build_parser
+def test_cli_help_lists_every_command_and_each_command_has_a_working_help(capsys):
+    """``python -m minimotovla --help`` (a fresh process) names every command; each command's module
+    imports and its ``--help`` exits 0 with its own usage line."""
+    import os
+    import subprocess
+    import sys
 
-    help_text = build_parser().format_help()
+    from minimotovla.__main__ import COMMANDS, main
+
+    r = subprocess.run([sys.executable, "-m", "minimotovla", "--help"], capture_output=True, text=True, timeout=120,
+                       env={**os.environ, "PYTHONPATH": str(ROOT)}, cwd=ROOT)
+    assert r.returncode == 0 and r.stderr == "", r.stderr
+    listed = set(re.findall(r"^    ([a-z][a-z0-9-]*)\s", r.stdout, re.M))
+    assert listed == set(COMMANDS), sorted(listed ^ set(COMMANDS))
     for name in COMMANDS:
-        assert name in help_text
+        with pytest.raises(SystemExit) as e:
+            main([name, "--help"])
+        out = capsys.readouterr().out
+        assert e.value.code == 0 and out.startswith(f"usage: python -m minimotovla {name}"), (name, out[:200])
 
 
 def test_cli_bad_input_is_one_clear_line(capsys):
