@@ -158,6 +158,6 @@ def test_the_frozen_preset_sets_everything_the_headline_result_needs(tmp_path, m
     assert parser.parse_args(["--no-boxes"]).boxes is False and parser.parse_args([]).boxes is None
     trained = []
     monkeypatch.setattr(s2, "train_stage2", lambda *a, settings, **k: trained.append(settings))
-    for boxes, file in ((False, "stage2.pt"), (True, "stage2_boxes.pt")):
+    for boxes, file in ((False, "stage2.pt"), (True, "stage2_boxes.pt"), (None, "stage2_boxes.pt")):
         assert ex.ensure_stage(2, "frozen", "pi0", 0, tmp_path, False, steps=1, boxes=boxes).name == file
-        assert trained[-1].boxes is boxes and trained[-1] == s2.stage2_settings("frozen", boxes=boxes)
+        assert trained[-1] == s2.stage2_settings("frozen", boxes=boxes) and trained[-1].boxes is (boxes is not False)

@@ -89,20 +89,21 @@ def _stale(record: dict, preset: str, root=None) -> str | None:
 
 
 def ensure_stage(stage: int, preset: str, variant: str, seed: int, root=None, progress=True, fraction=1.0,
-                 steps: int | None = None, boxes: bool = False) -> Path:
+                 steps: int | None = None, boxes: bool | None = None) -> Path:
     """Train (or resume, or skip) one stage of one run to ``steps`` (None: the preset's); the checkpoint path.
-    ``boxes``: stage 2 with stage 0's boxes in the state (its own checkpoint file)."""
+    ``boxes``: stage 2 with stage 0's boxes in the state (its own checkpoint file); None: the preset's."""
     from ..train.runs import run_dir
     from ..train.stage1 import stage1_path, stage1_settings, train_stage1
     from ..train.stage2 import stage2_file, stage2_settings, train_stage2
 
+    boxes = stage2_settings(preset).boxes if boxes is None else bool(boxes)
     path = stage1_path(preset, variant, seed, root) if stage == 1 else \
         run_dir(preset, variant, seed, root) / stage2_file(fraction, boxes)
     done = _complete(path, steps, preset, root)
     if done:
         return path
     train, settings = (train_stage1, stage1_settings(preset, variant)) if stage == 1 else \
-        (train_stage2, stage2_settings(preset, labeled_fraction=fraction, boxes=bool(boxes)))
+        (train_stage2, stage2_settings(preset, labeled_fraction=fraction, boxes=boxes))
     train(preset, variant, seed, steps, root=root, progress=progress, resume=done is False, settings=settings)
     return path
 
