@@ -313,15 +313,17 @@ def _packed(tok, rows):
     return tokens, ar, valid, segment, text_pos
 
 
-def test_conv_stem_keeps_the_token_grid():
+def test_both_stems_keep_the_token_grid():
     from minimotovla.model import VisionConfig, VisionEncoder
 
-    for stem in ("patch", "conv", "resnet"):
+    for stem in ("patch", "resnet"):
         enc = VisionEncoder(VisionConfig(image_size=48, patch_size=12, width=32, depth=1, n_heads=2, mlp_dim=64,
                                          stem=stem))
         assert enc(torch.rand(2, 3, 48, 48)).shape == (2, 16, 32)
     with pytest.raises(ValueError, match="stem"):
         VisionEncoder(VisionConfig(image_size=48, patch_size=12, stem="fancy"))
+    with pytest.raises(ValueError, match="stem"):                              # the unused conv stem is gone
+        VisionEncoder(VisionConfig(image_size=48, patch_size=12, stem="conv"))
 
 
 # ------------------------------------------------------------------ training on the masked flow-matching loss

@@ -22,7 +22,7 @@ from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 from ..presets import check_preset, current_preset, pick
-from ..utils import BadInput, atomic_write_text, check_int, check_writable_dir, outputs_root
+from ..utils import BadInput, atomic_write_text, check_int, check_writable_dir, outputs_root, recorded_path
 from .policy import PolicySpec
 
 
@@ -175,7 +175,7 @@ def run_variant(variant: str, seed: int, cfg: ExperimentConfig, preset: str, out
 
     run = load_run(p2)
     meta = {"row": var.display, "variant": variant, "seed": seed, "labeled_fraction": fraction,
-            "checkpoint": str(p2), "train_seconds": _train_seconds(p1, p2), "backbone": run.get("backbone"),
+            "checkpoint": recorded_path(p2), "train_seconds": _train_seconds(p1, p2), "backbone": run.get("backbone"),
             "labeled_per_task": labeled_per_task(run)}
     return evaluate_once(target, PolicySpec("checkpoint", str(p2)), cfg, tasks or list(TASKS), meta, progress,
                          again=again)

@@ -35,7 +35,7 @@ import torch
 from .. import flow
 from ..datasets.stage1 import Stage1Stats, point_state, sample_arrays
 from ..sim.tasks import TASKS
-from ..utils import BadInput, atomic_write_text, check_int, check_writable_file
+from ..utils import BadInput, atomic_write_text, check_int, check_writable_file, recorded_path
 from .runs import load_run, model_from_run, tokens_for
 
 INSTRUCTIONS = [t.instruction for t in TASKS.values()]
@@ -228,7 +228,7 @@ def _action_errors(pred: np.ndarray, true: np.ndarray) -> dict:
 def offline_checks(path, n: int = 256, root=None) -> dict:
     ckpt = load_run(path)
     r = stage1_checks(ckpt, path, n, root) if ckpt["stage"] == 1 else stage2_checks(ckpt, path, n, root)
-    return {**r, "checkpoint": str(path), "git_revision": ckpt["git_revision"], "seed": ckpt["seed"],
+    return {**r, "checkpoint": recorded_path(path), "git_revision": ckpt["git_revision"], "seed": ckpt["seed"],
             "display": ckpt.get("display", ckpt["variant"])}
 
 

@@ -29,7 +29,7 @@ import torch.nn as nn
 
 from ..model import count_parameters
 from ..model.vlm import images_from_uint8
-from ..utils import BadInput, atomic_write_text, check_int, check_writable_file
+from ..utils import BadInput, atomic_write_text, check_int, check_writable_file, recorded_path
 from . import stage0_data as s0
 from . import stage0_eval as ev
 from .checkpoint import load_stage0
@@ -155,7 +155,7 @@ def vlm_report(path, probe_scenes: int = 300, probe_steps: int = 400, root=None,
     train = s0.load_scenes("train", preset, S, root=root, progress=False)
     held = s0.load_scenes(split, preset, S, root=root, progress=False)
     r = report_from(vlm, tok, train, held, probe_scenes, probe_steps)
-    return {**r, "checkpoint": str(path), "preset": preset, "split": split, "settings": ckpt.get("settings", {}),
+    return {**r, "checkpoint": recorded_path(path), "preset": preset, "split": split, "settings": ckpt.get("settings", {}),
             "git_revision": ckpt.get("git_revision")}
 
 
