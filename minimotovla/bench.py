@@ -178,9 +178,12 @@ def run_bench(preset: str = "classroom", threads: int = 1, repeats: int = 20, ba
     vlm0 = VLM(stage0_config(preset, len(tok)).vlm).train()
     throughput = training_throughput(model, vlm0, tok, batch, max(5, repeats // 4), peak)
     rollouts = rollout_speed(*ROLLOUT_BENCH[preset])
+    from .train.speed import experiment_speed
+
+    experiment = experiment_speed(tok, peak, preset, repeats=max(5, repeats // 2), n=2048 if preset != "tiny" else 128)
     return {"preset": preset, "threads": threads, "machine": f"{platform.machine()} {platform.processor()}".strip(),
             "torch": torch.__version__, "parameters": params, "matmul_gflops": peak / 1e9,
-            "sampling": latency, "training": throughput, "rollouts": rollouts,
+            "sampling": latency, "training": throughput, "rollouts": rollouts, "experiment": experiment,
             "targets": {"cached_ms_below": 30.0, "ratio_below": 0.35,
                         "cached_ok": latency["cached_ms"] < 30.0, "ratio_ok": latency["ratio"] < 0.35}}
 
@@ -205,6 +208,14 @@ def format_table(r: dict) -> str:
     for name, d in r["training"].items():
         lines.append(f"  {name}: {d['samples_per_s']:7.1f} samples/s (batch {d['batch']}, {d['step_ms']:.0f} ms/step, "
                      f"{d['gflop_per_step']:.2f} GFLOP/step, {d['fraction_of_matmul_peak']:.1%} of matmul peak)")
+    e = r["experiment"]
+    lines += ["", f"the experiment's path (frozen VLM, the Predictor on a cached prefix of {e['prefix_tokens']} tokens)"]
+    for name, label in (("stage2_cached", "stage 2 on the cache"), ("stage1_cached", "stage 1 on the cache")):
+        d = e[name]
+        lines.append(f"  {label}: {d['samples_per_s']:8.1f} samples/s (batch {d['batch']}, {d['step_ms']:.1f} ms/step, "
+                     f"{d['mflop_per_sample']:.1f} MFLOP/sample, {d['fraction_of_matmul_peak']:.1%} of matmul peak)")
+    d = e["cache_build"]
+    lines.append(f"  building the cache: {d['samples_per_s']:8.1f} samples/s (batch {d['batch']}, {d['batch_ms']:.0f} ms)")
     lines += ["", "evaluation rollouts (random policy, render + act + step at 5 Hz control)"]
     for name, d in r["rollouts"].items():
         lines.append(f"  {name.replace('_', ' ')}: {d['episodes_per_s']:6.2f} episodes/s, {d['steps_per_s']:6.1f} steps/s "

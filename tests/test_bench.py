@@ -48,3 +48,33 @@ def test_the_table_shows_the_figures(bench):
     s = bench["sampling"]
     assert f"{s['cached_ms']:8.2f} ms" in table and f"{s['ratio']:8.3f}" in table
     assert f"{bench['parameters']['paper']['total']:>16,}" in table
+
+
+def predictor_matmul_flops(cfg, state_dim: int, elem_dim: int) -> tuple[int, int]:
+    """(FLOPs of one sample's Predictor matmuls forward, FLOPs of its first encoders), counted by hand from the
+    config: the 1 + c suffix tokens through every layer's QKV, output and gated MLP projections, and the IO set's
+    encoders and decoder (model/predictor.py, model/attention.py)."""
+    p, T = cfg.predictor, 1 + cfg.predictor.chunk
+    D, H, Hkv, hd, M = p.width, p.n_heads, p.n_kv_heads, p.head_dim, p.mlp_dim
+    layer = 2 * T * D * (H + 2 * Hkv) * hd + 2 * T * H * hd * D + 2 * T * (D * 2 * M + M * D)
+    first = 2 * state_dim * D + 2 * p.chunk * elem_dim * D                 # state_in, chunk_in
+    io = first + 2 * p.chunk * (2 * D * D + D * D + D * elem_dim)          # time MLP, decoder
+    return p.depth * layer + io, first
+
+
+def test_the_experiment_path_figures_agree_with_a_flop_count_by_hand(bench):
+    from minimotovla.train.speed import stage2_model
+    from minimotovla.train.stage0_data import build_tokenizer
+
+    e, peak = bench["experiment"], bench["matmul_gflops"] * 1e9
+    for name in ("stage2_cached", "stage1_cached"):
+        t = e[name]
+        assert t["samples_per_s"] * t["step_ms"] / 1e3 == pytest.approx(t["batch"])
+        rate = t["mflop_per_sample"] * 1e6 * t["samples_per_s"]
+        assert t["fraction_of_matmul_peak"] == pytest.approx(rate / peak)
+    model = stage2_model("tiny", len(build_tokenizer()))
+    fwd, first = predictor_matmul_flops(model.cfg, model.cfg.predictor.proprio_dim, 7)
+    # backward: a weight gradient and an input gradient per matmul, except the inputs of the first encoders
+    # (data, no gradient); the CPU attention kernel is not counted by torch's FLOP counter
+    assert e["stage2_cached"]["mflop_per_sample"] * 1e6 == 3 * fwd - first
+    assert e["cache_build"]["samples_per_s"] > 0

@@ -9,7 +9,7 @@ counts are scaled to a 2-core CPU (docs/deviations.md).
 
 **Everything random is a function of (seed, step, sample)**: the samples of step s are drawn
 by ``np.random.default_rng([seed, s])``, and the noise eps and time tau of global sample i
-of step s by a torch generator seeded with ``[seed, s, i]`` (:func:`sample_noise`). So
+of step s by a torch generator seeded with ``[seed, s, i // 64]`` (:func:`sample_noise`). So
 
 - ``--resume`` continues exactly: the weights after stopping at step k and resuming equal
   the weights of a run that never stopped (``tests/test_train.py``);
@@ -91,16 +91,28 @@ def step_rng(seed: int, step: int) -> np.random.Generator:
     return np.random.default_rng([int(seed), int(step)])
 
 
+NOISE_BLOCK = 64  # global sample ids drawn together: ids k*64 .. k*64+63 of a step share one generator
+
+
 def sample_noise(ids, elem_shape, seed: int, step: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """eps (B, *elem_shape) ~ N(0, I) and tau (B,) ~ the pi0 Beta, one generator per global sample id."""
+    """eps (B, *elem_shape) ~ N(0, I) and tau (B,) ~ the pi0 Beta of the global sample ids ``ids``.
+
+    Sample i of step s takes row i % 64 of a block of 64 draws made by one generator seeded with
+    ``[seed, s, i // 64]``: a function of (seed, step, i) alone, whatever the batch size or the rank's
+    share, and one generator per 64 samples instead of one per sample."""
     from .. import flow
 
-    eps, tau = [], []
-    for i in ids:
-        g = torch.Generator().manual_seed(int(np.random.SeedSequence([int(seed), int(step), int(i)]).generate_state(1)[0]))
-        eps.append(torch.randn(tuple(elem_shape), generator=g))
-        tau.append(flow.sample_tau(1, g))
-    return torch.stack(eps), torch.cat(tau)
+    ids = np.asarray(list(ids), dtype=np.int64)
+    eps = torch.empty((len(ids), *elem_shape))
+    tau = torch.empty(len(ids))
+    for block in np.unique(ids // NOISE_BLOCK):
+        g = torch.Generator().manual_seed(int(np.random.SeedSequence([int(seed), int(step), int(block)])
+                                              .generate_state(1)[0]))
+        e, t = torch.randn((NOISE_BLOCK, *elem_shape), generator=g), flow.sample_tau(NOISE_BLOCK, g)
+        at = np.nonzero(ids // NOISE_BLOCK == block)[0]
+        rows = torch.as_tensor(ids[at] % NOISE_BLOCK)
+        eps[at], tau[at] = e[rows], t[rows]
+    return eps, tau
 
 
 # ----------------------------------------------------------------------------- distributed

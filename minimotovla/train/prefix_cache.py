@@ -56,6 +56,14 @@ class PrefixCache:
                     self._store(k, s, *self._encode(model, tok, s, min(s + batch, self.n), k, aug, seed))
         self._frames = None                                                        # the data is not kept
 
+    @classmethod
+    def from_tensors(cls, kv: list, valid: torch.Tensor) -> PrefixCache:
+        """A cache of given tensors: per layer (K, N, 2, Hkv, L, hd) keys and values, valid (N, L) (speed tests)."""
+        self = cls.__new__(cls)
+        self.kv, self.valid = list(kv), valid
+        self.copies, self.n, self._frames, self._width = kv[0].shape[0], kv[0].shape[1], None, None
+        return self
+
     def _store(self, k: int, a: int, layers: list, valid: torch.Tensor) -> None:
         """Write one batch's h (samples a.., copy k) in place: memory for the cache alone, no stacked copy."""
         if self.kv is None:  # self.kv[l]: (K, N, 2, Hkv, L, hd) keys and values of layer l; valid (N, L)

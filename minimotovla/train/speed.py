@@ -1,0 +1,145 @@
+"""Speed of what the experiment spends its time on: the Predictor trained on a cached prefix, and the cache.
+
+At the ``frozen`` preset a policy is (1) the frozen VLM's KV cache h of every training frame, built once
+(``train/prefix_cache.py``: one ``encode_prefix`` per frame and augmentation copy), then (2) 24000 steps of the
+Predictor alone on h: per step the batch's h is gathered from the cache, noise eps and time tau are drawn,
+and the flow-matching loss L_action, its backward, clipping and AdamW run (``train/stage2.py``). Stage 1 with
+``cache_copies`` runs the same path on point-cloud chunks (``train/stage1.py``). Both are timed here on a
+*synthetic* cache of the real shapes (the classroom model, 64 image tokens + the padded prompt), with the
+very functions the stages call (:class:`PrefixCache` ``.get``, ``loop.sample_noise``, ``stage2.action_loss``,
+``stage1.masked_points_loss``), so the figure moves when the training path gets faster or slower, and nothing
+needs a dataset. FLOPs are counted by ``torch.utils.flop_counter`` and compared with the machine's measured float32
+matmul rate (``bench.matmul_flops``); the counter sees the matmuls but not PyTorch's CPU attention kernel (at the
+classroom sizes about a sixth of the arithmetic), so the fraction of the peak is a lower bound.
+
+``python -m minimotovla bench`` prints these figures beside the model's.
+"""
+from __future__ import annotations
+
+import statistics
+import time
+from dataclasses import replace
+
+import numpy as np
+import torch
+
+from ..model import MotoVLA, io_shapes, model_config
+from . import grounding
+from .loop import sample_noise, trainable
+from .prefix_cache import PrefixCache
+
+
+def _median_s(fn, repeats: int, warmup: int = 2) -> float:
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t)
+    return statistics.median(times)
+
+
+def prompt_width(tok) -> int:
+    """Tokens of the longest task prompt, padded as the cache pads them (``tokens_for``)."""
+    from ..sim.tasks import TASKS
+    from .runs import tokens_for
+
+    return tokens_for(tok, [t.instruction for t in TASKS.values()])[0].shape[1]
+
+
+def synthetic_cache(model: MotoVLA, n: int, width: int, copies: int = 1, seed: int = 0) -> PrefixCache:
+    """A :class:`PrefixCache` of ``n`` samples with random keys and values of the real shapes: per layer
+    (copies, n, 2, Hkv, L, hd), L = image tokens + ``width`` prompt tokens, the prompt's last 3 padding."""
+    v = model.cfg.vlm
+    L = v.vision.n_patches + width
+    g = torch.Generator().manual_seed(seed)
+    kv = [torch.randn(copies, n, 2, v.n_kv_heads, L, v.head_dim, generator=g) for _ in range(v.depth)]
+    valid = torch.ones(n, L, dtype=torch.bool)
+    valid[:, L - 3:] = False
+    return PrefixCache.from_tensors(kv, valid)
+
+
+def stage2_model(preset: str = "classroom", vocab: int = 300, boxes: bool = True) -> MotoVLA:
+    """The stage-2 network of ``preset`` (action IO; with boxes 4 more state numbers), VLM frozen."""
+    cfg = model_config(preset, vocab)
+    extra = grounding.N_BOX if boxes else 0
+    cfg.predictor = replace(cfg.predictor, proprio_dim=cfg.predictor.proprio_dim + extra)
+    model = MotoVLA(cfg, ("actions",)).train()
+    model.vlm.requires_grad_(False)
+    return model
+
+
+def cached_step(model: MotoVLA, cache: PrefixCache, io: str = "actions", seed: int = 0):
+    """``step(B, s)``: one optimiser step of stage ``io`` on the cached prefix (the stages' own pieces)."""
+    from .stage1 import masked_points_loss
+    from .stage2 import action_loss
+
+    params = trainable(model)
+    opt = torch.optim.AdamW(params, lr=1e-4, betas=(0.9, 0.95))
+    s_shape, e_shape = io_shapes(io, model.cfg.predictor)
+    c = model.cfg.predictor.chunk
+
+    def batch(B: int, s: int) -> dict:
+        rng = np.random.default_rng([seed, s])
+        j, k = rng.integers(cache.n, size=B), rng.integers(cache.copies, size=B)
+        eps, tau = sample_noise(range(B), (c, *e_shape), seed, s)
+        b = {"h": cache.get(j, k), "state": torch.randn(B, *s_shape), "x": torch.randn(B, c, *e_shape),
+             "eps": eps, "tau": tau}
+        if io != "actions":
+            b["mask"] = torch.ones(B, c, e_shape[0], dtype=torch.bool)
+        return b
+
+    def step(B: int, s: int = 0):
+        b = batch(B, s)
+        loss = action_loss(model, b) if io == "actions" else masked_points_loss(model, b, io)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(params, 1.0)
+        opt.step()
+        return loss
+    return step
+
+
+def cached_training_speed(model: MotoVLA, cache: PrefixCache, batch: int, repeats: int, peak: float,
+                          io: str = "actions") -> dict:
+    """Samples/s of the Predictor trained on ``cache`` at ``batch``, and its share of the matmul rate ``peak``."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    step = cached_step(model, cache, io)
+    with FlopCounterMode(display=False) as fc:
+        step(batch)
+    flops = fc.get_total_flops()
+    counter = iter(range(1, 10**9))
+    dt = _median_s(lambda: step(batch, next(counter)), repeats)
+    return {"batch": batch, "samples_per_s": batch / dt, "step_ms": dt * 1e3, "mflop_per_sample": flops / batch / 1e6,
+            "fraction_of_matmul_peak": flops / dt / peak}
+
+
+def cache_build_speed(model: MotoVLA, tok, batch: int, repeats: int) -> dict:
+    """Samples/s of building the cache: the frozen VLM's ``encode_prefix`` of a batch of frames, no gradients."""
+    from .runs import tokens_for
+
+    image = torch.rand(batch, 3, model.cfg.vlm.vision.image_size, model.cfg.vlm.vision.image_size)
+    tokens, valid = tokens_for(tok, ["put the red cube on the plate"] * batch)
+    model.eval()
+    with torch.no_grad():
+        dt = _median_s(lambda: model.encode_prefix(image, tokens, valid), repeats)
+    model.train()
+    return {"batch": batch, "samples_per_s": batch / dt, "batch_ms": dt * 1e3}
+
+
+def experiment_speed(tok, peak: float, preset: str = "classroom", batch: int = 64, repeats: int = 10,
+                     n: int = 2048) -> dict:
+    """The figures ``bench`` prints for the experiment's path, at ``preset``'s network sizes (the ``frozen``
+    preset's batch of 64 for stage 2)."""
+    width = prompt_width(tok)
+    actor = stage2_model(preset, len(tok), boxes=True)
+    cache = synthetic_cache(actor, n, width, copies=2)
+    out = {"prompt_tokens": width, "prefix_tokens": cache.kv[0].shape[-2],
+           "stage2_cached": cached_training_speed(actor, cache, batch, repeats, peak),
+           "cache_build": cache_build_speed(actor, tok, 64, max(3, repeats // 2))}
+    points = MotoVLA(model_config(preset, len(tok)), ("points",)).train()
+    points.vlm.requires_grad_(False)
+    out["stage1_cached"] = cached_training_speed(points, cache, 32, max(3, repeats // 2), peak, "points")
+    return out
