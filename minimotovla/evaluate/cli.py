@@ -2,7 +2,7 @@
 
     python -m minimotovla evaluate expert --episodes 24            # the oracle: checks the harness
     python -m minimotovla evaluate random --tasks push_button,knock_over_can
-    python -m minimotovla evaluate outputs/checkpoints/classroom/stage2.pt --workers 2
+    python -m minimotovla evaluate outputs/checkpoints/classroom/stage2.pt --workers 2 --worlds 8
 
 POLICY is ``expert``, ``random`` or a checkpoint path (``PolicySpec.parse``).
 Every setting is checked before any rollout; the policy is built once here,
@@ -19,7 +19,7 @@ from ..utils import BadInput, check_int, check_writable_dir, get_device, outputs
 from .files import ROLLOUTS, slug
 from .policy import PolicySpec
 from .report import format_table
-from .runner import MAX_WORKERS, prepare, run_plan
+from .runner import DEFAULT_WORLDS, MAX_WORKERS, MAX_WORLDS, prepare, run_plan
 from .seeds import MAX_EPISODES, SPLITS
 
 DEFAULT_EPISODES = 24  # per task, as the paper's SIMPLER evaluation
@@ -32,6 +32,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--tasks", default=",".join(TASKS), help="comma-separated task names (default: all)")
     parser.add_argument("--episodes", type=int, default=DEFAULT_EPISODES, help="episodes per task")
     parser.add_argument("--workers", type=int, default=DEFAULT_WORKERS, help="worker processes (1: in this process)")
+    parser.add_argument("--worlds", type=int, default=DEFAULT_WORLDS,
+                        help="worlds each worker steps side by side, one policy call per decision for all of them")
     parser.add_argument("--split", choices=list(SPLITS), default="eval",
                         help="eval: the reported seeds; val: seeds for choosing settings")
     parser.add_argument("--seed-start", type=int, default=None, help="first seed (default: the split's first)")
@@ -56,6 +58,7 @@ def check_args(args):
         raise BadInput(f"--tasks: unknown task {unknown[0] if unknown else args.tasks!r}; known tasks: {', '.join(TASKS)}")
     check_int("--episodes", args.episodes, 1, MAX_EPISODES)
     check_int("--workers", args.workers, 1, MAX_WORKERS)
+    check_int("--worlds", args.worlds, 1, MAX_WORLDS)
     check_int("--videos", args.videos, 0, MAX_EPISODES)
     if args.out is not None:
         check_writable_dir(args.out, "--out")
@@ -77,10 +80,10 @@ def check_args(args):
 
 def main(args) -> int:
     plan, out = check_args(args)
-    summary = run_plan(plan, args.workers, args.videos, out, progress=not args.no_progress)
+    summary = run_plan(plan, args.workers, args.videos, out, progress=not args.no_progress, worlds=args.worlds)
     first = min(s for v in summary["seeds"].values() for s in v)
     title = (f"{summary['policy']['name']}: {args.episodes} episodes per task, {args.split} seeds from {first:,} "
-             f"({summary['episodes_per_second']:.2f} episodes/s, {args.workers} workers)")
+             f"({summary['episodes_per_second']:.2f} episodes/s, {args.workers} workers x {args.worlds} worlds)")
     print(format_table(summary, title))
     print()
     if summary.get("video_note"):

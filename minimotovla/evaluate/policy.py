@@ -8,6 +8,16 @@ all of which are executed (one per 5 Hz control step) before it is asked again::
         def reset(self, world, seed: int) -> None   # a new episode; world.task is the task
         def act(self, obs: dict) -> np.ndarray      # (k, 7) actions, k >= 1
 
+A policy may also answer many worlds in one call (``batched.py`` steps worlds
+side by side; ``train.policy.ActionPolicy`` does, batching its networks)::
+
+        def new_episode(self, world, seed: int) -> object          # the episode's own state
+        def act_many(self, observations: list, episodes: list) -> list
+            # one chunk per observation, or the exception that world's observation raised
+
+and must then give every world the chunk ``reset`` + ``act`` would give it alone.
+A policy without them is asked world by world, one copy of it per live world.
+
 ``obs`` holds ``image`` ((H, W, 3) uint8, rendered at the dataset image size),
 ``q`` (``world.ee_pose()``, (7,)), ``instruction``, ``t`` (the control step) and
 ``world`` (the World itself: only privileged, oracle policies may read it). An

@@ -3,10 +3,12 @@
     res = rollout_episode(PolicySpec("random"), "red_cube_on_plate", seed=1_000_000)
     res.success, res.steps, res.reached, res.reason
 
-Loop (5 Hz, as the datasets): render the observation -> ``policy.act`` gives a
-chunk (k, 7) -> execute every action of it, one per control step
-(``world.step``), checking the task's success after each; stop at the first
-success or at the step limit. The whole chunk is executed, as in the paper.
+Loop (5 Hz, as the datasets): render the observation (the camera's RGB pass,
+``render_rgb``) -> ``policy.act`` gives a chunk (k, 7) -> execute every action
+of it, one per control step (``world.step``), checking the task's success after
+each; stop at the first success or at the step limit. The whole chunk is
+executed, as in the paper. ``LiveEpisode`` holds one episode in progress;
+``rollout_episode`` steps one, ``batched.run_worlds`` many side by side.
 
 Step limits (``MAX_STEPS``): SIMPLER gives Bridge tasks 60 control steps. The
 scripted expert, measured on 20 evaluation seeds per task, succeeds after
@@ -34,7 +36,7 @@ from ..geometry import matrix_to_rpy, rpy_to_matrix
 from ..sim import TASKS, build_world, get_task
 from ..sim.ik import clip_action
 from ..sim.record import _episode, _Frames  # the recorder's own frame buffers, so rollouts are Episode files too
-from ..sim.world import DEFAULT_IMAGE_SIZE
+from ..sim.world import DEFAULT_IMAGE_SIZE, _renderer  # the shared renderer: render_rgb draws its RGB pass
 from .metrics import FLAGS, Progress
 from .policy import PolicySpec
 
@@ -118,17 +120,32 @@ def _step(world, action) -> str:
     return _physics_problem(world, before)
 
 
-def _observe(world, frames) -> dict:
-    image = frames.rgb[-1] if frames is not None else world.render()["rgb"]
-    return {"image": image, "q": world.ee_pose(), "instruction": world.task.instruction, "t": world.t, "world": world}
+def render_rgb(world) -> np.ndarray:
+    """The observation (H, W, 3) uint8: the RGB pass of ``world.render()`` alone.
+
+    ``World.render`` draws a second pass (segmentation and depth) that a policy never sees; the
+    first pass is drawn here with the same shared renderer, scene options and camera, so the pixels
+    are the same (``tests/test_batched_rollouts.py`` compares them)."""
+    r = _renderer(world.embodiment, world.model, *world.image_size)
+    r.gl.make_current()
+    mujoco.mjv_updateScene(world.model, world.data, r.opt, None, r.cam, mujoco.mjtCatBit.mjCAT_ALL, r.scene)
+    rgb = np.empty((r.H, r.W, 3), np.uint8)
+    mujoco.mjr_render(r.rect, r.scene, r.ctx)
+    mujoco.mjr_readPixels(rgb, None, r.rect, r.ctx)
+    return rgb[::-1].copy()
 
 
 def _ask(policy, obs) -> tuple[np.ndarray | None, str]:
     try:
         chunk = policy.act(obs)
     except Exception as exc:  # noqa: BLE001 -- a failing policy fails its episode, never the run
-        return None, f"policy: act raised {type(exc).__name__} ({exc})"
+        return None, act_failure(exc)
     return check_chunk(chunk)
+
+
+def act_failure(exc: BaseException) -> str:
+    """The ``reason`` of an episode whose policy raised ``exc`` when asked for a chunk."""
+    return f"policy: act raised {type(exc).__name__} ({exc})"
 
 
 def _run_chunk(world, task, chunk, limit: int, progress: Progress, frames, actions: list) -> str:
@@ -137,44 +154,76 @@ def _run_chunk(world, task, chunk, limit: int, progress: Progress, frames, actio
         problem = _step(world, a)
         if problem:
             return problem
-        actions.append(clip_action(a))
         progress.update(world)
-        if frames is not None:
+        if frames is not None:                            # recorded: the executed (clipped) action and the frame
+            actions.append(clip_action(a))
             frames.add(world)
         if task.success(world):
             return "success"
     return ""
 
 
+class LiveEpisode:
+    """One episode in progress: its fresh world, step limit, flags and (recorded) buffers.
+
+    ``observe()`` -> ask the policy -> ``take(chunk, reason)`` while ``running``; then ``finish``.
+    ``rollout_episode`` steps one of these, ``batched.run_worlds`` many side by side."""
+
+    def __init__(self, task, seed: int, max_steps: int | None = None, record: bool = False,
+                 image_size=DEFAULT_IMAGE_SIZE):
+        self.t0 = time.perf_counter()
+        self.task = get_task(task) if isinstance(task, str) else task
+        self.seed = int(seed)
+        self.max_steps = MAX_STEPS[self.task.name] if max_steps is None else int(max_steps)
+        self.world = build_world(self.seed, self.task.name, image_size=image_size)
+        self.progress, self.frames = Progress(self.world, self.task), _Frames() if record else None
+        if record:
+            self.frames.add(self.world)
+        self.chunks, self.chunk_steps, self.actions, self.reason = [], [], [], ""
+
+    @property
+    def running(self) -> bool:
+        return self.world.t < self.max_steps and not self.reason
+
+    def observe(self) -> dict:
+        """The policy's observation (the policy interface, ``policy.py``)."""
+        w = self.world
+        image = self.frames.rgb[-1] if self.frames is not None else render_rgb(w)
+        return {"image": image, "q": w.ee_pose(), "instruction": w.task.instruction, "t": w.t, "world": w}
+
+    def take(self, chunk: np.ndarray | None, reason: str = "") -> None:
+        """Execute the policy's checked chunk, or end the episode with ``reason`` (chunk None)."""
+        if chunk is None:
+            self.reason = reason
+            return
+        self.chunks.append(chunk)
+        self.chunk_steps.append(self.world.t)
+        self.reason = _run_chunk(self.world, self.task, chunk, self.max_steps, self.progress, self.frames,
+                                 self.actions)
+
+    def finish(self, policy) -> EpisodeResult:
+        """The episode's result (with the recording, if kept); the world is closed."""
+        reason, w = self.reason or "time limit", self.world
+        res = EpisodeResult(self.task.name, self.seed, reason == "success", w.t, **self.progress.flags,
+                            reason=reason, seconds=time.perf_counter() - self.t0)
+        if self.frames is not None:
+            _keep_recording(res, w, self.frames, self.actions, self.chunks, self.chunk_steps, policy)
+        w.close()
+        return res
+
+
 def rollout_episode(policy, task, seed: int, max_steps: int | None = None, record: bool = False,
                     image_size=DEFAULT_IMAGE_SIZE) -> EpisodeResult:
-    """Run ``policy`` (a Policy, or a PolicySpec to build) on ``task`` in scene ``seed``.
+    """Run ``policy`` (a Policy, or a PolicySpec to build) on ``task`` in scene ``seed``: one world.
 
     ``max_steps`` defaults to ``MAX_STEPS[task]``; ``record`` keeps frames, q, actions,
     the predicted chunks and an Episode; ``image_size`` (H, W) of the observations."""
     policy = policy.build() if isinstance(policy, PolicySpec) else policy
-    task = get_task(task) if isinstance(task, str) else task
-    max_steps = MAX_STEPS[task.name] if max_steps is None else int(max_steps)
-    t0 = time.perf_counter()
-    world = build_world(seed, task.name, image_size=image_size)
-    policy.reset(world, int(seed))
-    progress, frames = Progress(world, task), _Frames() if record else None
-    if record:
-        frames.add(world)
-    chunks, chunk_steps, actions, reason = [], [], [], ""
-    while world.t < max_steps and not reason:
-        chunk, reason = _ask(policy, _observe(world, frames))
-        if chunk is not None:
-            chunks.append(chunk)
-            chunk_steps.append(world.t)
-            reason = _run_chunk(world, task, chunk, max_steps, progress, frames, actions)
-    reason = reason or "time limit"
-    res = EpisodeResult(task.name, int(seed), reason == "success", world.t, **progress.flags, reason=reason,
-                        seconds=time.perf_counter() - t0)
-    if record:
-        _keep_recording(res, world, frames, actions, chunks, chunk_steps, policy)
-    world.close()
-    return res
+    ep = LiveEpisode(task, seed, max_steps, record, image_size)
+    policy.reset(ep.world, ep.seed)
+    while ep.running:
+        ep.take(*_ask(policy, ep.observe()))
+    return ep.finish(policy)
 
 
 def _keep_recording(res, world, frames, actions, chunks, chunk_steps, policy) -> None:

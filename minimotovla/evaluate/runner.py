@@ -6,32 +6,43 @@
 Every setting is checked before any rollout (``prepare``): the tasks, the
 number of episodes, the seeds (``seeds.py``; also against the policy's
 ``used_seeds``), and the policy itself is built once in this process, so a bad
-checkpoint is refused up front. ``workers`` > 1 runs a ``multiprocessing`` pool
+checkpoint is refused up front. ``workers`` > 1 starts that many processes
 with the "spawn" context (safer for MuJoCo's GL contexts and for torch); each
-worker builds its own policy from the picklable ``PolicySpec`` once and uses one
-thread (torch, OpenMP, Mesa's software renderer). Results come back in job order, so they are the same for any
-number of workers. The first ``record_videos`` episodes of each task are
-recorded and written by the worker that ran them (``files.py``).
+worker builds its own policy from the picklable ``PolicySpec`` once, uses one
+thread (torch, OpenMP, Mesa's software renderer) and steps ``worlds`` worlds
+side by side (``batched.py``: one policy call per decision for all of them),
+taking the next job from a shared queue whenever one of its episodes ends.
+An episode's outcome depends on its task and seed only, never on the worker,
+the worlds beside it or their number; the rows come back in job order, so a
+run gives the same rows for any ``workers`` and ``worlds``. The first
+``record_videos`` episodes of each task are recorded and written by the
+worker that ran them (``files.py``).
 """
 from __future__ import annotations
 
 import os
 import sys
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from multiprocessing import get_context
+from queue import Empty
 
 from ..sim import TASKS
 from ..sim.world import DEFAULT_IMAGE_SIZE
 from ..utils import BadInput, check_int, check_writable_dir, git_revision, recorded_path
 from . import files
+from .batched import run_worlds
 from .policy import Policy, PolicySpec
 from .report import summarise
-from .rollout import MAX_STEPS, rollout_episode
+from .rollout import MAX_STEPS
 from .seeds import MAX_EPISODES, check_eval_seeds, task_seeds
 
 MAX_WORKERS = 64  # worker processes at most
+MAX_WORLDS = 256  # worlds side by side in one worker at most
+DEFAULT_WORLDS = 8  # worlds side by side per worker (measured: docs in batched.py)
 MAX_STEP_LIMIT = 1000  # the largest step limit a caller may set
 
 
@@ -73,62 +84,106 @@ def prepare(spec, tasks, episodes: int, split: str = "eval", seed_start: int | N
     return EvalPlan(spec, policy, split, seeds, limits, tuple(image_size))
 
 
-# ------------------------------------------------------------------ one job, in a worker or here
-_WORKER: dict = {}  # the worker process's policy (or the error building it)
-
-
-def _init_worker(spec) -> None:
-    os.environ.setdefault("OMP_NUM_THREADS", "1")  # one thread per worker: the workers are the parallelism
-    os.environ.setdefault("LP_NUM_THREADS", "1")  # Mesa's llvmpipe (software EGL) too; read when the GL context opens
-    try:
-        _WORKER["policy"] = spec.build()
-    except Exception as exc:  # noqa: BLE001 -- reported by the first job (a failing initializer would respawn forever)
-        _WORKER["error"] = exc
-    if "torch" in sys.modules:
-        sys.modules["torch"].set_num_threads(1)
-
-
-def _job(policy, job) -> tuple[dict, dict]:
-    task, seed, max_steps, record, image_size, out_dir, model = job
-    res = rollout_episode(policy, task, seed, max_steps, record=record, image_size=image_size)
-    return res.outcome(), files.save_recording(res, out_dir, model) if record else {}
-
-
-def _run_job(job) -> tuple[dict, dict]:
-    if "error" in _WORKER:
-        raise _WORKER["error"]
-    return _job(_WORKER["policy"], job)
-
-
+# ------------------------------------------------------------------ the jobs, in workers or here
 def _jobs(plan: EvalPlan, record_videos: int, out_dir, model: str) -> list[tuple]:
     return [(t, s, plan.max_steps[t], out_dir is not None and k < record_videos, plan.image_size,
              None if out_dir is None else str(out_dir), model)
             for t, seeds in plan.seeds.items() for k, s in enumerate(seeds)]
 
 
-def _results(plan: EvalPlan, jobs: list, workers: int, bar):
-    if workers == 1:
-        for job in jobs:
-            yield _job(plan.policy, job)
-            bar.update()
-        return
-    pool = get_context("spawn").Pool(min(workers, len(jobs)), initializer=_init_worker, initargs=(plan.spec,))
+def _roll(policy, jobs, worlds: int) -> Iterator[tuple[int, dict, dict]]:
+    """(job index, outcome row, recorded files) per episode, as ``worlds`` worlds side by side finish them;
+    ``jobs``: (index, job) pairs, read lazily. A recorded episode's files are written here."""
+    where: dict = {}                                   # index -> (record, out_dir, model) of the jobs begun
+
+    def rollout_jobs():
+        for i, job in jobs:
+            where[i] = job[3], job[5], job[6]
+            yield i, job[:5]
+
+    for i, res in run_worlds(policy, rollout_jobs(), worlds):
+        record, out_dir, model = where.pop(i)
+        yield i, res.outcome(), files.save_recording(res, out_dir, model) if record else {}
+
+
+@contextmanager
+def _one_thread():
+    """Rollouts in this process use one torch thread, as a worker does (then the count is restored): the
+    batches are small, and torch's extra threads only wait for each other on a shared machine."""
+    torch = sys.modules.get("torch")
+    before = torch.get_num_threads() if torch is not None else None
+    if torch is not None:
+        torch.set_num_threads(1)
     try:
-        for out in pool.imap(_run_job, jobs):
-            yield out
-            bar.update()
-        pool.close()
+        yield
     finally:
-        pool.terminate()
-        pool.join()
+        if torch is not None:
+            torch.set_num_threads(before)
+
+
+def _worker(spec, worlds: int, jobs, results) -> None:
+    """A worker process: build the policy once, then roll out jobs from the queue until its ``None``."""
+    os.environ.setdefault("OMP_NUM_THREADS", "1")  # one thread per worker: the workers are the parallelism
+    os.environ.setdefault("LP_NUM_THREADS", "1")  # Mesa's llvmpipe (software EGL) too; read when the GL context opens
+    try:
+        policy = spec.build()
+        if "torch" in sys.modules:
+            sys.modules["torch"].set_num_threads(1)
+        for out in _roll(policy, iter(jobs.get, None), worlds):
+            results.put(out)
+    except BaseException as exc:  # noqa: BLE001 -- the main process raises it (a bad spec, a crash outside an episode)
+        results.put(("error", exc))
+
+
+def _results(plan: EvalPlan, jobs: list, workers: int, worlds: int, bar) -> list[tuple[dict, dict]]:
+    """(outcome row, recorded files) of every job, in job order."""
+    got: dict = {}
+    if workers == 1:
+        with _one_thread():
+            for i, row, written in _roll(plan.policy, enumerate(jobs), worlds):
+                got[i] = (row, written)
+                bar.update()
+        return [got[i] for i in range(len(jobs))]
+    ctx = get_context("spawn")
+    queue, results = ctx.Queue(), ctx.Queue()
+    for item in enumerate(jobs):
+        queue.put(item)
+    n = min(workers, len(jobs))
+    for _ in range(n):
+        queue.put(None)
+    procs = [ctx.Process(target=_worker, args=(plan.spec, worlds, queue, results), daemon=True) for _ in range(n)]
+    for proc in procs:
+        proc.start()
+    try:
+        while len(got) < len(jobs):
+            try:
+                out = results.get(timeout=1.0)
+            except Empty:
+                if any(proc.exitcode not in (None, 0) for proc in procs) or all(not p.is_alive() for p in procs):
+                    raise RuntimeError(f"an evaluation worker process died (exit codes "
+                                       f"{[proc.exitcode for proc in procs]})") from None
+                continue
+            if out[0] == "error":
+                raise out[1]
+            got[out[0]] = out[1:]
+            bar.update()
+    finally:
+        queue.cancel_join_thread()                     # jobs left unread after an error must not block the exit
+        for proc in procs:
+            if proc.is_alive():
+                proc.terminate()
+            proc.join()
+    return [got[i] for i in range(len(jobs))]
 
 
 # ------------------------------------------------------------------ the whole run
-def run_plan(plan: EvalPlan, workers: int = 2, record_videos: int = 2, out_dir=None, progress: bool = True) -> dict:
+def run_plan(plan: EvalPlan, workers: int = 2, record_videos: int = 2, out_dir=None, progress: bool = True,
+             worlds: int = DEFAULT_WORLDS) -> dict:
     """Run a prepared plan; the summary (plus ``episodes``, every episode's row)."""
     from tqdm import tqdm
 
     workers = check_int("--workers", workers, 1, MAX_WORKERS)
+    worlds = check_int("--worlds", worlds, 1, MAX_WORLDS)
     record_videos = check_int("--videos", record_videos, 0, MAX_EPISODES)
     if workers > 1 and not isinstance(plan.spec, PolicySpec):
         raise BadInput("workers > 1 needs a PolicySpec (each worker builds its own policy); use workers=1")
@@ -138,7 +193,7 @@ def run_plan(plan: EvalPlan, workers: int = 2, record_videos: int = 2, out_dir=N
     jobs = _jobs(plan, record_videos, out_dir, model)
     t0, rows, recorded = time.perf_counter(), [], {}
     with tqdm(total=len(jobs), desc=f"evaluate {model}", unit="ep", disable=not progress) as bar:
-        for (row, written), job in zip(_results(plan, jobs, workers, bar), jobs):
+        for (row, written), job in zip(_results(plan, jobs, workers, worlds, bar), jobs):
             rows.append(row)
             if written:
                 recorded.setdefault(job[0], []).append(written)
@@ -149,6 +204,7 @@ def run_plan(plan: EvalPlan, workers: int = 2, record_videos: int = 2, out_dir=N
         spec["path"] = recorded_path(spec["path"])                    # relative to the home: the same on every machine
     summary = {"policy": {"name": model, **spec}, "split": plan.split, "seeds": plan.seeds,
                "max_steps": plan.max_steps, "image_size": list(plan.image_size), "workers": workers,
+               "worlds": worlds,
                "git_revision": git_revision(), "date": datetime.now(timezone.utc).isoformat(timespec="seconds"),
                **summarise(rows), "seconds": seconds, "episodes_per_second": len(rows) / seconds,
                "recorded": recorded}
@@ -161,9 +217,10 @@ def run_plan(plan: EvalPlan, workers: int = 2, record_videos: int = 2, out_dir=N
 
 def evaluate(spec, tasks, episodes: int, workers: int = 2, split: str = "eval", seed_start: int | None = None,
              record_videos: int = 2, out_dir=None, progress: bool = True, max_steps: int | None = None,
-             image_size=DEFAULT_IMAGE_SIZE) -> dict:
+             image_size=DEFAULT_IMAGE_SIZE, worlds: int = DEFAULT_WORLDS) -> dict:
     """Roll ``spec`` out on ``episodes`` seeds of every task; summary dict (see the module docstring).
 
-    ``max_steps`` overrides the per-task step limits (``rollout.MAX_STEPS``), for quick checks."""
+    ``max_steps`` overrides the per-task step limits (``rollout.MAX_STEPS``), for quick checks;
+    ``worlds``: worlds side by side in each worker (``batched.py``)."""
     plan = prepare(spec, tasks, episodes, split, seed_start, max_steps, image_size)
-    return run_plan(plan, workers, record_videos, out_dir, progress)
+    return run_plan(plan, workers, record_videos, out_dir, progress, worlds)

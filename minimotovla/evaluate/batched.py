@@ -1,0 +1,99 @@
+"""Many worlds side by side: one policy call per decision for all of them.
+
+    jobs = [(task, seed, max_steps, record, image_size), ...]
+    for index, res in run_worlds(policy, enumerate(jobs), worlds=8):
+        ...                                               # as episodes end, not in job order
+
+Up to ``worlds`` episodes are live at once, each a ``rollout.LiveEpisode`` (its own fresh world,
+step limit, flags and recording). At every decision all live worlds are observed, the policy answers
+all of them in one call (``act_many``), and each world executes its whole chunk; a world whose
+episode ends (success, time limit, a broken chunk or physics) drops out and the next job's world
+takes its place. Everything that decides an episode is its own: its world, its seed, and (for a
+trained policy, ``train/policy.py``) its noise generator and a batch-invariant computation, so an
+episode's outcome is the one ``rollout_episode`` gives it alone (``tests/test_batched_rollouts.py``).
+
+A policy without ``act_many`` (the expert, random, privileged policies) is asked world by world, one
+copy of it per live world (``_OnePerWorld``), so that episodes never share a policy's state.
+Failures stay per episode, as in ``rollout.py``: a world whose observation the policy refuses gets
+that exception back and fails; if the batched call itself raises, every world of that call fails
+with the reason a single ``act`` would have given.
+"""
+from __future__ import annotations
+
+import copy
+from collections import deque
+from collections.abc import Iterable, Iterator
+
+from .rollout import EpisodeResult, LiveEpisode, act_failure, check_chunk
+
+
+class _OnePerWorld:
+    """``act_many`` for a policy that has only ``reset`` and ``act``: a copy of it per live episode."""
+
+    def __init__(self, policy):
+        self.policy, self.free = policy, []
+
+    def new_episode(self, world, seed: int):
+        p = self.free.pop() if self.free else copy.deepcopy(self.policy)
+        p.reset(world, seed)
+        return p
+
+    def end_episode(self, p) -> None:
+        self.free.append(p)
+
+    @staticmethod
+    def act_many(observations: list, copies: list) -> list:
+        out = []
+        for obs, p in zip(observations, copies):
+            try:
+                out.append(p.act(obs))
+            except Exception as exc:  # noqa: BLE001 -- fails that world's episode only
+                out.append(exc)
+        return out
+
+
+def batched(policy):
+    """``policy`` if it answers many worlds in one call, else a wrapper that asks it world by world."""
+    return policy if callable(getattr(policy, "act_many", None)) else _OnePerWorld(policy)
+
+
+def _answer(chunk) -> tuple:
+    """(checked chunk, "") or (None, reason) for one world's answer (a chunk or an exception)."""
+    return (None, act_failure(chunk)) if isinstance(chunk, BaseException) else check_chunk(chunk)
+
+
+def run_worlds(policy, jobs: Iterable, worlds: int) -> Iterator[tuple[int, EpisodeResult]]:
+    """Roll out ``jobs``, (index, (task, seed, max_steps, record, image_size)) pairs, with up to ``worlds``
+    worlds side by side; yields (index, EpisodeResult) as episodes end. ``jobs`` is read lazily, one job
+    whenever a world is free, so it may be a queue that other worker processes read too."""
+    agent = batched(policy)
+    source = iter(jobs)
+    live: deque = deque()                                      # (index, LiveEpisode, the policy's episode state)
+    exhausted = False
+    while True:
+        while not exhausted and len(live) < worlds:
+            item = next(source, None)
+            if item is None:
+                exhausted = True
+                break
+            index, (task, seed, max_steps, record, image_size) = item
+            ep = LiveEpisode(task, seed, max_steps, record, image_size)
+            live.append((index, ep, agent.new_episode(ep.world, ep.seed)))
+        if not live:
+            return
+        observations = [ep.observe() for _, ep, _ in live]
+        try:
+            answers = agent.act_many(observations, [state for _, _, state in live])
+        except Exception as exc:  # noqa: BLE001 -- the call failed as a whole: each of its worlds fails
+            answers = [exc] * len(live)
+        for (_, ep, _), chunk in zip(live, answers):
+            ep.take(*_answer(chunk))
+        still = deque()
+        for index, ep, state in live:
+            if ep.running:
+                still.append((index, ep, state))
+                continue
+            if hasattr(agent, "end_episode"):
+                agent.end_episode(state)
+            yield index, ep.finish(policy)
+        live = still
