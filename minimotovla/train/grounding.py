@@ -24,6 +24,8 @@ the detector it did better (docs/experiments.md, "Why the image policies fail").
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import torch
 
@@ -46,9 +48,14 @@ def task_of(instruction: str):
 
 
 @torch.no_grad()
-def detect_centres(vlm, tok, images: torch.Tensor, instructions: list[str]) -> np.ndarray:
+def detect_centres(vlm, tok, images: torch.Tensor, instructions: list[str], cached: bool = False) -> np.ndarray:
     """(B, 4) box centres [cy, cx] of each instruction's object and target; NaN where none was
-    found, 0.5 where the task has no target. ``images``: (B, 3, H, W) in [0, 1]."""
+    found, 0.5 where the task has no target. ``images``: (B, 3, H, W) in [0, 1].
+
+    ``cached`` (rollouts, ``policy.ActionPolicy``): the same greedy answers by ``greedy_cached``, which
+    encodes each image once for both questions and runs each question's prefix once, its KV cache
+    serving every answer token. The sums run in another order, so a logit may differ in its last bits
+    from the uncached decoding that training's ``box_labels="detector"`` uses (the default below)."""
     B = len(instructions)
     out = np.full((B, N_BOX), np.nan)
     prompts, where = [], []
@@ -61,12 +68,87 @@ def detect_centres(vlm, tok, images: torch.Tensor, instructions: list[str]) -> n
                 prompts.append(f"detect {words(name)}")
                 where.append((b, k))
     index = torch.tensor([b for b, _ in where], dtype=torch.long)
-    answers = greedy_answers(vlm, tok, images[index], prompts, max_new=4) if prompts else []
+    if not prompts:
+        answers = []
+    elif cached:
+        answers = greedy_cached(vlm, tok, images, index, prompts, max_new=4)
+    else:
+        answers = greedy_answers(vlm, tok, images[index], prompts, max_new=4)
     for (b, k), ids in zip(where, answers):
         box = parse_box(ids, tok)                                      # (y0, x0, y1, x1) or None
         if box is not None:
             out[b, 2 * k:2 * k + 2] = (box[0] + box[2]) / 2, (box[1] + box[3]) / 2
     return out
+
+
+MIN_ROWS = 4  # a batch of fewer rows is computed as part of this many (see greedy_cached)
+
+
+@torch.no_grad()
+def greedy_cached(vlm, tok, images: torch.Tensor, image_index: torch.Tensor, prompts: list[str],
+                  max_new: int) -> list[list[int]]:
+    """Greedy answers (ids, without ``<eos>``) to ``prompts[r]`` about ``images[image_index[r]]``, as
+    ``stage0_eval.greedy_answers`` gives them, with a KV cache.
+
+    The SigLIP-like encoder runs once per image (both questions of a frame share its tokens); the
+    questions are batched by prompt length, so no row carries padding; each batch runs its prefix
+    (image + ``<bos> prompt <sep>``, bidirectional) once, and every answer token attends over the
+    cached keys and values of the prefix and of the answer tokens before it (prefix-LM: the prefix
+    never sees the answer, so the cache stays valid). The top layer computes the keys and values of
+    every prefix token but the output of the last one only: the first answer token reads no other.
+
+    Batch-invariant with a VLM that ``policy._batch_invariant`` prepared (as the policy's detector is):
+    torch's CPU matrix multiply sums in another order for 1-3 rows than for 4 or more, so a batch of
+    fewer than ``MIN_ROWS`` rows is filled up with copies of its last row (their answers dropped), and
+    a question's answer does not depend on the questions beside it."""
+    vision = vlm.encode_image(images)                                   # (n_img, P, Dv): once per frame
+    encoded = {p: tok.encode_prefix([p]) for p in set(prompts)}          # prompt -> tokens, valid (1, T)
+    by_length: dict[int, list[int]] = {}
+    for r, p in enumerate(prompts):
+        by_length.setdefault(encoded[p][0].shape[1], []).append(r)
+    answers: list[list[int]] = [[] for _ in prompts]
+    for rows in by_length.values():
+        filled = rows + [rows[-1]] * max(0, MIN_ROWS - len(rows))
+        tokens = torch.cat([encoded[prompts[r]][0] for r in filled])
+        valid = torch.cat([encoded[prompts[r]][1] for r in filled])
+        for r, ids in zip(rows, _decode(vlm, tok, vision, image_index[filled], tokens, valid, max_new)):
+            answers[r] = ids
+    return answers
+
+
+def _decode(vlm, tok, vision, image_index, tokens, valid, max_new: int) -> list[list[int]]:
+    """Greedy decoding of one batch of equal-length prompts (no padding) with a KV cache h."""
+    from ..model.attention import attention_mask, mot_layer
+
+    x, ar, valid = vlm.embed_sequence(None, tokens, None, valid, image_index, vision)   # (G, N, D)
+    G, N = ar.shape
+    (cos, sin), mask, kv = vlm.rotary(torch.arange(N, device=x.device).expand(G, -1)), attention_mask(ar, valid), []
+    *lower, top = vlm.blocks
+    for blk in lower:
+        (x,), layer_kv = mot_layer([blk], [x], [(cos, sin)], mask)
+        kv.append(layer_kv)
+    # the top layer: keys and values of every prefix token (the cache), the output of the last one only
+    _, k_pre, v_pre = top.qkv(x[:, :-1], cos[:, :-1], sin[:, :-1])
+    (x,), (k, v) = mot_layer([top], [x[:, -1:]], [(cos[:, -1:], sin[:, -1:])], mask[:, -1:], past=(k_pre, v_pre))
+    kv.append((torch.cat([k_pre, k], 2), torch.cat([v_pre, v], 2)))
+    answers, done = [[] for _ in range(G)], [False] * G
+    for s in range(max_new):
+        nxt = (vlm.final_norm(x[:, -1]) @ vlm.embed.weight.T).argmax(-1)   # (G,): tied LM head
+        for b in range(G):
+            if not done[b]:
+                done[b] = int(nxt[b]) == tok.eos_id
+                if not done[b]:
+                    answers[b].append(int(nxt[b]))
+        if all(done) or s == max_new - 1:
+            break
+        x = vlm.embed(nxt[:, None]) * math.sqrt(vlm.cfg.width)              # (G, 1, D), Gemma's scale
+        rope = vlm.rotary(torch.full((G, 1), N + s, device=x.device))        # the answer's s-th position
+        seen = torch.ones(G, 1, N + s + 1, dtype=torch.bool, device=x.device)  # prefix, answer so far, itself
+        for layer, blk in enumerate(vlm.blocks):
+            past = kv[layer]
+            (x,), (k, v) = mot_layer([blk], [x], [rope], seen, past=past)
+            kv[layer] = (torch.cat([past[0], k], 2), torch.cat([past[1], v], 2))
+    return answers
 
 
 def fill_missing(g: np.ndarray, last: np.ndarray | None = None) -> np.ndarray:

@@ -18,11 +18,15 @@ the simulator, never the policy's own eyes): a diagnostic, the policy's ceiling 
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
+from functools import partial
+
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 from ..datasets.stage2 import Stage2Stats
-from ..model.vlm import images_from_uint8
+from ..model.vlm import VisionEncoder, images_from_uint8
 from ..utils import BadInput
 from . import grounding
 from .runs import load_run, model_from_run, tokens_for
@@ -33,8 +37,22 @@ BOXES_FROM = ("detector", "simulator")  # where a boxes policy's g_t comes from 
 EXPECTED_NOISES = 4  # act="expected": noises the clean estimate is averaged over
 
 
+@dataclass
+class Episode:
+    """What one episode of an :class:`ActionPolicy` carries from decision to decision."""
+
+    gen: torch.Generator  # the episode's noise, seeded by its scene seed: decision k draws the k-th noise
+    last_boxes: np.ndarray | None = None  # the last g_t (4,) detected: a centre not found keeps it
+
+
 class ActionPolicy:
-    """``reset(world, seed)`` then ``act(obs) -> (c, 7)`` actions (the evaluator's Policy interface)."""
+    """``reset(world, seed)`` then ``act(obs) -> (c, 7)`` actions (the evaluator's Policy interface), or
+    many worlds at once: ``new_episode(world, seed)`` per world, then ``act_many(observations, episodes)``.
+
+    ``act`` is ``act_many`` with one world, and a world's chunk is the same whatever worlds share its
+    batch: its noise comes from its own generator, its rows carry no padding (worlds are batched by
+    instruction length), and the kernels that compute a row differently with the rows around it are
+    given fixed shapes (``_batch_invariant``)."""
 
     def __init__(self, path, weights: str = "best", steps: int = SAMPLE_STEPS, device="cpu", act: str = "sample",
                  boxes_from: str = "detector"):
@@ -49,51 +67,156 @@ class ActionPolicy:
                            f"not a policy: evaluate a stage-2 checkpoint (stage2.pt)")
         self.model, self.tok = model_from_run(ckpt, path, weights)
         self.model.eval().to(device)
+        _batch_invariant(self.model)
         self.stats, self.device, self.steps = Stage2Stats.from_dict(ckpt["stats"]), device, int(steps)
         self.name = ckpt.get("display", ckpt["variant"])
         self.variant, self.path = ckpt["variant"], str(path)
         self.used_seeds = {int(s) for d in ckpt["data"].values() for s in d.get("seeds", [])}
-        self._cache, self.gen = {}, torch.Generator().manual_seed(0)
+        self._cache = {}
         self.detector = _detector(ckpt, path) if ckpt["settings"].get("boxes") else None
+        if self.detector is not None:
+            _batch_invariant(self.detector)
         if boxes_from == "simulator" and self.detector is None:
             raise BadInput(f"checkpoint {path} was trained without boxes: boxes_from applies to a boxes policy only")
-        self.last_boxes = None
+        self.episode = self.new_episode(None, 0)
+
+    def new_episode(self, world, seed: int) -> Episode:
+        """The state of a new episode in scene ``seed``."""
+        return Episode(torch.Generator().manual_seed(int(seed)))
 
     def reset(self, world, seed: int) -> None:
-        self.gen = torch.Generator().manual_seed(int(seed))
-        self.last_boxes = None
+        self.episode = self.new_episode(world, seed)
+
+    @property
+    def last_boxes(self) -> np.ndarray | None:
+        """The last g_t detected in the episode ``reset`` started."""
+        return self.episode.last_boxes
 
     def _tokens(self, instruction: str):
         if instruction not in self._cache:
             self._cache[instruction] = tokens_for(self.tok, [instruction])
         return self._cache[instruction]
 
-    @torch.no_grad()
     def act(self, obs: dict) -> np.ndarray:
-        image = images_from_uint8(np.asarray(obs["image"])[None]).to(self.device)      # (1, 3, H, W)
-        tokens, valid = self._tokens(obs["instruction"])
-        state = self.stats.q.normalize(torch.as_tensor(np.asarray(obs["q"], np.float32))[None])  # (1, 7)
-        if self.detector is not None:                                        # (1, 7 + 4): train/grounding.py
-            state = torch.cat([state, grounding.normalise(self._boxes(obs, image))], 1)
-        c = self.model.cfg.predictor.chunk
-        args = (image, tokens.to(self.device), valid.to(self.device), state.to(self.device))
-        if self.act_mode == "expected":
-            noise = torch.randn(EXPECTED_NOISES, c, self.model.cfg.predictor.action_dim, generator=self.gen)
-            rep = [a.expand(EXPECTED_NOISES, *a.shape[1:]) for a in args]
-            x = self.model.expected(*rep, noise.to(self.device), "actions").mean(0, keepdim=True)  # (1, c, 7)
-        else:
-            noise = torch.randn(1, c, self.model.cfg.predictor.action_dim, generator=self.gen)
-            x = self.model.sample(*args, io="actions", steps=self.steps, noise=noise.to(self.device))  # (1, c, 7)
-        return self.stats.decode_actions(x[0].cpu().double()).numpy()                     # (c, 7)
+        (chunk,) = self.act_many([obs], [self.episode])
+        if isinstance(chunk, Exception):
+            raise chunk
+        return chunk
 
-    def _boxes(self, obs: dict, image: torch.Tensor) -> np.ndarray:
-        """g_t (1, 4): detected (a missing centre keeps the last one), or the simulator's (module docstring)."""
+    @torch.inference_mode()
+    def act_many(self, observations: list, episodes: list) -> list:
+        """One chunk (c, 7) per observation, all worlds in one batch: the detector's questions, then the
+        VLM prefix and the 10 Euler steps of every world of the same instruction length together. A world
+        whose observation is refused (an unknown instruction, a bad image) gets the exception instead."""
+        out: list = [None] * len(observations)
+        rows = []
+        for i, obs in enumerate(observations):
+            try:
+                rows.append((i, *self._inputs(obs)))
+            except Exception as exc:  # noqa: BLE001 -- fails that world's episode only (evaluate/batched.py)
+                out[i] = exc
+        if not rows:
+            return out
+        n = EXPECTED_NOISES if self.act_mode == "expected" else 1
+        c, a_dim = self.model.cfg.predictor.chunk, self.model.cfg.predictor.action_dim
+        noise = [torch.randn(n, c, a_dim, generator=episodes[i].gen) for i, *_ in rows]       # (n, c, 7) each
+        states = [r[3] for r in rows]                                                         # (1, 7) each
+        images = self._resized([r[1] for r in rows])                                         # (B, 3, S, S)
+        if self.detector is not None:                                         # (1, 7 + 4): train/grounding.py
+            g = self._boxes([observations[i] for i, *_ in rows], [episodes[i] for i, *_ in rows], images)
+            states = [torch.cat([s, grounding.normalise(gi[None])], 1) for s, gi in zip(states, g)]
+        groups: dict[int, list[int]] = {}
+        for j, r in enumerate(rows):
+            groups.setdefault(r[2][0].shape[1], []).append(j)          # instruction length -> rows (no padding)
+        for members in groups.values():
+            x = self._chunks(images[members], [rows[j] for j in members], [states[j] for j in members],
+                             [noise[j] for j in members])
+            for j, xj in zip(members, x):
+                out[rows[j][0]] = self.stats.decode_actions(xj.cpu().double()).numpy()      # (c, 7)
+        return out
+
+    def _inputs(self, obs: dict):
+        """One world's image (1, 3, H, W), tokens and valid (1, T), normalised q (1, 7)."""
+        image = images_from_uint8(np.asarray(obs["image"])[None])                            # (1, 3, H, W)
+        tokens = self._tokens(obs["instruction"])
+        if self.detector is not None:
+            grounding.task_of(obs["instruction"])                       # a boxes policy must know the objects
+        state = self.stats.q.normalize(torch.as_tensor(np.asarray(obs["q"], np.float32))[None])  # (1, 7)
+        return image, tokens, state
+
+    def _resized(self, images: list) -> torch.Tensor:
+        """The worlds' frames (1, 3, H, W) each, resized once to the ViT's input size as ``vlm.preprocess_image``
+        resizes them (the same call, image by image the same result), so that the detector and the VLM
+        prefix, which both see the frame, need not resize it again: (B, 3, S, S) in [0, 1]."""
+        size = self.model.cfg.vlm.vision.image_size
+        if self.detector is not None and self.detector.cfg.vision.image_size != size:
+            return torch.cat(images)                                    # two sizes: each tower resizes its own
+        x = torch.cat(images)
+        if x.shape[-2:] == (size, size):
+            return x
+        return F.interpolate(x, size=(size, size), mode="bilinear", antialias=True, align_corners=False)
+
+    def _chunks(self, image: torch.Tensor, rows: list, states: list, noise: list) -> list:
+        """Normalised chunks (c, 7) of worlds whose instructions have the same length, in one batch."""
+        image = image.to(self.device)
+        tokens = torch.cat([r[2][0] for r in rows]).to(self.device)
+        valid = torch.cat([r[2][1] for r in rows]).to(self.device)
+        state = torch.cat(states).to(self.device)
+        if self.act_mode == "expected":                                 # EXPECTED_NOISES rows per world
+            rep = [a.repeat_interleave(EXPECTED_NOISES, 0) for a in (image, tokens, valid, state)]
+            x = self.model.expected(*rep, torch.cat(noise).to(self.device), "actions")
+            return [x[k * EXPECTED_NOISES:(k + 1) * EXPECTED_NOISES].mean(0) for k in range(len(rows))]
+        x = self.model.sample(image, tokens, valid, state, io="actions", steps=self.steps,
+                              noise=torch.cat(noise).to(self.device))                    # (B, c, 7)
+        return list(x)
+
+    def _boxes(self, observations: list, episodes: list, images: torch.Tensor) -> np.ndarray:
+        """g_t (B, 4): detected (a missing centre keeps the episode's last one), or the simulator's."""
         if self.boxes_from == "simulator":
-            return grounding.world_centres(obs["world"], *np.asarray(obs["image"]).shape[:2])
-        g = grounding.fill_missing(grounding.detect_centres(self.detector, self.tok, image, [obs["instruction"]]),
-                                   self.last_boxes)
-        self.last_boxes = g[-1]
+            return np.concatenate([grounding.world_centres(o["world"], *np.asarray(o["image"]).shape[:2])
+                                   for o in observations])
+        found = grounding.detect_centres(self.detector, self.tok, images, [o["instruction"] for o in observations],
+                                         True)                          # cached (positional: tests wrap it)
+        g = np.stack([grounding.fill_missing(f[None], ep.last_boxes)[0] for f, ep in zip(found, episodes)])
+        for ep, gi in zip(episodes, g):
+            ep.last_boxes = gi
         return g
+
+
+VISION_BATCH = 4  # the SigLIP-like encoder sees its images in batches of exactly this many (see _batch_invariant)
+
+
+def _batch_invariant(module: torch.nn.Module) -> None:
+    """Make a world's numbers independent of the worlds batched beside it, bit for bit (``ActionPolicy``).
+
+    Two of torch's CPU kernels compute a row differently with the batch around it: the matrix multiply
+    takes another kernel (another order of sums) for 1-3 rows than for 4 or more, and oneDNN's
+    convolutions (the ResNet stem) choose their algorithm by the number of images. So every Linear
+    computes fewer than ``grounding.MIN_ROWS`` rows as part of that many (zero rows added, their outputs
+    dropped), and every vision encoder runs on batches of exactly ``VISION_BATCH`` images (the last one
+    filled up with blank images); with a fixed batch size, an image's features do not depend on its
+    place in the batch. Measured here (AMD EPYC, 1 thread): batches of 4 are also the fastest."""
+    for m in module.modules():
+        if isinstance(m, torch.nn.Linear):
+            m.forward = partial(_linear_min_rows, m)
+        elif isinstance(m, VisionEncoder):
+            m.forward = partial(_vision_in_batches, m, type(m).forward)
+
+
+def _vision_in_batches(encoder, forward, x: torch.Tensor) -> torch.Tensor:
+    n = len(x)
+    if n % VISION_BATCH:
+        x = torch.cat([x, x.new_zeros(VISION_BATCH - n % VISION_BATCH, *x.shape[1:])])
+    return torch.cat([forward(encoder, x[i:i + VISION_BATCH]) for i in range(0, len(x), VISION_BATCH)])[:n]
+
+
+def _linear_min_rows(layer: torch.nn.Linear, x: torch.Tensor) -> torch.Tensor:
+    rows = x.numel() // x.shape[-1] if x.ndim else 0
+    if rows == 0 or rows >= grounding.MIN_ROWS:
+        return F.linear(x, layer.weight, layer.bias)
+    flat = x.reshape(rows, x.shape[-1])
+    filled = torch.cat([flat, flat.new_zeros(grounding.MIN_ROWS - rows, flat.shape[1])])
+    return F.linear(filled, layer.weight, layer.bias)[:rows].reshape(*x.shape[:-1], layer.out_features)
 
 
 def _detector(ckpt: dict, path):
