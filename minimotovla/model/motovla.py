@@ -67,13 +67,17 @@ class MotoVLA(nn.Module):
         return io_set.decode(hp[:, 1:], x_tau, state, self._tau(tau, state))
 
     def encode_prefix(self, image: Tensor, tokens: Tensor, valid: Tensor | None = None) -> KVCache:
-        """Run the VLM once over image + prompt; return its per-layer KV cache h."""
+        """Run the VLM once over image + prompt; return its per-layer KV cache h.
+
+        The top layer computes its keys and values only: its output (attention and MLP) is never read."""
         x, ar, valid = self.vlm.embed_sequence(image, tokens, None, valid)
         pos = torch.arange(x.shape[1], device=x.device).expand(x.shape[0], -1)
         rope, mask, kv = self.vlm.rotary(pos), attention_mask(ar, valid), []
-        for blk in self.vlm.blocks:
+        *lower, top = self.vlm.blocks
+        for blk in lower:
             (x,), layer_kv = mot_layer([blk], [x], [rope], mask)
             kv.append(layer_kv)
+        kv.append(top.qkv(x, *rope)[1:])                     # (k, v), as mot_layer returns them
         return KVCache(kv, ar, valid)
 
     def _cached_context(self, h: KVCache, n_pred: int):
