@@ -6,10 +6,11 @@
 Every setting is checked before any rollout (``prepare``): the tasks, the
 number of episodes, the seeds (``seeds.py``; also against the policy's
 ``used_seeds``), and the policy itself is built once in this process, so a bad
-checkpoint is refused up front. ``workers`` > 1 starts that many processes
-with the "spawn" context (safer for MuJoCo's GL contexts and for torch); each
-worker builds its own policy from the picklable ``PolicySpec`` once, uses one
-thread (torch, OpenMP, Mesa's software renderer) and steps ``worlds`` worlds
+checkpoint is refused up front. ``workers`` > 1 runs this process (with that
+policy) and ``workers`` - 1 more, started with the "spawn" context (safer for
+MuJoCo's GL contexts and for torch); each of those builds its own policy from
+the picklable ``PolicySpec`` once. Every worker uses one thread (torch; the
+spawned ones also OpenMP and Mesa's software renderer) and steps ``worlds`` worlds
 side by side (``batched.py``: one policy call per decision for all of them),
 taking the next job from a shared queue whenever one of its episodes ends.
 An episode's outcome depends on its task and seed only, never on the worker,
@@ -42,7 +43,7 @@ from .seeds import MAX_EPISODES, check_eval_seeds, task_seeds
 
 MAX_WORKERS = 64  # worker processes at most
 MAX_WORLDS = 256  # worlds side by side in one worker at most
-DEFAULT_WORLDS = 8  # worlds side by side per worker (measured: docs in batched.py)
+DEFAULT_WORLDS = 16  # worlds side by side per worker (8 and 16 measured, batched.py)
 MAX_STEP_LIMIT = 1000  # the largest step limit a caller may set
 
 
@@ -136,25 +137,40 @@ def _worker(spec, worlds: int, jobs, results) -> None:
 
 
 def _results(plan: EvalPlan, jobs: list, workers: int, worlds: int, bar) -> list[tuple[dict, dict]]:
-    """(outcome row, recorded files) of every job, in job order."""
+    """(outcome row, recorded files) of every job, in job order. This process is one of the ``workers``
+    (with the policy ``prepare`` built); the others are spawned and read the same job queue."""
     got: dict = {}
-    if workers == 1:
+
+    def done(out) -> None:
+        if out[0] == "error":
+            raise out[1]
+        got[out[0]] = out[1:]
+        bar.update()
+
+    n = min(workers, len(jobs))
+    if n == 1:
         with _one_thread():
-            for i, row, written in _roll(plan.policy, enumerate(jobs), worlds):
-                got[i] = (row, written)
-                bar.update()
+            for out in _roll(plan.policy, enumerate(jobs), worlds):
+                done(out)
         return [got[i] for i in range(len(jobs))]
     ctx = get_context("spawn")
     queue, results = ctx.Queue(), ctx.Queue()
     for item in enumerate(jobs):
         queue.put(item)
-    n = min(workers, len(jobs))
     for _ in range(n):
         queue.put(None)
-    procs = [ctx.Process(target=_worker, args=(plan.spec, worlds, queue, results), daemon=True) for _ in range(n)]
+    procs = [ctx.Process(target=_worker, args=(plan.spec, worlds, queue, results), daemon=True) for _ in range(n - 1)]
     for proc in procs:
         proc.start()
     try:
+        with _one_thread():
+            for out in _roll(plan.policy, iter(queue.get, None), worlds):
+                done(out)
+                while True:                            # what the other workers finished meanwhile
+                    try:
+                        done(results.get_nowait())
+                    except Empty:
+                        break
         while len(got) < len(jobs):
             try:
                 out = results.get(timeout=1.0)
@@ -163,10 +179,7 @@ def _results(plan: EvalPlan, jobs: list, workers: int, worlds: int, bar) -> list
                     raise RuntimeError(f"an evaluation worker process died (exit codes "
                                        f"{[proc.exitcode for proc in procs]})") from None
                 continue
-            if out[0] == "error":
-                raise out[1]
-            got[out[0]] = out[1:]
-            bar.update()
+            done(out)
     finally:
         queue.cancel_join_thread()                     # jobs left unread after an error must not block the exit
         for proc in procs:

@@ -255,7 +255,7 @@ def load_policy(path, weights: str = "best", steps: int = SAMPLE_STEPS, device="
 
 def _is_privileged(path) -> bool:
     try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+        ckpt = torch.load(path, map_location="cpu", weights_only=True, mmap=True)   # mapped: read only its keys
     except Exception:  # noqa: BLE001 -- load_run below gives the clear error for a corrupt file
         return False
     return isinstance(ckpt, dict) and ckpt.get("policy_kind") == "privileged"
