@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import json
 import platform
-import statistics
 import time
 
 import torch
@@ -35,24 +34,13 @@ import torch
 from . import flow
 from .model import MotoVLA, io_shapes, model_config, parameter_table
 from .utils import BadInput, atomic_write_text, check_int, check_writable_file
+from .utils import median_ms as _median_ms
 
 TIMED_PRESETS = ("tiny", "smoke", "classroom")  # the paper preset is counted, not timed (~13 GB)
 MAX_THREADS, MAX_REPEATS, MAX_BATCH = 256, 10_000, 512
 
 PROMPT = "put the red cube on the plate"
 RENDER_HW = (192, 192)  # image size handed to the model (resized inside to the ViT's input)
-
-
-def _median_ms(fn, repeats: int, warmup: int = 3) -> dict:
-    for _ in range(warmup):
-        fn()
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        times.append((time.perf_counter() - t) * 1e3)
-    times.sort()
-    return {"median_ms": statistics.median(times), "min_ms": times[0], "p90_ms": times[int(0.9 * (len(times) - 1))]}
 
 
 def matmul_flops(n: int = 512, repeats: int = 20) -> float:

@@ -9,8 +9,10 @@ import json
 import math
 import os
 import random
+import statistics
 import subprocess
 import tempfile
+import time
 from pathlib import Path
 
 import numpy as np
@@ -183,6 +185,19 @@ def outputs_root() -> Path:
     check_writable_dir(path, f"outputs folder (${HOME_ENV})")
     path.mkdir(parents=True, exist_ok=True)
     return path
+
+
+def median_ms(fn, repeats: int, warmup: int = 3) -> dict:
+    """``fn()`` timed ``repeats`` times after ``warmup`` calls: median, min and p90 in milliseconds."""
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        times.append((time.perf_counter() - t) * 1e3)
+    times.sort()
+    return {"median_ms": statistics.median(times), "min_ms": times[0], "p90_ms": times[int(0.9 * (len(times) - 1))]}
 
 
 def recorded_path(path) -> str:

@@ -16,28 +16,20 @@ classroom sizes about a sixth of the arithmetic), so the fraction of the peak is
 """
 from __future__ import annotations
 
-import statistics
-import time
 from dataclasses import replace
 
 import numpy as np
 import torch
 
 from ..model import MotoVLA, io_shapes, model_config
+from ..utils import median_ms
 from . import grounding
 from .loop import sample_noise, trainable
 from .prefix_cache import PrefixCache
 
 
-def _median_s(fn, repeats: int, warmup: int = 2) -> float:
-    for _ in range(warmup):
-        fn()
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t)
-    return statistics.median(times)
+def _median_s(fn, repeats: int) -> float:
+    return median_ms(fn, repeats, warmup=2)["median_ms"] / 1e3
 
 
 def prompt_width(tok) -> int:
