@@ -17,6 +17,25 @@ copy of it per live world (``_OnePerWorld``), so that episodes never share a pol
 Failures stay per episode, as in ``rollout.py``: a world whose observation the policy refuses gets
 that exception back and fails; if the batched call itself raises, every world of that call fails
 with the reason a single ``act`` would have given.
+
+All worlds of a process render with the one shared offscreen renderer (``sim/world.py``): one
+renderer per world draws the same pixels at the same cost (6.4 ms of CPU per 160 x 160 RGB frame
+either way, 16 worlds, measured 2026-12-21) and holds 16 GL contexts.
+
+Measured 2026-12-21 on a 2-core AMD EPYC shared with other runs (load average up to 3.6), the code
+before worlds side by side (``f0abf28``, whose single worker ran torch on its two default threads)
+against this one: a classroom pi0 (B) policy with boxes (``train --stage 2 --variant pi0 --preset
+classroom --boxes --steps 300``), ``evaluate CKPT --episodes 24`` (168 episodes, 8845 control steps,
+2 videos per task), whole process, median of the runs:
+
+    --workers 1:  251 s before worlds side by side (0.52-0.98 episodes/s), 97 s with 16 worlds (1.75-1.83)
+    --workers 2:  159 s before (0.85-2.11 episodes/s), 42 s with 16 worlds (2.35-4.43, 4.18 median)
+
+(the ranges are the runs' own ``episodes_per_second``; every one of the 168 episodes had the same
+outcome both ways). 16 worlds against 8 (3 tasks x 8 episodes, one worker): 0.96 of the time.
+Of one worker's CPU time with 16 worlds (py-spy, the same 168 episodes): physics 33 % (stepping
+27 %, IK 7 %), the policy 37 % (detector 18 %, VLM prefix 11 %, Euler steps 7 %), recording the
+videos 16 %, progress flags 4 %, rendering the observations 4 %.
 """
 from __future__ import annotations
 
