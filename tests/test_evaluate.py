@@ -175,6 +175,7 @@ BAD = [  # (command line after "evaluate", what the error line must contain)
     ("expert --episodes 0", "--episodes must be an integer in 1..10,000"),
     ("expert --episodes 10001", "--episodes"),
     ("expert --workers 0", "--workers must be an integer in 1..64"),
+    ("expert --worlds 0", "--worlds must be an integer in 1..256"),
     ("expert --seed-start 999000", "evaluation seeds must be in 1,000,000"),
     ("expert --split val --seed-start 1000000", "validation seeds must be"),
     ("nope.pt", "not found"),
