@@ -60,7 +60,7 @@ class EpisodeResult:
     moved_right: bool  # the task object moved (button: pressed; can: also tilted)
     moved_wrong: bool  # some other object moved
     reason: str  # "success", "time limit", or "policy: ..." / "physics: ..." for a broken episode
-    seconds: float  # wall-clock time of the rollout
+    seconds: float  # wall-clock time from its world's creation to its end (side by side: the other worlds' turns too)
     frames: np.ndarray | None = None  # recorded: (T, H, W, 3) uint8, T = frames kept (steps + 1 if not broken)
     q: np.ndarray | None = None  # recorded: (T, 7) proprioception per frame
     actions: np.ndarray | None = None  # recorded: (T - 1, 7) executed (clipped) actions
