@@ -7,6 +7,10 @@ and returns the chunk in metres / radians / closedness (``Stage2Stats.decode_act
 The noise of each decision comes from a generator seeded by the episode seed, so a rollout
 is a deterministic function of (checkpoint, task, seed).
 
+Many worlds at once (``evaluate/batched.py``): ``act_many`` answers every live world in one
+batch, the detector's questions and the sampler's prefix and Euler steps, and gives each world
+the chunk, bit for bit, that ``act`` gives it alone (``ActionPolicy``, ``_batch_invariant``).
+
 ``act="expected"`` executes the model's expected chunk instead of a sample: the clean estimate
 at tau = 0 (``MotoVLA.expected``, ``flow.clean_estimate``; one Predictor pass, averaged over
 ``EXPECTED_NOISES`` noises), the network's own estimate of E[a | o]. pi0 executes samples; which
@@ -20,6 +24,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import partial
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -43,6 +48,16 @@ class Episode:
 
     gen: torch.Generator  # the episode's noise, seeded by its scene seed: decision k draws the k-th noise
     last_boxes: np.ndarray | None = None  # the last g_t (4,) detected: a centre not found keeps it
+
+
+class _Inputs(NamedTuple):
+    """One world's part of a batched decision."""
+
+    world: int  # its index among the observations
+    image: torch.Tensor  # (1, 3, H, W) in [0, 1]
+    tokens: torch.Tensor  # (1, T) <bos> instruction <sep>
+    valid: torch.Tensor  # (1, T)
+    q: torch.Tensor  # (1, 7) normalised proprioception
 
 
 class ActionPolicy:
@@ -109,40 +124,39 @@ class ActionPolicy:
         VLM prefix and the 10 Euler steps of every world of the same instruction length together. A world
         whose observation is refused (an unknown instruction, a bad image) gets the exception instead."""
         out: list = [None] * len(observations)
-        rows = []
+        rows: list[_Inputs] = []
         for i, obs in enumerate(observations):
             try:
-                rows.append((i, *self._inputs(obs)))
+                rows.append(self._inputs(i, obs))
             except Exception as exc:  # noqa: BLE001 -- fails that world's episode only (evaluate/batched.py)
                 out[i] = exc
         if not rows:
             return out
         n = EXPECTED_NOISES if self.act_mode == "expected" else 1
         c, a_dim = self.model.cfg.predictor.chunk, self.model.cfg.predictor.action_dim
-        noise = [torch.randn(n, c, a_dim, generator=episodes[i].gen) for i, *_ in rows]       # (n, c, 7) each
-        states = [r[3] for r in rows]                                                         # (1, 7) each
-        images = self._resized([r[1] for r in rows])                                         # (B, 3, S, S)
+        noise = [torch.randn(n, c, a_dim, generator=episodes[r.world].gen) for r in rows]     # (n, c, 7) each
+        states = [r.q for r in rows]                                                          # (1, 7) each
+        images = self._resized([r.image for r in rows])                                      # (B, 3, S, S)
         if self.detector is not None:                                         # (1, 7 + 4): train/grounding.py
-            g = self._boxes([observations[i] for i, *_ in rows], [episodes[i] for i, *_ in rows], images)
+            g = self._boxes([observations[r.world] for r in rows], [episodes[r.world] for r in rows], images)
             states = [torch.cat([s, grounding.normalise(gi[None])], 1) for s, gi in zip(states, g)]
         groups: dict[int, list[int]] = {}
         for j, r in enumerate(rows):
-            groups.setdefault(r[2][0].shape[1], []).append(j)          # instruction length -> rows (no padding)
+            groups.setdefault(r.tokens.shape[1], []).append(j)         # instruction length -> rows (no padding)
         for members in groups.values():
             x = self._chunks(images[members], [rows[j] for j in members], [states[j] for j in members],
                              [noise[j] for j in members])
             for j, xj in zip(members, x):
-                out[rows[j][0]] = self.stats.decode_actions(xj.cpu().double()).numpy()      # (c, 7)
+                out[rows[j].world] = self.stats.decode_actions(xj.cpu().double()).numpy()     # (c, 7)
         return out
 
-    def _inputs(self, obs: dict):
-        """One world's image (1, 3, H, W), tokens and valid (1, T), normalised q (1, 7)."""
+    def _inputs(self, i: int, obs: dict) -> _Inputs:
         image = images_from_uint8(np.asarray(obs["image"])[None])                            # (1, 3, H, W)
-        tokens = self._tokens(obs["instruction"])
+        tokens, valid = self._tokens(obs["instruction"])
         if self.detector is not None:
             grounding.task_of(obs["instruction"])                       # a boxes policy must know the objects
-        state = self.stats.q.normalize(torch.as_tensor(np.asarray(obs["q"], np.float32))[None])  # (1, 7)
-        return image, tokens, state
+        q = self.stats.q.normalize(torch.as_tensor(np.asarray(obs["q"], np.float32))[None])  # (1, 7)
+        return _Inputs(i, image, tokens, valid, q)
 
     def _resized(self, images: list) -> torch.Tensor:
         """The worlds' frames (1, 3, H, W) each, resized once to the ViT's input size as ``vlm.preprocess_image``
@@ -159,8 +173,8 @@ class ActionPolicy:
     def _chunks(self, image: torch.Tensor, rows: list, states: list, noise: list) -> list:
         """Normalised chunks (c, 7) of worlds whose instructions have the same length, in one batch."""
         image = image.to(self.device)
-        tokens = torch.cat([r[2][0] for r in rows]).to(self.device)
-        valid = torch.cat([r[2][1] for r in rows]).to(self.device)
+        tokens = torch.cat([r.tokens for r in rows]).to(self.device)
+        valid = torch.cat([r.valid for r in rows]).to(self.device)
         state = torch.cat(states).to(self.device)
         if self.act_mode == "expected":                                 # EXPECTED_NOISES rows per world
             rep = [a.repeat_interleave(EXPECTED_NOISES, 0) for a in (image, tokens, valid, state)]
@@ -195,7 +209,9 @@ def _batch_invariant(module: torch.nn.Module) -> None:
     computes fewer than ``grounding.MIN_ROWS`` rows as part of that many (zero rows added, their outputs
     dropped), and every vision encoder runs on batches of exactly ``VISION_BATCH`` images (the last one
     filled up with blank images); with a fixed batch size, an image's features do not depend on its
-    place in the batch. Measured here (AMD EPYC, 1 thread): batches of 4 are also the fastest."""
+    place in the batch. Batches of 4 are also the fastest: the classroom encoder took 1.8-2.5 ms per
+    image in batches of 4, 2.3-2.8 in 8, 3.5-3.8 in 16 and 2.9-4.3 one by one (2 repeats, 16 images,
+    1 thread, 2-core AMD EPYC, 2026-12-21)."""
     for m in module.modules():
         if isinstance(m, torch.nn.Linear):
             m.forward = partial(_linear_min_rows, m)
