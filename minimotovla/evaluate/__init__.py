@@ -7,7 +7,8 @@
 Files: ``policy.py`` (the Policy interface, the expert and random policies, the
 picklable PolicySpec), ``seeds.py`` (evaluation and validation seed ranges),
 ``metrics.py`` (partial progress flags), ``rollout.py`` (one episode),
-``runner.py`` (many episodes in worker processes), ``report.py`` (rates, means,
+``runner.py`` (many episodes in worker processes), ``batched.py`` (many worlds side by side,
+one batched policy call per decision), ``speed.py`` (episodes per second), ``report.py`` (rates, means,
 the table), ``video.py`` and ``files.py`` (what is written), ``cli.py``
 (``python -m minimotovla evaluate``). The method's side: ``docs/method.md``, section 9.
 """
