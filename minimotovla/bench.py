@@ -37,15 +37,15 @@ from .utils import BadInput, atomic_write_text, check_int, check_writable_file
 from .utils import median_ms as _median_ms
 
 TIMED_PRESETS = ("tiny", "smoke", "classroom")  # the paper preset is counted, not timed (~13 GB)
-MAX_THREADS, MAX_REPEATS, MAX_BATCH = 256, 10_000, 512
+MAX_THREADS, MAX_REPEATS, MAX_BATCH, MAX_PROCS = 256, 10_000, 512, 16
 
 PROMPT = "put the red cube on the plate"
 RENDER_HW = (192, 192)  # image size handed to the model (resized inside to the ViT's input)
 
 
-def matmul_flops(n: int = 512, repeats: int = 20) -> float:
-    """Measured float32 matmul rate (FLOP/s): best of ``repeats`` (n x n) @ (n x n)."""
-    a, b = torch.randn(n, n), torch.randn(n, n)
+def matmul_flops(n: int = 512, repeats: int = 20, dtype: torch.dtype = torch.float32) -> float:
+    """Measured matmul rate (FLOP/s, float32 unless ``dtype``): best of ``repeats`` (n x n) @ (n x n)."""
+    a, b = torch.randn(n, n, dtype=dtype), torch.randn(n, n, dtype=dtype)
     t = _median_ms(lambda: a @ b, repeats)
     return 2 * n ** 3 / (t["min_ms"] / 1e3)
 
@@ -150,7 +150,20 @@ def rollout_speed(episodes: int, max_steps: int | None = None, task: str = "red_
     return out
 
 
-def run_bench(preset: str = "classroom", threads: int = 1, repeats: int = 20, batch: int = 16) -> dict:
+POLICY_ROLLOUTS = {"tiny": (1, 8), "smoke": (1, 8), "classroom": (8, 16)}  # preset -> (episodes per task, worlds)
+
+
+def policy_rollout_speed(policy: str, preset: str) -> dict:
+    """Episodes/s of a trained policy (with boxes: detector + sampler at every decision) on every task, with
+    1 and 2 worker processes of several worlds each (``evaluate/speed.py``; evaluation seeds)."""
+    from .evaluate.speed import rollout_speed as policy_speed
+
+    episodes, worlds = POLICY_ROLLOUTS[preset]
+    return {f"workers_{w}": policy_speed(policy, episodes, workers=w, worlds=worlds) for w in (1, 2)}
+
+
+def run_bench(preset: str = "classroom", threads: int = 1, repeats: int = 20, batch: int = 16, procs: int = 2,
+              policy: str | None = None) -> dict:
     from .model import VLM
     from .train.stage0_data import build_tokenizer, stage0_config
 
@@ -160,7 +173,11 @@ def run_bench(preset: str = "classroom", threads: int = 1, repeats: int = 20, ba
     params = {name: parameter_table(model_config(name, None if name == "paper" else len(tok)))
               for name in ("tiny", "classroom", "paper")}
     model = MotoVLA(model_config(preset, len(tok))).eval()
-    peak = matmul_flops()
+    torch.set_num_threads(1)
+    peak_one = matmul_flops()                                  # one thread: the per-process rate of --procs
+    torch.set_num_threads(threads)
+    peak = matmul_flops() if threads > 1 else peak_one
+    peak_bf16 = matmul_flops(dtype=torch.bfloat16)
     latency = sampling_latency(model, tok, repeats)
     model.train()
     vlm0 = VLM(stage0_config(preset, len(tok)).vlm).train()
@@ -168,9 +185,13 @@ def run_bench(preset: str = "classroom", threads: int = 1, repeats: int = 20, ba
     rollouts = rollout_speed(*ROLLOUT_BENCH[preset])
     from .train.speed import experiment_speed
 
-    experiment = experiment_speed(tok, peak, preset, repeats=max(5, repeats // 2), n=2048 if preset != "tiny" else 128)
+    experiment = experiment_speed(tok, peak, preset, repeats=max(5, repeats // 2), n=2048 if preset != "tiny" else 128,
+                                  procs=procs, peak_one=peak_one)
+    if policy is not None:
+        experiment["policy_rollouts"] = policy_rollout_speed(policy, preset)
     return {"preset": preset, "threads": threads, "machine": f"{platform.machine()} {platform.processor()}".strip(),
             "torch": torch.__version__, "parameters": params, "matmul_gflops": peak / 1e9,
+            "matmul_gflops_one_thread": peak_one / 1e9, "matmul_gflops_bf16": peak_bf16 / 1e9,
             "sampling": latency, "training": throughput, "rollouts": rollouts, "experiment": experiment,
             "targets": {"cached_ms_below": 30.0, "ratio_below": 0.35,
                         "cached_ok": latency["cached_ms"] < 30.0, "ratio_ok": latency["ratio"] < 0.35}}
@@ -197,13 +218,25 @@ def format_table(r: dict) -> str:
         lines.append(f"  {name}: {d['samples_per_s']:7.1f} samples/s (batch {d['batch']}, {d['step_ms']:.0f} ms/step, "
                      f"{d['gflop_per_step']:.2f} GFLOP/step, {d['fraction_of_matmul_peak']:.1%} of matmul peak)")
     e = r["experiment"]
-    lines += ["", f"the experiment's path (frozen VLM, the Predictor on a cached prefix of {e['prefix_tokens']} tokens)"]
-    for name, label in (("stage2_cached", "stage 2 on the cache"), ("stage1_cached", "stage 1 on the cache")):
+    lines += ["", f"the experiment's path (frozen VLM, the Predictor on a cached prefix of {e['prefix_tokens']} tokens; "
+                  f"matmul peak {r['matmul_gflops_one_thread']:.1f} GFLOP/s float32, "
+                  f"{r['matmul_gflops_bf16']:.1f} bfloat16, one thread)"]
+    rows = (("stage2_cached_earlier", "stage 2, earlier recipe"), ("stage2_cached", "stage 2, frozen preset"),
+            ("stage2_cached_procs", "stage 2, frozen preset"), ("stage1_cached", "stage 1, classroom"))
+    for name, label in rows:
+        if name not in e:
+            continue
         d = e[name]
-        lines.append(f"  {label}: {d['samples_per_s']:8.1f} samples/s (batch {d['batch']}, {d['step_ms']:.1f} ms/step, "
-                     f"{d['mflop_per_sample']:.1f} MFLOP/sample, {d['fraction_of_matmul_peak']:.1%} of matmul peak)")
+        where = f"{d['procs']} processes" if d.get("procs", 1) > 1 else f"{r['threads']} thread{'s' * (r['threads'] > 1)}"
+        lines.append(f"  {label:<24} {d['samples_per_s']:7.0f} samples/s (batch {d['batch']} {d['precision']}, {where}, "
+                     f"{d['step_ms']:.1f} ms/step, {d['mflop_per_sample']:.1f} MFLOP/sample, "
+                     f"{d['fraction_of_matmul_peak']:.1%} of float32 matmul peak)")
     d = e["cache_build"]
-    lines.append(f"  building the cache: {d['samples_per_s']:8.1f} samples/s (batch {d['batch']}, {d['batch_ms']:.0f} ms)")
+    lines.append(f"  building the cache       {d['samples_per_s']:7.0f} samples/s (batch {d['batch']}, {d['batch_ms']:.0f} ms)")
+    for name, d in e.get("policy_rollouts", {}).items():
+        lines.append(f"  rollouts of {d['policy']}, {name.replace('_', ' ')}: {d['episodes_per_s']:.2f} episodes/s, "
+                     f"{d['steps_per_s']:.1f} steps/s ({d['episodes']} episodes, {d['worlds']} worlds per worker, "
+                     f"success {d['success']:.0%})")
     lines += ["", "evaluation rollouts (random policy, render + act + step at 5 Hz control)"]
     for name, d in r["rollouts"].items():
         lines.append(f"  {name.replace('_', ' ')}: {d['episodes_per_s']:6.2f} episodes/s, {d['steps_per_s']:6.1f} steps/s "
@@ -216,6 +249,10 @@ def add_arguments(parser) -> None:
     parser.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1; see the module docstring)")
     parser.add_argument("--repeats", type=int, default=20, help="timed repetitions per figure")
     parser.add_argument("--batch", type=int, default=16, help="training batch size")
+    parser.add_argument("--procs", type=int, default=2,
+                        help="processes of the data-parallel stage-2 figure (train --procs; 1: leave it out)")
+    parser.add_argument("--policy", default=None, metavar="CKPT",
+                        help="also time closed-loop rollouts of this trained policy (a stage-2 checkpoint)")
     parser.add_argument("--json", default=None, help="also write the JSON here")
 
 
@@ -228,13 +265,18 @@ def check_args(args) -> None:
     check_int("--threads", args.threads, 1, MAX_THREADS)
     check_int("--repeats", args.repeats, 1, MAX_REPEATS)
     check_int("--batch", args.batch, 1, MAX_BATCH)
+    check_int("--procs", args.procs, 1, MAX_PROCS)
+    if args.policy is not None:
+        from .evaluate.policy import PolicySpec
+
+        PolicySpec.parse(args.policy).build()                     # refused before any timing if it is not a policy
     if args.json:
         check_writable_file(args.json, "--json")
 
 
 def main(args) -> int:
     check_args(args)
-    r = run_bench(args.preset, args.threads, args.repeats, args.batch)
+    r = run_bench(args.preset, args.threads, args.repeats, args.batch, args.procs, args.policy)
     print(format_table(r))
     print()
     print(json.dumps(r, indent=1))

@@ -15,7 +15,8 @@ preset        what it is for                                 what differs
 ``frozen``    the headline experiment                        the classroom's data and stage 1; stage 2 on 150
               (``results/experiment/frozen150_boxes/``)      demos per task (``sim/generate.py: LABELED``),
                                                              the VLM frozen, its KV cache computed once,
-                                                             24000 x 64 samples, stage 0's boxes in the state
+                                                             6000 x 256 samples in bf16 mixed precision,
+                                                             stage 0's boxes in the state
 ============= ============================================== =============================================
 
 Modules keep their own preset tables (a dict ``{"tiny": ..., "smoke": ..., "classroom": ...}``) and

@@ -189,6 +189,12 @@ CASES = [
     ("bench-paper", "bench --preset paper", "counted, not timed", None, {}),
     ("bench-zero-repeats", "bench --preset tiny --repeats 0", "--repeats must be an integer in 1..10,000", None, {}),
     ("bench-json-is-a-folder", "bench --preset tiny --json o", "is a folder", None, {}),
+    ("bench-policy-missing", "bench --preset tiny --policy missing.pt", "not found", None, {}),
+    ("bench-zero-procs", "bench --preset tiny --procs 0", "--procs must be an integer", None, {}),
+    ("train-zero-procs", "train --stage 2 --preset tiny --procs 0", "--procs must be an integer", None, {}),
+    ("train-procs-stage0", "train --stage 0 --preset tiny --procs 2", "--procs applies to stages 1 and 2", None, {}),
+    ("train-procs-batch", "train --stage 2 --preset tiny --procs 3", "must be a multiple of it", None, {}),
+    ("train-bad-precision", "train --stage 2 --preset tiny --precision fp16", "invalid choice", None, {}),
     ("demo-unknown-step", "demo --only fly", "unknown demo step", None, {}),
     ("demo-out-is-a-file", "demo --out afile", "is not a folder", None, {}),
     # exercises (refusals implemented in exercises.py)

@@ -62,6 +62,18 @@ def predictor_matmul_flops(cfg, state_dim: int, elem_dim: int) -> tuple[int, int
     return p.depth * layer + io, first
 
 
+def cached_attention_flops(cfg, prefix: int) -> int:
+    """FLOPs of one sample's attention matmuls over a cached prefix of ``prefix`` tokens, forward and backward
+    (``attention.cached_attention``): scores and weighted values over prefix + own keys forward; backward the
+    queries' and the weights' gradients over all keys, the own keys' and values' gradients (the cached ones
+    are frozen: none)."""
+    p, T = cfg.predictor, 1 + cfg.predictor.chunk
+    H, hd, keys = p.n_heads, p.head_dim, prefix + 1 + cfg.predictor.chunk
+    fwd = 2 * (2 * H * T * keys * hd)
+    bwd = 2 * (2 * H * T * keys * hd) + 2 * (2 * H * T * T * hd)
+    return p.depth * (fwd + bwd)
+
+
 def test_the_experiment_path_figures_agree_with_a_flop_count_by_hand(bench):
     from minimotovla.train.speed import stage2_model
     from minimotovla.train.stage0_data import build_tokenizer
@@ -75,6 +87,7 @@ def test_the_experiment_path_figures_agree_with_a_flop_count_by_hand(bench):
     model = stage2_model("tiny", len(build_tokenizer()))
     fwd, first = predictor_matmul_flops(model.cfg, model.cfg.predictor.proprio_dim, 7)
     # backward: a weight gradient and an input gradient per matmul, except the inputs of the first encoders
-    # (data, no gradient); the CPU attention kernel is not counted by torch's FLOP counter
-    assert e["stage2_cached"]["mflop_per_sample"] * 1e6 == 3 * fwd - first
+    # (data, no gradient); the attention over the cached prefix as counted by cached_attention_flops
+    assert e["stage2_cached"]["mflop_per_sample"] * 1e6 == 3 * fwd - first + cached_attention_flops(
+        model.cfg, e["prefix_tokens"])
     assert e["cache_build"]["samples_per_s"] > 0

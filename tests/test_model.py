@@ -393,3 +393,29 @@ def test_masked_out_targets_do_not_affect_the_loss_or_its_gradient():
     x3, eps3 = _retarget(x, eps, tau, mask)               # the same change where the mask holds: it counts
     loss3, _ = _loss_and_grads(m, (inputs, x3, eps3, tau, mask))
     assert loss3 > ref_loss + 1.0
+
+
+@pytest.mark.parametrize("n_kv", [1, 2])
+def test_cached_attention_is_one_softmax_over_past_and_own_keys(n_kv):
+    """The two-part attention over [past ; own] equals SDPA over the concatenated keys (values and gradients),
+    for multi-query and grouped heads, with padding in the past and a block mask on the own tokens."""
+    import torch.nn.functional as F
+
+    from minimotovla.model.attention import additive_mask, cached_attention
+
+    g = torch.Generator().manual_seed(0)
+    B, H, Nq, L, hd = 3, 4, 5, 7, 8
+    q = torch.randn(B, H, Nq, hd, generator=g, requires_grad=True)
+    k, v = (torch.randn(B, n_kv, Nq, hd, generator=g, requires_grad=True) for _ in range(2))
+    past = tuple(torch.randn(B, n_kv, L, hd, generator=g) for _ in range(2))
+    mask = torch.rand(B, Nq, L + Nq, generator=g) > 0.3
+    mask[..., L:] |= torch.eye(Nq, dtype=torch.bool)                           # every row sees itself
+    want = F.scaled_dot_product_attention(q, torch.cat([past[0], k], 2), torch.cat([past[1], v], 2),
+                                          attn_mask=mask[:, None], enable_gqa=n_kv != H)
+    for m in (mask, additive_mask(mask)):
+        got = cached_attention(q, k, v, past, m)
+        torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-6)
+        grads = torch.autograd.grad(got.square().sum(), (q, k, v))
+        ref = torch.autograd.grad(want.square().sum(), (q, k, v), retain_graph=True)
+        for a, b in zip(grads, ref):
+            torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)

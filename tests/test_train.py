@@ -384,6 +384,54 @@ def test_ddp_two_processes_match_one_with_the_same_global_batch(home, tmp_path):
     assert np.allclose(homes["one"]["history"]["loss"], homes["two"]["history"]["loss"], rtol=1e-4)  # global loss
 
 
+def test_procs_two_with_a_shared_prefix_cache_match_one_process(home, tmp_path):
+    """train --procs 2 (two spawned processes, the KV cache built half by each in shared memory) against one
+    process of the same global batch: the same losses and weights up to float summation order."""
+    runs = {}
+    for procs in ("1", "2"):
+        h = _fresh_home(home, tmp_path / procs)
+        env = {**os.environ, "MINIMOTOVLA_HOME": str(h), "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
+        r = subprocess.run([sys.executable, "-m", "minimotovla", "train", "--stage", "2", "--variant", "pi0",
+                            "--preset", "tiny", "--steps", "3", "--batch", "4", "--no-progress", "--freeze-vlm",
+                            "--cache-copies", "2", "--procs", procs] + (["--threads", "1"] if procs == "1" else []),
+                           capture_output=True, text=True, env=env, timeout=300)
+        assert r.returncode == 0, r.stderr[-2000:]
+        runs[procs] = torch.load(h / "checkpoints/tiny/pi0/seed0/stage2.pt", weights_only=True)
+        assert not list(Path("/dev/shm").glob("minimotovla-*"))                 # the shared files are gone
+    a, b = runs["1"]["model"], runs["2"]["model"]
+    assert sum(float(((a[k] - b[k]) ** 2).sum()) for k in a) ** 0.5 < 1e-4
+    assert np.allclose(runs["1"]["history"]["loss"], runs["2"]["history"]["loss"], rtol=1e-4)
+
+
+def test_stage1_with_procs_two_draws_the_global_batch_of_one_process(home, tmp_path):
+    """Stage 1 (a robot + human mixture, its cache built half by each process) under --procs 2 against one
+    process: every process draws the step's whole batch and keeps its share, so the losses are the same."""
+    runs = {}
+    for procs in ("1", "2"):
+        h = _fresh_home(home, tmp_path / procs)
+        env = {**os.environ, "MINIMOTOVLA_HOME": str(h), "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
+        r = subprocess.run([sys.executable, "-m", "minimotovla", "train", "--stage", "1", "--variant", "motovla-rh",
+                            "--preset", "tiny", "--steps", "3", "--batch", "4", "--no-progress", "--cache-copies", "2",
+                            "--procs", procs] + (["--threads", "1"] if procs == "1" else []),
+                           capture_output=True, text=True, env=env, timeout=300)
+        assert r.returncode == 0, r.stderr[-2000:]
+        runs[procs] = torch.load(h / "checkpoints/tiny/motovla-rh/seed0/stage1.pt", weights_only=True)
+    assert np.allclose(runs["1"]["history"]["loss"], runs["2"]["history"]["loss"], rtol=1e-4)
+    assert np.allclose(runs["1"]["history"]["val_loss"], runs["2"]["history"]["val_loss"], rtol=1e-4)
+
+
+def test_bf16_mixed_precision_keeps_float32_weights_and_follows_the_float32_run(home, tmp_path):
+    """precision="bf16" (autocast) on the cached path: the cache is kept in bfloat16, the weights and the
+    optimiser stay float32, and the losses follow the float32 run's to bfloat16's precision."""
+    other = _fresh_home(home, tmp_path / "home")
+    runs = {p: s2.train_stage2("tiny", "pi0", root=other, steps=4, freeze_vlm=True, cache_copies=2, precision=p,
+                               progress=False) for p in ("fp32", "bf16")}
+    assert all(t.dtype == torch.float32 for t in runs["bf16"]["model"].state_dict().values() if t.is_floating_point())
+    a, b = (np.asarray(runs[p]["state"].history["loss"]) for p in ("fp32", "bf16"))
+    assert np.allclose(a, b, rtol=0.03) and not np.array_equal(a, b)             # bf16 rounding: close, not equal
+    assert s2.load_run(runs["bf16"]["path"])["settings"]["loop"]["precision"] == "bf16"
+
+
 def test_an_untrained_policy_fails_where_the_expert_succeeds_and_a_points_checkpoint_is_refused(home):
     """A stage-2 checkpoint after one step and the scripted expert, through the same evaluator on the same
     seeds: the expert solves every episode in the step limit (about 22-29 of 40 steps), the untrained

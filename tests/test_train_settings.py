@@ -17,7 +17,7 @@ from minimotovla.utils import BadInput
 ROOT = Path(__file__).resolve().parents[1]
 CORE = ["preset", "variant", "seed", "steps", "batch", "lr", "device", "resume", "progress", "root", "settings"]
 RUN_CONTROL = {"variant", "seed", "steps", "batch", "lr", "device", "resume", "preset", "stage", "threads",
-               "no_progress"}                          # train --stage 1/2 flags that are no setting of the run
+               "no_progress", "procs"}                        # train --stage 1/2 flags that are no setting of the run
 
 
 def _parser():

@@ -217,11 +217,13 @@ def point_state(stats: Stage1Stats, b: dict):
     return torch.cat([p, dp], -1)                                           # (B, n, 2 D)
 
 
-def make_batch(ds: Stage1Dataset, rows) -> dict:
+def make_batch(ds: Stage1Dataset, rows, images: bool = True) -> dict:
     """Torch batch of the samples ``rows`` ((B, 3) episode, f, block) of ``ds``::
 
         image (B, 3, H, W) float [0, 1]; instruction list[str]; p_prev, dp_prev (B, n, D);
         target (B, c, n, D); mask (B, c, n) bool; valid_prev, valid_dp (B, n) bool; D = 3 (points) or 2 (tracks2d)
+
+    ``images=False``: without the image (the Predictor reads a cached h, ``train/prefix_cache.py``).
     """
     import torch
 
@@ -229,9 +231,10 @@ def make_batch(ds: Stage1Dataset, rows) -> dict:
 
     rows = np.asarray(rows, int).reshape(-1, 3)               # (B, 3)
     samples = [sample_arrays(ds, e, f, b) for e, f, b in rows]
-    rgb = np.stack([ds.frames.get(ds.episode_paths[e], ds.clouds[e].seed)[f] for e, f, _ in rows])  # (B, H, W, 3)
     out = {k: torch.from_numpy(np.stack([s[k] for s in samples])) for k in samples[0]} if samples else {}
-    out["image"] = images_from_uint8(rgb)                      # (B, 3, H, W)
+    if images:
+        rgb = np.stack([ds.frames.get(ds.episode_paths[e], ds.clouds[e].seed)[f] for e, f, _ in rows])  # (B, H, W, 3)
+        out["image"] = images_from_uint8(rgb)                  # (B, 3, H, W)
     out["instruction"] = [ds.clouds[e].instruction for e, _, _ in rows]
     out["dataset"] = [ds.name] * len(rows)
     return out

@@ -40,6 +40,7 @@ class ExperimentConfig:
     steps2: int | None = None  # stage-2 steps (None: the preset's STAGE2)
     boxes: bool | None = None  # stage 2 with stage 0's boxes in the state (train/grounding.py; an extension, not the
                                # paper); None: the preset's (train/stage2.py: STAGE2, on at frozen)
+    procs: int = 1            # processes each training stage runs in (train --procs: data-parallel, one thread each)
 
 
 ALL = ("pi0", "motovla-r", "motovla-rh", "tracks-2d", "points-32", "grid", "cotrain", "separate")
@@ -47,6 +48,8 @@ EXPERIMENT = {
     "tiny": ExperimentConfig(("pi0", "motovla-rh"), (0,), 1, (), workers=1, videos=0),
     "smoke": ExperimentConfig(("pi0", "motovla-rh"), (0,), 1, (0.5,), workers=1, videos=1),
     "classroom": ExperimentConfig(ALL, (0, 1, 2), 24, (0.25, 0.5)),
+    # the main rows, 5 training seeds x 50 episodes per task, each stage on both cores (docs/experiments.md)
+    "frozen": ExperimentConfig(("pi0", "motovla-r", "motovla-rh"), (0, 1, 2, 3, 4), 50, (), procs=2),
 }
 
 
@@ -89,9 +92,11 @@ def _stale(record: dict, preset: str, root=None) -> str | None:
 
 
 def ensure_stage(stage: int, preset: str, variant: str, seed: int, root=None, progress=True, fraction=1.0,
-                 steps: int | None = None, boxes: bool | None = None) -> Path:
+                 steps: int | None = None, boxes: bool | None = None, procs: int = 1) -> Path:
     """Train (or resume, or skip) one stage of one run to ``steps`` (None: the preset's); the checkpoint path.
-    ``boxes``: stage 2 with stage 0's boxes in the state (its own checkpoint file); None: the preset's."""
+    ``boxes``: stage 2 with stage 0's boxes in the state (its own checkpoint file); None: the preset's.
+    ``procs``: the processes it trains in (``train/parallel.py``)."""
+    from ..train.parallel import call
     from ..train.runs import run_dir
     from ..train.stage1 import stage1_path, stage1_settings, train_stage1
     from ..train.stage2 import stage2_file, stage2_settings, train_stage2
@@ -104,7 +109,8 @@ def ensure_stage(stage: int, preset: str, variant: str, seed: int, root=None, pr
         return path
     train, settings = (train_stage1, stage1_settings(preset, variant)) if stage == 1 else \
         (train_stage2, stage2_settings(preset, labeled_fraction=fraction, boxes=boxes))
-    train(preset, variant, seed, steps, root=root, progress=progress, resume=done is False, settings=settings)
+    call(train, procs, preset=preset, variant=variant, seed=seed, steps=steps, root=root, progress=progress,
+         resume=done is False, settings=settings)
     return path
 
 
@@ -168,9 +174,9 @@ def run_variant(variant: str, seed: int, cfg: ExperimentConfig, preset: str, out
         again = True
     from ..train.variants import stage1_variant
 
-    p1 = ensure_stage(1, preset, stage1_variant(var).name, seed, root, progress, steps=cfg.steps1) \
+    p1 = ensure_stage(1, preset, stage1_variant(var).name, seed, root, progress, steps=cfg.steps1, procs=cfg.procs) \
         if var.has_stage1 else None                                     # co-training: (R + H)'s stage-1 run
-    p2 = ensure_stage(2, preset, variant, seed, root, progress, fraction, cfg.steps2, cfg.boxes)
+    p2 = ensure_stage(2, preset, variant, seed, root, progress, fraction, cfg.steps2, cfg.boxes, cfg.procs)
     from ..train.runs import load_run
 
     run = load_run(p2)

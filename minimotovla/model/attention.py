@@ -142,22 +142,51 @@ def mot_layer(blocks: list[Block], xs: list[torch.Tensor], ropes: list[tuple[tor
 
         Attn(Q, K, V) = softmax(Q K^T / sqrt(hd) + log mask) V
 
+    ``mask`` may also be an additive float mask (0 where allowed, -inf elsewhere) when ``past`` is given.
     Returns the new ``xs`` and this call's (k, v) (what a KV cache stores).
     """
     live = [i for i, x in enumerate(xs) if x is not None]
     parts = [blocks[i].qkv(xs[i], *ropes[i]) for i in live]
     q, k, v = parts[0] if len(parts) == 1 else [torch.cat(t, dim=2) for t in zip(*parts)]  # (B, heads, Nq, hd)
     new_kv = (k, v)
-    if past is not None:
-        k, v = torch.cat([past[0], k], dim=2), torch.cat([past[1], v], dim=2)  # (B, Hkv, Nk, hd)
-    # grouped / multi-query attention: each key/value head serves n_heads / n_kv_heads query heads
-    y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask[:, None], enable_gqa=q.shape[1] != k.shape[1])
+    if past is not None:                                     # over [past ; own]: cached_attention
+        y = cached_attention(q, k, v, past, mask)
+    else:  # grouped / multi-query attention: each key/value head serves n_heads / n_kv_heads query heads
+        y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask[:, None], enable_gqa=q.shape[1] != k.shape[1])
     ys = [y] if len(live) == 1 else y.split([xs[i].shape[1] for i in live], dim=2)  # (B, H, N_i, hd)
     out = list(xs)
     for i, yi in zip(live, ys):
         out[i] = blocks[i].finish(xs[i], yi)
     return out, new_kv
 
+
+
+def additive_mask(mask: torch.Tensor) -> torch.Tensor:
+    """A boolean mask (True = may attend) as the float one softmax adds: 0 where allowed, -inf elsewhere."""
+    return torch.zeros(mask.shape, dtype=torch.float32, device=mask.device).masked_fill(~mask, float("-inf"))
+
+
+def cached_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, past: tuple[torch.Tensor, torch.Tensor],
+                     mask: torch.Tensor) -> torch.Tensor:
+    """Attention of new tokens over [past ; own] keys, the same function as one softmax over the
+    concatenation, computed in two parts so that the past keys and values (the VLM's h) are never
+    copied and, when they need no gradient (a frozen VLM), no gradient work is spent on them::
+
+        s = [q K_past^T ; q K_own^T] / sqrt(hd) + log mask          (B, H, Nq, L + Nq)
+        y = softmax(s)[:, :, :, :L] V_past + softmax(s)[:, :, :, L:] V_own
+
+    q (B, H, Nq, hd); k, v (B, Hkv, Nq, hd); past: (B, Hkv, L, hd) each; mask (B, Nq, L + Nq), boolean
+    or additive (:func:`additive_mask`). Each key/value head serves H / Hkv query heads (as SDPA's
+    ``enable_gqa``): their queries are stacked into one matrix per key/value head."""
+    B, H, Nq, hd = q.shape
+    kp, vp = past
+    Hkv, L = kp.shape[1], kp.shape[2]
+    bias = additive_mask(mask) if mask.dtype == torch.bool else mask
+    qg = q.reshape(B, Hkv, H // Hkv * Nq, hd) * hd ** -0.5                   # (B, Hkv, G Nq, hd)
+    s = torch.cat([qg @ kp.transpose(-1, -2), qg @ k.transpose(-1, -2)], -1)  # (B, Hkv, G Nq, L + Nq)
+    p = (s.view(B, H, Nq, L + Nq) + bias[:, None]).softmax(-1).view(B, Hkv, -1, L + Nq)
+    y = p[..., :L] @ vp + p[..., L:] @ v                                     # (B, Hkv, G Nq, hd)
+    return y.view(B, H, Nq, hd)
 
 
 @dataclass

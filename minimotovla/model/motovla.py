@@ -16,7 +16,7 @@ import torch
 import torch.nn as nn
 
 from .. import flow
-from .attention import KVCache, attention_mask, mot_layer, predictor_ar
+from .attention import KVCache, additive_mask, attention_mask, mot_layer, predictor_ar
 from .config import ModelConfig, check_towers
 from .predictor import IOSet, Predictor
 from .vlm import VLM
@@ -86,7 +86,7 @@ class MotoVLA(nn.Module):
             B, L = h.valid.shape
             ar = torch.cat([h.ar, predictor_ar(n_pred - 1, B, h.ar.device)], 1)
             valid = torch.cat([h.valid, torch.ones(B, n_pred, dtype=torch.bool, device=h.ar.device)], 1)
-            mask = attention_mask(ar, valid)[:, L:]           # the predictor's rows (B, 1 + c, L + 1 + c)
+            mask = additive_mask(attention_mask(ar, valid)[:, L:])  # the predictor's rows (B, 1 + c, L + 1 + c)
             pos = h.n_valid[:, None] + torch.arange(n_pred, device=h.ar.device)   # (B, 1 + c)
             h.context = (n_pred, mask, self.vlm.rotary(pos))
         return h.context[1], h.context[2]

@@ -14,23 +14,25 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 
 import numpy as np
 
 from ..presets import check_preset, current_preset
 from ..utils import BadInput, check_float, check_int, check_writable_dir, get_device, outputs_root
-from .loop import DECAYS
+from .loop import DECAYS, PRECISIONS
 from .variants import variant_help
 
 MAX_STEPS = 1_000_000  # optimiser steps (the classroom preset uses a few thousand)
 MAX_BATCH = 512        # images per batch (the classroom stage 0 uses 8, each with 8 questions)
 MAX_THREADS = 256
+MAX_PROCS = 64         # --procs: processes at most
 MAX_AUX_WEIGHT = 100.0  # weight of the segmentation loss beside the answers' (the presets use 1)
 MAX_LOC_SIGMA = 64.0    # std of the soft location targets, in bins (there are 64 bins)
 MAX_SHIFT = 16          # --shift: pixels of random image shift at most (the classroom images are 96 px)
 MAX_CACHE_COPIES = 64   # --cache-copies: augmented copies of the KV cache at most (each about 0.5 GB at the classroom size)
 STAGE12_ONLY = ("freeze_vlm", "freeze_vision", "shift", "boxes", "box_labels", "head", "cache_copies",
-                "human_pace")  # flags stage 0 refuses
+                "human_pace", "precision")  # flags stage 0 refuses
 STAGE0_ONLY = ("aux_weight", "ref_weight", "pack", "loc_init", "loc_sigma", "schedule")  # flags stages 1 / 2 refuse
 
 
@@ -60,7 +62,7 @@ def _main_stage12(args) -> int:
     from .stage2 import stage2_settings, train_stage2
 
     common = dict(decay=args.decay, weights=args.weights, freeze_vlm=args.freeze_vlm, cache_copies=args.cache_copies,
-                  human_pace=args.human_pace)                   # None: the preset's
+                  human_pace=args.human_pace, precision=args.precision)   # None: the preset's
     if args.stage == 1:
         train, st = train_stage1, stage1_settings(args.preset, args.variant, **common)
     else:
@@ -126,6 +128,9 @@ def add_arguments(parser) -> None:
                        help="stage 1, or stage 2 with --freeze-vlm: compute the frozen VLM's KV cache of every "
                             "training frame once, under K augmentation draws (train/prefix_cache.py; much faster; "
                             "default: the preset's, 0: every step)")
+    extra.add_argument("--precision", default=None, choices=list(PRECISIONS),
+                       help="stages 1, 2: the training pass in float32, or bf16 mixed precision (autocast; weights "
+                            "and optimiser stay float32; train/loop.py: autocast; default: the preset's)")
     extra.add_argument("--decay", default=None, choices=list(DECAYS),
                        help="stages 1, 2: learning rate after warm-up, constant (the paper's; default) or cosine to 10 %%")
     extra.add_argument("--shift", type=int, default=None, metavar="PX",
@@ -149,6 +154,9 @@ def add_arguments(parser) -> None:
     run.add_argument("--resume", action="store_true", help="stages 1, 2: continue the run's checkpoint exactly")
     run.add_argument("--device", default=None, help="cpu (default), cuda, auto")
     run.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
+    run.add_argument("--procs", type=int, default=1, metavar="N",
+                     help="stages 1, 2: N processes of one thread each, each computing 1/N of every batch "
+                          "(data-parallel, train/parallel.py; 2 on a 2-core CPU runs about twice as fast)")
     run.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
@@ -170,7 +178,7 @@ def check_args(args) -> None:
         raise BadInput("--decay applies to stages 1 and 2 (stage 0 has --schedule)")
     elif any(getattr(args, f) is not None for f in STAGE12_ONLY):
         raise BadInput("--freeze-vlm / --freeze-vision / --shift / --boxes / --box-labels / --head / --cache-copies "
-                       "/ --human-pace apply to stages 1, 2 only")
+                       "/ --human-pace / --precision apply to stages 1, 2 only")
     for name, value, hi in (("--aux-weight", args.aux_weight, MAX_AUX_WEIGHT), ("--loc-sigma", args.loc_sigma, MAX_LOC_SIGMA),
                             ("--ref-weight", args.ref_weight, MAX_AUX_WEIGHT)):
         if value is not None and not (math.isfinite(value) and 0 <= value <= hi):
@@ -184,6 +192,13 @@ def check_args(args) -> None:
         raise BadInput("--pack needs --ref-weight 0 (packed batches carry no segmentation labels)")
     if args.threads is not None:
         check_int("--threads", args.threads, 1, MAX_THREADS)
+    check_int("--procs", args.procs, 1, MAX_PROCS)
+    if args.procs > 1 and args.stage == 0:
+        raise BadInput("--procs applies to stages 1 and 2")
+    if args.procs > 1 and args.threads not in (None, 1):
+        raise BadInput("--procs runs one thread per process: leave --threads out")
+    if args.procs > 1 and (args.batch or _batch_default(args)) % args.procs:
+        raise BadInput(f"--procs {args.procs}: the batch ({args.batch or _batch_default(args)}) must be a multiple of it")
     check_writable_dir(outputs_root() / "checkpoints" / args.preset, "checkpoint folder")
     if args.device not in (None, "", "cpu"):
         get_device(args.device)  # a device that does not exist is refused here, not mid-run
@@ -229,6 +244,11 @@ def _check_stage12(args) -> None:
         raise BadInput(f"--{given[0].replace('_', '-')} applies to stage 0 only")
 
 
+def _batch_default(args) -> int:
+    """The batch a stage-1 or stage-2 run of ``args`` uses when --batch is left out (the preset's)."""
+    return _preset_settings(args).loop.batch
+
+
 def _preset_settings(args):
     """The preset's Stage1Settings or Stage2Settings of the run ``args`` asks for (no flag applied)."""
     if args.stage == 1:
@@ -242,6 +262,10 @@ def _preset_settings(args):
 
 def main(args) -> int:
     check_args(args)
+    if args.procs > 1 and "WORLD_SIZE" not in os.environ:            # start the N processes; each runs main
+        from .parallel import launch
+
+        return launch(main, args, args.procs)
     if args.threads:
         import torch
 

@@ -38,7 +38,8 @@ import torch
 
 from ..utils import BadInput, atomic_path
 
-CKPT_EVERY = 200  # optimiser steps between resumable checkpoints (and at the end)
+CKPT_EVERY = 200     # optimiser steps between resumable checkpoints (and at the end) ...
+CKPT_SECONDS = 60.0  # ... and at least this many seconds of training between two (a save stops every process)
 
 
 @dataclass(frozen=True)
@@ -52,20 +53,42 @@ class LoopSettings:
     clip: float = 1.0     # gradient-norm clip (paper: 1.0)
     weight_decay: float = 0.0  # AdamW weight decay (paper: 0)
     decay: str = "constant"    # after warm-up: "constant" (paper) or "cosine" (down to 10 % at the last step)
+    precision: str = "fp32"    # the training pass: "fp32", or "bf16" (autocast: matmuls in bfloat16, weights,
+                               # optimiser and validation in float32; :func:`autocast`)
 
     def to_dict(self) -> dict:
         return asdict(self)
 
 
 DECAYS = ("constant", "cosine")
+PRECISIONS = ("fp32", "bf16")
+
+
+def autocast(precision: str, device):
+    """The context a training pass of ``precision`` runs in: nothing for "fp32"; for "bf16" torch's
+    autocast, which runs matmuls (and attention's) in bfloat16 and keeps reductions such as softmax and
+    the loss in float32, while the weights and AdamW stay float32 (mixed precision, as pi0 trains).
+    On this project's CPUs (AVX-512 BF16) a bfloat16 matmul runs about 2.5x the float32 rate."""
+    if precision not in PRECISIONS:
+        raise BadInput(f"precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
+    return torch.autocast(torch.device(device).type, dtype=torch.bfloat16, enabled=precision == "bf16")
+
+
+def storage_dtype(precision: str) -> torch.dtype:
+    """The dtype a prefix cache is kept in for ``precision``: bfloat16 under "bf16" (autocast would round
+    h to it anyway; half the memory), else float32."""
+    return torch.bfloat16 if precision == "bf16" else torch.float32
 KEEPS = ("best", "final")  # fit(keep=): the weights saved as "best" (lowest validation loss) or the last ones
 
 
 def with_overrides(st, **overrides):
     """``st`` (``Stage1Settings``, ``Stage2Settings``) with every override that is not None: a field of its
     own, of its ``loop`` (:class:`LoopSettings`: ``steps``, ``batch``, ``lr``, ``decay``, ...) or ``shift``
-    (``st.augment.shift``, the largest random image shift in pixels). An unknown name is a TypeError."""
+    (``st.augment.shift``, the largest random image shift in pixels). An unknown name is a TypeError.
+    ``freeze_vlm=False`` without ``cache_copies`` also turns the prefix cache off (a VLM that trains has none)."""
     given = {k: v for k, v in overrides.items() if v is not None}
+    if given.get("freeze_vlm") is False and "cache_copies" not in given:
+        given["cache_copies"] = 0                           # a VLM that trains has no cache to keep
     own = {f.name for f in fields(st)} - {"loop", "augment"}
     loop = {f.name for f in fields(LoopSettings)}
     unknown = sorted(set(given) - own - loop - {"shift"})
@@ -186,7 +209,8 @@ def fit(model, make_batch, loss_fn, val_loss, st: LoopSettings, seed: int, save,
     make_batch(step, ids) -> the batch of global sample ids ``ids`` of step ``step``;
     loss_fn(model, batch) -> scalar (mean over the batch's samples, each weighing 1/len);
     val_loss(model) -> float on fixed validation samples; save(model, opt, state) writes
-    a resumable checkpoint (called every ``CKPT_EVERY`` steps and at the end, rank 0 only);
+    a resumable checkpoint (called every ``CKPT_EVERY`` steps once ``CKPT_SECONDS`` have passed since the last,
+    and at the end, rank 0 only);
     ``keep``: the weights saved as ``best``, "best" (lowest validation loss) or "final" (:data:`KEEPS`).
     Returns the final State.
     """
@@ -196,21 +220,26 @@ def fit(model, make_batch, loss_fn, val_loss, st: LoopSettings, seed: int, save,
         raise BadInput(f"keep must be one of {', '.join(KEEPS)}, got {keep!r}")
     dist, state = dist or Dist(), state or State()
     params = trainable(model)
-    opt = torch.optim.AdamW(params, lr=st.lr, betas=(0.9, 0.95), weight_decay=st.weight_decay)
+    opt = torch.optim.AdamW(params, lr=st.lr, betas=(0.9, 0.95), weight_decay=st.weight_decay, foreach=True)
     if optimizer_state is not None:
         opt.load_state_dict(optimizer_state)
     net = LossModule(model, loss_fn)
     if dist.world > 1:
-        net = torch.nn.parallel.DistributedDataParallel(net, find_unused_parameters=True)
+        # static_graph: every step uses the same weights (a frozen segmentation head never gets a gradient),
+        # found in the first step instead of searched at every one; the buffers (rotary tables) never change
+        net = torch.nn.parallel.DistributedDataParallel(net, static_graph=True, broadcast_buffers=False)
     ids = dist.shard(st.batch)
+    device = next(model.parameters()).device
     bar = tqdm(range(state.step, st.steps), desc=desc, disable=not (progress and dist.main),
                initial=state.step, total=st.steps)
     t0 = time.perf_counter() - state.seconds
+    saved = time.perf_counter()
     for step in bar:
         for g in opt.param_groups:
             g["lr"] = lr_at(step, st.lr, st.warmup, st.steps, st.decay)
         model.train()
-        loss = net(make_batch(step, ids))   # mean over this rank's B / N samples; DDP averages the N ranks
+        with autocast(st.precision, device):
+            loss = net(make_batch(step, ids))   # mean over this rank's B / N samples; DDP averages the N ranks
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(params, st.clip)
@@ -221,9 +250,11 @@ def fit(model, make_batch, loss_fn, val_loss, st: LoopSettings, seed: int, save,
         if state.step % st.val_every == 0 or state.step == st.steps:
             _validate(model, val_loss, state, keep == "final")
             bar.set_postfix(loss=f"{np.mean(h['loss'][-20:]):.3f}", val=f"{h['val_loss'][-1]:.3f}")
-        if dist.main and (state.step % CKPT_EVERY == 0 or state.step == st.steps):
+        due = state.step % CKPT_EVERY == 0 and time.perf_counter() - saved >= CKPT_SECONDS
+        if dist.main and (due or state.step == st.steps):
             state.seconds = time.perf_counter() - t0
             save(model, opt, state)
+            saved = time.perf_counter()
     state.seconds = time.perf_counter() - t0
     return state
 

@@ -14,8 +14,15 @@ With augmentation off (or ``copies`` covering every draw) this is the same funct
 pass of ``stage2.action_loss(frozen_vlm=True)`` or ``stage1.masked_points_loss``, only faster; with augmentation on it sees
 ``copies`` draws per frame instead of a fresh one at every step (docs/deviations.md,
 "Stage 2 with the VLM frozen"). Memory: copies x samples x depth x 2 x L x head_dim floats
-(classroom: about 0.5 GB per copy for stage 2's labeled frames, about twice that for stage 1's videos; the
-frozen preset's 150 labeled demos per task: about 1.5 GB per copy, a run's peak 6.4-7.8 GB with 4 copies).
+in float32 (classroom: about 0.5 GB per copy for stage 2's labeled frames, about twice that for stage 1's
+videos; the frozen preset's 150 labeled demos per task, 16187 training frames: about 1.2 GB per copy, a run's
+peak 6.4-7.8 GB with 4 copies); half that in bfloat16.
+
+**Precision.** A bfloat16 cache (``dtype``, the training pass in bf16: ``loop.storage_dtype``) is also
+*computed* in bfloat16 (autocast): its keys and values then differ from the float32 pass's by about 0.5 %
+of their norm (0.16 % from storing them in bfloat16 alone), the encoding runs about twice as fast and the
+cache takes half the memory. Under ``train --procs N`` the N processes build it together, each a share of
+the batches, into one tensor in shared memory (``parallel.py``).
 
 A cache is built from a function ``frames(a, b)`` that returns the un-augmented images (B, 3, H, W)
 and instructions of samples a..b-1: :func:`stage2_frames` (labeled frames) and
@@ -40,20 +47,26 @@ class PrefixCache:
     augmentation draws; ``instructions``: every prompt the samples use (one padding width for all)."""
 
     def __init__(self, model, tok, n: int, frames, instructions, copies: int, aug: AugmentConfig, seed: int,
-                 batch: int = 64, progress: bool = False):
+                 batch: int = 256, progress: bool = False, dtype: torch.dtype = torch.float32, dist=None):
         from tqdm import tqdm
+
+        from .loop import Dist
+        from .parallel import barrier
 
         if copies < 1:
             raise ValueError(f"a prefix cache needs at least one copy, got {copies}")
-        self.copies, self.n, self._frames = int(copies), int(n), frames
+        self.copies, self.n, self._frames, self.dtype = int(copies), int(n), frames, dtype
+        dist = dist or Dist()
         tokens, valid = tokens_for(tok, list(dict.fromkeys(instructions)))      # one padding for all
         self._width = tokens.shape[1]
-        self.kv, self.valid = None, None
         model.eval()
         with torch.no_grad():
-            for k in tqdm(range(self.copies), desc="VLM cache", disable=not progress, leave=False):
-                for s in range(0, self.n, batch):
-                    self._store(k, s, *self._encode(model, tok, s, min(s + batch, self.n), k, aug, seed))
+            self._allocate(*self._encode(model, tok, 0, 1, 0, aug, seed), dist)   # shapes from one frame
+            jobs = [(k, s) for k in range(self.copies) for s in range(0, self.n, batch)]
+            mine = jobs[dist.rank::dist.world]                                   # this process's share
+            for k, s in tqdm(mine, desc="VLM cache", disable=not (progress and dist.main), leave=False):
+                self._store(k, s, *self._encode(model, tok, s, min(s + batch, self.n), k, aug, seed))
+        barrier(dist)                                                              # every share is written
         self._frames = None                                                        # the data is not kept
 
     @classmethod
@@ -62,13 +75,19 @@ class PrefixCache:
         self = cls.__new__(cls)
         self.kv, self.valid = list(kv), valid
         self.copies, self.n, self._frames, self._width = kv[0].shape[0], kv[0].shape[1], None, None
+        self.dtype = kv[0].dtype
         return self
+
+    def _allocate(self, layers: list, valid: torch.Tensor, dist) -> None:
+        """self.kv[l]: (K, N, 2, Hkv, L, hd) keys and values of layer l; self.valid (N, L); the shapes of
+        one encoded batch. Under ``train --procs N`` in shared memory, written by all (``parallel.py``)."""
+        from .parallel import shared_empty
+
+        self.kv = [shared_empty((self.copies, self.n, *t.shape[1:]), self.dtype, dist) for t in layers]
+        self.valid = shared_empty((self.n, valid.shape[1]), valid.dtype, dist)
 
     def _store(self, k: int, a: int, layers: list, valid: torch.Tensor) -> None:
         """Write one batch's h (samples a.., copy k) in place: memory for the cache alone, no stacked copy."""
-        if self.kv is None:  # self.kv[l]: (K, N, 2, Hkv, L, hd) keys and values of layer l; valid (N, L)
-            self.kv = [torch.empty((self.copies, self.n, *t.shape[1:]), dtype=t.dtype) for t in layers]
-            self.valid = torch.empty((self.n, valid.shape[1]), dtype=valid.dtype)
         for cache, t in zip(self.kv, layers):
             cache[k, a:a + len(t)] = t
         self.valid[a:a + len(valid)] = valid                                       # the same in every copy
@@ -79,18 +98,30 @@ class PrefixCache:
         image = augment(image, [np.random.default_rng([seed, k, j, AUG_STREAM]) for j in range(a, b)], aug)
         tokens, valid = tokens_for(tok, instructions)
         tokens, valid = _pad(tokens, self._width, 0), _pad(valid, self._width, False)  # (B, T) at the common width
-        h = model.encode_prefix(image.to(_device(model)), tokens.to(_device(model)), valid.to(_device(model)))
+        device = _device(model)
+        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=self.dtype == torch.bfloat16):
+            h = model.encode_prefix(image.to(device), tokens.to(device), valid.to(device))
         return [torch.stack([kk, vv], 1).cpu() for kk, vv in h.kv], h.valid.cpu()
 
     def nbytes(self) -> int:
         return sum(t.numel() * t.element_size() for t in self.kv) + self.valid.numel()
 
     def get(self, j: np.ndarray, k: np.ndarray, device=None) -> KVCache:
-        """h of samples ``j`` (B,) under copies ``k`` (B,), as the KVCache ``MotoVLA.velocity`` reads."""
+        """h of samples ``j`` (B,) under copies ``k`` (B,), as the KVCache ``MotoVLA.velocity`` reads (in the
+        cache's dtype: a bfloat16 cache is read under autocast, ``loop.autocast``)."""
         j, k = torch.as_tensor(np.asarray(j), dtype=torch.long), torch.as_tensor(np.asarray(k), dtype=torch.long)
-        kv = [(t[k, j, 0].to(device), t[k, j, 1].to(device)) for t in self.kv]    # per layer (B, Hkv, L, hd) x 2
+        kv = [t[k, j].to(device).unbind(1) for t in self.kv]                      # per layer (B, Hkv, L, hd) x 2
         valid = self.valid[j].to(device)                                           # (B, L)
         return KVCache(kv, torch.zeros(valid.shape, dtype=torch.long, device=device), valid)
+
+
+def with_prefix(model, batch: dict) -> dict:
+    """``batch`` with the frozen VLM's h of its images and prompts, computed once (float32, no gradient): the
+    validation batch, whose loss a frozen VLM then costs a Predictor pass (the same function as the joint pass)."""
+    model.eval()
+    with torch.no_grad():
+        h = model.encode_prefix(batch["image"], batch["tokens"], batch["valid"])
+    return {**batch, "h": h}
 
 
 def check_copies(copies: int, freeze_vlm: bool) -> None:

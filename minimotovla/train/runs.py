@@ -128,6 +128,7 @@ def other_backbone(ckpt: dict, backbone: dict | None) -> str | None:
 # settings added after runs were saved: such a run had this value
 LATER_SETTINGS = {"freeze_vlm": False, "boxes": False, "head": "linear", "box_labels": None,
                   "cache_copies": 0, "keep": "best"}
+LATER_LOOP_SETTINGS = {"precision": "fp32"}
 
 
 def resume_state(path, resume: bool, model: MotoVLA, stage: int, variant: str, settings: dict,
@@ -146,6 +147,8 @@ def resume_state(path, resume: bool, model: MotoVLA, stage: int, variant: str, s
     except (TypeError, KeyError, ValueError) as exc:
         raise BadInput(f"--resume: checkpoint {path} has a damaged config ({exc})") from exc
     saved = {**LATER_SETTINGS, **ckpt["settings"]}
+    if isinstance(saved.get("loop"), dict):
+        saved["loop"] = {**LATER_LOOP_SETTINGS, **saved["loop"]}
     diff += [d for d in config_differences(saved, settings) if not d.startswith("loop.steps:")]
     if diff:
         raise BadInput(f"--resume: checkpoint {path} was trained with other settings: " + "; ".join(diff[:5]))

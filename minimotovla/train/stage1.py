@@ -41,8 +41,9 @@ from ..presets import check_preset, current_preset, pick
 from ..utils import BadInput, get_device, set_seed
 from .augment import AugmentConfig, augment
 from .checkpoint import backbone_id, load_stage0, stage0_path
-from .loop import LoopSettings, fit, init_dist, sample_noise, step_rng, with_overrides
-from .prefix_cache import PrefixCache, check_copies
+from .loop import LoopSettings, fit, init_dist, sample_noise, step_rng, storage_dtype, with_overrides
+from .parallel import main_first
+from .prefix_cache import PrefixCache, check_copies, with_prefix
 from .runs import lifted_config, resume_state, run_dir, run_name, save_run, tokens_for
 from .variants import Variant, get_variant, stage1_variant, with_videos
 
@@ -84,8 +85,10 @@ class Stage1Settings:
 STAGE1 = {
     "tiny": Stage1Settings(LoopSettings(steps=4, batch=4, lr=1e-3, warmup=2, val_every=2, val_samples=4)),
     "smoke": Stage1Settings(LoopSettings(steps=6, batch=4, lr=1e-3, warmup=2, val_every=3, val_samples=8)),
+    # the frozen VLM's h of every training frame computed once under 2 augmentation draws, the Predictor in
+    # bf16 mixed precision (docs/experiments.md, "Speed")
     "classroom": Stage1Settings(LoopSettings(steps=1000, batch=32, lr=1e-3, warmup=100, val_every=100,
-                                             val_samples=128)),   # stages 1 + 2 + pi0 in about 14 min
+                                             val_samples=128, precision="bf16"), cache_copies=2),
 }
 
 
@@ -104,10 +107,11 @@ def stage1_path(preset: str, variant: str, seed: int, root=None) -> Path:
 def stage1_settings(preset: str, variant: str | None = None, **overrides) -> Stage1Settings:
     """The preset's row of :data:`STAGE1` (``presets.pick``) with ``overrides``: fields of
     :class:`Stage1Settings`, of its ``loop`` (steps, batch, lr, decay, ...) or ``shift`` (None keeps one).
-    For the ``separate`` variant ``freeze_vlm`` is False unless given: its VLM carries stage 1 into stage 2."""
+    For the ``separate`` variant ``freeze_vlm`` is False unless given: its VLM carries stage 1 into stage 2
+    (then without a cache, in float32: the VLM trains at every step)."""
     st = pick(STAGE1, preset)
     if variant is not None and get_variant(variant).separate:
-        st = replace(st, freeze_vlm=False)
+        st = replace(st, freeze_vlm=False, cache_copies=0, loop=replace(st.loop, precision="fp32"))
     return with_overrides(st, **overrides)
 
 
@@ -121,6 +125,15 @@ def stage1_run_variant(variant: str, st: Stage1Settings, progress: bool = False)
     if var.shares_stage1 and progress:
         print(f"stage 1 of {var.name} is {var.shares_stage1}'s (the same videos and loss): training that run")
     return stage1_variant(var)
+
+
+def prepare_videos(preset: str, variant: Variant, n_points: int, root=None, progress: bool = False) -> None:
+    """Generate and lift what the variant's stage-1 datasets still need (``train --procs``: rank 0 alone,
+    before every process loads them, ``parallel.main_first``)."""
+    from ..lifting.cli import ensure_lifted
+
+    for name in variant.stage1:
+        ensure_lifted(preset, name, lifted_config(preset, variant, n_points), root=root, progress=progress)
 
 
 def load_video_data(preset: str, variant: Variant, image_size: int, n_points: int, root=None,
@@ -166,11 +179,12 @@ def freeze_for_stage1(model: MotoVLA, freeze_vlm: bool = True) -> None:
 
 
 def points_batch(sampler: Stage1Sampler, tok, stats: Stage1Stats, step: int, ids, seed: int, aug: AugmentConfig,
-                 device, train: bool = True, cache: PrefixCache | None = None) -> dict:
+                 device, train: bool = True, cache: PrefixCache | None = None, batch: int | None = None) -> dict:
     """The normalised stage-1 batch of global sample ids ``ids`` of ``step`` (drawn from the step's rng).
     With a ``cache`` (of :func:`video_frames`) the batch carries h from it (a random copy per sample)
-    instead of the image and prompt."""
-    B = max(ids) + 1 if len(ids) else 0
+    instead of the image and prompt. ``batch``: the global batch the step draws (default: up to the largest
+    id); every process of ``train --procs`` draws all of it and keeps its ``ids``."""
+    B = batch or (max(ids) + 1 if len(ids) else 0)
     rng = step_rng(seed, step)
     where = sampler.draw_index(B, rng)                                       # the same global draw on every rank
     rows = [(d, sampler.rows[d][i]) for d, i in where]
@@ -196,16 +210,14 @@ def video_frames(sampler: Stage1Sampler):
 
 
 def _assemble(datasets, rows, ids, tok, stats: Stage1Stats, seed, step, aug, device, images: bool = True) -> dict:
-    parts = [make_batch(datasets[i], [rows[i]]) for i in ids]
+    parts = [make_batch(datasets[i], [rows[i]], images) for i in ids]
     b = {k: torch.cat([p[k] for p in parts]) for k in ("image", "p_prev", "target", "mask", "valid_prev", "dp_prev",
-                                                       "valid_dp")}
+                                                       "valid_dp") if k != "image" or images}
     b["instruction"] = [p["instruction"][0] for p in parts]
     if images:
         rngs = [np.random.default_rng([seed, step, i, 1]) for i in ids]
         b["image"] = augment(b["image"], rngs, aug)
         b["tokens"], b["valid"] = tokens_for(tok, b["instruction"])
-    else:
-        del b["image"]
     b["state"] = point_state(stats, b)                                              # (B, n, 2 D); lost points at 0
     b["x"] = fill_untracked(stats.changes.normalize(b["target"]), b["mask"])          # (B, c, n, D)
     b["eps"], b["tau"] = sample_noise(ids, b["x"].shape[1:], seed, step)
@@ -222,11 +234,17 @@ def fill_untracked(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     return x * m + mean * (1 - m)
 
 
-def masked_points_loss(model: MotoVLA, b: dict, io: str = "points") -> torch.Tensor:
-    """L_points of the module docstring: per-sample masked mean of the squared velocity error, then the batch mean."""
+def masked_points_loss(model: MotoVLA, b: dict, io: str = "points", frozen_vlm: bool = False) -> torch.Tensor:
+    """L_points of the module docstring: per-sample masked mean of the squared velocity error, then the batch mean.
+    ``frozen_vlm``: the VLM's prefix under no_grad, the Predictor from its h (the same function as the joint
+    pass for a VLM that does not train, without the backward pass through the VLM's attention rows)."""
     x_tau = flow.noisy_sample(b["x"], b["eps"], b["tau"])                      # (B, c, n, D)
     if "h" in b:                                                               # the frozen VLM's h, cached
         v = model.velocity(b["h"], b["state"], x_tau, b["tau"], io)
+    elif frozen_vlm:
+        with torch.no_grad():
+            h = model.encode_prefix(b["image"], b["tokens"], b["valid"])
+        v = model.velocity(h, b["state"], x_tau, b["tau"], io)
     else:
         v = model.velocity_joint(b["image"], b["tokens"], b["valid"], b["state"], x_tau, b["tau"], io)
     err = ((v - flow.target_velocity(b["x"], b["eps"])) ** 2).mean(-1)         # (B, c, n)
@@ -269,6 +287,9 @@ def train_stage1(preset: str | None = None, variant: str = "motovla-rh", seed: i
     dist = init_dist(device)
     model, tok = build_stage1_model(var, st.stage0, preset, root)
     freeze_for_stage1(model, st.freeze_vlm)
+    with main_first(dist):                                                  # generated and lifted once, by rank 0
+        if dist.main and dist.world > 1:
+            prepare_videos(preset, var, model.cfg.predictor.n_points, root, progress)
     data = load_video_data(preset, var, model.cfg.vlm.vision.image_size, model.cfg.predictor.n_points, root,
                            st.val_fraction, progress)
     stats = stage1_stats(data)
@@ -276,19 +297,21 @@ def train_stage1(preset: str | None = None, variant: str = "motovla-rh", seed: i
     model.to(device)
     path = stage1_path(preset, run_name(var), seed, root)
     val = fixed_val_batch(val_s, st.loop.val_samples, tok, stats, st.augment, device)
+    val = with_prefix(model, val) if st.freeze_vlm else val               # a frozen VLM's h of it, once
     meta = {"stage": 1, "variant": var.name, "display": var.display, "io": [var.io], "seed": seed,
             "stats": stats.to_dict(), "settings": st.record(preset, var), "data": _data_meta(data),
             "backbone": backbone_id(stage0_path(preset, st.stage0, root))}
     state, opt_state = resume_state(path, resume, model, 1, var.name, meta["settings"], meta["backbone"])
-    cache = PrefixCache(model, tok, *video_frames(train_s), st.cache_copies, st.augment, seed,
-                        progress=progress) if st.cache_copies else None      # h of every sample, computed once
+    cache = PrefixCache(model, tok, *video_frames(train_s), st.cache_copies, st.augment, seed, progress=progress,
+                        dtype=storage_dtype(st.loop.precision), dist=dist) if st.cache_copies else None  # once
 
     def save(m, opt, s):
         save_run(path, m, tok, meta, opt, s, f"stage 1, {var.display}, seed {seed}")
 
     state = fit(model, lambda step, ids: points_batch(train_s, tok, stats, step, ids, seed, st.augment, device,
-                                                      cache=cache),
-                lambda m, b: masked_points_loss(m, b, var.io), lambda m: float(masked_points_loss(m, val, var.io)),
+                                                      cache=cache, batch=st.loop.batch),
+                lambda m, b: masked_points_loss(m, b, var.io, st.freeze_vlm),
+                lambda m: float(masked_points_loss(m, val, var.io)),
                 st.loop, seed, save, state, opt_state, dist, progress, f"stage 1 {var.name}")
     return {"path": path, "state": state, "model": model, "tokenizer": tok, "stats": stats, "data": data,
             "settings": st, "dist": dist}

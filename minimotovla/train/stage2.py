@@ -39,8 +39,9 @@ from ..utils import BadInput, get_device, set_seed
 from . import grounding, stage1
 from .augment import AugmentConfig, augment
 from .checkpoint import backbone_id, load_stage0, stage0_path
-from .loop import KEEPS, LoopSettings, fit, init_dist, sample_noise, step_rng, with_overrides
-from .prefix_cache import PrefixCache, check_copies, stage2_frames
+from .loop import KEEPS, LoopSettings, fit, init_dist, sample_noise, step_rng, storage_dtype, with_overrides
+from .parallel import main_first
+from .prefix_cache import PrefixCache, check_copies, stage2_frames, with_prefix
 from .runs import load_run, manifest_hash, resume_state, run_dir, run_name, save_run, tokens_for
 from .variants import Variant, get_variant, stage1_variant, with_videos
 
@@ -105,8 +106,11 @@ STAGE2 = {
     "long": Stage2Settings(LoopSettings(steps=3000, batch=32, lr=1e-3, warmup=100, val_every=100, val_samples=128)),
     # the headline experiment (results/experiment/frozen150_boxes/): the VLM frozen and its KV cache computed
     # once (prefix_cache.py), the Predictor alone, 16x long's samples; the last weights, not the lowest
-    # validation loss (chosen on validation rollouts, docs/experiments.md); stage 0's boxes in the state
-    "frozen": Stage2Settings(LoopSettings(steps=24000, batch=64, lr=1e-3, warmup=100, val_every=100, val_samples=128),
+    # validation loss (chosen on validation rollouts, docs/experiments.md); stage 0's boxes in the state.
+    # 6000 x 256 samples at twice the rate, in bf16 mixed precision: the samples of the 24000 x 64 at lr 1e-3
+    # in fp32 that the committed experiment used, in a quarter of the steps (docs/experiments.md, "Speed")
+    "frozen": Stage2Settings(LoopSettings(steps=6000, batch=256, lr=2e-3, warmup=100, val_every=100, val_samples=128,
+                                          precision="bf16"),
                              keep="final", freeze_vlm=True, cache_copies=4, boxes=True),
 }
 
@@ -132,6 +136,9 @@ def train_stage2(preset: str | None = None, variant: str = "motovla-rh", seed: i
     s1 = stage1_run(var, preset, seed, root)                                 # None for pi0 (B)
     model, tok = build_stage2_model(var, s1, st.stage0, preset, root, grounding.N_BOX if st.boxes else 0, st.head)
     freeze_for_stage2(model, st)
+    with main_first(dist):                                                  # generated once, by rank 0
+        if dist.main and dist.world > 1:
+            prepare_data(var, preset, model, root, progress)
     ds = load_labeled(preset, model.cfg.vlm.vision.image_size, st.val_fraction, root, progress)
     keep_fraction(ds, st.labeled_fraction)
     detector = add_boxes(ds, st, preset, root, progress)                    # None without boxes
@@ -140,13 +147,14 @@ def train_stage2(preset: str | None = None, variant: str = "motovla-rh", seed: i
     model.to(device)
     path = run_dir(preset, run_name(var), seed, root) / stage2_file(st.labeled_fraction, st.boxes, st.head)
     val = val_batch(ds, tok, stats, st, device)
+    val = with_prefix(model, val) if st.freeze_vlm else val               # a frozen VLM's h of it, once
     meta = run_meta(var, seed, preset, st, model, stats, ds, s1, detector, root)
     state, opt_state = resume_state(path, resume, model, 2, var.name, meta["settings"], meta["backbone"])
-    batches = step_batches(model, tok, ds, stats, st, seed, device, video, progress)
+    batches = step_batches(model, tok, ds, stats, st, seed, device, video, progress, dist)
 
     def loss(m, b):                                   # L_action, + L_points on the videos when co-training
         out = action_loss(m, b, st.freeze_vlm)
-        return out + stage1.masked_points_loss(m, b["points"], var.io) if "points" in b else out
+        return out + stage1.masked_points_loss(m, b["points"], var.io, st.freeze_vlm) if "points" in b else out
 
     def save(m, opt, s):
         save_run(path, m, tok, meta, opt, s, f"stage 2, {var.display}, seed {seed}")
@@ -207,6 +215,16 @@ def _with_state(cfg, extra: int, head: str = "linear"):
     """A copy of ``cfg`` whose action state has ``extra`` more numbers than q, with the action head ``head``."""
     return replace(cfg, predictor=replace(cfg.predictor, proprio_dim=cfg.predictor.proprio_dim + int(extra),
                                           action_head=head))
+
+
+def prepare_data(var: Variant, preset: str, model, root=None, progress: bool = False) -> None:
+    """Generate (and for co-training lift) what the run still needs (``train --procs``: rank 0 alone, before
+    every process loads it, ``parallel.main_first``)."""
+    from ..sim.generate import ensure_datasets
+
+    ensure_datasets(preset=preset, root=root, datasets=("labeled",))
+    if var.cotrain:
+        stage1.prepare_videos(preset, var, model.cfg.predictor.n_points, root, progress)
 
 
 def load_labeled(preset: str, image_size: int, val_fraction: float, root=None, progress: bool = False):
@@ -275,14 +293,17 @@ def run_meta(var: Variant, seed: int, preset: str, st: Stage2Settings, model, st
     return meta
 
 
-def step_batches(model, tok, ds, stats, st: Stage2Settings, seed: int, device, video=None, progress=False):
+def step_batches(model, tok, ds, stats, st: Stage2Settings, seed: int, device, video=None, progress=False,
+                 dist=None):
     """``make_batch(step, ids)`` of :func:`loop.fit`: the step's labeled samples (:func:`action_batch`).
     With ``cache_copies`` their h comes from a :class:`PrefixCache` built here (a random copy each);
-    co-training adds the step's video batch under ``"points"`` (its h cached too)."""
+    co-training adds the step's video batch under ``"points"`` (its h cached too). ``dist``: the processes
+    of ``train --procs N``, which build the caches together (``parallel.py``)."""
     rows = ds.split_index("train")
     cache = PrefixCache(model, tok, len(rows), stage2_frames(ds, rows), ds.instructions, st.cache_copies,
-                        st.augment, seed, progress=progress) if st.cache_copies else None
-    video_cache = _video_cache(model, tok, video, st, seed, progress) if cache is not None else None
+                        st.augment, seed, progress=progress, dtype=storage_dtype(st.loop.precision),
+                        dist=dist) if st.cache_copies else None
+    video_cache = _video_cache(model, tok, video, st, seed, progress, dist) if cache is not None else None
 
     def make(step, ids):
         rng = step_rng(seed, step)
@@ -293,6 +314,7 @@ def step_batches(model, tok, ds, stats, st: Stage2Settings, seed: int, device, v
             b["h"] = cache.get(drawn[ids], copy[ids], device)
         if video is not None:
             b["points"] = stage1.points_batch(video[0], tok, video[1], step, ids, seed + 1, st.augment, device,
+                                              batch=st.loop.batch,
                                               cache=video_cache)
         return b
     return make
@@ -346,12 +368,13 @@ def cotrain_data(var: Variant, s1: dict, preset: str, model, root=None, progress
     return Stage1Sampler(data, var.weights, "train"), Stage1Stats.from_dict(s1["stats"])
 
 
-def _video_cache(model, tok, video, st: Stage2Settings, seed: int, progress: bool):
+def _video_cache(model, tok, video, st: Stage2Settings, seed: int, progress: bool, dist=None):
     """Co-training with a frozen VLM: h of every training *video* sample too, computed once (as stage 1's
     ``cache_copies``), so that the point loss costs a Predictor pass per step, not a VLM pass; None without it."""
     if video is None:
         return None
-    return PrefixCache(model, tok, *stage1.video_frames(video[0]), st.cache_copies, st.augment, seed + 1, progress=progress)
+    return PrefixCache(model, tok, *stage1.video_frames(video[0]), st.cache_copies, st.augment, seed + 1,
+                       progress=progress, dtype=storage_dtype(st.loop.precision), dist=dist)
 
 
 def _labeled_meta(ds) -> dict:
