@@ -232,7 +232,8 @@ def format_table(r: dict) -> str:
                      f"{d['step_ms']:.1f} ms/step, {d['mflop_per_sample']:.1f} MFLOP/sample, "
                      f"{d['fraction_of_matmul_peak']:.1%} of float32 matmul peak)")
     d = e["cache_build"]
-    lines.append(f"  building the cache       {d['samples_per_s']:7.0f} samples/s (batch {d['batch']}, {d['batch_ms']:.0f} ms)")
+    lines.append(f"  building the cache       {d['samples_per_s']:7.0f} samples/s (batch {d['batch']} {d['precision']}, "
+                 f"1 thread, {d['batch_ms']:.0f} ms)")
     for name, d in e.get("policy_rollouts", {}).items():
         lines.append(f"  rollouts of {d['policy']}, {name.replace('_', ' ')}: {d['episodes_per_s']:.2f} episodes/s, "
                      f"{d['steps_per_s']:.1f} steps/s ({d['episodes']} episodes, {d['worlds']} worlds per worker, "

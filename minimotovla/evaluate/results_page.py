@@ -3,7 +3,7 @@
 ``docs/results.md`` is the one place for the project's current results. It is written from the committed
 JSON/CSV files under ``results/`` alone, so it is a function of those files: no current date, no absolute
 path, no path found inside a result file. ``results_experiment.py`` writes sections 1-4 (the main
-experiment), this file sections 5-8 and the page.
+experiment), this file sections 5-9 and the page.
 ``tests/test_results_page.py`` checks that the committed page is what this command writes; ``--check`` does
 the same from the command line (exit 1 if the page on disk differs).
 
@@ -181,6 +181,43 @@ def classroom_section(results: Path) -> str:
     return "\n".join(lines)
 
 
+SPEED_ROWS = (("pi0 (B)", "readout/runs/d150_pi0_boxes", "speed/runs/pi0_frozen_6000x256_bf16"),
+              ("MotoVLA (R + H)", "readout/runs/d150_motovla-rh_boxes", "speed/runs/motovla-rh_frozen_6000x256_bf16"))
+
+
+def _recipe(training: dict) -> str:
+    loop = training["settings"]["loop"]
+    return f"{loop['steps']} x {loop['batch']}, lr {loop['lr']:g}, {loop.get('precision', 'fp32')}"
+
+
+def speed_section(results: Path) -> str:
+    """Section 9: the frozen preset's stage 2 before and after the speed recipe, on validation rollouts, and the
+    bench's samples/s of the Predictor on the cache (``results/speed/``)."""
+    lines = ["## 9. Speed: the frozen preset's stage 2 before and after", "",
+             "Validation rollouts (in-domain tasks, the same seeds for both recipes, training seed 0) of stage 2 at "
+             "the frozen preset trained with the earlier recipe and with the current one (bf16 mixed precision, "
+             "`train --procs 2`); seconds of stage-2 training as `train` records them.", "",
+             "| row | recipe | in-domain success | validation loss of the kept (last) weights | seconds of training "
+             "| evaluated | revision |",
+             "|---|---|---|---|---|---|---|"]
+    for label, before, after in SPEED_ROWS:
+        for folder in (before, after):
+            tr, ev = load_json(results, f"{folder}/training.json"), load_json(results, f"{folder}/summary.json")
+            m = ev["means"]["in_domain"]
+            lines.append(f"| {label} | {_recipe(tr)} | {pm(m['success'], m['se'])} (n = {m['n']}) | "
+                         f"{tr['best_val']:.3f} | {tr['seconds']:.0f} | {day(ev['date'])} | "
+                         f"{ev['git_revision']} |")
+    b0, b1 = load_json(results, "speed/bench_before.json"), load_json(results, "speed/bench_after.json")
+    e0, e1 = b0["experiment"]["stage2_cached"], b1["experiment"]
+    lines += ["", "`python -m minimotovla bench`, the Predictor on a synthetic cache of the classroom sizes, samples/s: "
+                  f"{e0['samples_per_s']:.0f} before (batch {e0['batch']}, float32, one thread), "
+                  f"{e1['stage2_cached']['samples_per_s']:.0f} after at the frozen recipe on one thread and "
+                  f"{e1['stage2_cached_procs']['samples_per_s']:.0f} with two processes "
+                  f"({e1['stage2_cached_procs']['fraction_of_matmul_peak']:.1%} of twice the one-thread float32 "
+                  "matmul peak). Commands, wall times and profiles: `results/speed/README.md`."]
+    return "\n".join(lines)
+
+
 # ------------------------------------------------------------------ the page
 def _names(items: list[str]) -> str:
     return items[0] if len(items) == 1 else ", ".join(items[:-1]) + " and " + items[-1]
@@ -253,7 +290,8 @@ def render(settings: PageSettings) -> str:
     link = Path(os.path.relpath(fig.resolve(), settings.out.resolve().parent)).as_posix()
     sections = [rs.main_section(exp), rs.contrast_section(exp), rs.partial_section(exp),
                 rs.efficiency_section(exp, eff, link), stage0_section(load_json(results, STAGE0)),
-                stage1_section(results), transfer_section(results), classroom_section(results)]
+                stage1_section(results), transfer_section(results), classroom_section(results),
+                speed_section(results)]
     head = [TITLE, "",
             "Written by `python -m minimotovla report` from the committed result files under `results/` "
             "(`minimotovla/evaluate/results_page.py`); `python -m minimotovla report --check` tells whether this "

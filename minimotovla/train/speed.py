@@ -159,17 +159,19 @@ def procs_training_speed(tok, peak_one: float, preset: str, batch: int, precisio
         return dict(out["result"])
 
 
-def cache_build_speed(model: MotoVLA, tok, batch: int, repeats: int) -> dict:
-    """Samples/s of building the cache: the frozen VLM's ``encode_prefix`` of a batch of frames, no gradients."""
+def cache_build_speed(model: MotoVLA, tok, batch: int, repeats: int, precision: str = "fp32") -> dict:
+    """Samples/s of building the cache: the frozen VLM's ``encode_prefix`` of a batch of frames, no gradients,
+    in ``precision`` (a bf16 cache is computed under autocast, ``prefix_cache.py``)."""
+    from .loop import autocast
     from .runs import tokens_for
 
     image = torch.rand(batch, 3, model.cfg.vlm.vision.image_size, model.cfg.vlm.vision.image_size)
     tokens, valid = tokens_for(tok, ["put the red cube on the plate"] * batch)
     model.eval()
-    with torch.no_grad():
+    with torch.no_grad(), autocast(precision, "cpu"):
         dt = _median_s(lambda: model.encode_prefix(image, tokens, valid), repeats)
     model.train()
-    return {"batch": batch, "samples_per_s": batch / dt, "batch_ms": dt * 1e3}
+    return {"batch": batch, "precision": precision, "samples_per_s": batch / dt, "batch_ms": dt * 1e3}
 
 
 EARLIER_RECIPE = {"batch": 64, "precision": "fp32"}  # the frozen preset's stage 2 before: 24000 x 64 in float32
@@ -194,7 +196,7 @@ def experiment_speed(tok, peak: float, preset: str = "classroom", repeats: int =
            "stage2_cached": cached_training_speed(actor, low, frozen.batch, repeats, peak, precision=frozen.precision),
            "stage2_cached_earlier": cached_training_speed(actor, cache, EARLIER_RECIPE["batch"], repeats, peak,
                                                           precision=EARLIER_RECIPE["precision"]),
-           "cache_build": cache_build_speed(actor, tok, 256, max(3, repeats // 2))}
+           "cache_build": cache_build_speed(actor, tok, 256, max(3, repeats // 2), frozen.precision)}
     if procs > 1:
         out["stage2_cached_procs"] = procs_training_speed(tok, peak_one or peak, preset, frozen.batch,
                                                           frozen.precision, repeats, n, procs)
