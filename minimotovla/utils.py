@@ -101,14 +101,25 @@ def check_writable_dir(folder, name: str = "output folder") -> Path:
     return folder
 
 
-def check_writable_file(path, name: str = "output file") -> Path:
-    """A file path that can be (re)written atomically: not a folder, in a writable folder."""
+PROJECT_DATA = {".pt": "a checkpoint", ".safetensors": "a checkpoint", ".npz": "an episode or a lifted cloud"}
+
+
+def check_writable_file(path, name: str = "output file", inputs=()) -> Path:
+    """A report's file path that can be (re)written atomically: not a folder, in a writable folder, none of the
+    command's ``inputs``, and not a file of the project's own data (a checkpoint, an episode, a manifest): a
+    report never replaces what it reports on."""
     path = Path(path)
     if path.is_dir():
         raise BadInput(f"{name} {path} is a folder, not a file")
     check_writable_dir(path.parent, f"folder of {name}")
-    if path.exists() and not os.access(path, os.W_OK):
-        raise BadInput(f"{name} {path} is read-only")
+    if path.exists():
+        if any(Path(p).exists() and os.path.samefile(path, p) for p in inputs):
+            raise BadInput(f"{name} {path} is an input of this command: it would be replaced; choose another file")
+        kind = "a dataset manifest" if path.name == "manifest.json" else PROJECT_DATA.get(path.suffix.lower())
+        if kind:
+            raise BadInput(f"{name} {path} is {kind} of the project: a report never replaces it; choose another file")
+        if not os.access(path, os.W_OK):
+            raise BadInput(f"{name} {path} is read-only")
     return path
 
 

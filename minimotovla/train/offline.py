@@ -244,7 +244,7 @@ def main(args) -> int:
     path = Path(args.checkpoint)
     ckpt = load_run(path)                                            # refuses a missing / corrupt / stage-0 file
     out = Path(args.json) if args.json else path.with_name(f"offline_stage{ckpt['stage']}.json")
-    check_writable_file(out, "--json")
+    check_writable_file(out, "--json", inputs=[path])
     if args.threads:
         check_int("--threads", args.threads, 1, 256)
         torch.set_num_threads(args.threads)

@@ -246,7 +246,7 @@ def check_args(args) -> list:
     check_int("--probe-steps", args.probe_steps, 1, MAX_PROBE_STEPS)
     check_int("--threads", args.threads, 1, MAX_THREADS)
     if args.json:
-        check_writable_file(args.json, "--json")
+        check_writable_file(args.json, "--json", inputs=args.checkpoint)
     items = []
     for item in args.checkpoint:
         path = Path(item)
