@@ -91,6 +91,11 @@ def test_settings_come_from_the_preset_with_overrides_and_bad_ones_are_refused()
             s2.stage2_settings("classroom", **bad)
     with pytest.raises(BadInput, match="needs freeze_vlm"):
         s1.stage1_settings("classroom", cache_copies=2, freeze_vlm=False)
+    # a VLM that trains: no cache and float32 unless asked (the classroom stage 1 caches h and runs bf16)
+    assert (s1.STAGE1["classroom"].cache_copies, s1.STAGE1["classroom"].loop.precision) == (2, "bf16")
+    st = s1.stage1_settings("classroom", freeze_vlm=False)
+    assert (st.freeze_vlm, st.cache_copies, st.loop.precision) == (False, 0, "fp32")
+    assert s2.stage2_settings("frozen", freeze_vlm=False, precision="bf16").loop.precision == "bf16"
 
 
 def test_stage1_freezes_the_vlm_by_default_everywhere_but_separation():

@@ -85,10 +85,11 @@ def with_overrides(st, **overrides):
     """``st`` (``Stage1Settings``, ``Stage2Settings``) with every override that is not None: a field of its
     own, of its ``loop`` (:class:`LoopSettings`: ``steps``, ``batch``, ``lr``, ``decay``, ...) or ``shift``
     (``st.augment.shift``, the largest random image shift in pixels). An unknown name is a TypeError.
-    ``freeze_vlm=False`` without ``cache_copies`` also turns the prefix cache off (a VLM that trains has none)."""
+    ``freeze_vlm=False`` also turns the prefix cache off and the precision to float32 unless they are given."""
     given = {k: v for k, v in overrides.items() if v is not None}
-    if given.get("freeze_vlm") is False and "cache_copies" not in given:
-        given["cache_copies"] = 0                           # a VLM that trains has no cache to keep
+    if given.get("freeze_vlm") is False:                    # a VLM that trains has no cache to keep, and its
+        given.setdefault("cache_copies", 0)                 # joint pass runs in float32 (bf16 attention's
+        given.setdefault("precision", "fp32")               # backward is slow on a CPU)
     own = {f.name for f in fields(st)} - {"loop", "augment"}
     loop = {f.name for f in fields(LoopSettings)}
     unknown = sorted(set(given) - own - loop - {"shift"})
