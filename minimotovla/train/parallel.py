@@ -3,8 +3,10 @@
 At the classroom sizes the Predictor's matrices are small (a few hundred rows per step), so a second
 thread inside one process buys little: most operations are too short to split. Two *processes*, each
 computing half of every batch on its own core, with their gradients averaged after each backward pass
-(DistributedDataParallel over ``gloo``, ``loop.fit``), run close to twice as fast; ``loop.py`` already makes
-such a run the same function of (seed, step, sample) as a one-process run of the same global batch.
+(DistributedDataParallel over ``gloo``, ``loop.fit``), run faster: at the frozen preset's stage 2, 4809 against
+3600 samples/s on one thread (``bench``, ``results/speed/README.md``; the gradient exchange and the shared
+memory bandwidth take the rest). ``loop.py`` makes such a run the same function of (seed, step, sample) as a
+one-process run of the same global batch.
 
 :func:`launch` starts the N processes (``torch.multiprocessing.spawn``; their process group listens on
 127.0.0.1 only). :func:`shared_empty` gives all of them one tensor in shared memory, so that the frozen
