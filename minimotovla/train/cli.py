@@ -156,7 +156,7 @@ def add_arguments(parser) -> None:
     run.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
     run.add_argument("--procs", type=int, default=1, metavar="N",
                      help="stages 1, 2: N processes of one thread each, each computing 1/N of every batch "
-                          "(data-parallel, train/parallel.py; 2 on a 2-core CPU runs about twice as fast)")
+                          "(data-parallel, train/parallel.py; 2 on a 2-core CPU: about 1.3-1.5x one process)")
     run.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
