@@ -19,3 +19,4 @@ dependencies:
       - tqdm==4.70.1
       - nbformat==5.11.1
       - ruff==0.17.7
+      - hypothesis==6.177.1
