@@ -16,6 +16,8 @@ import importlib
 import os
 import sys
 
+from .utils import cut
+
 DEBUG_ENV = "MINIMOTOVLA_DEBUG"  # set to 1 to see the full traceback of a bad-input error
 
 # command -> (module, one-line help)
@@ -48,6 +50,7 @@ def _load(module_name: str):
         raise
 
 
+MAX_ERROR = 600  # characters of an error line: a longer one (a 100 KB --tasks value) is cut in the middle
 BAD_INPUT = (ValueError, KeyError, FileNotFoundError, PermissionError, IsADirectoryError, NotADirectoryError,
              FileExistsError)
 
@@ -56,7 +59,7 @@ class Parser(argparse.ArgumentParser):
     """argparse whose usage errors are one ``error:`` line and exit 2, like every other bad input."""
 
     def error(self, message: str):
-        self.exit(2, f"error: {self.prog}: {message}  (see --help)\n")
+        self.exit(2, f"error: {self.prog}: {cut(' '.join(message.split()), MAX_ERROR)}  (see --help)\n")
 
 
 def build_parser(command: str | None = None) -> argparse.ArgumentParser:
@@ -73,6 +76,17 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run one command; Ctrl-C ends it with one ``interrupted: ...`` line and status 130 (``interrupts.py``)."""
+    try:
+        return _main(argv)
+    except KeyboardInterrupt as exc:
+        from .interrupts import EXIT_STATUS, interrupted_line
+
+        print(interrupted_line(exc), file=sys.stderr)
+        return EXIT_STATUS
+
+
+def _main(argv: list[str] | None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     command = argv[0] if argv and argv[0] in COMMANDS else None
     parser = build_parser(command)
@@ -87,7 +101,7 @@ def main(argv: list[str] | None = None) -> int:
         if os.environ.get(DEBUG_ENV):
             raise
         message = exc.args[0] if isinstance(exc, KeyError) and exc.args else exc
-        message = " ".join(str(message).split())  # one line, whatever the message held
+        message = cut(" ".join(str(message).split()), MAX_ERROR)  # one line, whatever the message held
         print(f"error: {message}  (set {DEBUG_ENV}=1 for the traceback)", file=sys.stderr)
         return 2
 

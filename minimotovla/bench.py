@@ -255,6 +255,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--policy", default=None, metavar="CKPT",
                         help="also time closed-loop rollouts of this trained policy (a stage-2 checkpoint)")
     parser.add_argument("--json", default=None, help="also write the JSON here")
+    parser.add_argument("--force", action="store_true",
+                        help="--json may replace a file of the project's own data "
+                             "(a checkpoint, episode or manifest); never an input")
 
 
 def check_args(args) -> None:
@@ -272,7 +275,7 @@ def check_args(args) -> None:
 
         PolicySpec.parse(args.policy).build()                     # refused before any timing if it is not a policy
     if args.json:
-        check_writable_file(args.json, "--json")
+        check_writable_file(args.json, "--json", inputs=[args.policy] if args.policy else (), force=args.force)
 
 
 def main(args) -> int:

@@ -21,7 +21,17 @@ from pathlib import Path
 import torch
 
 from .presets import current_preset, pick
-from .utils import BadInput, atomic_path, atomic_write_text, check_int, check_writable_dir, git_revision, outputs_root, set_seed
+from .utils import (
+    BadInput,
+    atomic_path,
+    atomic_write_text,
+    check_int,
+    check_output_kind,
+    check_writable_dir,
+    git_revision,
+    outputs_root,
+    set_seed,
+)
 
 DEMO_SEED = 3000  # training seed of the demo; evaluation draws use DEMO_SEED + 100 and up
 
@@ -275,6 +285,7 @@ def check_args(args: argparse.Namespace, out: Path) -> None:
         raise BadInput(f"unknown demo step(s) {unknown}; available: {', '.join(names)}")
     check_int("--seed", args.seed, 0, 2**31 - 1000)
     check_writable_dir(out, "--out")
+    check_output_kind(out, "--out")  # a dataset, checkpoints, the solution notebooks: never written into
 
 
 def main(args: argparse.Namespace) -> int:

@@ -40,7 +40,7 @@ from pathlib import Path
 
 import nbformat
 
-from .utils import atomic_write_text, repo_root
+from .utils import atomic_write_text, check_writable_dir, repo_root
 
 BEGIN = re.compile(r"^(\s*)# BEGIN SOLUTION(?::\s*(.*?))?\s*$")
 END = re.compile(r"^\s*# END SOLUTION\s*$")
@@ -106,6 +106,7 @@ def student_copy(nb: nbformat.NotebookNode, name: str = "notebook") -> tuple[nbf
 
 def check_out_folder(src: Path, out: Path) -> None:
     """Refuse (ValueError) an output folder that is, or is inside, a solution notebooks folder."""
+    check_writable_dir(out, "--out")  # a read-only mount, a name too long, a symlink loop: refused before any work
     protected = {Path(src).resolve()}
     if repo_root() is not None:
         protected.add((repo_root() / "notebooks").resolve())

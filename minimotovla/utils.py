@@ -1,6 +1,6 @@
-"""Small helpers shared by every module: seeds, devices, paths, atomic writes, and the
-checks behind "bad input never destroys data" (:class:`BadInput`, trusted names, bounded
-settings, the memory budget)."""
+"""Small helpers shared by every module: seeds, devices, the project's folders, atomic writes, strict JSON and
+``.npz`` files, and the checks behind "bad input never destroys data" (:class:`BadInput`, bounded settings, the
+memory budget; the trusted paths live in ``paths.py`` and are imported here too)."""
 from __future__ import annotations
 
 import contextlib
@@ -17,14 +17,23 @@ from pathlib import Path
 
 import numpy as np
 
+from .errors import BadInput, cut  # noqa: F401 (here too: every module imports them from utils)
+from .paths import (  # noqa: F401 (here too: every module imports them from utils)
+    PROJECT_DATA,
+    check_no_links_out,
+    check_output_kind,
+    check_separate,
+    check_writable_dir,
+    check_writable_file,
+    folder_data_kind,
+    repo_root,
+    resolve_path,
+    safe_child,
+)
+
 HOME_ENV = "MINIMOTOVLA_HOME"  # where generated data, checkpoints and reports go
 MEMORY_BUDGET_ENV = "MINIMOTOVLA_MEMORY_GB"  # the memory budget a command may plan to use (default below)
 MEMORY_BUDGET_GB = 4.0  # a classroom laptop: refuse settings whose estimated working set is above this
-
-
-class BadInput(ValueError):
-    """A setting or file the user gave that a command refuses: ``python -m minimotovla`` prints
-    its message as one ``error:`` line and exits 2, before any output is written."""
 
 
 # ------------------------------------------------------------ validated settings
@@ -65,64 +74,6 @@ def check_memory(what: str, estimate_bytes: float) -> None:
                        f"{budget / 1e9:.3g} GB (set ${MEMORY_BUDGET_ENV} to raise it)")
 
 
-# ------------------------------------------------------------ trusted paths
-def safe_child(folder, name, what: str = "file name") -> Path:
-    """``folder / name`` for a ``name`` read from a file's content (a manifest row, metadata):
-    a plain relative name that stays inside ``folder`` even after symlinks; else BadInput."""
-    folder = Path(folder)
-    if not isinstance(name, str) or not name or "\x00" in name:
-        raise BadInput(f"{what} {name!r} in {folder} is not a file name")
-    rel = Path(name)
-    if rel.is_absolute() or ".." in rel.parts or name != rel.as_posix():
-        raise BadInput(f"{what} {name!r} in {folder} is not a plain relative name (absolute or '..' refused)")
-    path = folder / rel
-    if not path.resolve().is_relative_to(folder.resolve()):
-        raise BadInput(f"{what} {name!r} in {folder} leads outside the folder (symlink) and is refused")
-    return path
-
-
-def check_separate(src, out, src_name: str = "--src", out_name: str = "--out") -> None:
-    """Refuse a source and a destination folder that are the same or nested in each other."""
-    a, b = Path(src).resolve(), Path(out).resolve()
-    if a == b or a.is_relative_to(b) or b.is_relative_to(a):
-        raise BadInput(f"{src_name} {src} and {out_name} {out} are the same folder or nested in each other")
-
-
-def check_writable_dir(folder, name: str = "output folder") -> Path:
-    """Create ``folder`` if needed and check that files can be written there; else BadInput."""
-    folder = Path(folder)
-    probe = folder
-    while not probe.exists():  # the nearest existing ancestor decides
-        probe = probe.parent
-    if not probe.is_dir():
-        raise BadInput(f"{name} {folder}: {probe} exists and is not a folder")
-    if not os.access(probe, os.W_OK | os.X_OK):
-        raise BadInput(f"{name} {folder} is not writable (read-only or no permission on {probe})")
-    return folder
-
-
-PROJECT_DATA = {".pt": "a checkpoint", ".safetensors": "a checkpoint", ".npz": "an episode or a lifted cloud"}
-
-
-def check_writable_file(path, name: str = "output file", inputs=()) -> Path:
-    """A report's file path that can be (re)written atomically: not a folder, in a writable folder, none of the
-    command's ``inputs``, and not a file of the project's own data (a checkpoint, an episode, a manifest): a
-    report never replaces what it reports on."""
-    path = Path(path)
-    if path.is_dir():
-        raise BadInput(f"{name} {path} is a folder, not a file")
-    check_writable_dir(path.parent, f"folder of {name}")
-    if path.exists():
-        if any(Path(p).exists() and os.path.samefile(path, p) for p in inputs):
-            raise BadInput(f"{name} {path} is an input of this command: it would be replaced; choose another file")
-        kind = "a dataset manifest" if path.name == "manifest.json" else PROJECT_DATA.get(path.suffix.lower())
-        if kind:
-            raise BadInput(f"{name} {path} is {kind} of the project: a report never replaces it; choose another file")
-        if not os.access(path, os.W_OK):
-            raise BadInput(f"{name} {path} is read-only")
-    return path
-
-
 # ------------------------------------------------------------ strict JSON
 def _no_duplicates(pairs):
     out = {}
@@ -137,15 +88,39 @@ def _no_constant(name):
     raise ValueError(f"{name} is not a finite number")
 
 
-def read_json(path, error: type[Exception] = BadInput, what: str = "JSON"):
-    """Parse ``path`` strictly (no duplicated keys, no NaN/Infinity); ``error`` names the file."""
+JSON_PER_BYTE = 16  # parsed JSON takes up to this many bytes of memory per byte of text (the size check)
+
+
+def read_json(path, error: type[Exception] = BadInput, what: str = "JSON", kind: type | None = None,
+              allow_nan: bool = False):
+    """Parse ``path`` strictly (no duplicated keys, no NaN/Infinity unless ``allow_nan``); ``error`` names the
+    file. Nesting too deep to parse, a file too big for the memory budget and (with ``kind``, ``dict`` or
+    ``list``) a top level of another type are refused the same way."""
     path = Path(path)
     if not path.is_file():
         raise error(f"{what} file not found: {path}")
     try:
-        return json.loads(path.read_text(), object_pairs_hook=_no_duplicates, parse_constant=_no_constant)
+        size = path.stat().st_size
+    except OSError as exc:
+        raise error(f"{what} file {path} cannot be read ({exc})") from exc
+    if size * JSON_PER_BYTE > memory_budget_bytes():
+        raise error(f"{what} file {path} is {size:,} bytes: too big to parse within the memory budget")
+    constant = {} if allow_nan else {"parse_constant": _no_constant}
+    try:
+        data = json.loads(path.read_text(), object_pairs_hook=_no_duplicates, **constant)
+    except RecursionError:
+        raise error(f"{what} file {path} is nested too deeply to be a {what} file") from None
     except (OSError, UnicodeDecodeError, ValueError) as exc:  # JSONDecodeError is a ValueError
         raise error(f"{what} file {path} is not valid JSON ({exc})") from exc
+    if kind is not None and not isinstance(data, kind):
+        raise error(f"{what} file {path} holds a JSON {_json_type(data)}, expected a JSON {_json_type(kind())}")
+    return data
+
+
+def _json_type(value) -> str:
+    """The JSON name of a parsed value's type: object, array, string, number, true/false or null."""
+    names = {dict: "object", list: "array", str: "string", bool: "true/false", type(None): "null"}
+    return names.get(type(value), "number")
 
 
 def set_seed(seed: int) -> None:
@@ -176,12 +151,6 @@ def get_device(device: str | None = None):
     if device == "mps" and not torch.backends.mps.is_available():
         raise BadInput("--device mps: MPS is not available on this machine (use cpu or auto)")
     return torch.device(device)
-
-
-def repo_root() -> Path | None:
-    """The source checkout this package lives in (editable install), if any."""
-    root = Path(__file__).resolve().parents[1]
-    return root if (root / "pyproject.toml").exists() else None
 
 
 def outputs_root() -> Path:
@@ -294,27 +263,112 @@ def save_npz(path: str | os.PathLike, meta: dict, arrays: dict) -> Path:
     return Path(path)
 
 
-def load_npz(path: str | os.PathLike, error: type[Exception], what: str) -> tuple[dict, dict]:
-    """Read a file written by :func:`save_npz`: ``(arrays, meta)``. A missing,
-    truncated or corrupt file raises ``error`` with a message naming ``what`` it should be."""
+NPZ_MAX_MEMBERS = 64        # arrays in one .npz (an episode holds 18): more is not a file of the project
+NPY_MAX_HEADER = 10_000     # bytes of one array's .npy header (numpy's own bound)
+META_MAX_CHARS = 1_000_000  # characters of the metadata JSON (``meta_json``)
+
+
+def _npz_errors() -> tuple:
+    """What reading a damaged ``.npz`` raises: zip and deflate errors, a cut stream, a bad ``.npy`` header
+    (numpy re-reads a header that does not parse with ``tokenize``: ``{`` alone raises its TokenError)."""
+    import struct
+    import tokenize
+    import zipfile
+    import zlib
+
+    return (zipfile.BadZipFile, zlib.error, struct.error, OSError, EOFError, ValueError, RuntimeError,
+            NotImplementedError, OverflowError, RecursionError, KeyError, tokenize.TokenError, SyntaxError)
+
+
+def _npy_header(zf, info) -> tuple[tuple, np.dtype, int]:
+    """(shape, dtype, data offset) that the ``.npy`` header of zip member ``info`` declares; only the
+    header is decompressed."""
+    fmt = np.lib.format
+    with zf.open(info) as fp:
+        version = fmt.read_magic(fp)
+        if version not in ((1, 0), (2, 0)):
+            raise ValueError(f".npy format version {version} is not one numpy writes for these arrays")
+        read = fmt.read_array_header_1_0 if version == (1, 0) else fmt.read_array_header_2_0
+        shape, _, dtype = read(fp, max_header_size=NPY_MAX_HEADER)
+        return tuple(shape), dtype, fp.tell()
+
+
+def _npz_members(zf, error, where: str) -> dict:
+    """``{name: (shape, dtype, zip info)}`` of every array in the open zip ``zf``, from the headers alone:
+    each a ``.npy`` member, named once, without Python objects, whose declared shape fills exactly the
+    uncompressed size the zip declares for it."""
+    infos = zf.infolist()
+    if len(infos) > NPZ_MAX_MEMBERS:
+        raise error(f"{where} holds {len(infos)} arrays (at most {NPZ_MAX_MEMBERS})")
+    members = {}
+    for info in infos:
+        name = info.filename[:-4] if info.filename.endswith(".npy") else None
+        if name is None or name in members:
+            raise error(f"{where}: member {info.filename[:100]!r} is not an array of its own (.npy, once)")
+        shape, dtype, offset = _npy_header(zf, info)
+        if dtype.hasobject:
+            raise error(f"{where}: field {name!r} holds Python objects (pickled data is never read)")
+        if offset + math.prod(shape) * dtype.itemsize != info.file_size:
+            raise error(f"{where}: field {name!r} declares shape {shape} {dtype} but the zip declares "
+                        f"{info.file_size:,} bytes for it")
+        members[name] = (shape, dtype, info)
+    return members
+
+
+def _check_member(name: str, shape: tuple, dtype, rule, where: str, error) -> None:
+    """``rule`` = (dtype kinds, number of axes) of an array field, checked against its header."""
+    kinds, ndim = rule
+    if dtype.kind not in kinds or len(shape) != ndim:
+        raise error(f"{where}: field {name!r} is {dtype} with shape {shape}, expected {ndim} axes of "
+                    f"dtype kind {'/'.join(kinds)}")
+
+
+def load_npz(path: str | os.PathLike, error: type[Exception], what: str, arrays: dict | None = None,
+             only=None) -> tuple[dict, dict]:
+    """Read a file written by :func:`save_npz`: ``(arrays, meta)``. A missing, truncated or corrupt file
+    raises ``error`` with a message naming ``what`` it should be.
+
+    Nothing is decompressed before every member's ``.npy`` header has been read and checked: its declared
+    shape must fill the size the zip declares, ``arrays`` (``{name: (dtype kinds, number of axes)}``) gives
+    the dtype and axes of the fields a file of this kind may hold, and the members read must fit the memory
+    budget (:func:`check_memory`). ``only``: read just these fields (those the file holds) and the metadata."""
     import zipfile
 
     path = Path(path)
     if not path.is_file():
         raise error(f"{what} file not found: {path}")
+    where = f"{what} file {path}"
     try:
-        with np.load(path, allow_pickle=False) as z:
-            data = {k: z[k] for k in z.files}
-    except (zipfile.BadZipFile, OSError, ValueError, EOFError) as exc:
-        raise error(f"{what} file {path} is corrupt or truncated ({exc})") from exc
+        with zipfile.ZipFile(path) as zf:
+            members = _npz_members(zf, error, where)
+            wanted = [k for k in members if only is None or k in only or k == "meta_json"]
+            for name in wanted:
+                rule = ("U", 0) if name == "meta_json" else (arrays or {}).get(name)
+                if rule is not None:
+                    _check_member(name, *members[name][:2], rule, where, error)
+            if "meta_json" in members and math.prod(members["meta_json"][0]) * members["meta_json"][1].itemsize \
+                    > 4 * META_MAX_CHARS:
+                raise error(f"{where} has metadata of more than {META_MAX_CHARS:,} characters")
+            try:
+                check_memory(where, sum(members[k][2].file_size for k in wanted))
+            except BadInput as exc:
+                raise error(str(exc)) from None
+            data = {}
+            for name in wanted:
+                with zf.open(members[name][2]) as fp:
+                    data[name] = np.lib.format.read_array(fp, allow_pickle=False, max_header_size=NPY_MAX_HEADER)
+    except error:
+        raise
+    except _npz_errors() as exc:
+        raise error(f"{where} is corrupt or truncated ({str(exc)[:300]})") from exc
     if "meta_json" not in data:
-        raise error(f"{what} file {path} has no metadata (not a {what} file?)")
+        raise error(f"{where} has no metadata (not a {what} file?)")
     try:
         meta = json.loads(str(data.pop("meta_json")), object_pairs_hook=_no_duplicates)
-    except ValueError as exc:
-        raise error(f"{what} file {path} has corrupt metadata ({exc})") from exc
+    except (ValueError, RecursionError) as exc:
+        raise error(f"{where} has corrupt metadata ({str(exc)[:300]})") from exc
     if not isinstance(meta, dict):
-        raise error(f"{what} file {path} has corrupt metadata (not a JSON object)")
+        raise error(f"{where} has corrupt metadata (not a JSON object)")
     return data, meta
 
 

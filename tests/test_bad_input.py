@@ -100,6 +100,135 @@ def _results(how: str):
     return prep
 
 
+def _a_dataset(folder: str):
+    """A prep step: ``folder`` holds a generated dataset (a manifest, no lift report)."""
+    def prep(root: Path):
+        (root / folder).mkdir(parents=True)
+        (root / folder / "manifest.json").write_text('{"episodes": [], "config": {}}')
+    return prep
+
+
+def _link_out(link: str, target: str):
+    """A prep step: the symlink ``link`` (parents created) to ``target``, both relative to the scratch folder."""
+    def prep(root: Path):
+        (root / link).parent.mkdir(parents=True, exist_ok=True)
+        (root / target).mkdir(parents=True, exist_ok=True)
+        (root / link).symlink_to(root / target, target_is_directory=True)
+    return prep
+
+
+def _loop(root: Path):
+    (root / "loop_a").symlink_to(root / "loop_b")
+    (root / "loop_b").symlink_to(root / "loop_a")
+
+
+LONG_NAME = "x" * 300          # longer than a file name may be (255 bytes)
+LONG_VALUE = "red_cube," * 12_000  # a 100 KB value: its error line is cut
+
+
+def _meta(field: str, value):
+    """A prep step: ds/ep_00000.npz with its metadata field ``field`` set to ``value``."""
+    def prep(root: Path):
+        src = root / "ds" / "ep_00000.npz"
+        with np.load(src, allow_pickle=False) as z:
+            data = {k: z[k] for k in z.files}
+        meta = json.loads(str(data["meta_json"]))
+        meta[field] = value
+        data["meta_json"] = np.array(json.dumps(meta))
+        with open(src, "wb") as fh:
+            np.savez_compressed(fh, **data)
+    return prep
+
+
+def _member(src: Path, name: str) -> tuple[int, int]:
+    """(offset of the data, compressed size) of zip member ``name`` of ``src``."""
+    import struct
+    import zipfile
+
+    with zipfile.ZipFile(src) as zf:
+        info = zf.getinfo(name)
+    head = src.read_bytes()[info.header_offset:info.header_offset + 30]
+    n_name, n_extra = struct.unpack("<HH", head[26:30])
+    return info.header_offset + 30 + n_name + n_extra, info.compress_size
+
+
+def _deflate_damage(root: Path):
+    """ds/ep_00000.npz with bytes inside the deflate stream of its images inverted (not only the checksum)."""
+    src = root / "ds" / "ep_00000.npz"
+    start, size = _member(src, "rgb.npy")
+    raw = bytearray(src.read_bytes())
+    for i in range(start + size // 4, start + size // 2):
+        raw[i] ^= 0xFF
+    src.write_bytes(bytes(raw))
+
+
+def _declared(shape, zip_says_too: bool):
+    """ds/ep_00000.npz whose depth member's .npy header declares ``shape`` (uint8) over a few real bytes; with
+    ``zip_says_too`` the zip's own size fields declare it as well (a decompression bomb's header)."""
+    import io
+    import math
+    import struct
+    import zipfile
+
+    def prep(root: Path):
+        src = root / "ds" / "ep_00000.npz"
+        with zipfile.ZipFile(src) as zf:
+            members = {i.filename: zf.read(i) for i in zf.infolist()}
+        head = io.BytesIO()
+        np.lib.format.write_array_header_1_0(head, {"descr": "|u1", "fortran_order": False, "shape": shape})
+        members["depth.npy"] = head.getvalue() + bytes(64)
+        with zipfile.ZipFile(src, "w", zipfile.ZIP_STORED) as zf:
+            for name, data in members.items():
+                zf.writestr(name, data)
+        if zip_says_too:                        # the local header's and the central directory's size fields
+            declared = len(head.getvalue()) + math.prod(shape)
+            raw = bytearray(src.read_bytes())
+            with zipfile.ZipFile(src) as zf:
+                local = zf.getinfo("depth.npy").header_offset
+            raw[local + 22:local + 26] = struct.pack("<I", declared)
+            central = raw.rfind(b"PK\x01\x02" + raw[local + 4:local + 6])
+            while raw[central + 46:central + 55] != b"depth.npy":
+                central = raw.rfind(b"PK\x01\x02", 0, central)
+            raw[central + 24:central + 28] = struct.pack("<I", declared)
+            src.write_bytes(bytes(raw))
+    return prep
+
+
+def _checkpoint(change):
+    """A prep step: ck/bad.pt, the trained run ck/good.pt with ``change(ckpt)`` applied."""
+    def prep(root: Path):
+        import torch
+
+        ckpt = torch.load(root / "ck" / "good.pt", weights_only=True)
+        change(ckpt)
+        torch.save(ckpt, root / "ck" / "bad.pt")
+    return prep
+
+
+def _set(*path_and_value):
+    """``change(ckpt)`` setting ``ckpt[k1][k2]... = value``."""
+    *keys, value = path_and_value
+
+    def change(ckpt):
+        d = ckpt
+        for k in keys[:-1]:
+            d = d[k]
+        d[keys[-1]] = value
+    return change
+
+
+def _nan_in_best(ckpt):
+    name = next(k for k, t in ckpt["best"].items() if t.is_floating_point())
+    ckpt["best"][name] = ckpt["best"][name].clone().fill_(float("nan"))
+
+
+def _without_red(ckpt):
+    ckpt["tokenizer"]["vocab"] = ["rouge" if w == "red" else w for w in ckpt["tokenizer"]["vocab"]]
+
+
+EVAL = "evaluate ck/bad.pt --episodes 1 --tasks red_cube_on_plate --out ev"
+
+
 def _both(*steps):
     def prep(root: Path):
         for step in steps:
@@ -207,6 +336,72 @@ CASES = [
     ("exercises-out-is-the-notebooks", "exercises --notebooks nb --out nb", "nb", None, {}),
     ("exercises-out-inside-the-notebooks", "exercises --notebooks nb --out nb/student", "nb", None, {}),
     ("exercises-existing-file", "exercises --notebooks nb --out student", "--force", None, {}),
+    # outputs never replace data: not an input (even with --force), not another kind of the project's data
+    ("vlm-report-json-onto-its-input-force",
+     "vlm-report home/checkpoints/tiny/stage0.pt --json home/checkpoints/tiny/stage0.pt --force",
+     "is an input of this command", None, {}),
+    ("offline-json-onto-its-input", "offline home/checkpoints/tiny/stage0.pt --json home/checkpoints/tiny/stage0.pt",
+     "is an input of this command", None, {}),
+    ("offline-json-onto-a-checkpoint", "offline home/checkpoints/tiny/stage0.pt --json ck.pt",
+     "is a checkpoint of the project", lambda root: (root / "ck.pt").write_bytes(b"another checkpoint"), {}),
+    ("view-export-onto-its-input", "view ds/ep_00000.npz --export ds/ep_00000.npz", "is an input of this command",
+     None, {}),
+    ("view-export-onto-a-manifest", "view ds --export ds/manifest.json --force", "is an input of this command",
+     None, {}),
+    ("lift-out-into-a-dataset", "lift --src ds --out human", "holds an episode dataset", _a_dataset("human"), {}),
+    ("lift-out-into-checkpoints", "lift --src ds --out home/checkpoints/tiny", "holds checkpoints", None, {}),
+    ("lift-out-into-notebooks", "lift --src ds --out nb", "holds notebooks", None, {}),
+    ("demo-out-into-notebooks", "demo --out nb", "holds notebooks", None, {}),
+    ("demo-out-into-a-dataset", "demo --out ds", "holds an episode dataset", None, {}),
+    ("experiment-out-symlink-out", "experiment --preset tiny --out xp", "leads outside it",
+     _link_out("xp/runs/pi0", "elsewhere"), {}),
+    # paths the filesystem refuses
+    ("lift-out-name-too-long", f"lift --src ds --out {LONG_NAME}", "File name too long", None, {}),
+    ("lift-out-symlink-loop", "lift --src ds --out loop_a/out", "leads nowhere", _loop, {}),
+    ("generate-out-name-too-long", f"generate --out {LONG_NAME}", "File name too long", None, {}),
+    ("generate-out-symlink-loop", "generate --out loop_a", "leads nowhere", _loop, {}),
+    ("train-home-name-too-long", "train --stage 0", "File name too long", None, {"MINIMOTOVLA_HOME": LONG_NAME}),
+    ("train-home-symlink-loop", "train --stage 0", "leads nowhere", _loop, {"MINIMOTOVLA_HOME": "loop_a"}),
+    ("evaluate-out-name-too-long", f"evaluate expert --episodes 1 --out {LONG_NAME}", "File name too long", None, {}),
+    ("evaluate-out-symlink-loop", "evaluate expert --episodes 1 --out loop_a", "leads nowhere", _loop, {}),
+    ("exercises-out-symlink-loop", "exercises --notebooks nb --out loop_a", "leads nowhere", _loop, {}),
+    # smaller ones
+    ("experiment-variants-empty", "experiment --preset tiny --variants ,", "--variants names no value", None, {}),
+    ("experiment-seeds-empty", "experiment --preset tiny --seeds ,", "--seeds names no value", None, {}),
+    ("train-weights-overflow", "train --stage 1 --variant motovla-rh --weights 1e308,1e308", "--weights needs 2 numbers",
+     None, {}),
+    ("view-host-multicast", "view ds --host 224.0.0.1", "unicast", None, {}),
+    ("view-host-broadcast", "view ds --host 255.255.255.255", "unicast", None, {}),
+    ("error-line-of-a-long-value", f"generate --datasets {LONG_VALUE}", "characters cut", None, {}),
+    # every file read is checked against a schema: episode metadata
+    ("view-instruction-not-a-string", "view ds/ep_00000.npz --export out.html",
+     "field 'instruction' must be a non-empty string, got 5", _meta("instruction", 5), {}),
+    ("view-success-a-string", "view ds/ep_00000.npz --export out.html", "field 'success' must be true or false",
+     _meta("success", "yes"), {}),
+    ("view-fps-a-string", "view ds/ep_00000.npz --export out.html", "field 'fps' must be a finite number",
+     _meta("fps", "fast"), {}),
+    # compressed arrays: damage inside the deflate stream, sizes declared before anything is decompressed
+    ("view-deflate-damage", "view ds/ep_00000.npz --export out.html", "corrupt or truncated", _deflate_damage, {}),
+    ("view-member-declares-12-GB", "view ds/ep_00000.npz --export out.html", "but the zip declares",
+     _declared((12, 1000, 1000_000), False), {}),
+    ("view-member-a-3.9-GB-bomb", "view ds/ep_00000.npz --export out.html", "above the memory budget",
+     _declared((3900, 1000, 1000), True), {"MINIMOTOVLA_MEMORY_GB": "1"}),
+    # JSON files: nesting too deep to parse
+    ("lift-manifest-nested-too-deeply", "lift --src ds --out out", "nested too deeply",
+     _manifest("[" * 100_000 + "]" * 100_000), {}),
+    # checkpoints that load under weights_only but hold the wrong structures
+    ("evaluate-checkpoint-data-a-list", EVAL, "field 'data' must be a JSON object", _checkpoint(_set("data", [1, 2])), {}),
+    ("offline-checkpoint-stats-wrong", "offline ck/bad.pt", "stats lacks the field 'actions'",
+     _checkpoint(_set("stats", {"q": "nope"})), {}),
+    ("evaluate-checkpoint-settings-a-list", EVAL, "field 'settings' must be a JSON object",
+     _checkpoint(_set("settings", [1])), {}),
+    ("evaluate-checkpoint-width-1e7", EVAL, "field 'width' must be an integer in 1..1,048,576",
+     _checkpoint(_set("config", "predictor", "width", 10**7)), {}),
+    ("evaluate-checkpoint-width-5e5", EVAL, "above the memory budget",          # built on the meta device only
+     _checkpoint(_set("config", "predictor", "width", 500_000)), {}),
+    ("evaluate-checkpoint-nan-in-best", EVAL, "hold NaN or inf", _checkpoint(_nan_in_best), {}),
+    ("evaluate-checkpoint-vocabulary-without-the-task", EVAL, "cannot read task red_cube_on_plate",
+     _checkpoint(_without_red), {}),
     # the command line itself
     ("no-command", "", "no COMMAND given", None, {}),
     ("unknown-command", "fly", "invalid choice", None, {}),
@@ -239,9 +434,28 @@ def _run(case, template: Path, scratch: Path) -> dict:
             "before": before, "after": _snapshot(root)}
 
 
+def _trained_run(tiny_datasets, folder: Path) -> Path:
+    """``folder/good.pt``: a real stage-2 run of the tiny preset (2 steps), the model of the checkpoint rows."""
+    import torch
+
+    from minimotovla.train.stage0 import train_stage0
+    from minimotovla.train.stage2 import train_stage2
+
+    home = folder.parent / "run_home"
+    shutil.copytree(Path(tiny_datasets), home / "datasets" / "tiny")
+    torch.set_num_threads(1)
+    train_stage0("tiny", root=home, progress=False, evaluate=False)
+    path = train_stage2("tiny", "pi0", root=home, steps=2, progress=False)["path"]
+    folder.mkdir()
+    shutil.copy(path, folder / "good.pt")
+    shutil.rmtree(home)
+    return folder / "good.pt"
+
+
 @pytest.fixture(scope="module")
-def results(tmp_path_factory):
+def results(tmp_path_factory, tiny_datasets):
     template = _template(tmp_path_factory.mktemp("bad_input_template"))
+    _trained_run(tiny_datasets, template / "ck")
     scratch = tmp_path_factory.mktemp("bad_input")
     with ThreadPoolExecutor(2) as pool:
         out = pool.map(lambda c: _run(c, template, scratch), CASES)
@@ -267,6 +481,10 @@ def test_bad_input_is_one_error_line_and_destroys_nothing(case, results):
         str(sorted(set(r["after"].items()) ^ set(r["before"].items())))
 
 
+def test_an_error_line_is_short_whatever_the_value(results):
+    assert len(results["error-line-of-a-long-value"]["stderr"]) < 1000
+
+
 # ------------------------------------------------------------------ make lab
 @pytest.mark.skipif(shutil.which("make") is None, reason="make is not installed")
 @pytest.mark.parametrize("uid", ["0", "1000"])
@@ -288,6 +506,31 @@ def test_written_files_honour_the_umask(tmp_path):
     finally:
         os.umask(old)
     assert (tmp_path / "a.txt").stat().st_mode & 0o777 == 0o640
+
+
+# lift drops a damaged episode of a dataset, with the reason in its report: training never reads it
+LIFT_DROPS = [("instruction-not-a-string", _meta("instruction", 5), "field 'instruction' must be a non-empty string"),
+              ("extra-a-list", _meta("extra", []), "field 'extra' must be a JSON object"),
+              ("deflate-damage", _deflate_damage, "corrupt or truncated"),
+              ("member-declares-12-GB", _declared((12, 1000, 1000_000), False), "but the zip declares"),
+              ("member-a-3.9-GB-bomb", _declared((3900, 1000, 1000), True), "above the memory budget")]
+
+
+@pytest.mark.parametrize("prep,expect", [c[1:] for c in LIFT_DROPS], ids=[c[0] for c in LIFT_DROPS])
+def test_lift_drops_a_damaged_episode_and_says_why(prep, expect, tmp_path, monkeypatch):
+    from test_lifting import synthetic_episode
+
+    from minimotovla.datasets.episode import read_manifest, save_episode, write_manifest
+    from minimotovla.lifting.cli import lift_dataset
+    from minimotovla.lifting.pipeline import LiftConfig
+
+    save_episode(synthetic_episode(T=6, seed=1), tmp_path / "ds" / "ep_00000.npz")
+    write_manifest(tmp_path / "ds", [{"file": "ep_00000.npz"}])
+    prep(tmp_path)
+    monkeypatch.setenv("MINIMOTOVLA_MEMORY_GB", "1")
+    report = lift_dataset(tmp_path / "ds", tmp_path / "out", LiftConfig(n_points=8), progress=False)
+    assert report["dropped_count"] == 1 and expect in report["dropped"][0]["reason"], report["dropped"]
+    assert read_manifest(tmp_path / "out") == [] and not (tmp_path / "out" / "ep_00000.npz").exists()
 
 
 def test_lift_deletes_only_clouds_it_wrote(tmp_path):
@@ -326,3 +569,24 @@ def test_a_checkpoint_of_another_preset_names_the_settings_that_differ(tmp_path)
     torch.save(ckpt, tmp_path / "nan.pt")
     with pytest.raises(BadInput, match="NaN"):
         load_checkpoint(tmp_path / "nan.pt")
+
+
+def test_a_run_summary_of_the_wrong_structure_or_leading_out_is_refused(tmp_path, monkeypatch):
+    """The experiment's report reads every run's summary.json through a schema (experiment_report.read_summary)."""
+    from minimotovla.evaluate.experiment_report import _load_runs
+    from minimotovla.utils import BadInput
+
+    monkeypatch.setenv("MINIMOTOVLA_HOME", str(tmp_path / "home"))
+    f = tmp_path / "xp" / "runs" / "pi0" / "seed0" / "summary.json"
+    f.parent.mkdir(parents=True)
+    for text, expect in (("[1, 2]", "holds a JSON array, expected a JSON object"),
+                         ('{"tasks": {}}', "lacks the field 'means'"),
+                         ('{"tasks": {"a": {"success": "high"}}, "means": {}}', "tasks.a: field 'success' must be"),
+                         ('{"tasks": {}, "means": {}, "checkpoint": "/etc/passwd"}', "'checkpoint' /etc/passwd leads outside"),
+                         ('{"tasks": {}, "means": {}, "checkpoint": "../../../x.pt"}', "leads outside"),
+                         ("[" * 100_000 + "]" * 100_000, "nested too deeply")):
+        f.write_text(text)
+        with pytest.raises(BadInput, match=expect):
+            _load_runs(tmp_path / "xp")
+    f.write_text('{"tasks": {"a": {"success": 0.5, "se": 0.1, "n": 4}}, "means": {}, "checkpoint": "checkpoints/x.pt"}')
+    assert _load_runs(tmp_path / "xp")["pi0"]["main"][0]["tasks"]["a"]["n"] == 4

@@ -191,9 +191,18 @@ def test_stage1_with_a_frozen_vlm_keeps_all_of_stage0_and_trains_the_predictor(h
 def test_resume_gives_the_weights_of_a_run_that_never_stopped(home, tmp_path):
     other = _fresh_home(home, tmp_path / "home")
     straight = s2.train_stage2("tiny", "pi0", root=other, steps=4, progress=False)["model"].state_dict()
-    s2.train_stage2("tiny", "pi0", root=other, steps=2, seed=0, progress=False)
+    s2.train_stage2("tiny", "pi0", root=other, steps=2, seed=0, force=True, progress=False)   # cut at step 2
     resumed = s2.train_stage2("tiny", "pi0", root=other, steps=4, resume=True, progress=False)["model"].state_dict()
     assert all(torch.equal(straight[k], resumed[k]) for k in straight)
+
+
+def test_a_stage1_run_resumes_to_the_weights_of_one_that_never_stopped(home, tmp_path):
+    other = _fresh_home(home, tmp_path / "home")
+    straight = s1.train_stage1("tiny", "motovla-r", root=other, steps=4, progress=False)["model"].state_dict()
+    s1.train_stage1("tiny", "motovla-r", root=other, steps=2, force=True, progress=False)   # cut at step 2
+    out = s1.train_stage1("tiny", "motovla-r", root=other, steps=4, resume=True, progress=False)
+    resumed = out["model"].state_dict()
+    assert out["state"].step == 4 and all(torch.equal(straight[k], resumed[k]) for k in straight)
 
 
 def test_stage2_with_the_vlm_frozen_reads_the_cache_and_trains_only_the_predictor(home, tmp_path):
@@ -659,3 +668,55 @@ def test_fit_keeps_the_lowest_validation_loss_or_the_last_weights(keep):
         assert all(torch.equal(v, net.state_dict()[k]) for k, v in state.best.items())
     with pytest.raises(BadInput, match="keep must be one of"):
         fit(net, None, None, None, st, 0, None, keep="last")
+
+
+def test_a_diverged_or_worse_run_keeps_the_checkpoint_it_would_replace(home, tmp_path, monkeypatch):
+    """Never worse (train/never_worse.py): the earlier files come back byte for byte, the new run lies beside
+    them as ``*.rejected.*``; ``force`` replaces them with a worse run but never with a diverged one."""
+    from minimotovla.train.never_worse import companions, tagged
+    from minimotovla.utils import read_json
+
+    other = _fresh_home(home, tmp_path / "home")
+    path = s1.train_stage1("tiny", "motovla-r", root=other, steps=6, progress=False)["path"]
+    before = {p: p.read_bytes() for p in companions(path)}
+    with pytest.raises(BadInput, match="worse than .* the earlier checkpoint .* was kept.*--force"):
+        s1.train_stage1("tiny", "motovla-r", root=other, steps=1, progress=False)
+    assert all(p.read_bytes() == b for p, b in before.items())
+    assert read_json(tagged(path.with_suffix(".json"), "rejected"))["step"] == 1
+    assert not any(tagged(p, "previous").exists() for p in companions(path))
+
+    real = s1.masked_points_loss
+    monkeypatch.setattr(s1, "masked_points_loss", lambda *a, **k: real(*a, **k) * float("nan"))
+    with pytest.raises(BadInput, match="diverged"):
+        s1.train_stage1("tiny", "motovla-r", root=other, steps=6, force=True, progress=False)
+    assert all(p.read_bytes() == b for p, b in before.items())
+    monkeypatch.setattr(s1, "masked_points_loss", real)
+
+    s1.train_stage1("tiny", "motovla-r", root=other, steps=1, force=True, progress=False)
+    assert load_run_step(path) == 1 and not tagged(path, "previous").exists()
+
+
+def load_run_step(path) -> int:
+    from minimotovla.train.runs import load_run
+
+    return load_run(path)["step"]
+
+
+def test_the_never_worse_verdict():
+    from minimotovla.train.never_worse import verdict
+
+    assert verdict(1.0, 1.2, None) is None and verdict(1.0, 1.0, 1.01) is None
+    assert verdict(1.01, 1.01, 1.0) is None                                   # within the tolerance: a rerun
+    assert "worse" in verdict(1.5, 1.5, 1.0) and verdict(1.5, 1.5, 1.0, force=True) is None
+    assert "diverged" in verdict(float("nan"), 1.0, None, force=True)
+    assert "diverged" in verdict(1.0, float("inf"), 2.0)
+
+
+def test_resume_refuses_a_checkpoint_of_the_wrong_structure(home, tmp_path):
+    other = _fresh_home(home, tmp_path / "home")
+    path = s2.train_stage2("tiny", "pi0", root=other, steps=2, progress=False)["path"]
+    ckpt = torch.load(path, weights_only=True)
+    ckpt["settings"] = [1]
+    torch.save(ckpt, path)
+    with pytest.raises(BadInput, match="field 'settings' must be a JSON object, got \\[1\\]"):
+        s2.train_stage2("tiny", "pi0", root=other, steps=4, resume=True, progress=False)

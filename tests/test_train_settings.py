@@ -15,9 +15,9 @@ from minimotovla.train.loop import LoopSettings
 from minimotovla.utils import BadInput
 
 ROOT = Path(__file__).resolve().parents[1]
-CORE = ["preset", "variant", "seed", "steps", "batch", "lr", "device", "resume", "progress", "root", "settings"]
+CORE = ["preset", "variant", "seed", "steps", "batch", "lr", "device", "resume", "progress", "root", "settings", "force"]
 RUN_CONTROL = {"variant", "seed", "steps", "batch", "lr", "device", "resume", "preset", "stage", "threads",
-               "no_progress", "procs"}                        # train --stage 1/2 flags that are no setting of the run
+               "no_progress", "procs", "force"}                        # train --stage 1/2 flags that are no setting of the run
 
 
 def _parser():

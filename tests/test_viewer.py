@@ -359,7 +359,7 @@ def test_lifted_cloud_without_its_episode_still_shows(tmp_path):
 
 def test_view_command_exports_html(toy_tree, tmp_path, capsys):
     args = type("A", (), {"path": str(toy_tree / "results"), "host": "127.0.0.1", "port": 0, "episode": None,
-                          "model": "motovla_RH", "export": str(tmp_path / "r.html")})
+                          "model": "motovla_RH", "export": str(tmp_path / "r.html"), "force": False})
     assert main(args) == 0
     assert "wrote" in capsys.readouterr().out and (tmp_path / "r.html").stat().st_size > 1e5
     args.model, args.export = "pi0_B", str(tmp_path / "pi0.html")  # the export says what is missing too
@@ -401,3 +401,22 @@ def test_view_command_stops_on_ctrl_c_even_if_started_with_it_ignored(toy_tree):
         assert proc.wait(timeout=60) == 0
     finally:
         proc.kill()
+
+
+def test_ctrl_c_stops_the_live_viewer_cleanly(toy_tree):
+    """SIGINT to the process group (a terminal's Ctrl-C), three times over: exit 0, "viewer stopped", no
+    traceback (the playback thread's locks are never interrupted: the signal only sets a flag)."""
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    for _ in range(3):
+        proc = subprocess.Popen([sys.executable, "-m", "minimotovla", "view", str(toy_tree / "results"), "--port", "0"],
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
+                                env={**os.environ, "MUJOCO_GL": "egl"})
+        assert "Ctrl-C to stop" in proc.stdout.readline()
+        time.sleep(0.5)                                     # the playback thread is running
+        os.killpg(proc.pid, signal.SIGINT)
+        out, err = proc.communicate(timeout=20)
+        assert proc.returncode == 0 and "viewer stopped" in out and "Traceback" not in err, err

@@ -33,6 +33,10 @@ Arrays (T frames, H x W images, B bodies, G geoms)::
     geom_body  (G,) int32               geom_type (G,) str (box, sphere, capsule, cylinder, ellipsoid, plane)
     geom_size  (G, 3) float64           geom_pos  (G, 3), geom_quat (G, 4), geom_rgba (G, 4)
     q          (T, 7) float64 | None    actions   (T-1, 7) float64 | None
+
+Loading checks the file before it is decompressed (every array's declared size, dtype and axes,
+``ARRAY_RULES``, and the memory budget: ``utils.load_npz``), then the type and range of every
+metadata field (``META_SCHEMA``, ``datasets/schema.py``), then the shapes against each other.
 """
 from __future__ import annotations
 
@@ -42,7 +46,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..utils import BadInput, atomic_write_text, build_checked, load_npz, read_json, safe_child, save_npz
+from ..utils import BadInput, atomic_write_text, build_checked, cut, load_npz, read_json, safe_child, save_npz
+from . import schema as sc
 
 EMBODIMENTS = ("robot", "human")
 FORMAT_VERSION = 1
@@ -158,9 +163,36 @@ def save_episode(ep: Episode, path: str | Path) -> Path:
     return save_npz(path, meta, arrays)
 
 
+GEOM_TYPES = ("box", "sphere", "capsule", "cylinder", "ellipsoid", "plane")
+SEED_MAX = 2**63 - 1
+NAMES = sc.list_of(sc.text(nonempty=True))
+# the metadata of an episode file: every field's type and range (datasets/schema.py)
+META_SCHEMA = {"body_names": NAMES, "geom_type": sc.list_of(sc.text(GEOM_TYPES)),
+               "instruction": sc.text(nonempty=True), "task": sc.text(nonempty=True),
+               "embodiment": sc.text(EMBODIMENTS), "seed": sc.integer(0, SEED_MAX), "success": sc.flag,
+               "fps": sc.number(0, 1000, low_open=True), "embodiment_bodies": NAMES, "extra": sc.obj,
+               "format_version": sc.integer(FORMAT_VERSION, FORMAT_VERSION)}
+EXTRA_SCHEMA = {"dataset": sc.text(), "objects": NAMES, "mask_bodies": NAMES}  # the keys of extra that are read
+FLOAT = "fiu"  # a number: float, or int where a writer used ints
+# the arrays: (dtype kinds, number of axes), checked from the .npy headers before decompressing (utils.load_npz)
+ARRAY_RULES = {"rgb": ("u", 4), "depth": (FLOAT, 3), "mask": ("b", 3), "seg_body": ("iu", 3), "K": (FLOAT, 2),
+               "T_world_cam": (FLOAT, 2), "T_world_base": (FLOAT, 2), "body_pos": (FLOAT, 3),
+               "body_quat": (FLOAT, 3), "geom_body": ("iu", 1), "geom_size": (FLOAT, 2), "geom_pos": (FLOAT, 2),
+               "geom_quat": (FLOAT, 2), "geom_rgba": (FLOAT, 2), "q": (FLOAT, 2), "actions": (FLOAT, 2)}
+
+
+def check_meta(meta: dict, path) -> dict:
+    """The metadata of episode file ``path`` against :data:`META_SCHEMA`; EpisodeError naming the field."""
+    where = f"episode file {path}"
+    sc.check_fields(meta, META_SCHEMA, EpisodeError, where)
+    sc.check_fields(meta.get("extra", {}), EXTRA_SCHEMA, EpisodeError, f"{where}: extra")
+    return meta
+
+
 def load_episode(path: str | Path) -> Episode:
     """Read and validate an episode file; clear EpisodeError if missing/corrupt."""
-    data, meta = load_npz(path, EpisodeError, "episode")
+    data, meta = load_npz(path, EpisodeError, "episode", ARRAY_RULES)
+    check_meta(meta, path)
     meta.pop("format_version", None)
     missing = [f.name for f in fields(Episode)
                if f.name not in data and f.name not in meta and f.name not in _OPTIONAL_ARRAYS]
@@ -182,10 +214,18 @@ def write_manifest(folder: str | Path, rows: list[dict]) -> Path:
     return folder / MANIFEST
 
 
+# the fields of a manifest row that readers use (generation, lifting and the reports write more)
+ROW_SCHEMA = {"task": sc.text(), "instruction": sc.text(), "embodiment": sc.text(), "dataset": sc.text(),
+              "seed": sc.integer(-1, SEED_MAX), "success": sc.flag, "T": sc.integer(0, 10**7),
+              "n": sc.integer(0, 10**7), "query_frame": sc.integer(0, 10**7),
+              "valid_fraction": sc.number(0, 1, allow_nan=True)}
+
+
 def read_manifest(folder: str | Path) -> list[dict]:
     """Rows of ``folder/manifest.json``, checked: every row a JSON object whose ``file`` is a
-    plain name inside ``folder`` (no absolute path, ``..`` or symlink out), no file twice.
-    Clear EpisodeErrors for a missing folder or file and for any bad row."""
+    plain name inside ``folder`` (no absolute path, ``..`` or symlink out), no file twice, and the
+    fields of :data:`ROW_SCHEMA` it holds of the right type. Clear EpisodeErrors for a missing folder
+    or file and for any bad row."""
     folder = Path(folder)
     if not folder.is_dir():
         raise EpisodeError(f"dataset directory not found: {folder} (run `python -m minimotovla generate`)")
@@ -200,10 +240,13 @@ def read_manifest(folder: str | Path) -> list[dict]:
     for i, row in enumerate(rows):
         if not isinstance(row, dict) or "file" not in row:
             raise EpisodeError(f"{path} is corrupt (row {i} is not an object with a \"file\")")
+        sc.check_fields(row, ROW_SCHEMA, EpisodeError, f"manifest {path} row {i}")
         try:
             safe_child(folder, row["file"], f"{path} row {i}: file")
-        except BadInput as exc:
-            raise EpisodeError(str(exc)) from exc
+        except BadInput as exc:  # its middle cut: the name may be any JSON value of the file (300,000 zeros)
+            raise EpisodeError(cut(str(exc), 1000)) from exc
+        except ValueError as exc:  # a name no file system can hold: a lone surrogate ("\ud800") from the JSON
+            raise EpisodeError(f"{path} row {i}: file {sc.show(row['file'])} is not a file name ({exc})") from exc
         if row["file"] in seen:
             raise EpisodeError(f"{path} lists {row['file']!r} twice")
         seen.add(row["file"])
@@ -214,19 +257,14 @@ def load_frames(path: str | Path, seed: int | None = None) -> np.ndarray:
     """Only the RGB frames (T, H, W, 3) uint8 of an episode file (the other arrays are not
     decompressed), for batch functions. ``seed``: the episode must have this seed (a cloud
     and its episode are matched by file name; this catches a regenerated folder)."""
-    import zipfile
-
-    path = Path(path)
-    if not path.is_file():
-        raise EpisodeError(f"episode file not found: {path}")
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            rgb, meta = z["rgb"], json.loads(str(z["meta_json"]))
-    except (zipfile.BadZipFile, OSError, ValueError, EOFError, KeyError) as exc:
-        raise EpisodeError(f"episode file {path} is corrupt or truncated ({exc})") from exc
+    data, meta = load_npz(path, EpisodeError, "episode", ARRAY_RULES, only=("rgb",))
+    check_meta(meta, path)
+    if "rgb" not in data:
+        raise EpisodeError(f"episode file {path} lacks fields ['rgb']")
+    rgb = data["rgb"]
     if rgb.ndim != 4 or rgb.shape[-1] != 3 or rgb.dtype != np.uint8:
         raise EpisodeError(f"episode file {path}: rgb must be (T, H, W, 3) uint8, got {rgb.shape} {rgb.dtype}")
-    if seed is not None and (not isinstance(meta, dict) or meta.get("seed") != int(seed)):
-        raise EpisodeError(f"episode file {path} has seed {meta.get('seed') if isinstance(meta, dict) else None}, "
+    if seed is not None and meta.get("seed") != int(seed):
+        raise EpisodeError(f"episode file {path} has seed {meta.get('seed')}, "
                            f"expected {seed} (regenerated since it was lifted? lift again)")
     return rgb

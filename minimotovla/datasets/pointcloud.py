@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from ..utils import build_checked, load_npz, save_npz
+from . import schema as sc
 
 
 class PointCloudError(ValueError):
@@ -103,7 +104,30 @@ def save_pointcloud(pc: DynamicPointCloud, path: str | Path) -> Path:
     return save_npz(path, meta, arrays)
 
 
+FRAMES_MAX = 10**7
+# the metadata of a point-cloud file: every field's type and range (datasets/schema.py)
+META_SCHEMA = {"query_frame": sc.integer(0, FRAMES_MAX), "episode": sc.text(), "task": sc.text(),
+               "instruction": sc.text(), "embodiment": sc.text(), "seed": sc.integer(-1, 2**63 - 1),
+               "depth_source": sc.text(("metric", "mono")), "mask_source": sc.text(("render", "color")),
+               "sampling": sc.text(("mask", "grid")), "extra": sc.obj}
+FRACTION = sc.number(0, 1, allow_nan=True)
+# the keys of extra that are read (lifting/cli.py, the viewer, the reports)
+EXTRA_SCHEMA = {"config": sc.obj, "dataset": sc.text(), "episode_path": sc.text(),
+                "query_frames": sc.list_of(sc.integer(0, FRAMES_MAX), 1), "source_stamp": sc.list_of(sc.integer(0, 2**63)),
+                "valid_fraction": FRACTION, "alive_fraction": FRACTION, "visible_gt_fraction": FRACTION,
+                "valid_but_hidden": FRACTION, "mask_iou_mean": FRACTION, "mask_iou_query": FRACTION}
+FLOAT = "fiu"  # a number: float, or int where a writer used ints
+# the arrays: (dtype kinds, number of axes), checked from the .npy headers before decompressing (utils.load_npz)
+ARRAY_RULES = {"points": (FLOAT, 3), "valid": ("b", 2), "tracks_2d": (FLOAT, 3), "K": (FLOAT, 2),
+               "T_world_cam": (FLOAT, 2), "points_gt": (FLOAT, 3), "tracks_gt": (FLOAT, 3)}
+
+
 def load_pointcloud(path: str | Path) -> DynamicPointCloud:
-    """Read and validate a dynamic point cloud; clear PointCloudError if bad."""
-    data, meta = load_npz(path, PointCloudError, "point-cloud")
+    """Read and validate a dynamic point cloud: the arrays' headers before decompressing
+    (:data:`ARRAY_RULES`), the metadata's fields (:data:`META_SCHEMA`), then the shapes; clear
+    PointCloudError if bad."""
+    data, meta = load_npz(path, PointCloudError, "point-cloud", ARRAY_RULES)
+    where = f"point-cloud file {path}"
+    sc.check_fields(meta, META_SCHEMA, PointCloudError, where)
+    sc.check_fields(meta.get("extra", {}), EXTRA_SCHEMA, PointCloudError, f"{where}: extra")
     return build_checked(DynamicPointCloud, data, meta, PointCloudError, "point-cloud", path)

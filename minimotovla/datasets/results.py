@@ -22,6 +22,8 @@ import numpy as np
 from ..utils import load_npz, save_npz
 
 PRED_SUFFIX = ".pred.npz"
+# the arrays: (dtype kinds, number of axes), checked from the .npy headers before decompressing (utils.load_npz)
+ARRAY_RULES = {"steps": ("iu", 1), "pred_points": ("fiu", 4), "pred_q": ("fiu", 3)}
 
 
 class ResultsError(ValueError):
@@ -45,7 +47,7 @@ def save_predictions(path, steps=None, pred_points=None, pred_q=None, model: str
 
 def load_predictions(path) -> dict:
     """Arrays of a ``.pred.npz`` file (``steps`` and ``pred_points`` and/or ``pred_q``) plus ``model``."""
-    out, meta = load_npz(path, ResultsError, "predictions")
+    out, meta = load_npz(path, ResultsError, "predictions", ARRAY_RULES)
     out["model"] = str(meta.get("model", ""))
     if "pred_points" not in out and "pred_q" not in out:
         raise ResultsError(f"predictions file {path} holds neither pred_points nor pred_q")

@@ -81,15 +81,21 @@ def _answer(chunk) -> tuple:
     return (None, act_failure(chunk)) if isinstance(chunk, BaseException) else check_chunk(chunk)
 
 
-def run_worlds(policy, jobs: Iterable, worlds: int) -> Iterator[tuple[int, EpisodeResult]]:
+def run_worlds(policy, jobs: Iterable, worlds: int, stop=None) -> Iterator[tuple[int, EpisodeResult]]:
     """Roll out ``jobs``, (index, (task, seed, max_steps, record, image_size)) pairs, with up to ``worlds``
     worlds side by side; yields (index, EpisodeResult) as episodes end. ``jobs`` is read lazily, one job
-    whenever a world is free, so it may be a queue that other worker processes read too."""
+    whenever a world is free, so it may be a queue that other worker processes read too. ``stop`` (a
+    function, optional) is asked before every decision: True ends the rollouts there, the live episodes
+    abandoned (Ctrl-C, ``interrupts.py``)."""
     agent = batched(policy)
     source = iter(jobs)
     live: deque = deque()                                      # (index, LiveEpisode, the policy's episode state)
     exhausted = False
     while True:
+        if stop is not None and stop():
+            for _, ep, _ in live:
+                ep.world.close()
+            return
         while not exhausted and len(live) < worlds:
             item = next(source, None)
             if item is None:

@@ -12,6 +12,10 @@ when its evaluation ends; a second call skips what is there, resumes a training 
 whose checkpoint stopped early (``--resume`` of the loop) and rebuilds the report
 (``evaluate/experiment_report.py``) from the summaries. Settings of the preset are not
 chosen here: they were fixed on the validation seed range (docs/experiments.md).
+
+**Ctrl-C** (``interrupts.py``) abandons the run in progress (a training stage keeps its last
+checkpoint, an evaluation writes nothing) and keeps every finished one: the command ends with
+``interrupted: K of N runs kept; run the same command again to continue``.
 """
 from __future__ import annotations
 
@@ -21,8 +25,18 @@ import time
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
+from ..interrupts import Interrupted, remove_temporaries
 from ..presets import check_preset, current_preset, pick
-from ..utils import BadInput, atomic_write_text, check_int, check_writable_dir, outputs_root, recorded_path
+from ..utils import (
+    BadInput,
+    atomic_write_text,
+    check_int,
+    check_no_links_out,
+    check_writable_dir,
+    cut,
+    outputs_root,
+    recorded_path,
+)
 from .policy import PolicySpec
 
 
@@ -44,6 +58,7 @@ class ExperimentConfig:
 
 
 ALL = ("pi0", "motovla-r", "motovla-rh", "tracks-2d", "points-32", "grid", "cotrain", "separate")
+FRACTION_ROWS = ("pi0", "motovla-rh")  # the variants of the data-efficiency runs (those of the preset's variants)
 EXPERIMENT = {
     "tiny": ExperimentConfig(("pi0", "motovla-rh"), (0,), 1, (), workers=1, videos=0),
     "smoke": ExperimentConfig(("pi0", "motovla-rh"), (0,), 1, (0.5,), workers=1, videos=1),
@@ -110,7 +125,7 @@ def ensure_stage(stage: int, preset: str, variant: str, seed: int, root=None, pr
     train, settings = (train_stage1, stage1_settings(preset, variant)) if stage == 1 else \
         (train_stage2, stage2_settings(preset, labeled_fraction=fraction, boxes=boxes))
     call(train, procs, preset=preset, variant=variant, seed=seed, steps=steps, root=root, progress=progress,
-         resume=done is False, settings=settings)
+         resume=done is False, settings=settings, force=done is None)   # a stale run is replaced, worse or not
     return path
 
 
@@ -136,10 +151,12 @@ def evaluate_once(out: Path, spec: PolicySpec, cfg: ExperimentConfig, tasks, met
 
     done = out / "summary.json"
     if done.exists() and not again:
+        from .experiment_report import read_summary
+
         try:
-            return json.loads(done.read_text())
-        except ValueError:
-            print(f"note: {done} is damaged; evaluating again")
+            return read_summary(done)
+        except BadInput as exc:
+            print(f"note: {cut(exc)}; evaluating again")
     t0 = time.perf_counter()
     s = evaluate(spec, list(tasks), cfg.episodes, cfg.workers, cfg.split, record_videos=cfg.videos, out_dir=out,
                  progress=progress)
@@ -154,20 +171,32 @@ def _train_seconds(*paths) -> float:
     return float(sum(load_run(p)["seconds"] for p in paths if p is not None))
 
 
+def run_folder(out: Path, variant: str, seed: int, cfg: ExperimentConfig, fraction: float = 1.0) -> Path:
+    """``<out>/runs/<variant>/seed<k>[_labeled<f>][<tag>]``: the folder of one trained run's evaluation."""
+    from .experiment_report import run_tag
+
+    tag = ("" if fraction >= 1 else f"_labeled{fraction:g}") + run_tag(cfg)
+    return out / "runs" / variant / f"seed{seed}{tag}"
+
+
 def run_variant(variant: str, seed: int, cfg: ExperimentConfig, preset: str, out: Path, root=None, progress=True,
                 fraction: float = 1.0, tasks=None) -> dict:
     from ..sim import TASKS
     from ..train.variants import get_variant
 
     var = get_variant(variant)
-    from .experiment_report import labeled_per_task, run_tag
+    from .experiment_report import labeled_per_task
 
-    tag = ("" if fraction >= 1 else f"_labeled{fraction:g}") + run_tag(cfg)
-    target = out / "runs" / variant / f"seed{seed}{tag}"
+    target = run_folder(out, variant, seed, cfg, fraction)
     again = False
     if (target / "summary.json").exists():
-        done = json.loads((target / "summary.json").read_text())
-        stale = _stale(done, preset, root)
+        from .experiment_report import read_summary
+
+        try:
+            done = read_summary(target / "summary.json")
+            stale = _stale(done, preset, root)
+        except BadInput as exc:                           # damaged: this run is evaluated again
+            done, stale = None, cut(exc)
         if not stale:
             return done
         print(f"note: {target}: {stale}; training and evaluating it again")
@@ -204,9 +233,11 @@ def run_references(cfg: ExperimentConfig, preset: str, out: Path, root=None, pro
 
 def _readable(path: Path) -> bool:
     """``path`` holds a summary that parses (a damaged one is evaluated again by ``evaluate_once``)."""
+    from .experiment_report import read_summary
+
     try:
-        return isinstance(json.loads(path.read_text()), dict)
-    except (OSError, ValueError):
+        return isinstance(read_summary(path), dict)
+    except (OSError, BadInput):
         return False
 
 
@@ -220,17 +251,43 @@ def run_experiment(preset: str | None = None, out=None, root=None, progress: boo
     cfg = resolved(replace(cfg or experiment_config(preset), **{k: v for k, v in overrides.items() if v is not None}),
                    preset)
     out = Path(out or outputs_root() / "experiment" / preset)
+    check_writable_dir(out, "experiment folder")
+    check_no_links_out(out, "experiment folder")  # every run writes inside it: a link out would write elsewhere
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    for seed in cfg.seeds:
-        for v in cfg.variants:
-            run_variant(v, seed, cfg, preset, out, root, progress)
-        for frac in cfg.fractions:
-            for v in [v for v in ("pi0", "motovla-rh") if v in cfg.variants]:
-                run_variant(v, seed, cfg, preset, out, root, progress, frac, tasks=IN_DOMAIN)
-    run_references(cfg, preset, out, root, progress)
+    try:
+        for seed in cfg.seeds:
+            for v in cfg.variants:
+                run_variant(v, seed, cfg, preset, out, root, progress)
+            for frac in cfg.fractions:
+                for v in [v for v in FRACTION_ROWS if v in cfg.variants]:
+                    run_variant(v, seed, cfg, preset, out, root, progress, frac, tasks=IN_DOMAIN)
+        run_references(cfg, preset, out, root, progress)
+    except KeyboardInterrupt:                  # Ctrl-C, wherever it came: in training, in an evaluation
+        raise _interrupted(cfg, out) from None
     _log_runtime(out, time.perf_counter() - t0, cfg, preset)   # first: a report that fails keeps this call's time
     return write_report(out, cfg, preset)
+
+
+def run_folders(cfg: ExperimentConfig, out: Path) -> list[Path]:
+    """The folder of every run :func:`run_experiment` makes, in its order (each gets a summary.json)."""
+    folders = []
+    for seed in cfg.seeds:
+        folders += [run_folder(out, v, seed, cfg) for v in cfg.variants]
+        folders += [run_folder(out, v, seed, cfg, frac) for frac in cfg.fractions
+                    for v in FRACTION_ROWS if v in cfg.variants]
+    folders += [out / "runs" / name / "seed0" for name in ("expert", "random") if name in cfg.references]
+    return folders + [out / "runs" / "privileged" / f"seed{seed}" for seed in cfg.seeds
+                      if "privileged" in cfg.references]
+
+
+def _interrupted(cfg: ExperimentConfig, out: Path) -> Interrupted:
+    """Ctrl-C: every finished run is kept (its summary.json; the next call skips it), no temporary file is left
+    in a run's folder; ``interrupted: K of N runs kept``."""
+    folders = run_folders(cfg, out)
+    for folder in folders:
+        remove_temporaries(folder)
+    return Interrupted.counted(sum(_readable(folder / "summary.json") for folder in folders), len(folders), "runs")
 
 
 def _log_runtime(out: Path, seconds: float, cfg, preset) -> None:
@@ -268,10 +325,14 @@ def add_arguments(parser) -> None:
 
 
 def _csv(text, kind, what):
+    """The comma-separated values of ``--what`` (at least one), each read by ``kind``."""
     try:
-        return tuple(kind(x) for x in text.split(",") if x.strip())
+        values = tuple(kind(x) for x in text.split(",") if x.strip())
     except ValueError:
-        raise BadInput(f"--{what} must be comma-separated {kind.__name__}s, got {text!r}") from None
+        raise BadInput(f"--{what} must be comma-separated {kind.__name__}s, got {cut(repr(text))}") from None
+    if not values:
+        raise BadInput(f"--{what} names no value (got {text!r}); leave it out for the preset's")
+    return values
 
 
 def main(args) -> int:

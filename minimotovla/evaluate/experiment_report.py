@@ -21,8 +21,20 @@ from pathlib import Path
 
 import numpy as np
 
+from ..datasets import schema as sc
 from ..sim import TASKS
-from ..utils import BadInput, atomic_path, atomic_write_text, git_revision, resolve_recorded
+from ..utils import (
+    BadInput,
+    atomic_path,
+    atomic_write_text,
+    cut,
+    git_revision,
+    outputs_root,
+    read_json,
+    repo_root,
+    resolve_path,
+    resolve_recorded,
+)
 from .report import IN_DOMAIN, OUT_OF_DOMAIN
 
 REFERENCE_ROWS = {"privileged": "privileged (object poses)", "expert": "scripted expert (ceiling)",
@@ -40,10 +52,36 @@ def _load_runs(out: Path, tag: str = "") -> dict:
         m = re.fullmatch(r"seed\d+(_labeled[0-9.e-]+)?(.*)", f.parent.name)
         if not ref and (m is None or m.group(2) != tag):
             continue
-        s = json.loads(f.read_text())
+        s = read_summary(f)
         key = "main" if "_labeled" not in f.parent.name else float(f.parent.name.split("_labeled")[1].split("_")[0])
         rows.setdefault(f.parent.parent.name, {}).setdefault(key, []).append(s)
     return rows
+
+
+CELL = sc.number(0, 1, allow_nan=True)           # a success rate or its s.e. (NaN: a group without episodes)
+# a run's summary.json (evaluate/files.py): the fields the report reads, their types and ranges
+SUMMARY_SCHEMA = {"tasks": sc.obj, "means": sc.obj, "seed": sc.integer(0, 2**63 - 1), "date": sc.text(),
+                  "git_revision": sc.text(), "seeds": sc.obj, "labeled_per_task": sc.optional(sc.number(0)),
+                  "checkpoint": sc.optional(sc.text())}
+CELL_SCHEMA = {"success": CELL, "se": CELL, "n": sc.integer(0, 10**9), "successes": sc.integer(0, 10**9)}
+
+
+def read_summary(path) -> dict:
+    """A run's ``summary.json``, checked: a JSON object whose fields fit :data:`SUMMARY_SCHEMA`, each task and
+    group a cell of :data:`CELL_SCHEMA`, and a recorded ``checkpoint`` inside the project's home or checkout."""
+    s = read_json(path, BadInput, "run summary", dict, allow_nan=True)
+    where = f"run summary {path}"
+    sc.check_fields(s, SUMMARY_SCHEMA, BadInput, where, ("tasks", "means"))
+    for part in ("tasks", "means"):
+        for key, cell in s[part].items():
+            sc.check_fields(cell, CELL_SCHEMA, BadInput, f"{where}: {part}.{key}", ("success",))
+    if s.get("checkpoint"):
+        ck = resolve_path(resolve_recorded(s["checkpoint"]), f"{where}: checkpoint")
+        homes = [r.resolve() for r in (outputs_root(), repo_root()) if r is not None]
+        if not any(ck.is_relative_to(h) for h in homes):
+            raise BadInput(f"{where}: field 'checkpoint' {cut(s['checkpoint'])} leads outside the project's home "
+                           "and checkout")
+    return s
 
 
 def _cell(summaries: list, get, se_one=None) -> tuple[float, float, int]:

@@ -18,6 +18,11 @@ the worlds beside it or their number; the rows come back in job order, so a
 run gives the same rows for any ``workers`` and ``worlds``. The first
 ``record_videos`` episodes of each task are recorded and written by the
 worker that ran them (``files.py``).
+
+Ctrl-C (``interrupts.py``): the workers ignore it; this process stops its own
+rollouts at the next decision, ends the workers, removes their temporary
+files and raises ``interrupts.Interrupted``. No summary is written (a run is
+all of its episodes: the same command run again starts over).
 """
 from __future__ import annotations
 
@@ -29,8 +34,10 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from multiprocessing import get_context
+from pathlib import Path
 from queue import Empty
 
+from ..interrupts import Interrupted, ctrl_c_ignored, deferred_ctrl_c, remove_temporaries, stop_processes, worker_setup
 from ..sim import TASKS
 from ..sim.world import DEFAULT_IMAGE_SIZE
 from ..utils import BadInput, check_int, check_writable_dir, git_revision, recorded_path
@@ -45,6 +52,7 @@ MAX_WORKERS = 64  # worker processes at most
 MAX_WORLDS = 256  # worlds side by side in one worker at most
 DEFAULT_WORLDS = 16  # worlds side by side per worker (8 and 16 measured, batched.py)
 MAX_STEP_LIMIT = 1000  # the largest step limit a caller may set
+AGAIN = "run the same command again to start over"  # the hint of an interrupted evaluation
 
 
 @dataclass
@@ -79,6 +87,8 @@ def prepare(spec, tasks, episodes: int, split: str = "eval", seed_start: int | N
     if not isinstance(spec, PolicySpec) and not all(callable(getattr(spec, m, None)) for m in ("reset", "act")):
         raise BadInput(f"evaluate needs a PolicySpec or a Policy, got {type(spec).__name__}")
     policy = spec.build() if isinstance(spec, PolicySpec) else spec
+    if callable(getattr(policy, "check_tasks", None)):       # a vocabulary without a task's words
+        policy.check_tasks(tasks)
     check_eval_seeds([s for v in seeds.values() for s in v], split, getattr(policy, "used_seeds", None))
     limits = {t: MAX_STEPS[t] if max_steps is None else check_int("max_steps", max_steps, 1, MAX_STEP_LIMIT)
               for t in tasks}
@@ -92,9 +102,10 @@ def _jobs(plan: EvalPlan, record_videos: int, out_dir, model: str) -> list[tuple
             for t, seeds in plan.seeds.items() for k, s in enumerate(seeds)]
 
 
-def _roll(policy, jobs, worlds: int) -> Iterator[tuple[int, dict, dict]]:
+def _roll(policy, jobs, worlds: int, stop=None) -> Iterator[tuple[int, dict, dict]]:
     """(job index, outcome row, recorded files) per episode, as ``worlds`` worlds side by side finish them;
-    ``jobs``: (index, job) pairs, read lazily. A recorded episode's files are written here."""
+    ``jobs``: (index, job) pairs, read lazily. A recorded episode's files are written here. ``stop``: see
+    ``batched.run_worlds``."""
     where: dict = {}                                   # index -> (record, out_dir, model) of the jobs begun
 
     def rollout_jobs():
@@ -102,7 +113,7 @@ def _roll(policy, jobs, worlds: int) -> Iterator[tuple[int, dict, dict]]:
             where[i] = job[3], job[5], job[6]
             yield i, job[:5]
 
-    for i, res in run_worlds(policy, rollout_jobs(), worlds):
+    for i, res in run_worlds(policy, rollout_jobs(), worlds, stop):
         record, out_dir, model = where.pop(i)
         yield i, res.outcome(), files.save_recording(res, out_dir, model) if record else {}
 
@@ -123,7 +134,9 @@ def _one_thread():
 
 
 def _worker(spec, worlds: int, jobs, results) -> None:
-    """A worker process: build the policy once, then roll out jobs from the queue until its ``None``."""
+    """A worker process: build the policy once, then roll out jobs from the queue until its ``None``.
+    Ctrl-C is ignored; SIGTERM ends it (``interrupts.worker_setup``)."""
+    worker_setup()
     os.environ.setdefault("OMP_NUM_THREADS", "1")  # one thread per worker: the workers are the parallelism
     os.environ.setdefault("LP_NUM_THREADS", "1")  # Mesa's llvmpipe (software EGL) too; read when the GL context opens
     try:
@@ -132,14 +145,29 @@ def _worker(spec, worlds: int, jobs, results) -> None:
             sys.modules["torch"].set_num_threads(1)
         for out in _roll(policy, iter(jobs.get, None), worlds):
             results.put(out)
+    except SystemExit:                                 # told to stop (SIGTERM)
+        raise
     except BaseException as exc:  # noqa: BLE001 -- the main process raises it (a bad spec, a crash outside an episode)
         results.put(("error", exc))
 
 
 def _results(plan: EvalPlan, jobs: list, workers: int, worlds: int, bar) -> list[tuple[dict, dict]]:
     """(outcome row, recorded files) of every job, in job order. This process is one of the ``workers``
-    (with the policy ``prepare`` built); the others are spawned and read the same job queue."""
+    (with the policy ``prepare`` built); the others are spawned and read the same job queue. Ctrl-C:
+    ``Interrupted``, once the workers have ended."""
     got: dict = {}
+    with deferred_ctrl_c() as ctrl_c:
+        _collect(plan, jobs, min(workers, len(jobs)), worlds, bar, got, ctrl_c)
+    if len(got) < len(jobs):                          # Ctrl-C (else every job is done)
+        raise Interrupted(f"{len(got)} of {len(jobs)} episodes rolled out, no summary written", AGAIN)
+    return [got[i] for i in range(len(jobs))]
+
+
+def _collect(plan: EvalPlan, jobs: list, n: int, worlds: int, bar, got: dict, ctrl_c) -> None:
+    """Fill ``got`` (job index -> (row, files)) in ``n`` processes, this one included, until every job is
+    done or ``ctrl_c`` (``interrupts.CtrlC``) is requested; the spawned workers have ended on return."""
+    def stop() -> bool:
+        return ctrl_c.requested
 
     def done(out) -> None:
         if out[0] == "error":
@@ -147,12 +175,11 @@ def _results(plan: EvalPlan, jobs: list, workers: int, worlds: int, bar) -> list
         got[out[0]] = out[1:]
         bar.update()
 
-    n = min(workers, len(jobs))
     if n == 1:
         with _one_thread():
-            for out in _roll(plan.policy, enumerate(jobs), worlds):
+            for out in _roll(plan.policy, enumerate(jobs), worlds, stop):
                 done(out)
-        return [got[i] for i in range(len(jobs))]
+        return
     ctx = get_context("spawn")
     queue, results = ctx.Queue(), ctx.Queue()
     for item in enumerate(jobs):
@@ -160,20 +187,21 @@ def _results(plan: EvalPlan, jobs: list, workers: int, worlds: int, bar) -> list
     for _ in range(n):
         queue.put(None)
     procs = [ctx.Process(target=_worker, args=(plan.spec, worlds, queue, results), daemon=True) for _ in range(n - 1)]
-    for proc in procs:
-        proc.start()
+    with ctrl_c_ignored():                             # the workers inherit Ctrl-C ignored
+        for proc in procs:
+            proc.start()
     try:
         with _one_thread():
-            for out in _roll(plan.policy, iter(queue.get, None), worlds):
+            for out in _roll(plan.policy, iter(queue.get, None), worlds, stop):
                 done(out)
                 while True:                            # what the other workers finished meanwhile
                     try:
                         done(results.get_nowait())
                     except Empty:
                         break
-        while len(got) < len(jobs):
+        while len(got) < len(jobs) and not stop():
             try:
-                out = results.get(timeout=1.0)
+                out = results.get(timeout=0.2)
             except Empty:
                 if any(proc.exitcode not in (None, 0) for proc in procs) or all(not p.is_alive() for p in procs):
                     raise RuntimeError(f"an evaluation worker process died (exit codes "
@@ -182,11 +210,7 @@ def _results(plan: EvalPlan, jobs: list, workers: int, worlds: int, bar) -> list
             done(out)
     finally:
         queue.cancel_join_thread()                     # jobs left unread after an error must not block the exit
-        for proc in procs:
-            if proc.is_alive():
-                proc.terminate()
-            proc.join()
-    return [got[i] for i in range(len(jobs))]
+        stop_processes(procs)
 
 
 # ------------------------------------------------------------------ the whole run
@@ -206,7 +230,12 @@ def run_plan(plan: EvalPlan, workers: int = 2, record_videos: int = 2, out_dir=N
     jobs = _jobs(plan, record_videos, out_dir, model)
     t0, rows, recorded = time.perf_counter(), [], {}
     with tqdm(total=len(jobs), desc=f"evaluate {model}", unit="ep", disable=not progress) as bar:
-        for (row, written), job in zip(_results(plan, jobs, workers, worlds, bar), jobs):
+        try:
+            results = _results(plan, jobs, workers, worlds, bar)
+        except Interrupted:
+            _remove_temporaries(out_dir)
+            raise
+        for (row, written), job in zip(results, jobs):
             rows.append(row)
             if written:
                 recorded.setdefault(job[0], []).append(written)
@@ -226,6 +255,13 @@ def run_plan(plan: EvalPlan, workers: int = 2, record_videos: int = 2, out_dir=N
     if out_dir is not None:
         files.write_tables(out_dir, rows, summary, model)
     return {**summary, "episodes": rows, "out_dir": None if out_dir is None else recorded_path(out_dir)}
+
+
+def _remove_temporaries(out_dir) -> None:
+    """What stopped workers may have left of ``utils.atomic_path`` in ``out_dir`` and its folders."""
+    if out_dir is not None and os.path.isdir(out_dir):
+        for folder in [out_dir, *(p for p in Path(out_dir).rglob("*") if p.is_dir())]:
+            remove_temporaries(folder)
 
 
 def evaluate(spec, tasks, episodes: int, workers: int = 2, split: str = "eval", seed_start: int | None = None,

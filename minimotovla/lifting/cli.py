@@ -15,6 +15,10 @@ unless ``--force``; every file is written atomically)::
 
 From Python: :func:`lift_dataset` (folder -> folder) and :func:`ensure_lifted`
 (preset + dataset name -> folder, generating the episodes if needed).
+
+Ctrl-C (``interrupts.py``) ends the command after the episode being lifted: the clouds
+so far are kept, with their manifest and a report marked ``"interrupted": true``, and
+the same command run again lifts the rest (the clouds are its cache).
 """
 from __future__ import annotations
 
@@ -27,6 +31,7 @@ import numpy as np
 
 from ..datasets.episode import EpisodeError, load_episode, read_manifest, write_manifest
 from ..datasets.pointcloud import PointCloudError, load_pointcloud, save_pointcloud
+from ..interrupts import Interrupted, deferred_ctrl_c, remove_temporaries
 from ..presets import check_preset, current_preset, data_preset
 from ..utils import (
     BadInput,
@@ -34,6 +39,7 @@ from ..utils import (
     check_float,
     check_int,
     check_memory,
+    check_output_kind,
     check_separate,
     check_writable_dir,
     git_revision,
@@ -126,7 +132,15 @@ def _lift_one(src_dir: Path, row: dict, cfg: LiftConfig):
 
 def lift_dataset(src_dir, out_dir, cfg: LiftConfig | None = None, force: bool = False,
                  progress: bool = True) -> dict:
-    """Lift every episode of ``src_dir`` into ``out_dir``; return (and write) the report."""
+    """Lift every episode of ``src_dir`` into ``out_dir``; return (and write) the report. Ctrl-C: the
+    episode being lifted is finished, what is done is written (:func:`_write_interrupted`) and
+    ``interrupts.Interrupted`` is raised; the next call continues."""
+    with deferred_ctrl_c() as ctrl_c:
+        return _lift_dataset(src_dir, out_dir, cfg, force, progress, ctrl_c)
+
+
+def _lift_dataset(src_dir, out_dir, cfg, force, progress, ctrl_c) -> dict:
+    """:func:`lift_dataset`, Ctrl-C read from ``ctrl_c`` (``interrupts.CtrlC``) between two episodes."""
     from tqdm import tqdm
 
     cfg = (cfg or LiftConfig()).validate()
@@ -140,6 +154,8 @@ def lift_dataset(src_dir, out_dir, cfg: LiftConfig | None = None, force: bool = 
     drops = {(d["file"], tuple(d.get("source_stamp", ()))): d["reason"] for d in old.get("dropped", [])}
     kept, dropped, clouds, frames, seconds = [], [], [], 0, 0.0
     for row, out in tqdm(list(zip(rows, outs)), desc=f"lift {src_dir.name}", disable=not progress, leave=False):
+        if ctrl_c.requested:
+            break
         stamp = _source_stamp(src_dir / row["file"])
         pc = None if force else _cached(out, cfg, stamp)
         reason = drops.get((row["file"], tuple(stamp))) if pc is None else None
@@ -158,12 +174,24 @@ def lift_dataset(src_dir, out_dir, cfg: LiftConfig | None = None, force: bool = 
         kept.append({"file": row["file"], "task": pc.task, "embodiment": pc.embodiment, "seed": pc.seed,
                      "T": pc.T, "n": pc.n, "query_frame": pc.query_frame,
                      "valid_fraction": round(pc.extra["valid_fraction"], 4)})
-    write_manifest(out_dir, kept)
     report = _report(src_dir, cfg, clouds, dropped, len(rows), frames, seconds)
+    if len(kept) + len(dropped) < len(rows):
+        _write_interrupted(out_dir, kept, report)
+        raise Interrupted.counted(len(kept) + len(dropped), len(rows), f"{src_dir.name} episodes", "done")
+    write_manifest(out_dir, kept)
     if frames == 0 and old.get("throughput"):  # everything was cached: keep the last measured speed
         report["throughput"] = {**old["throughput"], "cached": True}
     atomic_write_text(out_dir / REPORT, json.dumps(report, indent=1))
     return report
+
+
+def _write_interrupted(out_dir: Path, kept: list, report: dict) -> None:
+    """What an interrupted run keeps: its report (marked ``interrupted``; its drops are the next run's cache)
+    first, then the manifest of the clouds lifted so far (a folder with both is lifted clouds,
+    ``utils.folder_data_kind``); no temporary file is left."""
+    remove_temporaries(out_dir)
+    atomic_write_text(out_dir / REPORT, json.dumps({**report, "interrupted": True}, indent=1))
+    write_manifest(out_dir, kept)
 
 
 def _report(src_dir, cfg, clouds, dropped, total, frames, seconds) -> dict:
@@ -249,6 +277,7 @@ def check_args(args) -> None:
     if args.src:
         check_separate(args.src, args.out)
         check_writable_dir(args.out, "--out")
+        check_output_kind(args.out, "--out", allowed=("lifted clouds",))  # a dataset, checkpoints: never written over
     if args.preset is not None:
         check_preset(args.preset)
 
@@ -262,6 +291,13 @@ def main(args) -> int:
 
 
 def _run(args) -> int:
+    """The lift command; one Ctrl-C for all of it: the episode being lifted (or generated) is finished first."""
+    with deferred_ctrl_c():
+        return _lift_all(args)
+
+
+def _lift_all(args) -> int:
+    """Generate what is missing, then lift every dataset asked for and print its line of the table."""
     cfg = _config(args)
     if args.src:
         jobs = [(Path(args.src).name, Path(args.src), Path(args.out))]
@@ -277,8 +313,15 @@ def _run(args) -> int:
     print(f"lift: variant {cfg.variant()}, seed {cfg.seed}")
     print(f"{'dataset':<10} {'kept':>9} {'IoU':>6} {'valid':>6} {'2D med':>6} {'2D p90':>6} "
           f"{'3D med':>7} {'3D p90':>7} {'frames/s':>8}   (px, mm; IoU: colour detector vs render)")
+    done = []
     for name, src, out in jobs:
-        report = lift_dataset(src, out, cfg, force=args.force, progress=not args.no_progress)
+        try:
+            report = lift_dataset(src, out, cfg, force=args.force, progress=not args.no_progress)
+        except Interrupted as exc:
+            if done:                                 # the datasets before this one are lifted in full
+                raise Interrupted(f"{exc.kept} ({', '.join(done)} lifted)", exc.hint) from None
+            raise
         print(format_report(name, report))
         print(f"{'':<10} -> {out} ({report['dropped_count']} dropped)")
+        done.append(name)
     return 0

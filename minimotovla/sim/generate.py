@@ -36,14 +36,13 @@ import argparse
 import json
 import os
 import time
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field, replace
-from multiprocessing import get_context
 from pathlib import Path
 
 import numpy as np
 
 from ..datasets.episode import MANIFEST, save_episode
+from ..interrupts import Interrupted, deferred_ctrl_c, finished, remove_temporaries, spawn_executor
 from ..presets import check_preset, current_preset, data_preset, pick
 from ..utils import BadInput, atomic_write_text, check_int, check_writable_dir, outputs_root, read_json, safe_child
 from .tasks import DATASETS, TASKS, get_task, tasks_for
@@ -217,22 +216,30 @@ def _prepare(dataset: str, cfg: GenConfig, folder: Path, force: bool) -> tuple[d
 
 def generate_datasets(folders: dict, cfg: GenConfig, force: bool = False, pool=None, progress=None) -> dict:
     """Fill each ``folders[dataset]`` with ``cfg.per_task[dataset]`` successful episodes per
-    task, all datasets' jobs in one queue (so workers stay busy); return dataset -> rows."""
+    task, all datasets' jobs in one queue (so workers stay busy); return dataset -> rows.
+    Ctrl-C keeps every finished episode (the manifests are written after each) and raises
+    ``interrupts.Interrupted``; the next call continues."""
     state = {name: _prepare(name, cfg, Path(folder), force) for name, folder in folders.items()}
-    while True:
-        jobs = [job for name, folder in folders.items()
-                for job in _pending_jobs(Path(folder), name, cfg, state[name][1], cfg.per_task[name])]
-        if not jobs:
-            break
-        if progress is not None:
-            progress.total = progress.n + len(jobs)
-            progress.refresh()
-        for row in (pool.map(_job, jobs) if pool else map(_job, jobs)):
-            cfg_json, rows = state[row["dataset"]]
-            rows.append(row)
-            _write_manifest(Path(folders[row["dataset"]]), rows, cfg_json)  # after every episode: resumable
+    with deferred_ctrl_c() as ctrl_c:
+        while True:
+            jobs = [job for name, folder in folders.items()
+                    for job in _pending_jobs(Path(folder), name, cfg, state[name][1], cfg.per_task[name])]
+            if not jobs:
+                break
             if progress is not None:
-                progress.update(1)
+                progress.total = progress.n + len(jobs)
+                progress.refresh()
+            total = sum(len(rows) for _, rows in state.values()) + len(jobs)
+            for row in finished(_job, jobs, pool, ctrl_c):
+                cfg_json, rows = state[row["dataset"]]
+                rows.append(row)
+                _write_manifest(Path(folders[row["dataset"]]), rows, cfg_json)  # after every episode: resumable
+                if progress is not None:
+                    progress.update(1)
+            if ctrl_c.requested:
+                for folder in folders.values():
+                    remove_temporaries(folder)
+                raise Interrupted.counted(sum(len(rows) for _, rows in state.values()), total)
     for name, (cfg_json, rows) in state.items():
         _write_manifest(Path(folders[name]), rows, cfg_json)
     return {name: rows for name, (_, rows) in state.items()}
@@ -309,7 +316,7 @@ def ensure_datasets(preset: str | None = None, root: str | Path | None = None,
     if show_progress:
         from tqdm import tqdm
         progress = tqdm(desc=f"generate {preset}", unit="ep")
-    pool = ProcessPoolExecutor(workers, mp_context=get_context("spawn")) if workers > 1 else None
+    pool = spawn_executor(workers) if workers > 1 else None
     try:
         generate_datasets(folders, cfg, force=force, pool=pool, progress=progress)
     finally:

@@ -8,21 +8,46 @@ dicts, loadable with ``torch.load(path, weights_only=True)``::
      "history": {"step": [...], "loss": [...]}, "settings": {...}}
 
 Later stages start from stage 0 with :func:`load_stage0` / :func:`motovla_from_stage0`.
+
+:func:`load_checkpoint` refuses (BadInput, naming the file and the field) a file that loads but holds
+the wrong structure (:data:`CHECKPOINT_SCHEMA`, :data:`TOKENIZER_SCHEMA`, :data:`CONFIG_SCHEMA`) or a NaN
+or inf in any tensor it holds (the weights, ``best``, the optimizer state). A model is built from a
+checkpoint's config only after it was built on the meta device (no memory), fitted the memory budget and
+matched the file's weights name for name and shape for shape (:func:`build_model`).
 """
 from __future__ import annotations
 
 import hashlib
+import math
 from pathlib import Path
 
 import torch
 
+from ..datasets import schema as sc
 from ..model import VLM, ModelConfig, MotoVLA
 from ..model.tokenizer import Tokenizer
 from ..presets import current_preset, data_preset
-from ..utils import BadInput, atomic_path, git_revision, outputs_root, repo_root
+from ..utils import BadInput, atomic_path, check_memory, git_revision, outputs_root, repo_root
 from .stage0_data import stage0_config
 
 CHECKPOINT_KEYS = ("stage", "model", "config", "tokenizer", "git_revision")
+CHECKPOINT_SCHEMA = {"stage": sc.integer(0, 2), "config": sc.obj, "tokenizer": sc.obj, "git_revision": sc.text(),
+                     "settings": sc.obj, "history": sc.obj, "metrics": sc.obj}
+TOKENIZER_SCHEMA = {"vocab": sc.list_of(sc.text(nonempty=True), 1, 1_000_000), "n_loc": sc.integer(0, 100_000)}
+SIZE = sc.integer(1, 2**20)       # a width, count of heads, ...: the meta-device build bounds the product
+DEPTH = sc.integer(1, 256)        # blocks: Python objects even on the meta device (2**20 of them: minutes, GBs; the paper: 27)
+POSITIVE = sc.number(0, 1e12, low_open=True)
+# every field of ModelConfig (model/config.py): its type and range
+CONFIG_SCHEMA = {
+    "vision": {"image_size": SIZE, "patch_size": SIZE, "width": SIZE, "depth": DEPTH, "n_heads": SIZE, "mlp_dim": SIZE,
+               "stem": sc.text(("patch", "resnet")), "pos_init": sc.text(("random", "sincos")),
+               "aux_cells": SIZE, "aux_classes": sc.integer(0, 2**20)},
+    "vlm": {"vocab_size": SIZE, "width": SIZE, "depth": DEPTH, "n_heads": SIZE, "n_kv_heads": SIZE, "head_dim": SIZE,
+            "mlp_dim": SIZE, "rope_base": POSITIVE, "norm_eps": sc.number(0, 1, low_open=True)},
+    "predictor": {"width": SIZE, "depth": DEPTH, "n_heads": SIZE, "n_kv_heads": SIZE, "head_dim": SIZE, "mlp_dim": SIZE,
+                  "chunk": SIZE, "n_points": SIZE, "proprio_dim": SIZE, "action_dim": SIZE, "tau_max_freq": POSITIVE,
+                  "action_head": sc.text(("linear", "mlp")), "head_width": SIZE,
+                  "norm_eps": sc.number(0, 1, low_open=True)}}
 
 
 def checkpoint_path(preset: str, stage: int, root=None) -> Path:
@@ -68,28 +93,98 @@ def save_checkpoint(path, stage: int, model: torch.nn.Module, cfg: ModelConfig, 
 
 
 def load_checkpoint(path) -> dict:
-    """``torch.load(weights_only=True)`` with clear errors for a missing or corrupt file."""
+    """``torch.load(weights_only=True)`` with clear errors for a missing, corrupt or ill-formed file: every
+    field of :data:`CHECKPOINT_SCHEMA`, the weights a dict of tensors, every tensor finite."""
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"checkpoint {path} not found (train it with python -m minimotovla train)")
+    check_memory(f"checkpoint {path}", path.stat().st_size)
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # noqa: BLE001 -- any unpickling failure means a corrupt file
-        raise BadInput(f"checkpoint {path} is corrupt or not a minimotovla checkpoint: {exc}") from exc
+        raise BadInput(f"checkpoint {path} is corrupt or not a minimotovla checkpoint: {str(exc)[:300]}") from exc
     if not isinstance(ckpt, dict):
         raise BadInput(f"checkpoint {path} is not a minimotovla checkpoint (holds a {type(ckpt).__name__})")
     missing = [k for k in CHECKPOINT_KEYS if k not in ckpt]
     if missing:
         raise BadInput(f"checkpoint {path} lacks {missing}")
-    weights = ckpt["model"]
-    if not isinstance(weights, dict) or not all(isinstance(v, torch.Tensor) for v in weights.values()):
-        raise BadInput(f"checkpoint {path}: 'model' is not a state dict of tensors")
-    bad = [k for k, v in weights.items() if v.is_floating_point() and not torch.isfinite(v).all()]
-    if bad:
-        raise BadInput(f"checkpoint {path}: weights {bad[:3]} hold NaN or inf")
-    if not isinstance(ckpt["config"], dict) or not isinstance(ckpt["tokenizer"], dict):
-        raise BadInput(f"checkpoint {path}: 'config' and 'tokenizer' must be dicts")
+    sc.check_fields(ckpt, CHECKPOINT_SCHEMA, BadInput, f"checkpoint {path}")
+    sc.check_fields(ckpt["tokenizer"], TOKENIZER_SCHEMA, BadInput, f"checkpoint {path}: tokenizer", ("vocab", "n_loc"))
+    check_state_dict(ckpt["model"], path, "model")
+    check_finite(ckpt, path)
     return ckpt
+
+
+def check_state_dict(weights, path, name: str) -> dict:
+    """``weights`` (the field ``name`` of checkpoint ``path``) as a state dict: names to tensors; else BadInput."""
+    if not isinstance(weights, dict) or not all(isinstance(k, str) and isinstance(v, torch.Tensor)
+                                                for k, v in weights.items()):
+        raise BadInput(f"checkpoint {path}: {name!r} is not a state dict of tensors")
+    return weights
+
+
+def _tensors(value):
+    """(name, tensor) of every tensor inside nested dicts, lists and tuples (no recursion: any depth)."""
+    stack = [("", value)]
+    while stack:
+        name, v = stack.pop()
+        if isinstance(v, torch.Tensor):
+            yield name, v
+        elif isinstance(v, dict):
+            stack.extend((f"{name}.{k}" if name else str(k), x) for k, x in v.items())
+        elif isinstance(v, (list, tuple)):
+            stack.extend((f"{name}[{i}]", x) for i, x in enumerate(v))
+
+
+def check_finite(ckpt: dict, path) -> None:
+    """Refuse a checkpoint with NaN or inf in any tensor: the weights, ``best``, the optimizer state, ..."""
+    bad = []
+    for name, t in _tensors(ckpt):
+        try:
+            finite = not (t.is_floating_point() or t.is_complex()) or bool(torch.isfinite(t).all())
+        except (RuntimeError, TypeError) as exc:       # a layout isfinite does not take: not one we write
+            raise BadInput(f"checkpoint {path}: tensor {name} cannot be checked ({exc})") from exc
+        if not finite:
+            bad.append(name)
+    if bad:
+        raise BadInput(f"checkpoint {path}: weights {sorted(bad)[:3]} hold NaN or inf")
+
+
+def check_config(d, path) -> ModelConfig:
+    """The ModelConfig of a checkpoint's ``config``, every field checked (:data:`CONFIG_SCHEMA`); else BadInput."""
+    where = f"checkpoint {path}: config"
+    sc.check_fields(d, {"vlm": sc.obj, "predictor": sc.obj}, BadInput, where, ("vlm", "predictor"))
+    sc.check_fields(d["vlm"], {"vision": sc.obj}, BadInput, f"{where}.vlm", ("vision",))
+    for part, record in (("vlm.vision", d["vlm"]["vision"]), ("vlm", d["vlm"]), ("predictor", d["predictor"])):
+        sc.check_fields(record, CONFIG_SCHEMA[part.split(".")[-1]], BadInput, f"{where}.{part}")
+    try:
+        return ModelConfig.from_dict(d)
+    except (TypeError, KeyError, ValueError, AttributeError) as exc:
+        raise BadInput(f"checkpoint {path} has a damaged config ({exc})") from exc
+
+
+def check_tokenizer(d, path) -> Tokenizer:
+    """The Tokenizer of a checkpoint's ``tokenizer`` (checked by :func:`load_checkpoint`); else BadInput."""
+    try:
+        return Tokenizer.from_dict(d)
+    except (TypeError, KeyError, ValueError, AttributeError) as exc:
+        raise BadInput(f"checkpoint {path} has a damaged vocabulary ({exc})") from exc
+
+
+def build_model(make, weights: dict, path, what: str = "model") -> torch.nn.Module:
+    """``make()`` with ``weights`` loaded. It is built first on the meta device, which allocates nothing:
+    its parameters must fit the memory budget and match ``weights``; only then is it built for real."""
+    try:
+        with torch.device("meta"):
+            shell = make()
+    except (TypeError, ValueError, KeyError, ZeroDivisionError) as exc:
+        raise BadInput(f"checkpoint {path} has a config no {what} can be built from ({exc})") from exc
+    size = sum(math.prod(t.shape) * t.element_size() for t in shell.state_dict().values())
+    check_memory(f"checkpoint {path}: the {what} its config describes", 2 * size)  # the model and its weights
+    _check_fit(shell, weights, path)
+    model = make()
+    model.load_state_dict(weights)
+    return model
 
 
 def _flat(d: dict, prefix: str = "") -> dict:
@@ -110,8 +205,8 @@ def config_differences(saved: dict, expected: dict) -> list[str]:
             for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k) and k not in INIT_ONLY]
 
 
-def _load_weights(module: torch.nn.Module, weights: dict, path) -> None:
-    """``load_state_dict`` with a message naming the differing parameters instead of a raw RuntimeError."""
+def _check_fit(module: torch.nn.Module, weights: dict, path) -> None:
+    """BadInput naming the parameters of ``weights`` that ``module`` lacks, does not expect or shapes otherwise."""
     own = module.state_dict()
     missing, extra = sorted(set(own) - set(weights)), sorted(set(weights) - set(own))
     shapes = [f"{k} {tuple(weights[k].shape)} vs {tuple(own[k].shape)}" for k in own
@@ -119,6 +214,11 @@ def _load_weights(module: torch.nn.Module, weights: dict, path) -> None:
     if missing or extra or shapes:
         raise BadInput(f"checkpoint {path} does not fit this model: missing {missing[:3]}, unexpected {extra[:3]}, "
                        f"shapes (checkpoint vs model) {shapes[:3]}")
+
+
+def _load_weights(module: torch.nn.Module, weights: dict, path) -> None:
+    """``load_state_dict`` with a message naming the differing parameters instead of a raw RuntimeError."""
+    _check_fit(module, weights, path)
     module.load_state_dict(weights)
 
 
@@ -131,17 +231,13 @@ def load_stage0(path=None, preset: str | None = None):
     ckpt = load_checkpoint(path)
     if ckpt["stage"] != 0:
         raise BadInput(f"checkpoint {path} is from stage {ckpt['stage']}, not stage 0")
-    try:
-        cfg, tok = ModelConfig.from_dict(ckpt["config"]), Tokenizer.from_dict(ckpt["tokenizer"])
-    except (TypeError, KeyError, ValueError, AttributeError) as exc:
-        raise BadInput(f"checkpoint {path} has a damaged config or vocabulary ({exc})") from exc
+    cfg, tok = check_config(ckpt["config"], path), check_tokenizer(ckpt["tokenizer"], path)
     if preset is not None:
         # cfg, not the raw dict: fields added since the file was saved take their defaults
         diff = config_differences(cfg.to_dict(), stage0_config(preset, len(tok)).to_dict())
         if diff:
             raise BadInput(f"checkpoint {path} is not a {preset!r} stage-0 model; settings differ: " + "; ".join(diff[:5]))
-    vlm = VLM(cfg.vlm)
-    _load_weights(vlm, ckpt["model"], path)
+    vlm = build_model(lambda: VLM(cfg.vlm), ckpt["model"], path, "VLM")
     return vlm, tok, cfg, ckpt
 
 

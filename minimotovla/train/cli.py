@@ -31,8 +31,9 @@ MAX_AUX_WEIGHT = 100.0  # weight of the segmentation loss beside the answers' (t
 MAX_LOC_SIGMA = 64.0    # std of the soft location targets, in bins (there are 64 bins)
 MAX_SHIFT = 16          # --shift: pixels of random image shift at most (the classroom images are 96 px)
 MAX_CACHE_COPIES = 64   # --cache-copies: augmented copies of the KV cache at most (each about 0.5 GB at the classroom size)
+MAX_WEIGHT = 1e6        # --weights: each mixture weight at most (only their ratios matter)
 STAGE12_ONLY = ("freeze_vlm", "freeze_vision", "shift", "boxes", "box_labels", "head", "cache_copies",
-                "human_pace", "precision")  # flags stage 0 refuses
+                "human_pace", "precision", "force")  # flags stage 0 refuses
 STAGE0_ONLY = ("aux_weight", "ref_weight", "pack", "loc_init", "loc_sigma", "schedule")  # flags stages 1 / 2 refuse
 
 
@@ -70,7 +71,7 @@ def _main_stage12(args) -> int:
                                                   labeled_fraction=args.labeled_fraction, shift=args.shift,
                                                   boxes=args.boxes, head=args.head, box_labels=args.box_labels)
     out = train(args.preset, args.variant, args.seed, args.steps, args.batch, args.lr, args.device, args.resume,
-                not args.no_progress, settings=st)
+                not args.no_progress, settings=st, force=bool(args.force))
     if not out["dist"].main:
         return 0
     s, h = out["state"], out["state"].history
@@ -152,6 +153,9 @@ def add_arguments(parser) -> None:
                             "(model/predictor.py; an extension, not the paper)")
 
     run.add_argument("--resume", action="store_true", help="stages 1, 2: continue the run's checkpoint exactly")
+    run.add_argument("--force", action="store_const", const=True, default=None,
+                     help="stages 1, 2: replace the run's checkpoint even if this run ends with a worse validation "
+                          "loss (a diverged run never replaces it; train/never_worse.py)")
     run.add_argument("--device", default=None, help="cpu (default), cuda, auto")
     run.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
     run.add_argument("--procs", type=int, default=1, metavar="N",
@@ -178,7 +182,7 @@ def check_args(args) -> None:
         raise BadInput("--decay applies to stages 1 and 2 (stage 0 has --schedule)")
     elif any(getattr(args, f) is not None for f in STAGE12_ONLY):
         raise BadInput("--freeze-vlm / --freeze-vision / --shift / --boxes / --box-labels / --head / --cache-copies "
-                       "/ --human-pace / --precision apply to stages 1, 2 only")
+                       "/ --human-pace / --precision / --force apply to stages 1, 2 only")
     for name, value, hi in (("--aux-weight", args.aux_weight, MAX_AUX_WEIGHT), ("--loc-sigma", args.loc_sigma, MAX_LOC_SIGMA),
                             ("--ref-weight", args.ref_weight, MAX_AUX_WEIGHT)):
         if value is not None and not (math.isfinite(value) and 0 <= value <= hi):
@@ -215,8 +219,8 @@ def _check_stage12(args) -> None:
             w = [float(x) for x in str(args.weights).split(",")]
         except ValueError:
             raise BadInput(f"--weights must be numbers separated by commas, got {args.weights!r}") from None
-        if len(w) != len(var.stage1) or not all(math.isfinite(x) and x >= 0 for x in w) or sum(w) <= 0:
-            raise BadInput(f"--weights needs {len(var.stage1)} non-negative numbers with a positive sum "
+        if len(w) != len(var.stage1) or not all(0 <= x <= MAX_WEIGHT for x in w) or sum(w) <= 0:
+            raise BadInput(f"--weights needs {len(var.stage1)} numbers in 0..{MAX_WEIGHT:g} with a positive sum "
                            f"(one per dataset of {args.variant}: {', '.join(var.stage1)}), got {args.weights!r}")
         args.weights = w
     if args.human_pace is not None:

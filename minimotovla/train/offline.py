@@ -236,15 +236,20 @@ def add_arguments(parser) -> None:
     parser.add_argument("checkpoint", help="a stage1.pt or stage2.pt (outputs/checkpoints/<preset>/<variant>/seed<k>/)")
     parser.add_argument("--samples", type=int, default=256, help="validation samples per dataset")
     parser.add_argument("--json", default=None, help="write the JSON here (default: offline_stage<N>.json beside it)")
+    parser.add_argument("--force", action="store_true",
+                        help="--json may replace a file of the project's own data "
+                             "(a checkpoint, episode or manifest); never an input")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
 
 
 def main(args) -> int:
     check_int("--samples", args.samples, 1, MAX_SAMPLES)
     path = Path(args.checkpoint)
+    if args.json:                                                    # before reading: never onto its own input
+        check_writable_file(args.json, "--json", inputs=[path], force=args.force)
     ckpt = load_run(path)                                            # refuses a missing / corrupt / stage-0 file
     out = Path(args.json) if args.json else path.with_name(f"offline_stage{ckpt['stage']}.json")
-    check_writable_file(out, "--json", inputs=[path])
+    check_writable_file(out, "--json", inputs=[path], force=args.force)
     if args.threads:
         check_int("--threads", args.threads, 1, 256)
         torch.set_num_threads(args.threads)

@@ -107,6 +107,17 @@ class ActionPolicy:
         """The last g_t detected in the episode ``reset`` started."""
         return self.episode.last_boxes
 
+    def check_tasks(self, tasks) -> None:
+        """BadInput, before any rollout, if the vocabulary lacks a word of one of ``tasks``' instructions (each
+        episode would fail on it)."""
+        from ..sim.tasks import get_task
+
+        for t in tasks:
+            try:
+                tokens_for(self.tok, [get_task(t).instruction])
+            except BadInput as exc:
+                raise BadInput(f"checkpoint {self.path} cannot read task {t}: {exc}") from None
+
     def _tokens(self, instruction: str):
         if instruction not in self._cache:
             self._cache[instruction] = tokens_for(self.tok, [instruction])
@@ -237,15 +248,14 @@ def _linear_min_rows(layer: torch.nn.Linear, x: torch.Tensor) -> torch.Tensor:
 
 def _detector(ckpt: dict, path):
     """The frozen stage-0 VLM a boxes run detects with (kept in its checkpoint)."""
-    from ..model.config import ModelConfig
     from ..model.vlm import VLM
+    from .checkpoint import build_model, check_config, check_state_dict
 
-    try:
-        vlm = VLM(ModelConfig.from_dict(ckpt["detector_config"]).vlm)
-        vlm.load_state_dict(ckpt["detector"])
-    except (KeyError, TypeError, ValueError, RuntimeError) as exc:
-        raise BadInput(f"checkpoint {path} was trained with boxes but its detector is missing or damaged ({exc})") from exc
-    return vlm.eval()
+    if "detector" not in ckpt or "detector_config" not in ckpt:
+        raise BadInput(f"checkpoint {path} was trained with boxes but holds no detector")
+    cfg = check_config(ckpt["detector_config"], path)
+    return build_model(lambda: VLM(cfg.vlm), check_state_dict(ckpt["detector"], path, "detector"), path,
+                       "detector").eval()
 
 
 def load_policy(path, weights: str = "best", steps: int = SAMPLE_STEPS, device="cpu", act: str = "sample",

@@ -13,6 +13,8 @@ A stage-1/2 checkpoint is a stage-0 style dict (``train/checkpoint.py``) plus::
     best_step, best_val, seconds
 
 written atomically (temp name, then rename) and read with ``torch.load(weights_only=True)``.
+:func:`load_run` checks every one of these fields (:data:`RUN_SCHEMA` and the schemas below it) before
+anything reads them: a file of the wrong structure is one BadInput naming the file and the field.
 """
 from __future__ import annotations
 
@@ -22,13 +24,75 @@ from pathlib import Path
 
 import torch
 
-from ..model import ModelConfig, MotoVLA
+from ..datasets import schema as sc
+from ..model import MotoVLA
+from ..model.config import IO_KINDS
 from ..model.tokenizer import Tokenizer
 from ..utils import BadInput, atomic_write_text, outputs_root
-from .checkpoint import _load_weights, config_differences, load_checkpoint, save_checkpoint
+from .checkpoint import (
+    _load_weights,
+    build_model,
+    check_config,
+    check_state_dict,
+    check_tokenizer,
+    config_differences,
+    load_checkpoint,
+    save_checkpoint,
+)
 from .loop import State, save_loss_curve, state_from_dict, state_to_dict
 
 RUN_KEYS = ("variant", "io", "seed", "stats", "settings", "data", "step", "history", "best")
+COUNT, SEEDS = sc.integer(0, 10**9), sc.list_of(sc.integer(-1, 2**63 - 1), 0, 10**7)
+LOSSES = sc.list_of(sc.number(allow_nan=True, allow_inf=True), 0, 10**8)
+RUN_SCHEMA = {"variant": sc.text(nonempty=True), "display": sc.text(), "io": sc.list_of(sc.text(IO_KINDS), 1, 3),
+              "seed": sc.integer(0, 2**63 - 1), "stats": sc.obj, "settings": sc.obj, "data": sc.obj, "step": COUNT,
+              "history": sc.obj, "best": sc.optional(sc.obj), "best_step": sc.integer(-1, 10**9),
+              "best_val": sc.number(allow_nan=True, allow_inf=True),
+              "seconds": sc.number(0), "optimizer": sc.optional(sc.obj), "backbone": sc.optional(sc.obj),
+              "points_stats": sc.optional(sc.obj), "detector": sc.obj, "detector_config": sc.obj}
+SETTINGS_SCHEMA = {"preset": sc.text(nonempty=True), "loop": sc.obj, "boxes": sc.flag, "freeze_vlm": sc.flag,
+                   "val_fraction": sc.number(0, 1)}
+LOOP_SCHEMA = {"steps": sc.integer(1, 10**9), "batch": sc.integer(1, 10**6)}
+DATA_SCHEMA = {"episodes": COUNT, "train_samples": COUNT, "val_samples": COUNT, "seeds": SEEDS, "val_seeds": SEEDS,
+               "manifest_hash": sc.text()}
+HISTORY = ("step", "loss", "lr", "val_step", "val_loss")
+BACKBONE_SCHEMA = {"file": sc.text(), "sha256": sc.text()}
+
+
+def _axis(lo: int, hi: int) -> dict:
+    """The schema of ``AxisStats.to_dict()`` (datasets/split.py): lo..hi means and positive deviations."""
+    return {"mean": sc.list_of(sc.number(), lo, hi), "std": sc.list_of(sc.number(0, low_open=True), lo, hi)}
+
+
+STATS_PARTS = {1: {"changes": (2, 3), "p_prev": (2, 3), "dp_prev": (2, 3)},   # Stage1Stats: points or pixels
+               2: {"q": (7, 7), "actions": (7, 7)}}                          # Stage2Stats
+
+
+def check_stats(stats: dict, stage: int, where: str) -> None:
+    """A run's normalisation statistics (``stats``, or ``points_stats``: stage 1's) fit their schema."""
+    parts = STATS_PARTS[stage]
+    sc.check_fields(stats, {k: sc.obj for k in parts} | {"io": sc.text(IO_KINDS)}, BadInput, where, tuple(parts))
+    for name, (lo, hi) in parts.items():
+        sc.check_fields(stats[name], _axis(lo, hi), BadInput, f"{where}.{name}", ("mean", "std"))
+
+
+def check_run(ckpt: dict, path) -> dict:
+    """Every field a stage-1/2 run holds, checked against its schema; BadInput naming the first that does not fit."""
+    where = f"checkpoint {path}"
+    sc.check_fields(ckpt, RUN_SCHEMA, BadInput, where)
+    sc.check_fields(ckpt["settings"], SETTINGS_SCHEMA, BadInput, f"{where}: settings", ("preset", "loop"))
+    sc.check_fields(ckpt["settings"]["loop"], LOOP_SCHEMA, BadInput, f"{where}: settings.loop", ("steps",))
+    for name, d in ckpt["data"].items():
+        sc.check_fields(d, DATA_SCHEMA, BadInput, f"{where}: data.{name}")
+    sc.check_fields(ckpt["history"], dict.fromkeys(HISTORY, LOSSES), BadInput, f"{where}: history", HISTORY)
+    if ckpt.get("backbone") is not None:
+        sc.check_fields(ckpt["backbone"], BACKBONE_SCHEMA, BadInput, f"{where}: backbone")
+    check_stats(ckpt["stats"], 2 if ckpt["stage"] == 2 else 1, f"{where}: stats")
+    if ckpt.get("points_stats") is not None:
+        check_stats(ckpt["points_stats"], 1, f"{where}: points_stats")
+    if ckpt["best"]:
+        check_state_dict(ckpt["best"], path, "best")
+    return ckpt
 
 
 def run_dir(preset: str, variant: str, seed: int, root=None) -> Path:
@@ -93,19 +157,17 @@ def load_run(path, stage: int | None = None, variant: str | None = None) -> dict
     missing = [k for k in RUN_KEYS if k not in ckpt]
     if missing:
         raise BadInput(f"checkpoint {path} is not a stage-1/2 run (lacks {missing})")
+    check_run(ckpt, path)
     if variant is not None and ckpt["variant"] != variant:
         raise BadInput(f"checkpoint {path} is variant {ckpt['variant']!r}, expected {variant!r}")
     return ckpt
 
 
 def model_from_run(ckpt: dict, path, weights: str = "best") -> tuple[MotoVLA, Tokenizer]:
-    """(MotoVLA with the run's weights -- ``best`` (lowest validation loss) or ``final`` --, tokenizer)."""
-    try:
-        cfg, tok = ModelConfig.from_dict(ckpt["config"]), Tokenizer.from_dict(ckpt["tokenizer"])
-        model = MotoVLA(cfg, tuple(ckpt["io"]))
-    except (TypeError, KeyError, ValueError, AttributeError) as exc:
-        raise BadInput(f"checkpoint {path} has a damaged config ({exc})") from exc
-    _load_weights(model, run_weights(ckpt, weights), path)
+    """(MotoVLA with the run's weights -- ``best`` (lowest validation loss) or ``final`` --, tokenizer);
+    the model is built only if its config fits the memory budget and the weights (``checkpoint.build_model``)."""
+    cfg, tok = check_config(ckpt["config"], path), check_tokenizer(ckpt["tokenizer"], path)
+    model = build_model(lambda: MotoVLA(cfg, tuple(ckpt["io"])), run_weights(ckpt, weights), path, "MotoVLA")
     return model, tok
 
 
@@ -142,11 +204,10 @@ def resume_state(path, resume: bool, model: MotoVLA, stage: int, variant: str, s
     if not path.exists():
         raise BadInput(f"--resume: no checkpoint {path} to resume from")
     ckpt = load_run(path, stage, variant)
-    try:                                       # through ModelConfig: fields added since take their defaults
-        diff = config_differences(ModelConfig.from_dict(ckpt["config"]).to_dict(), model.cfg.to_dict())
-    except (TypeError, KeyError, ValueError) as exc:
-        raise BadInput(f"--resume: checkpoint {path} has a damaged config ({exc})") from exc
-    saved = {**LATER_SETTINGS, **ckpt["settings"]}
+    # through ModelConfig: fields added since take their defaults
+    diff = config_differences(check_config(ckpt["config"], path).to_dict(), model.cfg.to_dict())
+    # a setting added since takes the value such a run had; one this stage does not have (boxes in stage 1) stays out
+    saved = {**{k: v for k, v in LATER_SETTINGS.items() if k in settings}, **ckpt["settings"]}
     if isinstance(saved.get("loop"), dict):
         saved["loop"] = {**LATER_LOOP_SETTINGS, **saved["loop"]}
     diff += [d for d in config_differences(saved, settings) if not d.startswith("loop.steps:")]

@@ -258,6 +258,10 @@ def train_stage0(preset: str | None = None, steps: int | None = None, batch: int
                 "heldout_seeds": [HELDOUT_SEED_START, HELDOUT_SEED_START + st["n_heldout"]],
                 "val_seeds": [VAL_SEED_START, VAL_SEED_START + st["n_val"]]}
     path = None
+    bad = [k for k, t in vlm.state_dict().items() if t.is_floating_point() and not torch.isfinite(t).all()]
+    if save and bad:                                             # never worse: a diverged run replaces nothing
+        raise BadInput(f"stage 0 diverged (weights {bad[:3]} hold NaN or inf; last loss {history['loss'][-1]:g}): "
+                       "nothing was saved, the earlier stage0.pt stays")
     if save:
         path = save_checkpoint(checkpoint_path(preset, 0, root), 0, vlm, cfg, tok, metrics=metrics,
                                history=history, settings=settings)

@@ -42,6 +42,7 @@ from ..utils import BadInput, get_device, set_seed
 from .augment import AugmentConfig, augment
 from .checkpoint import backbone_id, load_stage0, stage0_path
 from .loop import LoopSettings, fit, init_dist, sample_noise, step_rng, storage_dtype, with_overrides
+from .never_worse import keep_better, set_aside
 from .parallel import main_first
 from .prefix_cache import PrefixCache, check_copies, with_prefix
 from .runs import lifted_config, resume_state, run_dir, run_name, save_run, tokens_for
@@ -274,11 +275,13 @@ def fixed_val_batch(sampler_val: Stage1Sampler, n: int, tok, stats, aug, device)
 
 def train_stage1(preset: str | None = None, variant: str = "motovla-rh", seed: int = 0, steps=None, batch=None,
                  lr=None, device=None, resume: bool = False, progress: bool = True, root=None,
-                 settings: Stage1Settings | None = None, **overrides) -> dict:
+                 settings: Stage1Settings | None = None, force: bool = False, **overrides) -> dict:
     """Train stage 1 of ``variant``; save ``<run>/stage1.pt`` (+ loss curve). A variant that shares another's
     stage 1 (co-training, ``variants.stage1_variant``) trains that run. ``settings``: the rest (default: the
     preset's for ``variant``, :func:`stage1_settings`); ``overrides``: fields of it replaced, e.g.
-    ``human_pace=1.5``. Returns the run (path, state, model, tokenizer, stats, data, settings, dist)."""
+    ``human_pace=1.5``. Returns the run (path, state, model, tokenizer, stats, data, settings, dist). A run that diverged or
+    ended worse than the checkpoint it would replace keeps that one (``force``: unless merely worse;
+    ``never_worse.py``)."""
     preset = stage1_preset(check_preset(preset or current_preset()))
     st = with_overrides(settings or stage1_settings(preset, variant), steps=steps, batch=batch, lr=lr, **overrides)
     var = stage1_run_variant(variant, st, progress)
@@ -302,6 +305,7 @@ def train_stage1(preset: str | None = None, variant: str = "motovla-rh", seed: i
             "stats": stats.to_dict(), "settings": st.record(preset, var), "data": _data_meta(data),
             "backbone": backbone_id(stage0_path(preset, st.stage0, root))}
     state, opt_state = resume_state(path, resume, model, 1, var.name, meta["settings"], meta["backbone"])
+    previous = set_aside(path, dist.main)                    # the earlier run's files: back if this one is worse
     cache = PrefixCache(model, tok, *video_frames(train_s), st.cache_copies, st.augment, seed, progress=progress,
                         dtype=storage_dtype(st.loop.precision), dist=dist) if st.cache_copies else None  # once
 
@@ -313,6 +317,7 @@ def train_stage1(preset: str | None = None, variant: str = "motovla-rh", seed: i
                 lambda m, b: masked_points_loss(m, b, var.io, st.freeze_vlm),
                 lambda m: float(masked_points_loss(m, val, var.io)),
                 st.loop, seed, save, state, opt_state, dist, progress, f"stage 1 {var.name}")
+    keep_better(path, state, previous, force, dist.main)    # never worse: train/never_worse.py
     return {"path": path, "state": state, "model": model, "tokenizer": tok, "stats": stats, "data": data,
             "settings": st, "dist": dist}
 

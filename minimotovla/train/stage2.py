@@ -40,6 +40,7 @@ from . import grounding, stage1
 from .augment import AugmentConfig, augment
 from .checkpoint import backbone_id, load_stage0, stage0_path
 from .loop import KEEPS, LoopSettings, fit, init_dist, sample_noise, step_rng, storage_dtype, with_overrides
+from .never_worse import keep_better, set_aside
 from .parallel import main_first
 from .prefix_cache import PrefixCache, check_copies, stage2_frames, with_prefix
 from .runs import load_run, manifest_hash, resume_state, run_dir, run_name, save_run, tokens_for
@@ -123,10 +124,12 @@ def stage2_settings(preset: str, **overrides) -> Stage2Settings:
 
 def train_stage2(preset: str | None = None, variant: str = "motovla-rh", seed: int = 0, steps=None, batch=None,
                  lr=None, device=None, resume: bool = False, progress: bool = True, root=None,
-                 settings: Stage2Settings | None = None, **overrides) -> dict:
+                 settings: Stage2Settings | None = None, force: bool = False, **overrides) -> dict:
     """Train stage 2 of ``variant`` (from its stage-1 run; pi0 (B): from stage 0); save ``<run>/stage2.pt``
     (:func:`stage2_file`). ``settings``: the rest (default: the preset's, :func:`stage2_settings`);
-    ``overrides``: fields of it replaced, e.g. ``boxes=True``. Returns the run (path, state, model, ...)."""
+    ``overrides``: fields of it replaced, e.g. ``boxes=True``. Returns the run (path, state, model, ...). A run
+    that diverged or ended worse than the checkpoint it would replace keeps that one (``force``: unless merely
+    worse; ``never_worse.py``)."""
     preset = check_preset(preset or current_preset())
     st = with_overrides(settings or stage2_settings(preset), steps=steps, batch=batch, lr=lr, **overrides)
     set_seed(seed)
@@ -150,6 +153,7 @@ def train_stage2(preset: str | None = None, variant: str = "motovla-rh", seed: i
     val = with_prefix(model, val) if st.freeze_vlm else val               # a frozen VLM's h of it, once
     meta = run_meta(var, seed, preset, st, model, stats, ds, s1, detector, root)
     state, opt_state = resume_state(path, resume, model, 2, var.name, meta["settings"], meta["backbone"])
+    previous = set_aside(path, dist.main)                    # the earlier run's files: back if this one is worse
     batches = step_batches(model, tok, ds, stats, st, seed, device, video, progress, dist)
 
     def loss(m, b):                                   # L_action, + L_points on the videos when co-training
@@ -161,6 +165,7 @@ def train_stage2(preset: str | None = None, variant: str = "motovla-rh", seed: i
 
     state = fit(model, batches, loss, lambda m: float(action_loss(m, val, st.freeze_vlm)), st.loop, seed, save,
                 state, opt_state, dist, progress, f"stage 2 {var.name}", st.keep)
+    keep_better(path, state, previous, force, dist.main)    # never worse: train/never_worse.py
     return {"path": path, "state": state, "model": model, "tokenizer": tok, "stats": stats, "data": ds,
             "settings": st, "dist": dist}
 

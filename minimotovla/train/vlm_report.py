@@ -233,6 +233,9 @@ def add_arguments(parser) -> None:
                         help="stage-0 checkpoint(s) (outputs/checkpoints/<preset>/stage0.pt) or saved report .json(s); "
                              "with several, also their spread")
     parser.add_argument("--json", default=None, help="also write the JSON here")
+    parser.add_argument("--force", action="store_true",
+                        help="--json may replace a file of the project's own data "
+                             "(a checkpoint, episode or manifest); never an input")
     parser.add_argument("--probe-scenes", type=int, default=300, help="training scenes for the frozen-feature probe")
     parser.add_argument("--probe-steps", type=int, default=400, help="optimiser steps of the probe")
     parser.add_argument("--threads", type=int, default=1, help="torch CPU threads")
@@ -246,7 +249,7 @@ def check_args(args) -> list:
     check_int("--probe-steps", args.probe_steps, 1, MAX_PROBE_STEPS)
     check_int("--threads", args.threads, 1, MAX_THREADS)
     if args.json:
-        check_writable_file(args.json, "--json", inputs=args.checkpoint)
+        check_writable_file(args.json, "--json", inputs=args.checkpoint, force=args.force)
     items = []
     for item in args.checkpoint:
         path = Path(item)

@@ -14,17 +14,13 @@ noting what is missing:
 """
 from __future__ import annotations
 
-import json
-import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
-
-import numpy as np
 
 from ..datasets.episode import load_episode
 from ..datasets.pointcloud import PointCloudError, load_pointcloud
 from ..datasets.results import PRED_SUFFIX, load_predictions
-from ..utils import BadInput, safe_child
+from ..utils import BadInput, load_npz, safe_child
 from .meshes import ViewerError
 from .recording import Recording
 
@@ -34,9 +30,8 @@ def npz_kind(path: Path) -> str | None:
     if path.name.endswith(PRED_SUFFIX):
         return "predictions"
     try:
-        with np.load(path, allow_pickle=False) as z:
-            meta = json.loads(str(z["meta_json"])) if "meta_json" in z.files else {}
-    except (OSError, ValueError, zipfile.BadZipFile, EOFError, json.JSONDecodeError):
+        _, meta = load_npz(path, ValueError, "npz", only=())     # the metadata only, its header checked first
+    except ValueError:
         return None
     return "episode" if "body_names" in meta else "pointcloud" if "query_frame" in meta else None
 
@@ -176,6 +171,11 @@ def open_path(path) -> Catalog:
 
 def _open_file(path: Path) -> Catalog:
     kind = npz_kind(path) if path.suffix == ".npz" else None
+    if kind is None and path.suffix == ".npz":
+        try:                                                     # a damaged file: say what is wrong with it
+            load_npz(path, ViewerError, "npz", only=())
+        except ViewerError as exc:
+            raise ViewerError(f"{exc} (expected {_EXPECTED})") from None
     if kind is None:
         raise ViewerError(f"{path} is not an episode, point-cloud or predictions file (expected {_EXPECTED})")
     if kind == "pointcloud":

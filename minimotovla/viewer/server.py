@@ -32,10 +32,11 @@ import ipaddress
 import signal
 import socket
 import threading
+import time
 from pathlib import Path
 
 from ..datasets.results import ResultsError, load_predictions, save_predictions  # noqa: F401 (public API)
-from ..utils import check_writable_file
+from ..utils import check_writable_file, cut
 from .files import Catalog, open_path
 from .meshes import ViewerError
 from .recording import COLORS, Layer, Recording  # noqa: F401 (public API)
@@ -45,13 +46,17 @@ SPEEDS = ("0.25x", "0.5x", "1x", "2x", "4x")
 
 
 def check_host(host: str) -> str:
-    """``host`` if it is an IP address or ``localhost`` (no name lookup, so a bad one cannot hang)."""
+    """``host`` if it is a unicast IP address (or 0.0.0.0 / :: for all of this machine's) or ``localhost``
+    (no name lookup, so a bad one cannot hang); a multicast or broadcast address is refused."""
     if host == "localhost":
         return host
     try:
-        ipaddress.ip_address(host)
+        ip = ipaddress.ip_address(host)
     except ValueError:
-        raise ViewerError(f"--host must be an IP address (127.0.0.1, ::1, 0.0.0.0) or localhost, got {host!r}") from None
+        raise ViewerError(f"--host must be an IP address (127.0.0.1, ::1, 0.0.0.0) or localhost, got {cut(repr(host))}") from None
+    if ip.is_multicast or ip == ipaddress.IPv4Address("255.255.255.255"):
+        raise ViewerError(f"--host must be a unicast address (127.0.0.1, ::1, 0.0.0.0), got the "
+                          f"{'multicast' if ip.is_multicast else 'broadcast'} address {host}")
     return host
 
 
@@ -104,7 +109,8 @@ class ViewerServer:
 
     @property
     def url(self) -> str:
-        return f"http://{self.host}:{self.port}"
+        host = f"[{self.host}]" if ":" in self.host else self.host  # an IPv6 address in a URL is bracketed
+        return f"http://{host}:{self.port}"
 
     # ---------------------------------------------------------------- GUI
     def _build_gui(self, play: bool, episode: str | None, group: str | None) -> None:
@@ -216,27 +222,25 @@ class ViewerServer:
             self.server = None
 
     def wait(self) -> None:
-        """Block until Ctrl-C (or SIGTERM), then stop."""
-        if threading.current_thread() is threading.main_thread():
-            signal.signal(signal.SIGTERM, _raise_interrupt)
-            signal.signal(signal.SIGINT, signal.default_int_handler)  # even if the parent process ignored Ctrl-C
+        """Block until Ctrl-C (or SIGTERM), then stop. The signal only sets a flag, read between two short
+        sleeps: it never interrupts the playback thread's locks (``interrupts.py``)."""
+        asked = []
+        main = threading.current_thread() is threading.main_thread()
+        before = {s: signal.signal(s, lambda signum, frame: asked.append(signum))   # even if the parent ignored it
+                  for s in (signal.SIGINT, signal.SIGTERM)} if main else {}
         try:
-            while not self._stop.wait(0.5):
-                pass
-        except KeyboardInterrupt:
-            pass
-        finally:
+            while not asked and not self._stop.is_set():
+                time.sleep(0.2)
             self.stop()
+        finally:
+            for s, handler in before.items():
+                signal.signal(s, handler)
 
     def __enter__(self) -> ViewerServer:
         return self
 
     def __exit__(self, *exc) -> None:
         self.stop()
-
-
-def _raise_interrupt(signum, frame):
-    raise KeyboardInterrupt
 
 
 def _info_markdown(rec: Recording) -> str:
@@ -267,12 +271,15 @@ def add_arguments(parser) -> None:
     parser.add_argument("--model", default=None, help="model (result folders) or dataset to open first")
     parser.add_argument("--export", default=None, metavar="HTML",
                         help="write a static self-contained HTML of the episode instead of serving")
+    parser.add_argument("--force", action="store_true",
+                        help="--export may replace a file of the project's own data "
+                             "(a checkpoint, episode or manifest); never an input")
 
 
 def main(args) -> int:
     """Bad input (ViewerError, EpisodeError, ... all ValueErrors) is reported by ``__main__``."""
     if args.export:
-        check_writable_file(args.export, "--export")
+        check_writable_file(args.export, "--export", inputs=[args.path], force=args.force)
     else:
         check_port(args.host, args.port)  # before loading anything
     cat = open_path(args.path)
