@@ -582,8 +582,8 @@ def test_a_run_summary_of_the_wrong_structure_or_leading_out_is_refused(tmp_path
     for text, expect in (("[1, 2]", "holds a JSON array, expected a JSON object"),
                          ('{"tasks": {}}', "lacks the field 'means'"),
                          ('{"tasks": {"a": {"success": "high"}}, "means": {}}', "tasks.a: field 'success' must be"),
-                         ('{"tasks": {}, "means": {}, "checkpoint": "/etc/passwd"}', "'checkpoint' /etc/passwd leads outside"),
-                         ('{"tasks": {}, "means": {}, "checkpoint": "../../../x.pt"}', "leads outside"),
+                         ('{"tasks": {}, "means": {}, "checkpoint": "/etc/passwd"}', "'checkpoint' /etc/passwd is not"),
+                         ('{"tasks": {}, "means": {}, "checkpoint": "../../../x.pt"}', "without '..'"),
                          ("[" * 100_000 + "]" * 100_000, "nested too deeply")):
         f.write_text(text)
         with pytest.raises(BadInput, match=expect):

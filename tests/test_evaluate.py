@@ -241,7 +241,7 @@ def test_the_report_reads_only_the_runs_of_its_own_setting(tmp_path):
     for name in [n for _, runs in want.values() for v in runs.values() for n in v] + ["expert"]:
         folder = tmp_path / "runs" / ("expert/seed0" if name == "expert" else f"pi0/{name}")
         folder.mkdir(parents=True)
-        (folder / "summary.json").write_text(json.dumps({"name": name}))
+        (folder / "summary.json").write_text(json.dumps({"name": name, "tasks": {}, "means": {}}))
     for tag, (c, runs) in want.items():
         assert run_tag(c) == tag
         got = _load_runs(tmp_path, tag)
@@ -281,7 +281,7 @@ def test_a_second_experiment_call_does_not_train_references_it_has_evaluated(tmp
     monkeypatch.setattr(ex, "evaluate_once", lambda out, spec, *a, **k: calls.append(str(out.name)))
     cfg = ex.experiment_config("tiny", seeds=(0, 1), references=("privileged",))
     (tmp_path / "runs/privileged/seed0").mkdir(parents=True)
-    (tmp_path / "runs/privileged/seed0/summary.json").write_text(json.dumps({"row": "privileged"}))
+    (tmp_path / "runs/privileged/seed0/summary.json").write_text(json.dumps({"row": "privileged", "tasks": {}, "means": {}}))
     (tmp_path / "runs/privileged/seed1").mkdir(parents=True)
     (tmp_path / "runs/privileged/seed1/summary.json").write_text("{truncated")
     ex.run_references(cfg, "tiny", tmp_path)

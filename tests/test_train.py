@@ -695,6 +695,14 @@ def test_a_diverged_or_worse_run_keeps_the_checkpoint_it_would_replace(home, tmp
     s1.train_stage1("tiny", "motovla-r", root=other, steps=1, force=True, progress=False)
     assert load_run_step(path) == 1 and not tagged(path, "previous").exists()
 
+    def cut_off(*a, **k):                       # a run stopped before its first save: the checkpoint stays in place
+        raise KeyboardInterrupt
+    monkeypatch.setattr(s1, "fit", cut_off)
+    kept = path.read_bytes()
+    with pytest.raises(KeyboardInterrupt):
+        s1.train_stage1("tiny", "motovla-r", root=other, steps=6, progress=False)
+    assert path.read_bytes() == kept == tagged(path, "previous").read_bytes()
+
 
 def load_run_step(path) -> int:
     from minimotovla.train.runs import load_run

@@ -29,10 +29,7 @@ from ..utils import (
     atomic_write_text,
     cut,
     git_revision,
-    outputs_root,
     read_json,
-    repo_root,
-    resolve_path,
     resolve_recorded,
 )
 from .report import IN_DOMAIN, OUT_OF_DOMAIN
@@ -68,19 +65,17 @@ CELL_SCHEMA = {"success": CELL, "se": CELL, "n": sc.integer(0, 10**9), "successe
 
 def read_summary(path) -> dict:
     """A run's ``summary.json``, checked: a JSON object whose fields fit :data:`SUMMARY_SCHEMA`, each task and
-    group a cell of :data:`CELL_SCHEMA`, and a recorded ``checkpoint`` inside the project's home or checkout."""
+    group a cell of :data:`CELL_SCHEMA`, and a ``checkpoint`` recorded as ``utils.recorded_path`` records one."""
     s = read_json(path, BadInput, "run summary", dict, allow_nan=True)
     where = f"run summary {path}"
     sc.check_fields(s, SUMMARY_SCHEMA, BadInput, where, ("tasks", "means"))
     for part in ("tasks", "means"):
         for key, cell in s[part].items():
             sc.check_fields(cell, CELL_SCHEMA, BadInput, f"{where}: {part}.{key}", ("success",))
-    if s.get("checkpoint"):
-        ck = resolve_path(resolve_recorded(s["checkpoint"]), f"{where}: checkpoint")
-        homes = [r.resolve() for r in (outputs_root(), repo_root()) if r is not None]
-        if not any(ck.is_relative_to(h) for h in homes):
-            raise BadInput(f"{where}: field 'checkpoint' {cut(s['checkpoint'])} leads outside the project's home "
-                           "and checkout")
+    ck = s.get("checkpoint")
+    if ck and (not ck.endswith(".pt") or not Path(ck).is_absolute() and ".." in Path(ck).parts):
+        raise BadInput(f"{where}: field 'checkpoint' {cut(ck)} is not a checkpoint the project records (a .pt path, "
+                       "relative to the home or the checkout without '..', or absolute)")
     return s
 
 

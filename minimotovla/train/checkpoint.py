@@ -27,7 +27,7 @@ from ..datasets import schema as sc
 from ..model import VLM, ModelConfig, MotoVLA
 from ..model.tokenizer import Tokenizer
 from ..presets import current_preset, data_preset
-from ..utils import BadInput, atomic_path, check_memory, git_revision, outputs_root, repo_root
+from ..utils import BadInput, atomic_path, check_memory, cut, git_revision, outputs_root, repo_root
 from .stage0_data import stage0_config
 
 CHECKPOINT_KEYS = ("stage", "model", "config", "tokenizer", "git_revision")
@@ -124,30 +124,47 @@ def check_state_dict(weights, path, name: str) -> dict:
 
 
 def _tensors(value):
-    """(name, tensor) of every tensor inside nested dicts, lists and tuples (no recursion: any depth)."""
-    stack = [("", value)]
+    """(where, tensor) of every tensor inside nested dicts, lists and tuples, each container visited once: no
+    recursion (any depth) and no endless loop (a pickle can hold a list that holds itself). ``where`` becomes
+    a name with :func:`_tensor_name` only when one is needed (100,000 levels of lists: 100,000 steps, not
+    names of 10**10 characters in all)."""
+    stack, seen = [(None, "", value)], set()
     while stack:
-        name, v = stack.pop()
+        where = stack.pop()
+        v = where[2]
         if isinstance(v, torch.Tensor):
-            yield name, v
-        elif isinstance(v, dict):
-            stack.extend((f"{name}.{k}" if name else str(k), x) for k, x in v.items())
-        elif isinstance(v, (list, tuple)):
-            stack.extend((f"{name}[{i}]", x) for i, x in enumerate(v))
+            yield where, v
+        elif isinstance(v, (dict, list, tuple)) and id(v) not in seen:
+            seen.add(id(v))
+            items = ((str(k), x) for k, x in v.items()) if isinstance(v, dict) else enumerate(v)
+            stack.extend((where, k, x) for k, x in items)
+
+
+def _tensor_name(where) -> str:
+    """``model.blocks.0.weight``, ``optimizer.state[3]``, ... of a tensor found by :func:`_tensors`, cut to 200
+    characters."""
+    keys = []
+    while where is not None and where[0] is not None:
+        keys.append(where[1])
+        where = where[0]
+    name = ""
+    for key in reversed(keys):
+        name = f"{name}[{key}]" if isinstance(key, int) else f"{name}.{key}" if name else key
+    return cut(name)
 
 
 def check_finite(ckpt: dict, path) -> None:
     """Refuse a checkpoint with NaN or inf in any tensor: the weights, ``best``, the optimizer state, ..."""
     bad = []
-    for name, t in _tensors(ckpt):
+    for where, t in _tensors(ckpt):
         try:
             finite = not (t.is_floating_point() or t.is_complex()) or bool(torch.isfinite(t).all())
         except (RuntimeError, TypeError) as exc:       # a layout isfinite does not take: not one we write
-            raise BadInput(f"checkpoint {path}: tensor {name} cannot be checked ({exc})") from exc
+            raise BadInput(f"checkpoint {path}: tensor {_tensor_name(where)} cannot be checked ({exc})") from exc
         if not finite:
-            bad.append(name)
+            bad.append(where)
     if bad:
-        raise BadInput(f"checkpoint {path}: weights {sorted(bad)[:3]} hold NaN or inf")
+        raise BadInput(f"checkpoint {path}: weights {sorted(_tensor_name(w) for w in bad[:3])} hold NaN or inf")
 
 
 def check_config(d, path) -> ModelConfig:

@@ -1,8 +1,9 @@
 """Never-worse checkpoints: a training run that diverged, or ended worse, keeps the checkpoint it would replace.
 
 A stage-1/2 run saves ``stage1.pt`` (or ``stage2*.pt``) with its summary ``.json`` and loss curve ``_loss.png``
-(``runs.save_run``), during training and at the end. Before it trains, :func:`set_aside` renames the run's
-earlier files, if any, to ``stage1.previous.pt``, ``stage1.previous.json``, ``stage1_loss.previous.png``; after,
+(``runs.save_run``), during training and at the end. Before it trains, :func:`set_aside` gives the run's
+earlier files, if any, a second name (a hard link): ``stage1.previous.pt``, ``stage1.previous.json``,
+``stage1_loss.previous.png``; the run's saves replace the first names only (``utils.atomic_path``). After,
 :func:`keep_better` compares the two validation losses (``best_val``, the loss of the weights a policy uses):
 
 - the new run's best or final validation loss is NaN or infinite: it diverged;
@@ -12,13 +13,15 @@ earlier files, if any, to ``stage1.previous.pt``, ``stage1.previous.json``, ``st
 then the earlier files go back in place, the new ones are kept beside them as ``*.rejected.*`` (to look at
 their loss curve) and :class:`utils.BadInput` says so: one ``error:`` line, exit 2. ``force`` (``train --force``)
 takes the new run whatever it is, except a diverged one: NaN weights would not load. Otherwise the earlier
-files are removed. A run cut off while training leaves its ``.previous`` files; the next run of the same
-checkpoint compares against them (they are the last run that finished).
+files are removed. A run cut off while training leaves its ``.previous`` files (and, once it has saved, its own checkpoint
+under the first name, which ``--resume`` continues); the next run of the same checkpoint compares against them:
+they are the last run that finished.
 """
 from __future__ import annotations
 
 import math
 import os
+import shutil
 from pathlib import Path
 
 from ..utils import BadInput, read_json
@@ -38,7 +41,7 @@ def tagged(path: Path, tag: str) -> Path:
 
 
 def set_aside(path, dist_main: bool = True) -> float | None:
-    """Rename the earlier run's files at ``path`` to ``*.previous.*`` (unless an interrupted run already did);
+    """Give the earlier run's files at ``path`` the second names ``*.previous.*`` (unless an interrupted run did);
     the earlier run's best validation loss, or None when there is none to keep (no file, or one unreadable)."""
     path = Path(path)
     if not dist_main:
@@ -46,10 +49,19 @@ def set_aside(path, dist_main: bool = True) -> float | None:
     if not tagged(path, "previous").exists():
         if not path.exists():
             return None
-        for p in companions(path):
+        for p in companions(path):      # a second name for each file: the run's saves replace the first one only
             if p.exists():
-                os.replace(p, tagged(p, "previous"))
+                _second_name(p, tagged(p, "previous"))
     return _best_val(tagged(path.with_suffix(".json"), "previous"))
+
+
+def _second_name(src: Path, dst: Path) -> None:
+    """``dst`` holding what ``src`` holds: a hard link (no copy), else a copy (a file system without links)."""
+    dst.unlink(missing_ok=True)
+    try:
+        os.link(src, dst)
+    except OSError:
+        shutil.copy2(src, dst)
 
 
 def _best_val(summary: Path) -> float | None:

@@ -48,6 +48,9 @@ def _die_with_parent() -> None:
             pass
 
 
+INTERRUPTED = 130  # the exit status of a process Ctrl-C stopped (interrupts.py)
+
+
 def _child(rank: int, fn, args, procs: int, port: int, out) -> None:
     from ..__main__ import BAD_INPUT
 
@@ -61,6 +64,8 @@ def _child(rank: int, fn, args, procs: int, port: int, out) -> None:
     except BAD_INPUT as exc:                                     # the parent reports it as one error line
         out[f"error {rank}"] = str(exc)
         raise SystemExit(2) from None
+    except KeyboardInterrupt:                                    # Ctrl-C: the parent says so, once
+        raise SystemExit(INTERRUPTED) from None
 
 
 def launch(fn, args, procs: int) -> int:
@@ -71,6 +76,7 @@ def launch(fn, args, procs: int) -> int:
 
     import torch.multiprocessing as mp
 
+    from ..interrupts import Interrupted
     from ..utils import BadInput
 
     logging.getLogger("torch.multiprocessing.spawn").setLevel(logging.ERROR)   # no "terminating process" notes
@@ -78,10 +84,12 @@ def launch(fn, args, procs: int) -> int:
         out = manager.dict()
         try:
             mp.spawn(_child, args=(fn, args, procs, free_port(), out), nprocs=procs, join=True)
-        except (mp.ProcessRaisedException, mp.ProcessExitedException):
+        except (mp.ProcessRaisedException, mp.ProcessExitedException) as exc:
             errors = [v for k, v in sorted(out.items(), key=str) if str(k).startswith("error")]
             if errors:
                 raise BadInput(errors[0]) from None
+            if getattr(exc, "exit_code", None) == INTERRUPTED:
+                raise Interrupted("training stopped at its last checkpoint", "add --resume to continue") from None
             raise
         return int(out.get(0, 1))
 
