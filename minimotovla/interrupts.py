@@ -187,6 +187,8 @@ def stop_executor(pool) -> None:
 
 # ------------------------------------------------------------------ a worker process
 def _exit_on_sigterm(signum, frame):
+    if not threading.main_thread().is_alive():     # the interpreter is ending (atexit): nothing left to clean up
+        os._exit(128 + signum)
     raise SystemExit(128 + signum)
 
 

@@ -39,7 +39,13 @@ def _env(home: Path) -> dict:
 def _start(home: Path, *args: str) -> subprocess.Popen:
     """``python -m minimotovla ARGS`` in a process group of its own (its workers join it, as in a terminal)."""
     return subprocess.Popen([sys.executable, "-m", "minimotovla", *args], env=_env(home), cwd=REPO,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
+                            preexec_fn=_ctrl_c_default)
+
+
+def _ctrl_c_default() -> None:
+    """Ctrl-C as in a terminal, even where the tests were started with it ignored (a background job)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
 def _run(home: Path, *args: str) -> subprocess.CompletedProcess:
