@@ -266,6 +266,7 @@ def save_npz(path: str | os.PathLike, meta: dict, arrays: dict) -> Path:
 NPZ_MAX_MEMBERS = 64        # arrays in one .npz (an episode holds 18): more is not a file of the project
 NPY_MAX_HEADER = 10_000     # bytes of one array's .npy header (numpy's own bound)
 META_MAX_CHARS = 1_000_000  # characters of the metadata JSON (``meta_json``)
+DEFLATE_MAX_RATIO = 1_040   # deflate expands a stream at most 1,032 times (a 258-byte match in 2 bits)
 
 
 def _npz_errors() -> tuple:
@@ -293,13 +294,33 @@ def _npy_header(zf, info) -> tuple[tuple, np.dtype, int]:
         return tuple(shape), dtype, fp.tell()
 
 
+def _zip_entries(zf) -> int | None:
+    """How many members the end record of the open zip ``zf`` declares (None where it cannot be read).
+    ``zipfile`` itself never compares it with the directory: one damaged comment length there hides the
+    members after it (an episode would load without its actions)."""
+    import struct
+    import zipfile
+
+    end_record = getattr(zipfile, "_EndRecData", None)   # zipfile's own reader of it (zip64 too)
+    if end_record is None or zf.fp is None:
+        return None
+    try:
+        record = end_record(zf.fp)
+    except (OSError, ValueError, struct.error, zipfile.BadZipFile):
+        return None
+    return None if record is None else record[getattr(zipfile, "_ECD_ENTRIES_TOTAL", 4)]
+
+
 def _npz_members(zf, error, where: str) -> dict:
     """``{name: (shape, dtype, zip info)}`` of every array in the open zip ``zf``, from the headers alone:
     each a ``.npy`` member, named once, without Python objects, whose declared shape fills exactly the
-    uncompressed size the zip declares for it."""
+    uncompressed size the zip declares for it; as many as the zip's end record declares."""
     infos = zf.infolist()
     if len(infos) > NPZ_MAX_MEMBERS:
         raise error(f"{where} holds {len(infos)} arrays (at most {NPZ_MAX_MEMBERS})")
+    declared = _zip_entries(zf)
+    if declared is not None and declared != len(infos):
+        raise error(f"{where}: its zip directory lists {len(infos)} arrays but its end record declares {declared}")
     members = {}
     for info in infos:
         name = info.filename[:-4] if info.filename.endswith(".npy") else None
@@ -313,6 +334,19 @@ def _npz_members(zf, error, where: str) -> dict:
                         f"{info.file_size:,} bytes for it")
         members[name] = (shape, dtype, info)
     return members
+
+
+def _check_stream(name: str, info, where: str, error) -> None:
+    """The member ``info`` is stored or deflated (as numpy writes them) and its compressed bytes can hold
+    the uncompressed size the zip declares: else ``error``. (numpy reserves the declared size before it
+    reads: a 50 KB stream declared as 3 GB, within the memory budget, would reserve 3 GB.)"""
+    import zipfile
+
+    limit = {zipfile.ZIP_STORED: info.compress_size,
+             zipfile.ZIP_DEFLATED: DEFLATE_MAX_RATIO * info.compress_size + 1_024}.get(info.compress_type, -1)
+    if info.file_size > limit:
+        raise error(f"{where}: field {name!r}: the zip declares {info.file_size:,} bytes from {info.compress_size:,} "
+                    f"compressed (method {info.compress_type}), more than these can hold")
 
 
 def _check_member(name: str, shape: tuple, dtype, rule, where: str, error) -> None:
@@ -330,8 +364,9 @@ def load_npz(path: str | os.PathLike, error: type[Exception], what: str, arrays:
 
     Nothing is decompressed before every member's ``.npy`` header has been read and checked: its declared
     shape must fill the size the zip declares, ``arrays`` (``{name: (dtype kinds, number of axes)}``) gives
-    the dtype and axes of the fields a file of this kind may hold, and the members read must fit the memory
-    budget (:func:`check_memory`). ``only``: read just these fields (those the file holds) and the metadata."""
+    the dtype and axes of the fields a file of this kind may hold, the members read must fit the memory
+    budget (:func:`check_memory`) and their compressed bytes the size declared (:func:`_check_stream`).
+    ``only``: read just these fields (those the file holds) and the metadata."""
     import zipfile
 
     path = Path(path)
@@ -355,6 +390,7 @@ def load_npz(path: str | os.PathLike, error: type[Exception], what: str, arrays:
                 raise error(str(exc)) from None
             data = {}
             for name in wanted:
+                _check_stream(name, members[name][2], where, error)
                 with zf.open(members[name][2]) as fp:
                     data[name] = np.lib.format.read_array(fp, allow_pickle=False, max_header_size=NPY_MAX_HEADER)
     except error:
@@ -378,7 +414,7 @@ def build_checked(cls, data: dict, meta: dict, error: type[Exception], what: str
     known = {f.name for f in dataclasses.fields(cls)}
     unknown = sorted((set(data) | set(meta)) - known) + sorted(set(data) & set(meta))
     if unknown:
-        raise error(f"{what} file {path} has unexpected or duplicated fields {unknown}")
+        raise error(f"{what} file {path} has unexpected or duplicated fields {cut(unknown)}")
     try:
         return cls(**data, **meta).validate()
     except error as exc:

@@ -38,8 +38,17 @@ def text(choices=None, nonempty: bool = False) -> Rule:
 
     def rule(v):
         ok = isinstance(v, str) and len(v) <= TEXT_MAX and (not nonempty or v) and (not choices or v in choices)
-        return None if ok else want
+        return None if ok and _encodable(v) else want
     return rule
+
+
+def _encodable(v: str) -> bool:
+    """``v`` has a UTF-8 form (JSON's ``\\ud800`` escape gives a lone surrogate, which a file name cannot hold)."""
+    try:
+        v.encode("utf-8")
+    except UnicodeEncodeError:
+        return False
+    return True
 
 
 def integer(lo: int, hi: int) -> Rule:

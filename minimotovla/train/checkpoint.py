@@ -99,6 +99,14 @@ def load_checkpoint(path) -> dict:
     if not path.exists():
         raise FileNotFoundError(f"checkpoint {path} not found (train it with python -m minimotovla train)")
     check_memory(f"checkpoint {path}", path.stat().st_size)
+    try:                           # torch.save's zip (PyTorch >= 1.6); any other file would go to the legacy
+        with open(path, "rb") as fh:   # unpickler, whose reads take their size from the file (4 GB: one byte)
+            magic = fh.read(4)
+    except OSError as exc:         # a folder, no permission
+        raise BadInput(f"checkpoint {path} cannot be read: {exc.strerror or exc}") from exc
+    if magic != b"PK\x03\x04":
+        raise BadInput(f"checkpoint {path} is corrupt or not a minimotovla checkpoint: not a zip archive "
+                       f"(starts with {magic!r})")
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # noqa: BLE001 -- any unpickling failure means a corrupt file
