@@ -509,7 +509,7 @@ def seed_arrays(kind: str) -> tuple[tuple, dict]:
 
 
 def write_npz(path: Path, meta_text: str, arrays: tuple) -> Path:
-    """An ``.npz`` as ``utils.save_npz`` writes it (the seed's arrays), with the metadata JSON text as given."""
+    """An ``.npz`` as ``datasets/npz.py`` writes it (the seed's arrays), with the metadata JSON text as given."""
     buf = io.BytesIO()
     np.lib.format.write_array(buf, np.array(meta_text), allow_pickle=False)
     with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED, compresslevel=1) as zf:

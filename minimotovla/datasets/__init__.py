@@ -9,7 +9,7 @@ evaluation and the viewer.
 - ``split.py``       what both share: the episode-level train/val split, per-axis statistics, a frame cache
 
 Every file is an ``.npz`` with JSON metadata, written atomically and read
-without pickle (``utils.save_npz`` / ``utils.load_npz``).
+without pickle (``datasets/npz.py``).
 """
 from .episode import Episode, EpisodeError, load_episode, read_manifest, save_episode, write_manifest
 from .pointcloud import DynamicPointCloud, PointCloudError, load_pointcloud, save_pointcloud

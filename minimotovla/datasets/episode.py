@@ -35,7 +35,7 @@ Arrays (T frames, H x W images, B bodies, G geoms)::
     q          (T, 7) float64 | None    actions   (T-1, 7) float64 | None
 
 Loading checks the file before it is decompressed (every array's declared size, dtype and axes,
-``ARRAY_RULES``, and the memory budget: ``utils.load_npz``), then the type and range of every
+``ARRAY_RULES``, and the memory budget: ``datasets/npz.py``), then the type and range of every
 metadata field (``META_SCHEMA``, ``datasets/schema.py``), then the shapes against each other.
 """
 from __future__ import annotations
@@ -46,8 +46,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ..utils import BadInput, atomic_write_text, build_checked, cut, load_npz, read_json, safe_child, save_npz
+from ..utils import BadInput, atomic_write_text, cut, read_json, safe_child
 from . import schema as sc
+from .npz import build_checked, load_npz, save_npz
 
 EMBODIMENTS = ("robot", "human")
 FORMAT_VERSION = 1
@@ -174,7 +175,7 @@ META_SCHEMA = {"body_names": NAMES, "geom_type": sc.list_of(sc.text(GEOM_TYPES))
                "format_version": sc.integer(FORMAT_VERSION, FORMAT_VERSION)}
 EXTRA_SCHEMA = {"dataset": sc.text(), "objects": NAMES, "mask_bodies": NAMES}  # the keys of extra that are read
 FLOAT = "fiu"  # a number: float, or int where a writer used ints
-# the arrays: (dtype kinds, number of axes), checked from the .npy headers before decompressing (utils.load_npz)
+# the arrays: (dtype kinds, number of axes), checked from the .npy headers before decompressing (datasets/npz.py)
 ARRAY_RULES = {"rgb": ("u", 4), "depth": (FLOAT, 3), "mask": ("b", 3), "seg_body": ("iu", 3), "K": (FLOAT, 2),
                "T_world_cam": (FLOAT, 2), "T_world_base": (FLOAT, 2), "body_pos": (FLOAT, 3),
                "body_quat": (FLOAT, 3), "geom_body": ("iu", 1), "geom_size": (FLOAT, 2), "geom_pos": (FLOAT, 2),

@@ -27,8 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..utils import build_checked, load_npz, save_npz
 from . import schema as sc
+from .npz import build_checked, load_npz, save_npz
 
 
 class PointCloudError(ValueError):
@@ -117,7 +117,7 @@ EXTRA_SCHEMA = {"config": sc.obj, "dataset": sc.text(), "episode_path": sc.text(
                 "valid_fraction": FRACTION, "alive_fraction": FRACTION, "visible_gt_fraction": FRACTION,
                 "valid_but_hidden": FRACTION, "mask_iou_mean": FRACTION, "mask_iou_query": FRACTION}
 FLOAT = "fiu"  # a number: float, or int where a writer used ints
-# the arrays: (dtype kinds, number of axes), checked from the .npy headers before decompressing (utils.load_npz)
+# the arrays: (dtype kinds, number of axes), checked from the .npy headers before decompressing (datasets/npz.py)
 ARRAY_RULES = {"points": (FLOAT, 3), "valid": ("b", 2), "tracks_2d": (FLOAT, 3), "K": (FLOAT, 2),
                "T_world_cam": (FLOAT, 2), "points_gt": (FLOAT, 3), "tracks_gt": (FLOAT, 3)}
 

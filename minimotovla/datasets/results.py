@@ -10,7 +10,7 @@ Written by evaluation, read by the viewer (``python -m minimotovla view RESULTS`
     RESULTS/results.json             optional (marks the folder as results even without predictions)
 
 A predictions file is an ``.npz`` with JSON metadata (``{"model": name}``),
-written and read by ``utils.save_npz`` / ``utils.load_npz`` like episodes and
+written and read by ``datasets/npz.py`` / ``datasets/npz.py`` like episodes and
 point clouds.
 """
 from __future__ import annotations
@@ -19,10 +19,10 @@ from pathlib import Path
 
 import numpy as np
 
-from ..utils import load_npz, save_npz
+from .npz import load_npz, save_npz
 
 PRED_SUFFIX = ".pred.npz"
-# the arrays: (dtype kinds, number of axes), checked from the .npy headers before decompressing (utils.load_npz)
+# the arrays: (dtype kinds, number of axes), checked from the .npy headers before decompressing (datasets/npz.py)
 ARRAY_RULES = {"steps": ("iu", 1), "pred_points": ("fiu", 4), "pred_q": ("fiu", 3)}
 
 

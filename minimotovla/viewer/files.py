@@ -18,9 +18,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from ..datasets.episode import load_episode
+from ..datasets.npz import load_npz
 from ..datasets.pointcloud import PointCloudError, load_pointcloud
 from ..datasets.results import PRED_SUFFIX, load_predictions
-from ..utils import BadInput, load_npz, safe_child
+from ..utils import BadInput, safe_child
 from .meshes import ViewerError
 from .recording import Recording
 
