@@ -287,4 +287,6 @@ def test_experiment_keeps_every_finished_run(default_ctrl_c, tmp_path, monkeypat
         ex.run_experiment("tiny", tmp_path, cfg=cfg, progress=False)
     assert str(caught.value) == "interrupted: 1 of 2 runs kept; run the same command again to continue"
     assert (folders[0] / "summary.json").is_file() and not (folders[1] / "summary.json").exists()
-    assert not list(tmp_path.rglob(".*.tmp*")) and not (tmp_path / "runtime.json").exists()
+    assert not list(tmp_path.rglob(".*.tmp*"))
+    (call,) = json.loads((tmp_path / "runtime.json").read_text())        # the stopped call's time counts too
+    assert call["interrupted"] is True and call["seconds_this_call"] > 0

@@ -20,6 +20,7 @@ checkpoint, an evaluation writes nothing) and keeps every finished one: the comm
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import time
 from dataclasses import asdict, dataclass, replace
@@ -264,6 +265,8 @@ def run_experiment(preset: str | None = None, out=None, root=None, progress: boo
                     run_variant(v, seed, cfg, preset, out, root, progress, frac, tasks=IN_DOMAIN)
         run_references(cfg, preset, out, root, progress)
     except KeyboardInterrupt:                  # Ctrl-C, wherever it came: in training, in an evaluation
+        with contextlib.suppress(BadInput):    # its time counts in the experiment's total too
+            _log_runtime(out, time.perf_counter() - t0, cfg, preset, interrupted=True)
         raise _interrupted(cfg, out) from None
     _log_runtime(out, time.perf_counter() - t0, cfg, preset)   # first: a report that fails keeps this call's time
     return write_report(out, cfg, preset)
@@ -290,8 +293,9 @@ def _interrupted(cfg: ExperimentConfig, out: Path) -> Interrupted:
     return Interrupted.counted(sum(_readable(folder / "summary.json") for folder in folders), len(folders), "runs")
 
 
-def _log_runtime(out: Path, seconds: float, cfg, preset) -> None:
-    """Append this call's wall time to ``out/runtime.json``; a log that is not a JSON list is left as it is."""
+def _log_runtime(out: Path, seconds: float, cfg, preset, interrupted: bool = False) -> None:
+    """Append this call's wall time to ``out/runtime.json`` (``interrupted``: the call was stopped by Ctrl-C); a log
+    that is not a JSON list is left as it is."""
     log = out / "runtime.json"
     try:
         rows = json.loads(log.read_text()) if log.exists() else []
@@ -301,7 +305,7 @@ def _log_runtime(out: Path, seconds: float, cfg, preset) -> None:
         raise BadInput(f"{log} is not a readable JSON list; the runs' summaries are written: move the file away "
                        "and run the command again to write the report")
     rows.append({"seconds_this_call": seconds, "preset": preset, "config": asdict(cfg),
-                 "date": time.strftime("%Y-%m-%d %H:%M:%S")})
+                 "date": time.strftime("%Y-%m-%d %H:%M:%S"), **({"interrupted": True} if interrupted else {})})
     atomic_write_text(log, json.dumps(rows, indent=1))
 
 
