@@ -30,6 +30,7 @@ from __future__ import annotations
 import copy
 import os
 import time
+import warnings
 from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 
@@ -227,8 +228,12 @@ def fit(model, make_batch, loss_fn, val_loss, st: LoopSettings, seed: int, save,
     net = LossModule(model, loss_fn)
     if dist.world > 1:
         # static_graph: every step uses the same weights (a frozen segmentation head never gets a gradient),
-        # found in the first step instead of searched at every one; the buffers (rotary tables) never change
-        net = torch.nn.parallel.DistributedDataParallel(net, static_graph=True, broadcast_buffers=False)
+        # found in the first step instead of searched at every one; the buffers (rotary tables) never change.
+        # torch 2.13 warns that broadcast_buffers is deprecated, in every process: the setting is still the
+        # one that never syncs them, so the warning is silenced rather than shown to every --procs run
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message=".*broadcast_buffers.*", category=FutureWarning)
+            net = torch.nn.parallel.DistributedDataParallel(net, static_graph=True, broadcast_buffers=False)
     ids = dist.shard(st.batch)
     device = next(model.parameters()).device
     bar = tqdm(range(state.step, st.steps), desc=desc, disable=not (progress and dist.main),
