@@ -590,3 +590,19 @@ def test_a_run_summary_of_the_wrong_structure_or_leading_out_is_refused(tmp_path
             _load_runs(tmp_path / "xp")
     f.write_text('{"tasks": {"a": {"success": 0.5, "se": 0.1, "n": 4}}, "means": {}, "checkpoint": "checkpoints/x.pt"}')
     assert _load_runs(tmp_path / "xp")["pi0"]["main"][0]["tasks"]["a"]["n"] == 4
+
+
+def test_exercises_onto_a_read_only_mount_is_one_error_line(tmp_path):
+    """A read-only file system (where root's permissions do not help): mounted here when the machine lets us."""
+    mount = tmp_path / "ro"
+    mount.mkdir()
+    if not AS_ROOT or shutil.which("mount") is None or subprocess.run(
+            ["mount", "-t", "tmpfs", "-o", "ro,size=1m", "tmpfs", str(mount)], capture_output=True).returncode != 0:
+        pytest.skip("no read-only mount can be made here (needs root and mount)")
+    try:
+        proc = subprocess.run([sys.executable, "-m", "minimotovla", "exercises", "--out", str(mount / "student")],
+                              capture_output=True, text=True, timeout=60, env={**os.environ, "PYTHONPATH": str(REPO)})
+    finally:
+        subprocess.run(["umount", str(mount)], capture_output=True)
+    lines = [x for x in proc.stderr.splitlines() if x.strip()]
+    assert proc.returncode == 2 and len(lines) == 1 and "is not writable (read-only" in lines[0], proc.stderr
