@@ -33,6 +33,7 @@ COMMANDS = {
     "noise-sweep": ("minimotovla.evaluate.noise", "how precise must perception be: a privileged policy with a position error"),
     "experiment": ("minimotovla.evaluate.experiment", "train and evaluate every variant over seeds; the results table"),
     "offline": ("minimotovla.train.offline", "checks before rollouts: stage-1 cloud error vs baselines, stage-2 action error"),
+    "floor": ("minimotovla.evaluate.floor", "is a video-only task a transfer test? expert, hand, random, pi0 (B), privileged"),
     "transfer": ("minimotovla.evaluate.transfer", "stage 1 on motions seen only by another embodiment (hand vs gripper)"),
     "vlm-report": ("minimotovla.train.vlm_report", "held-out table of a stage-0 VLM beside the blind baseline, and a probe"),
     "bench": ("minimotovla.bench", "speed figures: parameters, sampling latency, throughput"),

@@ -102,7 +102,7 @@ def table_rows(runs: dict, variants) -> list[dict]:
             continue
         row = {"key": name, "row": VARIANTS[name].display if name in VARIANTS else REFERENCE_ROWS[name],
                "seeds": sorted(int(s.get("seed", 0)) for s in ss), "paper": PAPER.get(name)}
-        for t in TASKS:
+        for t in (t for t in TASKS if all(t in s["tasks"] for s in ss)):  # a task added later: not in old runs
             row[t] = _cell(ss, lambda s, t=t: s["tasks"][t]["success"], lambda s, t=t: s["tasks"][t]["se"])
         for g, key in (("in_domain", "in-domain avg"), ("out_of_domain", "out-of-domain avg")):
             row[key] = _cell(ss, lambda s, g=g: s["means"][g]["success"], lambda s, g=g: s["means"][g]["se"])
@@ -116,6 +116,11 @@ def table_rows(runs: dict, variants) -> list[dict]:
 COLS = [*IN_DOMAIN, "in-domain avg", *OUT_OF_DOMAIN, "out-of-domain avg"]
 
 
+def columns(rows: list) -> list[str]:
+    """The columns of :data:`COLS` every row has (runs evaluated before a task was added lack it)."""
+    return [c for c in COLS if all(c in r for r in rows)]
+
+
 def _fmt(c) -> str:
     return f"{100 * c[0]:.1f} ± {100 * c[1]:.1f}"
 
@@ -124,13 +129,14 @@ BOXES_NOTE = "trained rows: stage 2 with stage 0's boxes in the state (--boxes, 
 
 
 def markdown(rows: list, episodes: int, note: str = "") -> str:
-    head = "| row | " + " | ".join(c.replace("_", " ") for c in COLS) + " | paper (SIMPLER avg) | seeds |"
+    cols = columns(rows)
+    head = "| row | " + " | ".join(c.replace("_", " ") for c in cols) + " | paper (SIMPLER avg) | seeds |"
     lines = [f"Success (%), mean ± s.e. over training seeds ({episodes} episodes per task and seed)"
              + (f"; {note}." if note else "."), "",
-             head, "|" + "---|" * (len(COLS) + 3)]
+             head, "|" + "---|" * (len(cols) + 3)]
     for r in rows:
         paper = f"{r['paper']:.1f}" if r["paper"] is not None else ""
-        lines.append(f"| {r['row']} | " + " | ".join(_fmt(r[c]) for c in COLS) + f" | {paper} | "
+        lines.append(f"| {r['row']} | " + " | ".join(_fmt(r[c]) for c in cols) + f" | {paper} | "
                      f"{','.join(map(str, r['seeds']))} |")
     return "\n".join(lines) + "\n"
 
@@ -146,9 +152,10 @@ def partial_markdown(rows: list) -> str:
 def write_csv(rows: list, path: Path) -> None:
     buf = io.StringIO()
     w = csv.writer(buf)
-    w.writerow(["row", "seeds", *[f"{c} {k}" for c in COLS for k in ("mean", "se")], "paper_simpler_avg"])
+    cols = columns(rows)
+    w.writerow(["row", "seeds", *[f"{c} {k}" for c in cols for k in ("mean", "se")], "paper_simpler_avg"])
     for r in rows:
-        w.writerow([r["row"], " ".join(map(str, r["seeds"])), *[f"{x:.4f}" for c in COLS for x in r[c][:2]],
+        w.writerow([r["row"], " ".join(map(str, r["seeds"])), *[f"{x:.4f}" for c in cols for x in r[c][:2]],
                     r["paper"] if r["paper"] is not None else ""])
     atomic_write_text(path, buf.getvalue())
 

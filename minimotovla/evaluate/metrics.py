@@ -10,7 +10,8 @@ also records five flags, each true if it held *at any control step*:
 - ``grasped``: the object was lifted more than ``LIFT_HEIGHT`` above its start
   height while touching the gripper;
 - ``moved_right``: the task object moved more than ``MOVE_DIST`` (the button:
-  pressed at all, ``PRESS_ANY``; the can: also tilted by ``TILT_ANY``);
+  pressed at all, ``PRESS_ANY``; the can: also tilted by ``TILT_ANY``; the
+  towel, which cannot move: wiped over for ``MOVE_DIST``, ``sim/history.py``);
 - ``moved_wrong``: some other object moved (the same test on every other object).
 """
 from __future__ import annotations
@@ -28,8 +29,9 @@ TILT_ANY = np.radians(10.0)  # can tilt that counts as "tilted at all"
 FLAGS = ("reached", "touched", "grasped", "moved_right", "moved_wrong")
 
 # body -> (radius, z below the body origin, z above it): the object as a vertical cylinder
-_SHAPES = {"can": (CAN_RADIUS, CAN_HALF_HEIGHT, CAN_HALF_HEIGHT), "button": (OBJECTS["button"].inner, 0.0,
-                                                                            OBJECTS["button"].height)}
+_SHAPES = {"can": (CAN_RADIUS, CAN_HALF_HEIGHT, CAN_HALF_HEIGHT),
+           "button": (OBJECTS["button"].inner, 0.0, OBJECTS["button"].height),
+           "towel": (OBJECTS["towel"].inner, 0.0, OBJECTS["towel"].height)}
 
 
 def _shape(name: str) -> tuple[float, float, float]:
@@ -73,5 +75,5 @@ class Progress:
         f["reached"] |= surface_distance(world, obj, pinch) < REACH_DIST
         f["touched"] |= touching
         f["grasped"] |= bool(touching and lifted)
-        f["moved_right"] |= self.changed(world, obj)
+        f["moved_right"] |= self.changed(world, obj) or (obj == "towel" and world.history.wiped > MOVE_DIST)
         f["moved_wrong"] |= any(self.changed(world, o) for o in world.objects if o != obj)

@@ -17,7 +17,7 @@ from ..sim import TASKS, tasks_for
 from .metrics import FLAGS
 
 IN_DOMAIN = tuple(tasks_for("labeled"))  # tasks the robot was shown with actions
-OUT_OF_DOMAIN = tuple(t for t in TASKS if t not in IN_DOMAIN)  # knock_over_can, push_button, red_cube_in_cup
+OUT_OF_DOMAIN = tuple(t for t in TASKS if t not in IN_DOMAIN)  # the tasks no labeled demo shows
 COLUMNS = ("success", "reached", "touched", "grasped", "moved_right", "moved_wrong")
 
 

@@ -20,7 +20,7 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from .experiment_report import COLS, REFERENCE_ROWS, _binomial_se, _cell, _load_runs, markdown, run_tag, table_rows
+from .experiment_report import REFERENCE_ROWS, _binomial_se, _cell, _load_runs, columns, markdown, run_tag, table_rows
 from .metrics import LIFT_HEIGHT, MOVE_DIST, REACH_DIST, TILT_ANY
 
 EXPERIMENT = "experiment/frozen150_boxes"        # the main experiment's folder inside results/
@@ -86,7 +86,7 @@ def experiment(results: Path) -> dict:
     rows = table_rows(runs, rec["config"]["variants"])
     recorded = {r["key"]: r for r in rec["rows"]}
     for r in rows:
-        for c in COLS:
+        for c in columns(rows):
             if r["key"] not in recorded or not np.allclose(r[c][:2], recorded[r["key"]][c][:2], equal_nan=True):
                 raise ValueError(f"{results.name}/{EXPERIMENT}: the run summaries and results.json disagree on "
                                  f"{r['row']}, {c}")

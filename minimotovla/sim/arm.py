@@ -45,6 +45,7 @@ LINKS = [
 ]
 ARM_JOINTS = [row[3] for row in LINKS[1:]]  # the six servoed joints, base to wrist
 FINGER_RANGE = (0.015, 0.037)  # left finger travel (m); the right finger is its mirror
+FINGERTIP = 0.018  # the fingertips reach this far below the pinch site (m)
 FINGER_MASS = 0.016
 PINCH_POS = (0.108, 0, 0)  # pinch site on gripper_link
 HOME = {"waist": 0.0, "shoulder": -0.96, "elbow": 1.16, "forearm_roll": 0.0,

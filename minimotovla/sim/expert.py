@@ -11,7 +11,13 @@ Waypoints (pinch pose in the base frame, gripper closedness), per task kind:
   carry above the target -> lower -> open -> retreat up;
 - knock_over: gripper closed, to the side of the can -> lower to push height
   -> sweep through the can sideways -> lift;
-- push_button: gripper closed, above the cap -> press down -> back up.
+- push_button: gripper closed, above the cap -> press down -> back up;
+- press_twice: the same, half way up in between, pressed again;
+- hold_button: the same, held down for ``HOLD_STEPS`` control steps;
+- slide: gripper closed, its broad side to the cube, lowered on the robot's
+  side of the cube -> pushed along the table away from the robot -> lifted;
+- wipe: gripper closed, lowered onto one side of the towel -> rubbed across
+  it and back, three strokes -> lifted.
 
 At each step the action moves towards the current waypoint by at most the
 episode's speed (drawn per episode: about 3-4.5 cm per step, slower near
@@ -25,15 +31,21 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .arm import finger_to_gripper
+from .arm import FINGERTIP, finger_to_gripper
 from .ik import MAX_DELTA_ROT, wrap_angle
 from .scene import BUTTON_TRAVEL, CAN_HALF_HEIGHT, CUBE_HALF, OBJECTS
 
 CARRY_Z = 0.14  # pinch height while carrying (m above the table): clears every object
 HOVER = 0.08  # pre-grasp height above the grasp pose (m)
-FINGERTIP = 0.018  # fingertips reach this far below the pinch site (m)
 OPEN_FINGER_REACH = 0.05  # open fingers' outer faces, from the pinch axis (m)
 PAD_THICKNESS = 0.012  # finger pad thickness (m), see arm.py
+PRESS_EXTRA = 0.003  # the press aims this far below the cap's full travel (m): it stays bottomed out
+HOLD_STEPS = 12  # control steps the hold_button press is held (2.4 s; the check wants 1.5 s)
+PUSH_HEIGHT = 0.012  # fingertips' height above the table while sliding a cube (below its centre: no tipping)
+PUSH_GAP = 0.065  # start of a slide: pinch this far behind the cube's centre (m)
+PUSH_TRAVEL = 0.15  # pinch travel of a slide (the cube moves about this minus the gap, plus its half size)
+WIPE_STROKE = 0.09  # length of one wiping stroke across the towel (m)
+WIPE_DEPTH = 0.003  # fingertips this far into the towel's top while wiping (m): light contact
 
 
 @dataclass
@@ -84,8 +96,12 @@ class RobotExpert:
             return self._plan_pick_place(world)
         if kind == "knock_over":
             return self._plan_knock_over(world)
-        if kind == "push_button":
+        if kind in ("push_button", "press_twice", "hold_button"):
             return self._plan_push_button(world)
+        if kind == "slide":
+            return self._plan_slide(world)
+        if kind == "wipe":
+            return self._plan_wipe(world)
         raise ValueError(f"RobotExpert: no plan for task kind {kind!r}")
 
     def _grasp_yaw(self, world, body: str) -> float:
@@ -153,13 +169,44 @@ class RobotExpert:
     def _plan_push_button(self, world) -> list[Waypoint]:
         cap = self._base(world, "button")
         top = OBJECTS["button"].height
-        press = np.array([cap[0], cap[1], top - BUTTON_TRAVEL + FINGERTIP])  # push the cap all the way
+        press = np.array([cap[0], cap[1], top - BUTTON_TRAVEL - PRESS_EXTRA + FINGERTIP])  # past the full travel
         yaw = self._grasp_yaw(world, "button")
+        hold = HOLD_STEPS if self.task.kind == "hold_button" else 1
+        down = [Waypoint(press, yaw, 1.0, tol=0.007, slow=True, hold=hold)]
+        if self.task.kind == "press_twice":  # up until the cap is free, down again
+            down += [Waypoint(press + [0, 0, 0.03], yaw, 1.0, tol=0.006), *down]
+        return [Waypoint(press + [0, 0, HOVER], yaw, 1.0, tol=0.012), *down,
+                Waypoint(press + [0, 0, HOVER], yaw, 1.0, tol=0.015)]
+
+    @staticmethod
+    def _broadside_yaw(direction) -> float:
+        """Gripper yaw whose closed fingers' broad side faces a motion along ``direction`` (xy)."""
+        yaw = float(wrap_angle(np.arctan2(direction[1], direction[0]) + np.pi / 2))
+        return float((yaw + np.pi / 2) % np.pi - np.pi / 2)
+
+    def _plan_slide(self, world) -> list[Waypoint]:
+        cube = self._base(world, self.task.obj)
+        away = cube[:2] / np.linalg.norm(cube[:2])  # the base frame's origin is the robot base
+        z = PUSH_HEIGHT + FINGERTIP
+        start, end = cube[:2] - PUSH_GAP * away, cube[:2] + (PUSH_TRAVEL - PUSH_GAP) * away
+        yaw = self._broadside_yaw(away)
         return [
-            Waypoint(press + [0, 0, HOVER], yaw, 1.0, tol=0.012),
-            Waypoint(press, yaw, 1.0, tol=0.004, slow=True, hold=1),
-            Waypoint(press + [0, 0, HOVER], yaw, 1.0, tol=0.015),
+            Waypoint(np.array([*start, CARRY_Z]), yaw, 1.0, tol=0.015),
+            Waypoint(np.array([*start, z]), yaw, 1.0, tol=0.006, slow=True),
+            Waypoint(np.array([*end, z]), yaw, 1.0, tol=0.01, slow=True),
+            Waypoint(np.array([*end, CARRY_Z]), yaw, 1.0, tol=0.015),
         ]
+
+    def _plan_wipe(self, world) -> list[Waypoint]:
+        towel = self._base(world, self.task.obj)
+        across = np.array([-towel[1], towel[0]]) / np.linalg.norm(towel[:2])  # at right angles to the reach
+        z = OBJECTS[self.task.obj].height - WIPE_DEPTH + FINGERTIP
+        a, b = towel[:2] - 0.5 * WIPE_STROKE * across, towel[:2] + 0.5 * WIPE_STROKE * across
+        yaw = self._broadside_yaw(across)
+        rub = [Waypoint(np.array([*p, z]), yaw, 1.0, tol=0.012, slow=True) for p in (b, a, b)]
+        return [Waypoint(np.array([*a, CARRY_Z]), yaw, 1.0, tol=0.015),
+                Waypoint(np.array([*a, z]), yaw, 1.0, tol=0.006, slow=True), *rub,
+                Waypoint(np.array([*b, CARRY_Z]), yaw, 1.0, tol=0.015)]
 
     # ------------------------------------------------------------ acting
     def act(self, world, t: int) -> np.ndarray:

@@ -31,6 +31,7 @@ BASE_POS = np.array([-0.32, 0.0, 0.0])  # robot base in the world (on the table)
 TABLE_HALF = (0.45, 0.6, 0.02)  # half sizes of the table slab (m)
 FLOOR_Z = -0.76  # floor height (table top is z = 0)
 CUBE_HALF = 0.02  # cubes are 4 cm
+LANE_REACH = 0.48  # m from the base within which a slid cube's lane ends (sample_layout)
 CUBE_MASS = 0.03  # kg
 CAN_RADIUS, CAN_HALF_HEIGHT = 0.03, 0.05
 BUTTON_TRAVEL = 0.012  # full travel of the button cap (m)
@@ -189,17 +190,21 @@ def _add_button(spec):
 
 
 def sample_layout(rng: np.random.Generator, required: list[str], p_optional: float = 0.5,
-                  tries: int = 200) -> dict[str, np.ndarray]:
+                  tries: int = 200, lane: float = 0.0) -> dict[str, np.ndarray]:
     """Non-overlapping table positions: object -> (x, y, yaw) in the world.
 
     ``required`` objects are placed first and always; each other object is
     present with probability ``p_optional`` (if it fits). Positions are drawn
     in the arm's comfortable workspace (0.18-0.44 m in front of the base).
+    ``lane`` > 0 keeps a lane that long clear in front of the first required
+    object, away from the robot base (the path a slid cube takes), and ending
+    within ``LANE_REACH`` of the base (where the arm still pushes along the table).
     """
     optional = [n for n in OBJECTS if n not in required and rng.random() < p_optional]
     placed: dict[str, np.ndarray] = {}
     for name in list(required) + [str(n) for n in rng.permutation(optional)]:
-        pose = _place_one(rng, name, placed, tries)
+        reach = LANE_REACH - lane if lane > 0 and name == required[0] else np.inf
+        pose = _place_one(rng, name, placed, tries, _lane(placed, required, lane), reach)
         if pose is None and name in required:
             raise RuntimeError(f"could not place required object {name!r}; the table is too crowded")
         if pose is not None:
@@ -207,12 +212,30 @@ def sample_layout(rng: np.random.Generator, required: list[str], p_optional: flo
     return placed
 
 
-def _place_one(rng, name, placed, tries):
+def _lane(placed, required, length):
+    """(start, end, half width) of the lane to keep clear, once its object is placed, else None."""
+    if length <= 0 or not required or required[0] not in placed:
+        return None
+    p = placed[required[0]][:2]
+    away = (p - BASE_POS[:2]) / np.linalg.norm(p - BASE_POS[:2])
+    return p, p + length * away, OBJECTS[required[0]].radius
+
+
+def _segment_distance(q, a, b) -> float:
+    """Distance from point ``q`` to the segment a-b (2-D)."""
+    ab = b - a
+    s = np.clip((q - a) @ ab / (ab @ ab), 0.0, 1.0)
+    return float(np.linalg.norm(q - (a + s * ab)))
+
+
+def _place_one(rng, name, placed, tries, lane=None, reach=np.inf):
     r = OBJECTS[name].radius
     for _ in range(tries):
         x = BASE_POS[0] + rng.uniform(0.18 + r * 0.5, 0.44 - r * 0.5)
         y = rng.uniform(-0.22 + r * 0.5, 0.22 - r * 0.5)
-        if all(np.hypot(x - p[0], y - p[1]) > r + OBJECTS[o].radius + 0.015 for o, p in placed.items()):
+        apart = all(np.hypot(x - p[0], y - p[1]) > r + OBJECTS[o].radius + 0.015 for o, p in placed.items())
+        clear = lane is None or _segment_distance(np.array([x, y]), *lane[:2]) > r + lane[2] + 0.015
+        if apart and clear and np.hypot(x - BASE_POS[0], y - BASE_POS[1]) <= reach:
             return np.array([x, y, rng.uniform(-np.pi, np.pi)])
     return None
 

@@ -4,7 +4,11 @@ Each entry says what a demonstrator (robot expert or human hand) needs:
 
 - ``kind``: ``pick_place`` (move ``obj`` onto/into ``target``), ``stack``
   (the same with a cube as target), ``push_button`` (press ``obj``, the
-  button, down) or ``knock_over`` (push ``obj``, the can, over).
+  button, down), ``knock_over`` (push ``obj``, the can, over), and the motions
+  no labeled task contains: ``slide`` (push ``obj`` along the table, away from
+  the robot, without lifting it), ``press_twice`` (press the button, let it
+  up, press again), ``hold_button`` (press it and keep it down for a second)
+  and ``wipe`` (rub the closed gripper back and forth over ``obj``, the towel).
 - ``obj``: body to move / press / knock (``world.objects`` keys are body names).
 - ``target``: body it must end on or in (``None`` for push_button / knock_over).
 - ``success(world) -> bool``: the SIMPLER-style check, on the final state.
@@ -25,6 +29,16 @@ a height window at the end, and the gripper/hand has let go):
 - push_button: the button's travel went past ``PRESS_THRESHOLD`` (half its
   travel) at some control step (``world.button_travel_max``).
 - knock_over: the can's axis is tilted more than 60 degrees from vertical.
+- slide: the cube's centre moved at least ``SLIDE_DIST`` away from the robot
+  base (along the base-to-cube direction at the start), it never rose more
+  than ``MAX_RISE`` above its start height (a pick lifts it), released.
+- press_twice: two presses (``history.py``: down past half the travel, back
+  up above a quarter of it, down again).
+- hold_button: one press held down past half the travel for ``HOLD_TIME``.
+- wipe: the pinch travelled ``WIPE_DIST`` over the towel while touching it.
+
+The last four read ``world.history`` (``history.py``), the record of what the
+episode did so far; the others read the state at the moment they are checked.
 
 Adding a task is one entry, e.g.
 ``Task("green_cube_on_plate", "put the green cube on the plate", "pick_place", "green_cube", "plate",
@@ -37,11 +51,16 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .scene import BUTTON_TRAVEL, CUBE_HALF, OBJECTS
+from .history import PRESS
+from .scene import BASE_POS, CUBE_HALF, OBJECTS
 
-KINDS = ("pick_place", "stack", "push_button", "knock_over")
+KINDS = ("pick_place", "stack", "push_button", "knock_over", "slide", "press_twice", "hold_button", "wipe")
 DATASETS = ("labeled", "unlabeled", "human")
-PRESS_THRESHOLD = 0.5 * BUTTON_TRAVEL  # m of button travel that counts as a press
+PRESS_THRESHOLD = PRESS  # m of button travel that counts as a press (half its travel)
+SLIDE_DIST = 0.06  # m the slid cube must move away from the robot
+MAX_RISE = 0.01  # m a slid cube may rise above its start height (a grasp-and-lift goes higher)
+HOLD_TIME = 1.5  # s the button must stay down for hold_button (the demonstrators hold a push_button press 0.2-1.1 s)
+WIPE_DIST = 0.15  # m of pinch travel over the towel while touching it
 TILT_THRESHOLD = np.radians(60.0)  # can tilt that counts as knocked over
 Z_WINDOW = (-0.01, 0.02)  # allowed height of the object's centre above "resting on the support" (m)
 
@@ -54,7 +73,7 @@ class Task:
     instruction: str  # the language instruction l
     kind: str  # one of KINDS
     obj: str  # body the demonstrator moves / presses / knocks over
-    target: str | None  # body it must end on/in (None for push_button / knock_over)
+    target: str | None  # body it must end on/in (None for every kind but pick_place / stack)
     success: Callable  # success(world) -> bool on the final state
     datasets: tuple  # which of DATASETS demonstrate it
 
@@ -106,7 +125,7 @@ def stacked(top: str, bottom: str) -> Callable:
 
 def button_pressed(world) -> bool:
     """Success check: the button went down past PRESS_THRESHOLD during the episode."""
-    return bool(world.button_travel_max > PRESS_THRESHOLD)
+    return bool(world.history.travel_max > PRESS_THRESHOLD)
 
 
 def can_tilt(world) -> float:
@@ -119,6 +138,33 @@ def can_tilt(world) -> float:
 def knocked_over(world) -> bool:
     """Success check: the can is tilted more than 60 degrees."""
     return can_tilt(world) > TILT_THRESHOLD
+
+
+def slid_away(obj: str) -> Callable:
+    """Success check: ``obj`` slid SLIDE_DIST away from the robot, never lifted, released."""
+    def check(world) -> bool:
+        p0, p = world.history.start[obj], world.body_pose(obj)[0]
+        away = (p0[:2] - BASE_POS[:2]) / np.linalg.norm(p0[:2] - BASE_POS[:2])  # base -> object at the start
+        return bool((p - p0)[:2] @ away >= SLIDE_DIST and world.history.rise[obj] <= MAX_RISE
+                    and released(world, obj))
+
+    check.__doc__ = f"{obj} slid at least {SLIDE_DIST} m away from the robot, never lifted, released"
+    return check
+
+
+def pressed_twice(world) -> bool:
+    """Success check: the button was pressed twice (released in between)."""
+    return world.history.presses >= 2
+
+
+def held_down(world) -> bool:
+    """Success check: the button stayed pressed for HOLD_TIME without a break."""
+    return world.history.hold >= HOLD_TIME
+
+
+def wiped(world) -> bool:
+    """Success check: the pinch rubbed WIPE_DIST over the towel while touching it."""
+    return world.history.wiped >= WIPE_DIST
 
 
 _IN_DOMAIN = ("labeled", "unlabeled", "human")
@@ -135,6 +181,12 @@ TASKS = {t.name: t for t in [
     Task("push_button", "push the button", "push_button", "button", None, button_pressed, ("human",)),
     Task("red_cube_in_cup", "put the red cube in the cup", "pick_place", "red_cube", "cup",
          on_target("red_cube", "cup", "disc"), ()),
+    # motions no labeled task contains (appended: a task's evaluation seeds follow its place here)
+    Task("slide_red_cube_away", "slide the red cube away", "slide", "red_cube", None,
+         slid_away("red_cube"), ("human",)),
+    Task("press_button_twice", "press the button twice", "press_twice", "button", None, pressed_twice, ("human",)),
+    Task("hold_button_down", "hold the button down", "hold_button", "button", None, held_down, ("human",)),
+    Task("wipe_towel", "wipe the towel", "wipe", "towel", None, wiped, ("unlabeled",)),
 ]}
 
 

@@ -19,8 +19,9 @@ GL contexts. Import ``minimotovla.sim`` before ``mujoco`` (or set
 
 The robot starts each episode in a random top-down pose above the table
 (``_reset_arm``), fingers open. ``world.t`` counts control steps;
-``world.button_travel_max`` is the deepest button press so far (the
-push-button check reads it).
+``world.history`` (``history.py``) records what the episode did so far (the
+button's presses and holds, how high objects rose, the wiping distance), for
+the checks that are about how a task was done.
 
 Camera: ``K`` (3, 3) intrinsics with pixel centres at integer coordinates;
 ``T_world_cam`` (4, 4) camera-to-world in OpenCV axes (x right, y down, z
@@ -40,6 +41,7 @@ import numpy as np  # noqa: E402
 
 from ..geometry import matrix_to_rpy, project_world, rpy_to_matrix, yaw_quat  # noqa: E402
 from . import arm, ik, scene  # noqa: E402
+from .history import History  # noqa: E402
 from .render import CameraRenderer  # noqa: E402
 from .tasks import get_task  # noqa: E402
 
@@ -48,6 +50,7 @@ CONTROL_HZ = 5.0  # control (and video) rate, as in Bridge
 TIMESTEP = 0.004  # physics step (s); implicitfast is stable here at 4 ms
 DEFAULT_IMAGE_SIZE = (160, 160)  # (H, W) of rendered frames (the classroom datasets use the same)
 P_OPTIONAL = 0.5  # probability that each non-task object is on the table
+SLIDE_LANE = 0.14  # m in front of a slid cube (away from the robot) that no other object may take
 
 _MODELS: dict[tuple, tuple] = {}  # (embodiment, Menagerie root) -> (MjModel, embodiment body names)
 _RENDERERS: dict[tuple, CameraRenderer] = {}  # (pid, embodiment, H, W) -> renderer
@@ -126,16 +129,18 @@ class World:
         self.T_world_base[:3, 3] = scene.BASE_POS
         self.n_substeps = int(round(1.0 / (CONTROL_HZ * TIMESTEP)))
         self._ik_data = mujoco.MjData(model)
+        self._button_qadr = model.jnt_qposadr[model.joint("button_travel").id]
         self._arm_qadr = [model.jnt_qposadr[model.joint(j).id] for j in arm.ARM_JOINTS] if self.is_robot else []
         required = task.objects if task else []
-        self.layout = scene.sample_layout(self.rng, required, p_optional)
+        lane = SLIDE_LANE if task is not None and task.kind == "slide" else 0.0  # the slid cube's path stays clear
+        self.layout = scene.sample_layout(self.rng, required, p_optional, lane=lane)
         self.objects = {name: name for name in self.layout}
         self._place_objects()
         if self.is_robot:
             self._reset_arm()
         mujoco.mj_forward(model, self.data)
         self.settle()
-        self.button_travel_max = self.button_travel
+        self.history = History(self, TIMESTEP)  # what the episode did so far (history.py)
         self.t = 0  # control steps taken
 
     # ------------------------------------------------------------ layout
@@ -201,9 +206,19 @@ class World:
         return self.data.xpos[bid].copy(), self.data.xquat[bid].copy()
 
     @property
+    def free_objects(self) -> list[str]:
+        """The objects on the table that can move (cubes, the can), in layout order."""
+        return [o for o in self.layout if scene.OBJECTS[o].kind == "free"]
+
+    @property
     def button_travel(self) -> float:
         """How far the button cap is pressed in (m, >= 0)."""
-        return float(-self.data.qpos[self.model.jnt_qposadr[self.model.joint("button_travel").id]])
+        return float(-self.data.qpos[self._button_qadr])
+
+    @property
+    def button_travel_max(self) -> float:
+        """The deepest button travel so far this episode (m)."""
+        return self.history.travel_max
 
     def ee_pose(self) -> np.ndarray:
         """Proprioception q (7,): pinch position and roll/pitch/yaw in the base frame, gripper closedness."""
@@ -253,7 +268,8 @@ class World:
             if action is not None and k < ramp:
                 self.data.ctrl[:6] = q_from + (q_to - q_from) * (k + 1) / ramp
             mujoco.mj_step(self.model, self.data)
-            self.button_travel_max = max(self.button_travel_max, self.button_travel)
+            self.history.physics(-float(self.data.qpos[self._button_qadr]))
+        self.history.control(self)
         self.t += 1
 
     # ------------------------------------------------------------ camera

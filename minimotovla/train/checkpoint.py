@@ -29,6 +29,7 @@ from ..model.tokenizer import Tokenizer
 from ..presets import current_preset, data_preset
 from ..utils import BadInput, atomic_path, check_memory, cut, git_revision, outputs_root, repo_root
 from .stage0_data import stage0_config
+from .vocabulary import EMBED, extend_vocabulary
 
 CHECKPOINT_KEYS = ("stage", "model", "config", "tokenizer", "git_revision")
 CHECKPOINT_SCHEMA = {"stage": sc.integer(0, 2), "config": sc.obj, "tokenizer": sc.obj, "git_revision": sc.text(),
@@ -257,12 +258,15 @@ def load_stage0(path=None, preset: str | None = None):
     if ckpt["stage"] != 0:
         raise BadInput(f"checkpoint {path} is from stage {ckpt['stage']}, not stage 0")
     cfg, tok = check_config(ckpt["config"], path), check_tokenizer(ckpt["tokenizer"], path)
+    weights = ckpt["model"]
+    if EMBED in weights and tuple(weights[EMBED].shape[:1]) == (len(tok),):  # else build_model names the misfit
+        weights, tok, cfg = extend_vocabulary(weights, tok, cfg)  # words of tasks added since (vocabulary.py)
     if preset is not None:
         # cfg, not the raw dict: fields added since the file was saved take their defaults
         diff = config_differences(cfg.to_dict(), stage0_config(preset, len(tok)).to_dict())
         if diff:
             raise BadInput(f"checkpoint {path} is not a {preset!r} stage-0 model; settings differ: " + "; ".join(diff[:5]))
-    vlm = build_model(lambda: VLM(cfg.vlm), ckpt["model"], path, "VLM")
+    vlm = build_model(lambda: VLM(cfg.vlm), weights, path, "VLM")
     return vlm, tok, cfg, ckpt
 
 
