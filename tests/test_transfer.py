@@ -170,3 +170,22 @@ def test_a_cotraining_run_is_read_through_the_point_io_it_trained_in_stage_2(pro
     report = tr.run_transfer([ckpt], out / "cotrain", ("robot",), episodes=1, samples=2, root=home, tasks=TASKS,
                              after=[stage2])
     assert report["checkpoints"][0]["display"] == "co-training after stage 2 (its point IO)"
+
+
+def test_onset_is_where_the_points_first_move_5_mm_and_the_sensitivity_is_the_swap_ratio(probed):
+    home, ckpt, report, out = probed
+    from minimotovla.train.runs import load_run, model_from_run
+
+    cfg = model_from_run(load_run(ckpt), ckpt)[0].cfg
+    ds = tr.probe_data("tiny", VARIANTS["motovla-rh"], "human", ["push_button"], 1, cfg.vlm.vision.image_size,
+                       cfg.predictor.n_points, home)
+    pc = next(pc for pc in ds.clouds if pc.task == "push_button")
+    gt = pc.points_gt if pc.points_gt is not None else pc.points
+    far = [1000 * np.linalg.norm(gt[t] - gt[0], axis=1).mean() for t in range(pc.T)]   # by hand, every frame
+    on = tr.onset_frame(pc)
+    assert far[on] > tr.ONSET_MM and max(far[:on]) <= tr.ONSET_MM
+    rows = tr.onset_rows(ds, "push_button")
+    assert len(rows) and all(on - 1 <= f <= on + 1 for _, f, _ in rows)
+    r = report["checkpoints"][0]["scores"]["human"]["push_button"]["onset"]
+    assert r["sensitivity"] == pytest.approx(r["swapped_instruction_expected_mm"] / r["model_expected_mm"])
+    assert "instruction sensitivity at onset" in (out / "transfer.md").read_text()

@@ -12,7 +12,10 @@ gripper's future cloud. Per task and embodiment (the scorer of ``train/offline.p
 - beside the two baselines, *constant position* and *constant velocity*, and their ratio
   ``model / best baseline`` (below 1: the model knows where the points go; lower is better),
 - the same with a swapped instruction (another task's): ``swap - model`` > 0 means the
-  instruction moves the prediction towards the truth.
+  instruction moves the prediction towards the truth;
+- the **instruction sensitivity at motion onset**: the same two errors on the samples around the frame
+  where the hand or gripper starts moving (``onset_rows``), swapped over right (``sensitivity``). Once a
+  motion is under way its course says where it goes; at its start only the words can.
 
 Reading: MotoVLA (R) never saw ``push_button``; MotoVLA (R + H) saw it as a hand only. If (R + H)'s
 ratio on the *robot's* presses is clearly below (R)'s, the hand's motion reached the gripper inside
@@ -36,6 +39,8 @@ from ..sim import TASKS
 from ..utils import BadInput, atomic_write_text, check_int, outputs_root, recorded_path
 
 EMBODIMENTS = ("robot", "human")
+ONSET_MM = 5.0           # an embodiment has started moving once its points are this far (mean) from frame 0
+ONSET_WINDOW = (-1, 2)   # samples at motion onset: query frames onset - 1 .. onset + 1 (the rest before it, the start)
 DATASET_OF = {"robot": "unlabeled", "human": "human"}   # the generator's dataset that records each embodiment
 MAX_EPISODES = 100                                        # probe episodes per task and embodiment, at most
 
@@ -89,6 +94,37 @@ def task_rows(ds, task: str, n: int) -> np.ndarray:
     rows = ds.index[[ds.clouds[e].task == task for e in ds.index[:, 0]]] if len(ds.index) else ds.index
     keep = np.sort(np.random.default_rng(0).permutation(len(rows))[:n])
     return rows[keep]
+
+
+def onset_frame(pc) -> int | None:
+    """The first frame whose points (the simulator's where it has them) are ``ONSET_MM`` from frame 0, mean over
+    the points tracked in both; None if the embodiment never moves that far."""
+    p = pc.points if pc.points_gt is None else pc.points_gt                  # (T, n, 3)
+    both = pc.valid & pc.valid[:1] if pc.points_gt is None else np.ones(pc.valid.shape, bool)
+    d = np.array([np.linalg.norm(p[t][both[t]] - p[0][both[t]], axis=-1).mean() if both[t].any() else 0.0
+                  for t in range(pc.T)])                                    # (T,) mean distance from frame 0, m
+    moved = np.flatnonzero(1000 * d > ONSET_MM)
+    return int(moved[0]) if len(moved) else None
+
+
+def onset_rows(ds, task: str) -> np.ndarray:
+    """The samples of ``task`` at motion onset (``ONSET_WINDOW`` around each episode's ``onset_frame``): where
+    the motion so far says little and only the instruction can say what happens next."""
+    keep = []
+    for e, f, _ in ds.index:
+        pc = ds.clouds[e]
+        if pc.task == task:
+            on = onset_frame(pc)
+            keep.append(on is not None and on + ONSET_WINDOW[0] <= f < on + ONSET_WINDOW[1])
+        else:
+            keep.append(False)
+    return ds.index[np.array(keep, bool)] if len(ds.index) else ds.index
+
+
+def sensitivity(res: dict, unit: str = "mm") -> float:
+    """Instruction sensitivity: the expected future's error with a swapped instruction over the error with the
+    right one (1: the words change nothing; above 1: the right words bring the prediction closer)."""
+    return res[f"swapped_instruction_expected_{unit}"] / res[f"model_expected_{unit}"]
 
 
 def motion_stats(ds, task: str) -> dict:
@@ -172,9 +208,20 @@ def probe_checkpoint(path, embodiments, episodes: int, samples: int, root=None, 
         ds = probe_data(preset, var, emb, names, episodes, model.cfg.vlm.vision.image_size,
                         model.cfg.predictor.n_points, root)
         out["scores"][emb] = {t: {**score_stage1(model, tok, var, stats, ds, rows, full=False), "seen_as": seen_as(var, t),
-                                  "motion": motion_stats(ds, t)}
+                                  "motion": motion_stats(ds, t), "onset": _onset_scores(model, tok, var, stats, ds, t)}
                               for t in names if len(rows := task_rows(ds, t, samples))}
     return out
+
+
+def _onset_scores(model, tok, var, stats, ds, task: str) -> dict | None:
+    """``score_stage1`` on the task's samples at motion onset and their instruction sensitivity (None: no sample)."""
+    from ..train.offline import score_stage1
+
+    rows = onset_rows(ds, task)
+    if not len(rows):
+        return None
+    res = score_stage1(model, tok, var, stats, ds, rows, full=False)
+    return {**res, "sensitivity": sensitivity(res, "mm" if var.io == "points" else "px")}
 
 
 def ratio(res: dict, unit: str = "mm") -> float:
@@ -227,6 +274,26 @@ def ratio_chart(report: dict, path: Path, embodiment: str = "robot") -> None:
     _save(fig, path)
 
 
+def sensitivity_summary(report: dict) -> dict:
+    """(row, embodiment) -> (mean, s.e., checkpoints) of the instruction sensitivity at motion onset, each
+    checkpoint's value the mean over the tasks it has onset samples of."""
+    groups: dict = {}
+    for c in report["checkpoints"]:
+        for emb, tasks in c["scores"].items():
+            vals = [r["onset"]["sensitivity"] for r in tasks.values() if r.get("onset")]
+            if vals:
+                groups.setdefault((c["display"], emb), []).append(float(np.mean(vals)))
+    return {k: (float(np.mean(v)), float(np.std(v, ddof=1) / np.sqrt(len(v))) if len(v) > 1 else 0.0, len(v))
+            for k, v in groups.items()}
+
+
+def sensitivity_markdown(report: dict) -> str:
+    """The instruction sensitivity at motion onset per row and embodiment (``sensitivity``)."""
+    lines = ["| row | videos of | instruction sensitivity at onset | checkpoints |", "|---|---|---|---|"]
+    lines += [f"| {row} | {emb} | {m:.3f} ± {se:.3f} | {n} |" for (row, emb), (m, se, n) in sensitivity_summary(report).items()]
+    return "\n".join(lines) + "\n"
+
+
 def motion_markdown(report: dict) -> str:
     """``motion_stats`` of every (embodiment, task) the first checkpoint was probed on."""
     lines = ["| videos of | task | episodes | steps | speed (mm / step) | tracked |", "|---|---|---|---|---|---|"]
@@ -243,7 +310,11 @@ def markdown(report: dict) -> str:
     lines = ["Stage 1's expected future against the better of the two baselines (ratio; below 1: better than both; "
              "mean ± s.e. over training seeds):", "", summary_markdown(report),
              "The probe's demonstrations (steps of 0.2 s; speed of the true points; tracked share of point-steps):", "",
-             motion_markdown(report), "Per checkpoint:", "",
+             motion_markdown(report),
+             "Instruction sensitivity at motion onset: the expected future's error with a swapped instruction over the "
+             f"error with the right one, on the samples from {-ONSET_WINDOW[0]} frame before to {ONSET_WINDOW[1] - 1} "
+             f"after the embodiment moved {ONSET_MM:g} mm (1: the words change nothing):", "",
+             sensitivity_markdown(report), "Per checkpoint:", "",
              "| row | seed | embodiment | task | stage 1 saw it as | model (mm) | constant position | constant velocity "
              "| ratio to best baseline | swapped instruction (mm) | swap - model |",
              "|---|---|---|---|---|---|---|---|---|---|---|"]
