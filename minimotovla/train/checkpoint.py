@@ -29,7 +29,7 @@ from ..model.tokenizer import Tokenizer
 from ..presets import current_preset, data_preset
 from ..utils import BadInput, atomic_path, check_memory, cut, git_revision, outputs_root, repo_root
 from .stage0_data import stage0_config
-from .vocabulary import EMBED, distinct_instruction_rows, extend_vocabulary
+from .vocabulary import EMBED, extend_vocabulary
 
 CHECKPOINT_KEYS = ("stage", "model", "config", "tokenizer", "git_revision")
 CHECKPOINT_SCHEMA = {"stage": sc.integer(0, 2), "config": sc.obj, "tokenizer": sc.obj, "git_revision": sc.text(),
@@ -261,7 +261,6 @@ def load_stage0(path=None, preset: str | None = None):
     weights = ckpt["model"]
     if EMBED in weights and tuple(weights[EMBED].shape[:1]) == (len(tok),):  # else build_model names the misfit
         weights, tok, cfg = extend_vocabulary(weights, tok, cfg)  # words of tasks added since (vocabulary.py)
-        weights = distinct_instruction_rows(weights, tok)         # every instruction word a row of its own
     if preset is not None:
         # cfg, not the raw dict: fields added since the file was saved take their defaults
         diff = config_differences(cfg.to_dict(), stage0_config(preset, len(tok)).to_dict())

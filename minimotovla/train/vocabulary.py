@@ -21,14 +21,6 @@ the Predictor learns to read the KV cache the word leaves).
 
 ``load_stage0`` (``train/checkpoint.py``) extends a backbone this way when it lacks words of
 the project's vocabulary, and the checkpoints of stages 1 and 2 keep the extended vocabulary.
-
-**Distinct instruction words.** The push of the tied head is the same for every word that is
-never an answer, so those rows end up nearly alike: in the shipped backbone their mean pairwise
-cosine similarity is 0.989, against 0.055 for the object words stage 0 reads. The frozen VLM
-then reads "press the button twice" and "hold the button down" almost alike.
-:func:`distinct_instruction_rows` gives every instruction-only word a row of its own instead: a
-direction drawn from the word's seed, at the mean norm of the rows stage 0 does read (a word
-as an untrained model starts it, at a trained word's scale).
 """
 from __future__ import annotations
 
@@ -85,29 +77,3 @@ def extend_vocabulary(weights: dict, tok: Tokenizer, cfg):
     tok = Tokenizer(tok.vocab + words, tok.n_loc)
     cfg = replace(cfg, vlm=replace(cfg.vlm, vocab_size=len(tok)))
     return weights, tok, cfg
-
-
-def read_words(tok: Tokenizer) -> list[str]:
-    """Words of ``tok`` that stage-0 questions and answers use (templates, object names; no loc or special tokens)."""
-    only = set(instruction_only_words(tok)) | set(SPECIALS) | {loc_token(b) for b in range(tok.n_loc)}
-    return [w for w in tok.vocab if w not in only]
-
-
-def distinct_rows(embed: torch.Tensor, tok: Tokenizer, words: list[str]) -> torch.Tensor:
-    """(len(words), D) rows: a direction seeded by each word, at the mean norm of :func:`read_words`' rows."""
-    norm = embed[[tok.ids[w] for w in read_words(tok)]].float().norm(dim=1).mean()
-    out = []
-    for w in words:
-        g = torch.Generator().manual_seed(int(hashlib.sha256(("distinct " + w).encode()).hexdigest()[:15], 16))
-        v = torch.randn(embed.shape[1], generator=g)
-        out.append(norm * v / v.norm())
-    return torch.stack(out).to(embed.dtype) if out else embed.new_zeros(0, embed.shape[1])
-
-
-def distinct_instruction_rows(weights: dict, tok: Tokenizer) -> dict:
-    """``weights`` with every instruction-only word's embedding row replaced by :func:`distinct_rows`."""
-    words = instruction_only_words(tok)
-    embed = weights[EMBED].clone()
-    if words:
-        embed[[tok.ids[w] for w in words]] = distinct_rows(embed, tok, words)
-    return {**weights, EMBED: embed}
