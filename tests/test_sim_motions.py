@@ -68,14 +68,17 @@ def test_slide_check():
 
 
 def test_the_slid_cubes_lane_is_clear_and_within_reach():
+    from minimotovla.sim.scene import LANE_BACK, LANE_NEAR, LANE_REACH
+    from minimotovla.sim.world import SLIDE_LANE
+
     for seed in range(40):
         world = build_world(seed, "slide_red_cube_away", image_size=(16, 16))
         p = world.layout["red_cube"][:2]
         away = (p - BASE_POS[:2]) / np.linalg.norm(p - BASE_POS[:2])
-        assert np.linalg.norm(p - BASE_POS[:2]) <= 0.48 - 0.14 + 1e-9
+        assert LANE_NEAR <= np.linalg.norm(p - BASE_POS[:2]) <= LANE_REACH - SLIDE_LANE + 1e-9
         for o, q in world.layout.items():
-            if o != "red_cube":
-                s = np.clip((q[:2] - p) @ away, 0, 0.14)
+            if o != "red_cube":  # nothing on the segment from LANE_BACK behind the cube to SLIDE_LANE in front
+                s = np.clip((q[:2] - p) @ away, -LANE_BACK, SLIDE_LANE)
                 assert np.linalg.norm(q[:2] - (p + s * away)) > OBJECTS[o].radius + OBJECTS["red_cube"].radius
 
 

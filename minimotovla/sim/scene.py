@@ -32,6 +32,8 @@ TABLE_HALF = (0.45, 0.6, 0.02)  # half sizes of the table slab (m)
 FLOOR_Z = -0.76  # floor height (table top is z = 0)
 CUBE_HALF = 0.02  # cubes are 4 cm
 LANE_REACH = 0.48  # m from the base within which a slid cube's lane ends (sample_layout)
+LANE_NEAR = 0.25  # m from the base a slid cube starts at least (closer, the folded arm sags when it pushes)
+LANE_BACK = 0.09  # m of the lane behind a slid cube, on the robot's side (the gripper comes down there)
 CUBE_MASS = 0.03  # kg
 CAN_RADIUS, CAN_HALF_HEIGHT = 0.03, 0.05
 BUTTON_TRAVEL = 0.012  # full travel of the button cap (m)
@@ -197,13 +199,15 @@ def sample_layout(rng: np.random.Generator, required: list[str], p_optional: flo
     present with probability ``p_optional`` (if it fits). Positions are drawn
     in the arm's comfortable workspace (0.18-0.44 m in front of the base).
     ``lane`` > 0 keeps a lane that long clear in front of the first required
-    object, away from the robot base (the path a slid cube takes), and ending
-    within ``LANE_REACH`` of the base (where the arm still pushes along the table).
+    object, away from the robot base (the path a slid cube takes), and
+    ``LANE_BACK`` behind it (where the gripper comes down to push); the object
+    then starts at least ``LANE_NEAR`` from the base and its lane ends within
+    ``LANE_REACH`` (where the arm, neither folded nor stretched, pushes along the table).
     """
     optional = [n for n in OBJECTS if n not in required and rng.random() < p_optional]
     placed: dict[str, np.ndarray] = {}
     for name in list(required) + [str(n) for n in rng.permutation(optional)]:
-        reach = LANE_REACH - lane if lane > 0 and name == required[0] else np.inf
+        reach = (LANE_NEAR, LANE_REACH - lane) if lane > 0 and name == required[0] else (0.0, np.inf)
         pose = _place_one(rng, name, placed, tries, _lane(placed, required, lane), reach)
         if pose is None and name in required:
             raise RuntimeError(f"could not place required object {name!r}; the table is too crowded")
@@ -218,7 +222,7 @@ def _lane(placed, required, length):
         return None
     p = placed[required[0]][:2]
     away = (p - BASE_POS[:2]) / np.linalg.norm(p - BASE_POS[:2])
-    return p, p + length * away, OBJECTS[required[0]].radius
+    return p - LANE_BACK * away, p + length * away, OBJECTS[required[0]].radius
 
 
 def _segment_distance(q, a, b) -> float:
@@ -228,14 +232,14 @@ def _segment_distance(q, a, b) -> float:
     return float(np.linalg.norm(q - (a + s * ab)))
 
 
-def _place_one(rng, name, placed, tries, lane=None, reach=np.inf):
+def _place_one(rng, name, placed, tries, lane=None, reach=(0.0, np.inf)):
     r = OBJECTS[name].radius
     for _ in range(tries):
         x = BASE_POS[0] + rng.uniform(0.18 + r * 0.5, 0.44 - r * 0.5)
         y = rng.uniform(-0.22 + r * 0.5, 0.22 - r * 0.5)
         apart = all(np.hypot(x - p[0], y - p[1]) > r + OBJECTS[o].radius + 0.015 for o, p in placed.items())
         clear = lane is None or _segment_distance(np.array([x, y]), *lane[:2]) > r + lane[2] + 0.015
-        if apart and clear and np.hypot(x - BASE_POS[0], y - BASE_POS[1]) <= reach:
+        if apart and clear and reach[0] <= np.hypot(x - BASE_POS[0], y - BASE_POS[1]) <= reach[1]:
             return np.array([x, y, rng.uniform(-np.pi, np.pi)])
     return None
 
