@@ -19,7 +19,6 @@ and every number, with the command, revision, date and seeds, to ``OUT/floor.jso
 from __future__ import annotations
 
 import json
-import sys
 import time
 from pathlib import Path
 
@@ -146,7 +145,9 @@ def main(args) -> int:
     check_no_links_out(out, "--out")
     rep = run_floor(preset, tasks, episodes, check_int("--seed", args.seed, 0, 2**31 - 1), out, workers,
                     progress=not args.no_progress)
-    rep["command"] = "python -m minimotovla floor " + " ".join(sys.argv[2:])
+    rep["command"] = (f"python -m minimotovla floor --preset {preset} --episodes {episodes} --seed {args.seed} "
+                      f"--workers {workers}" + (f" --tasks {','.join(tasks)}" if args.tasks else "")
+                      + f" --out {recorded_path(out)}")
     atomic_write_text(out / "floor.json", json.dumps(rep, indent=1))
     atomic_write_text(out / "floor.md", markdown(rep))
     print(markdown(rep), end="")
