@@ -7,7 +7,7 @@ Each entry says what a demonstrator (robot expert or human hand) needs:
   button, down), ``knock_over`` (push ``obj``, the can, over), and the motions
   no labeled task contains: ``slide`` (push ``obj`` along the table, away from
   the robot, without lifting it), ``press_twice`` (press the button, let it
-  up, press again), ``hold_button`` (press it and keep it down for a second)
+  up, press again), ``hold_button`` (press it and keep it down, 1.5 s)
   and ``wipe`` (rub the closed gripper back and forth over ``obj``, the towel).
 - ``obj``: body to move / press / knock (``world.objects`` keys are body names).
 - ``target``: body it must end on or in (``None`` for push_button / knock_over).
