@@ -124,7 +124,7 @@ def test_fingers_curl_and_press_pad_switch():
 
 # ------------------------------------------------------------------ the demonstrator in the world
 HUMAN_TASKS = ["red_cube_on_plate", "green_cube_in_basket", "blue_cube_on_towel", "stack_red_on_yellow",
-               "push_button", "slide_red_cube_away", "press_button_twice", "hold_button_down"]
+               "push_button", "slide_red_cube_away", "press_button_twice", "turn_blue_cube"]
 
 
 def _run(task, seed, image_size=(64, 64)):

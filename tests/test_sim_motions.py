@@ -1,6 +1,6 @@
 """The tasks about how something is done: the episode's history and the checks that read it.
 
-References: a synthetic button travel whose presses and hold are known by hand; constructed cube
+References: a synthetic button travel whose presses are known by hand; constructed cube
 states; and the demonstrators themselves (each passes its task, and a motion of the labeled
 repertoire -- a single push, a grasp and lift, a place on the towel -- fails the new checks).
 """
@@ -17,9 +17,9 @@ from minimotovla.sim.expert import RobotExpert  # noqa: E402
 from minimotovla.sim.history import PRESS, RELEASE, History, touches  # noqa: E402
 from minimotovla.sim.record import rollout  # noqa: E402
 from minimotovla.sim.scene import BASE_POS, CUBE_HALF, OBJECTS  # noqa: E402
-from minimotovla.sim.tasks import HOLD_TIME, MAX_RISE, SLIDE_DIST, WIPE_DIST  # noqa: E402
+from minimotovla.sim.tasks import MAX_RISE, SLIDE_DIST, TURN_MIN, TURN_STAY, WIPE_DIST, quarter_turn  # noqa: E402
 
-NEW = ["slide_red_cube_away", "press_button_twice", "hold_button_down", "wipe_towel"]
+NEW = ["slide_red_cube_away", "press_button_twice", "turn_blue_cube", "wipe_towel"]
 
 
 def _world(task, seed=0, p_optional=0.0):
@@ -29,20 +29,19 @@ def _world(task, seed=0, p_optional=0.0):
 def test_new_tasks_are_video_only():
     for name in NEW:
         assert name in TASKS and "labeled" not in TASKS[name].datasets
-    assert {"slide_red_cube_away", "press_button_twice", "hold_button_down"} <= set(tasks_for("human"))
+    assert {"slide_red_cube_away", "press_button_twice", "turn_blue_cube"} <= set(tasks_for("human"))
     assert "wipe_towel" in tasks_for("unlabeled") and "wipe_towel" not in tasks_for("human")
     assert list(TASKS)[:7] == ["red_cube_on_plate", "green_cube_in_basket", "blue_cube_on_towel",
                                "stack_red_on_yellow", "knock_over_can", "push_button", "red_cube_in_cup"]
 
 
-def test_history_counts_presses_and_holds_by_hand():
-    h = History(_world("push_button"), timestep=0.01)
+def test_history_counts_presses_by_hand():
+    h = History(_world("push_button"))
     down, half_up, up = 1.5 * PRESS, 0.5 * (PRESS + RELEASE), 0.5 * RELEASE
     for travel in [up] * 5 + [down] * 30 + [half_up] * 3 + [down] * 20 + [up] * 4 + [down] * 10 + [up]:
         h.physics(travel)
-    # the dip to half way up does not end the press (hysteresis) but breaks the hold
-    assert h.presses == 2
-    assert h.hold == pytest.approx(0.30) and h.travel_max == pytest.approx(down)
+    # the dip to half way up does not end the press (hysteresis)
+    assert h.presses == 2 and h.travel_max == pytest.approx(down)
 
 
 def test_slide_check():
@@ -65,6 +64,38 @@ def test_slide_check():
     lifted.set_object_pose("red_cube", p0 + (SLIDE_DIST + 0.01) * away, [1, 0, 0, 0])
     lifted.step()
     assert lifted.history.rise["red_cube"] > MAX_RISE and not task.success(lifted), "lifted on the way"
+
+
+def _yaw_quat(yaw):
+    return np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
+
+
+def test_quarter_turn_folds_a_cubes_symmetry():
+    cases = [(0.1, 0.1), (np.pi / 2 + 0.1, 0.1), (-np.pi / 2 - 0.1, -0.1), (np.pi, 0.0),
+             (np.pi / 4 + 0.01, -np.pi / 4 + 0.01)]
+    for a, want in cases:
+        assert quarter_turn(a) == pytest.approx(want, abs=1e-12)
+    assert TURN_MIN < np.pi / 4, "the most a cube can show turned"
+
+
+
+def test_turn_check():
+    task, world = TASKS["turn_blue_cube"], _world("turn_blue_cube")
+    p0, q0 = world.history.start["blue_cube"], world.history.start_quat["blue_cube"]
+    yaw0 = 2 * np.arctan2(q0[3], q0[0])
+    assert not task.success(world), "as it started"
+    for turn, shift, ok, why in [(np.radians(40), 0.0, True, "turned in place"),
+                                 (-np.radians(40), 0.01, True, "turned the other way, a little off"),
+                                 (np.radians(15), 0.0, False, "turned too little"),
+                                 (np.pi / 2, 0.0, False, "a quarter turn looks like none"),
+                                 (np.radians(40), TURN_STAY + 0.02, False, "carried away")]:
+        world.set_object_pose("blue_cube", p0 + [shift, 0, 0], _yaw_quat(yaw0 + turn))
+        world.step()
+        assert task.success(world) == ok, why
+    tipped = np.array([np.cos(np.pi / 4), np.sin(np.pi / 4), 0.0, 0.0])  # on its side
+    world.set_object_pose("blue_cube", p0 + [0, 0, 0.0], tipped)
+    world.step()
+    assert not task.success(world), "tipped over, not turned"
 
 
 def test_the_slid_cubes_lane_is_clear_and_within_reach():
@@ -99,12 +130,14 @@ def _expert(task, seed, as_task=None):
 
 @pytest.mark.parametrize("seed", [900_010, 900_011])
 def test_the_labeled_repertoire_does_not_pass_the_new_checks(seed):
-    for task in ("press_button_twice", "hold_button_down"):
-        world, _ = _expert(task, seed, as_task="push_button")  # a single push of the button
-        assert TASKS["push_button"].success(world) and world.history.presses == 1 and world.history.hold < HOLD_TIME
-        assert not TASKS[task].success(world)
-    world, placed = _expert("blue_cube_on_towel", seed)  # a place on the towel is no wipe
+    world, _ = _expert("press_button_twice", seed, as_task="push_button")  # a single push of the button
+    assert TASKS["push_button"].success(world) and world.history.presses == 1
+    assert not TASKS["press_button_twice"].success(world)
+    world, placed = _expert("blue_cube_on_towel", seed)  # a place on the towel is no wipe, and no turn
     assert placed and world.history.wiped < WIPE_DIST and not TASKS["wipe_towel"].success(world)
+    assert not TASKS["turn_blue_cube"].success(world)
+    world, ok = _expert("turn_blue_cube", seed)
+    assert ok
     world, ok = _expert("wipe_towel", seed)
     assert ok and world.history.wiped >= WIPE_DIST
 

@@ -15,8 +15,8 @@ scripted expert, measured on 20 evaluation seeds per task, succeeds after
 21-43 steps on pick/place and stack, so those keep SIMPLER's 60; it presses
 the button or knocks the can over after 8-21 steps, so those get 40 (about
 twice that). The motions no labeled task shows, on 20 evaluation seeds: it
-presses the button twice after 11-19 steps and holds it down after 14-21 (40),
-slides the cube after 14-26 and wipes the towel after 18-28 (60).
+presses the button twice after 11-19 steps (40), turns the cube after 18-24,
+slides it after 14-26 and wipes the towel after 18-28 (60).
 
 Nothing a policy or the physics does crashes a run: an action chunk of the
 wrong shape, NaN or inf, an exception in ``act``, NaN in the state, MuJoCo's
@@ -43,7 +43,7 @@ from .metrics import FLAGS, Progress
 from .policy import PolicySpec
 
 STEPS_BY_KIND = {"pick_place": 60, "stack": 60, "knock_over": 40, "push_button": 40,  # see the module docstring
-                 "slide": 60, "press_twice": 40, "hold_button": 40, "wipe": 60}
+                 "slide": 60, "press_twice": 40, "turn": 60, "wipe": 60}
 MAX_STEPS = {name: STEPS_BY_KIND[t.kind] for name, t in TASKS.items()}  # task -> control steps
 _UNSTABLE = [int(w) for w in (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL,
                               mujoco.mjtWarning.mjWARN_BADQACC)]

@@ -13,7 +13,8 @@ Waypoints (pinch pose in the base frame, gripper closedness), per task kind:
   -> sweep through the can sideways -> lift;
 - push_button: gripper closed, above the cap -> press down -> back up;
 - press_twice: the same, half way up in between, pressed again;
-- hold_button: the same, held down for ``HOLD_STEPS`` control steps;
+- turn: grasp the cube as for a pick -> lift it a little -> turn the wrist
+  an eighth of a turn (either way) -> set it down -> open -> retreat up;
 - slide: gripper closed, its broad side to the cube, lowered on the robot's
   side of the cube -> pushed along the table away from the robot -> lifted;
 - wipe: gripper closed, lowered onto one side of the towel -> rubbed across
@@ -40,7 +41,8 @@ HOVER = 0.08  # pre-grasp height above the grasp pose (m)
 OPEN_FINGER_REACH = 0.05  # open fingers' outer faces, from the pinch axis (m)
 PAD_THICKNESS = 0.012  # finger pad thickness (m), see arm.py
 PRESS_EXTRA = 0.003  # the press aims this far below the cap's full travel (m): it stays bottomed out
-HOLD_STEPS = 12  # control steps the hold_button press is held (2.4 s; the check wants 1.5 s)
+TURN_ANGLE = np.pi / 4  # how far a turned cube is turned (rad): an eighth of a turn, the most a cube can show
+TURN_LIFT = 0.015  # how high a cube is lifted to be turned (m): clear of the table's friction, far below a carry
 PUSH_HEIGHT = 0.012  # fingertips' height above the table while sliding a cube (below its centre: no tipping)
 PUSH_GAP = 0.065  # start of a slide: pinch this far behind the cube's centre (m)
 PUSH_TRAVEL = 0.15  # pinch travel of a slide (the cube moves about this minus the gap, plus its half size)
@@ -96,12 +98,14 @@ class RobotExpert:
             return self._plan_pick_place(world)
         if kind == "knock_over":
             return self._plan_knock_over(world)
-        if kind in ("push_button", "press_twice", "hold_button"):
+        if kind in ("push_button", "press_twice"):
             return self._plan_push_button(world)
         if kind == "slide":
             return self._plan_slide(world)
         if kind == "wipe":
             return self._plan_wipe(world)
+        if kind == "turn":
+            return self._plan_turn(world)
         raise ValueError(f"RobotExpert: no plan for task kind {kind!r}")
 
     def _grasp_yaw(self, world, body: str) -> float:
@@ -171,8 +175,7 @@ class RobotExpert:
         top = OBJECTS["button"].height
         press = np.array([cap[0], cap[1], top - BUTTON_TRAVEL - PRESS_EXTRA + FINGERTIP])  # past the full travel
         yaw = self._grasp_yaw(world, "button")
-        hold = HOLD_STEPS if self.task.kind == "hold_button" else 1
-        down = [Waypoint(press, yaw, 1.0, tol=0.007, slow=True, hold=hold)]
+        down = [Waypoint(press, yaw, 1.0, tol=0.007, slow=True, hold=1)]
         if self.task.kind == "press_twice":  # up until the cap is free, down again
             down += [Waypoint(press + [0, 0, 0.03], yaw, 1.0, tol=0.006), *down]
         return [Waypoint(press + [0, 0, HOVER], yaw, 1.0, tol=0.012), *down,
@@ -207,6 +210,24 @@ class RobotExpert:
         return [Waypoint(np.array([*a, CARRY_Z]), yaw, 1.0, tol=0.015),
                 Waypoint(np.array([*a, z]), yaw, 1.0, tol=0.006, slow=True), *rub,
                 Waypoint(np.array([*b, CARRY_Z]), yaw, 1.0, tol=0.015)]
+
+    def _plan_turn(self, world) -> list[Waypoint]:
+        obj = self._base(world, self.task.obj)
+        yaw = self._grasp_yaw(world, self.task.obj)
+        grasp = self._noisy([obj[0], obj[1], obj[2] + 0.002])
+        up, down = grasp + [0, 0, TURN_LIFT], grasp + [0, 0, 0.004]
+        turned = yaw + self.rng.choice([-1.0, 1.0]) * TURN_ANGLE
+        release = self._release_closedness()
+        return [
+            Waypoint(np.array([*grasp[:2], grasp[2] + HOVER]), yaw, 0.0, tol=0.012),
+            Waypoint(grasp, yaw, 0.0, tol=0.005, slow=True),
+            Waypoint(grasp, yaw, 1.0, tol=0.01, hold=2),
+            Waypoint(up, yaw, 1.0, tol=0.006, slow=True),
+            Waypoint(up, turned, 1.0, tol=0.006, hold=2),
+            Waypoint(down, turned, 1.0, tol=0.006, slow=True),
+            Waypoint(down, turned, release, tol=0.01, hold=2),
+            Waypoint(down + [0, 0, 0.06], turned, release, tol=0.015),
+        ]
 
     # ------------------------------------------------------------ acting
     def act(self, world, t: int) -> np.ndarray:

@@ -3,13 +3,13 @@
 Most checks look at the final state (is the cube on the plate?). A few tasks are about
 *how* something was done, which the final state cannot tell:
 
-- ``push_button``, ``press_button_twice``, ``hold_button_down``: the button's presses. A
-  press starts when the cap goes down past ``PRESS`` (half its travel) and ends when it
-  comes back up above ``RELEASE`` (a quarter of it): ``presses`` counts them, ``hold`` is
-  the longest time (s) the cap stayed down past ``PRESS`` without a break, ``travel_max`` the
-  deepest travel (m). Read at every physics step (4 ms), so no press is missed.
+- ``push_button``, ``press_button_twice``: the button's presses. A press starts when the
+  cap goes down past ``PRESS`` (half its travel) and ends when it comes back up above
+  ``RELEASE`` (a quarter of it): ``presses`` counts them, ``travel_max`` is the deepest
+  travel (m). Read at every physics step (4 ms), so no press is missed.
 - ``slide_red_cube_away``: ``rise[obj]``, the highest its centre went above where it
-  started (m): a slide never lifts the cube (a pick does).
+  started (m): a slide never lifts the cube (a pick does). ``start`` and ``start_quat``
+  hold every free object's pose at the start (``turn_blue_cube`` compares its yaw with it).
 - ``wipe_towel``: ``wiped``, the horizontal distance (m) the pinch travelled between
   control steps at both ends of which the gripper touched the towel: the fingertips
   over the towel's top and within ``TOUCH`` of it. (A geometric test, not the
@@ -35,13 +35,12 @@ TOUCH = 0.003                  # m above the towel's top within which the finger
 class History:
     """The running record of one episode (see the module docstring)."""
 
-    def __init__(self, world, timestep: float):
-        self.dt = float(timestep)
+    def __init__(self, world):
         self.travel_max = world.button_travel  # deepest button travel so far (m)
         self.presses = 0                       # completed or current presses
-        self.hold = 0.0                        # longest time one press stayed down past PRESS (s)
-        self._down, self._down_for = False, 0.0
+        self._down = False                     # the cap is inside a press (down past PRESS, not yet up past RELEASE)
         self.start = {o: world.body_pose(o)[0] for o in world.free_objects}  # where each free object began
+        self.start_quat = {o: world.body_pose(o)[1] for o in world.free_objects}  # and its orientation (w, x, y, z)
         self.rise = dict.fromkeys(self.start, 0.0)                            # highest rise above that (m)
         self.wiped = 0.0                       # pinch travel while touching the towel (m)
         self._touch_xy = None                  # pinch xy at the last control step that touched the towel
@@ -49,15 +48,10 @@ class History:
     def physics(self, travel: float) -> None:
         """After one physics step: the button's ``travel`` (m, >= 0)."""
         self.travel_max = max(self.travel_max, travel)
-        if travel > PRESS:
-            if not self._down:
-                self._down, self.presses = True, self.presses + 1
-            self._down_for += self.dt
-            self.hold = max(self.hold, self._down_for)
-        else:
-            self._down_for = 0.0
-            if travel < RELEASE:
-                self._down = False
+        if travel > PRESS and not self._down:
+            self._down, self.presses = True, self.presses + 1
+        elif travel < RELEASE:
+            self._down = False
 
     def control(self, world) -> None:
         """After one control step: object heights and the wiping distance."""

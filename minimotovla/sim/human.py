@@ -26,8 +26,8 @@ reached at s = 1/2, is 1.875 times the mean. On top of that:
 Tasks: the four in-domain pick-and-place tasks; ``push_button`` (reach,
 point, press the spring-loaded cap down past its travel through a real contact
 of the index fingertip, release), ``press_button_twice`` (the same, up, and
-again) and ``hold_button_down`` (the press held for ``hold_long`` seconds);
-``slide_red_cube_away`` (the index fingertip set against the cube's side
+again); ``turn_blue_cube`` (grasped as for a pick, lifted a little, turned
+with the hand about the vertical, set down where it was); ``slide_red_cube_away`` (the index fingertip set against the cube's side
 nearest the robot, then pushed along the table away from it: the cube follows
 the fingertip kinematically, on the table, turning with nothing). An episode takes at most ``max_seconds``
 (52 control steps); ``python -m minimotovla.sim.human`` measures the success
@@ -44,7 +44,7 @@ from .human_plans import BUTTON_KINDS, OPEN, POINT, HumanConfig, plan_path  # no
 from .tasks import TASKS, Task
 from .world import CONTROL_HZ
 
-SUPPORTED_KINDS = ("pick_place", "stack", *BUTTON_KINDS, "slide")  # task kinds (tasks.py) a hand can demonstrate
+SUPPORTED_KINDS = ("pick_place", "stack", *BUTTON_KINDS, "slide", "turn")  # task kinds (tasks.py) a hand can demonstrate
 
 
 def supported_tasks() -> list[str]:

@@ -4,9 +4,11 @@
 reach from the side of the table, then the kind's own moves --
 
 - pick_place / stack: over the object, descend, close the fingers, lift, carry, lower, open, lift;
-- push_button / press_button_twice / hold_button_down: point, press the cap past its travel,
-  hold (``hold_long`` for the hold), let it up (and press again, for twice);
+- push_button / press_button_twice: point, press the cap past its travel, hold, let it up
+  (and press again, for twice);
 - slide: the index fingertip against the cube's side nearest the robot, pushed along the table;
+- turn: grasp the cube as for a pick, lift it a little, turn the hand an eighth of a turn about
+  the vertical through the cube, set it down, open;
 
 -- then withdraw half way back. ``HumanConfig`` holds the person's pace, tremor and reach. The
 paths are minimum-jerk segments (``human_path.py``), so the hand moves as people do.
@@ -22,7 +24,7 @@ from . import hand as hand_lib
 from .human_path import HumanPath, PathBuilder, Tremor, Waypoint, quat_ypr, rotate
 from .tasks import Task
 
-BUTTON_KINDS = ("push_button", "press_twice", "hold_button")  # the tasks done by pressing the button
+BUTTON_KINDS = ("push_button", "press_twice")  # the tasks done by pressing the button
 OPEN = np.full(5, 0.1)                            # relaxed open hand: curl of (index, middle, ring, little, thumb)
 POINT = np.array([0.0, 1.0, 1.0, 1.0, 0.7])       # index finger out, others curled
 
@@ -53,7 +55,8 @@ class HumanConfig:
     place_noise: float = 0.004          # how far from the target centre things are put (m, per axis)
     clearance: float = 0.004            # gap under the object when it is released
     press_extra: float = 0.004          # how far past the cap's full travel the fingertip pushes
-    hold_long: tuple = (2.0, 2.6)       # how long hold_button_down keeps the cap down (s; the check: 1.5)
+    turn: tuple = (0.7, 0.85)           # how far the hand turns a turned cube (rad, either way; the check: 0.44)
+    turn_lift: float = 0.015            # how high the cube is lifted to be turned (m)
     between: float = 0.015              # press_button_twice: fingertip this far above the cap between presses
     slide: tuple = (0.10, 0.12)         # how far the fingertip pushes a slid cube along the table (m)
     slide_height: float = 0.012         # fingertip height above the table while sliding (m)
@@ -133,6 +136,8 @@ def plan_path(world, task: Task, rng: np.random.Generator, cfg: HumanConfig = Hu
         _plan_press(world, task, build, rng, cfg, hand, shoulder, roll)
     elif task.kind == "slide":
         _plan_slide(world, task, build, rng, cfg, hand, shoulder, roll)
+    elif task.kind == "turn":
+        _plan_turn(world, task, build, rng, cfg, hand, shoulder, roll)
     else:
         _plan_pick_place(world, task, build, rng, cfg, hand, shoulder, roll)
     away = 0.5 * (build.last.pos + rest.pos) + np.append(rng.normal(0, 0.02, 2), 0.0)
@@ -155,14 +160,13 @@ def _face_aligned(heading: float, obj_quat) -> float:
     return float(yaw + np.pi / 2 * np.round((heading - yaw) / (np.pi / 2)))
 
 
-def _plan_pick_place(world, task, build, rng, cfg, hand, shoulder, roll) -> None:
-    """Reach over the object, descend, close the fingers, lift, carry, lower, open, lift."""
-    model, data = world.model, world.data
+def _grasp(world, task, build, rng, cfg, hand, shoulder, roll):
+    """Reach over the object, descend, close the fingers on it: (pitch, pinch centre in the hand frame,
+    grasp orientation, palm position at the grasp, the come-in offset)."""
     p_obj = world.body_pose(task.obj)[0]
-    below = _extent(model, data, task.obj)[0]
     pitch = rng.uniform(*cfg.grasp_pitch)
     grip = np.full(5, cfg.grasp_curl)
-    tips = _hand_points(model, hand, grip)["tips"]  # (5, 3) index, middle, ring, little, thumb
+    tips = _hand_points(world.model, hand, grip)["tips"]  # (5, 3) index, middle, ring, little, thumb
     centre = 0.5 * (tips[4] + tips[:2].mean(0))  # pinch centre, thumb vs index+middle, hand frame
     q_grasp = quat_ypr(_face_aligned(_heading(shoulder, p_obj, rng), world.body_pose(task.obj)[1]), pitch, roll)
     p_grasp = p_obj - rotate(q_grasp, centre)
@@ -171,6 +175,15 @@ def _plan_pick_place(world, task, build, rng, cfg, hand, shoulder, roll) -> None
     build.move(p_grasp, q_grasp, OPEN, slow=1.3)
     build.still(cfg.finger_time, grip, event="grasp")
     build.still(cfg.hold_time)  # >= one control step: the grasp fires while the hand is still
+    return pitch, centre, q_grasp, p_grasp, back
+
+
+def _plan_pick_place(world, task, build, rng, cfg, hand, shoulder, roll) -> None:
+    """Reach over the object, descend, close the fingers, lift, carry, lower, open, lift."""
+    model, data = world.model, world.data
+    p_obj = world.body_pose(task.obj)[0]
+    below = _extent(model, data, task.obj)[0]
+    pitch, centre, q_grasp, p_grasp, back = _grasp(world, task, build, rng, cfg, hand, shoulder, roll)
     lift = cfg.carry_height - (p_obj[2] - below)
     build.move(p_grasp + [0, 0, lift], q_grasp)
     c = world.body_pose(task.target)[0][:2] + rng.normal(0, cfg.place_noise, 2)
@@ -181,6 +194,21 @@ def _plan_pick_place(world, task, build, rng, cfg, hand, shoulder, roll) -> None
     build.move(p_place, q_place, slow=1.3, event="release")
     build.still(cfg.finger_time, OPEN)  # >= one control step: the release fires while the hand is still
     build.move(p_place + back + [0, 0, cfg.hover], q_place)
+
+
+def _plan_turn(world, task, build, rng, cfg, hand, shoulder, roll) -> None:
+    """Grasp the cube, lift it a little, turn the hand about the vertical through the cube, set it down, open."""
+    p_obj = world.body_pose(task.obj)[0]
+    pitch, centre, q_grasp, p_grasp, back = _grasp(world, task, build, rng, cfg, hand, shoulder, roll)
+    build.move(p_grasp + [0, 0, cfg.turn_lift], q_grasp, slow=1.3)
+    w, x, y, z = q_grasp
+    yaw = float(np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))) + rng.choice([-1.0, 1.0]) * rng.uniform(*cfg.turn)
+    q_turned = quat_ypr(yaw, pitch, roll)
+    p_turned = p_obj - rotate(q_turned, centre)  # the pinch centre stays over the cube's centre
+    build.move(p_turned + [0, 0, cfg.turn_lift], q_turned, slow=1.5)
+    build.move(p_turned + [0, 0, cfg.clearance], q_turned, slow=1.3, event="release")
+    build.still(cfg.finger_time, OPEN)  # >= one control step: the release fires while the hand is still
+    build.move(p_turned + rotate(q_turned, [-1.0, 0, 0]) * 0.04 + [0, 0, cfg.hover], q_turned)
 
 
 def _plan_press(world, task, build, rng, cfg, hand, shoulder, roll) -> None:
@@ -199,10 +227,7 @@ def _plan_press(world, task, build, rng, cfg, hand, shoulder, roll) -> None:
     build.move(palm_for(cap_top + cfg.hover), q, POINT)
     build.move(palm_for(cap_top + 0.004), q, slow=1.2)
     build.move(palm_for(cap_top - travel - cfg.press_extra), q, slow=1.5)
-    if task.kind == "hold_button":
-        build.still(rng.uniform(*cfg.hold_long))
-    else:
-        build.still(cfg.hold_time + rng.uniform(0, 0.2))
+    build.still(cfg.hold_time + rng.uniform(0, 0.2))
     if task.kind == "press_twice":  # let the cap come up, press again
         build.move(palm_for(cap_top + cfg.between), q)
         build.move(palm_for(cap_top - travel - cfg.press_extra), q, slow=1.5)

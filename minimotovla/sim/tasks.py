@@ -7,8 +7,8 @@ Each entry says what a demonstrator (robot expert or human hand) needs:
   button, down), ``knock_over`` (push ``obj``, the can, over), and the motions
   no labeled task contains: ``slide`` (push ``obj`` along the table, away from
   the robot, without lifting it), ``press_twice`` (press the button, let it
-  up, press again), ``hold_button`` (press it and keep it down, 1.5 s)
-  and ``wipe`` (rub the closed gripper back and forth over ``obj``, the towel).
+  up, press again), ``turn`` (grasp a cube, turn it an eighth of a turn in
+  place, put it back down) and ``wipe`` (rub the closed gripper back and forth over ``obj``, the towel).
 - ``obj``: body to move / press / knock (``world.objects`` keys are body names).
 - ``target``: body it must end on or in (``None`` for push_button / knock_over).
 - ``success(world) -> bool``: the SIMPLER-style check, on the final state.
@@ -34,7 +34,9 @@ a height window at the end, and the gripper/hand has let go):
   than ``MAX_RISE`` above its start height (a pick lifts it), released.
 - press_twice: two presses (``history.py``: down past half the travel, back
   up above a quarter of it, down again).
-- hold_button: one press held down past half the travel for ``HOLD_TIME``.
+- turn: the cube's yaw changed by at least ``TURN_MIN`` (folded to a
+  quarter turn: a cube looks the same every 90 degrees), it is still upright
+  and within ``TURN_STAY`` of where it started, resting on the table, released.
 - wipe: the pinch travelled ``WIPE_DIST`` over the towel while touching it.
 
 The last four read ``world.history`` (``history.py``), the record of what the
@@ -54,12 +56,13 @@ import numpy as np
 from .history import PRESS
 from .scene import BASE_POS, CUBE_HALF, OBJECTS
 
-KINDS = ("pick_place", "stack", "push_button", "knock_over", "slide", "press_twice", "hold_button", "wipe")
+KINDS = ("pick_place", "stack", "push_button", "knock_over", "slide", "press_twice", "turn", "wipe")
 DATASETS = ("labeled", "unlabeled", "human")
 PRESS_THRESHOLD = PRESS  # m of button travel that counts as a press (half its travel)
 SLIDE_DIST = 0.06  # m the slid cube must move away from the robot
 MAX_RISE = 0.01  # m a slid cube may rise above its start height (a grasp-and-lift goes higher)
-HOLD_TIME = 1.5  # s the button must stay down for hold_button (the demonstrators hold a push_button press 0.2-1.1 s)
+TURN_MIN = np.radians(25.0)  # yaw change that counts as turned (the demonstrators turn 45 degrees, the most there is)
+TURN_STAY = 0.03  # m a turned cube may move (xy) from where it started (a pick-and-place carries it further)
 WIPE_DIST = 0.15  # m of pinch travel over the towel while touching it
 TILT_THRESHOLD = np.radians(60.0)  # can tilt that counts as knocked over
 Z_WINDOW = (-0.01, 0.02)  # allowed height of the object's centre above "resting on the support" (m)
@@ -157,9 +160,21 @@ def pressed_twice(world) -> bool:
     return world.history.presses >= 2
 
 
-def held_down(world) -> bool:
-    """Success check: the button stayed pressed for HOLD_TIME without a break."""
-    return world.history.hold >= HOLD_TIME
+def quarter_turn(angle: float) -> float:
+    """``angle`` (rad) folded into [-pi/4, pi/4): a cube's yaw seen by someone who cannot tell its faces apart."""
+    return float((angle + np.pi / 4) % (np.pi / 2) - np.pi / 4)
+
+
+def turned(obj: str) -> Callable:
+    """Success check: ``obj`` turned TURN_MIN about the vertical, upright, in place, resting, released."""
+    def check(world) -> bool:
+        (p0, q0), (p, q) = (world.history.start[obj], world.history.start_quat[obj]), world.body_pose(obj)
+        upright = 1 - 2 * (q[1] ** 2 + q[2] ** 2) > np.cos(np.radians(15.0))  # the cube's z axis near vertical
+        return bool(abs(quarter_turn(_yaw(q) - _yaw(q0))) >= TURN_MIN and upright
+                    and np.hypot(*(p - p0)[:2]) <= TURN_STAY and abs(p[2] - p0[2]) <= 0.005 and released(world, obj))
+
+    check.__doc__ = f"{obj} turned at least {np.degrees(TURN_MIN):.0f} degrees in place, upright, released"
+    return check
 
 
 def wiped(world) -> bool:
@@ -185,7 +200,7 @@ TASKS = {t.name: t for t in [
     Task("slide_red_cube_away", "slide the red cube away", "slide", "red_cube", None,
          slid_away("red_cube"), ("human",)),
     Task("press_button_twice", "press the button twice", "press_twice", "button", None, pressed_twice, ("human",)),
-    Task("hold_button_down", "hold the button down", "hold_button", "button", None, held_down, ("human",)),
+    Task("turn_blue_cube", "turn the blue cube", "turn", "blue_cube", None, turned("blue_cube"), ("human",)),
     Task("wipe_towel", "wipe the towel", "wipe", "towel", None, wiped, ("unlabeled",)),
 ]}
 

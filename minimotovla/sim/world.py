@@ -140,7 +140,7 @@ class World:
             self._reset_arm()
         mujoco.mj_forward(model, self.data)
         self.settle()
-        self.history = History(self, TIMESTEP)  # what the episode did so far (history.py)
+        self.history = History(self)  # what the episode did so far (history.py)
         self.t = 0  # control steps taken
 
     # ------------------------------------------------------------ layout
