@@ -340,6 +340,20 @@ def test_a_paced_stage1_is_its_own_run_reads_the_human_videos_paced_and_stage2_s
         s2.train_stage2("tiny", "motovla-rh", root=other, progress=False, human_pace=2.0)
 
 
+def test_an_onset_stage1_is_its_own_run_and_stage2_starts_from_it(home, tmp_path):
+    """``--onset-share 0.5``: the run folder ``motovla-r_onset0.5`` (the uniform run untouched), the share
+    recorded; stage 2 of that share finds it, and of another share refuses to start."""
+    other = _fresh_home(home, tmp_path / "home")
+    out = s1.train_stage1("tiny", "motovla-r", root=other, progress=False, onset_share=0.5)
+    assert out["path"] == s1.stage1_path("tiny", "motovla-r_onset0.5", 0, other)
+    assert not s1.stage1_path("tiny", "motovla-r", 0, other).exists()
+    assert s2.load_run(out["path"])["settings"]["onset_share"] == 0.5
+    after = s2.train_stage2("tiny", "motovla-r", root=other, progress=False, onset_share=0.5)
+    assert after["path"].parent == s1.run_dir("tiny", "motovla-r_onset0.5", 0, other)
+    with pytest.raises(BadInput, match="starts from stage 1"):
+        s2.train_stage2("tiny", "motovla-r", root=other, progress=False, onset_share=0.25)
+
+
 def test_cli_errors_are_one_line(home, tmp_path):
     env = {**os.environ, "MINIMOTOVLA_HOME": str(home), "PYTHONPATH": str(ROOT)}
     for args, needle in [(["--stage", "2", "--variant", "nope"], "unknown variant"),
@@ -363,7 +377,10 @@ def test_cli_errors_are_one_line(home, tmp_path):
                          (["--stage", "2", "--variant", "pi0", "--pack"], "--pack applies to stage 0 only"),
                          (["--stage", "1", "--human-pace", "nan"], "--human-pace must be"),
                          (["--stage", "1", "--variant", "motovla-r", "--human-pace", "1.5"], "no human videos"),
-                         (["--stage", "0", "--human-pace", "1.5"], "apply to stages 1, 2 only")]:
+                         (["--stage", "0", "--human-pace", "1.5"], "apply to stages 1, 2 only"),
+                         (["--stage", "1", "--onset-share", "1.5"], "--onset-share must be"),
+                         (["--stage", "2", "--variant", "pi0", "--onset-share", "0.5"], "has no stage 1"),
+                         (["--stage", "0", "--onset-share", "0.5"], "apply to stages 1, 2 only")]:
         r = subprocess.run([sys.executable, "-m", "minimotovla", "train", "--preset", "tiny", *args],
                            capture_output=True, text=True, env=env, timeout=120)
         assert r.returncode == 2 and needle in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr

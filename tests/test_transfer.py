@@ -189,3 +189,29 @@ def test_onset_is_where_the_points_first_move_5_mm_and_the_sensitivity_is_the_sw
     r = report["checkpoints"][0]["scores"]["human"]["push_button"]["onset"]
     assert r["sensitivity"] == pytest.approx(r["swapped_instruction_expected_mm"] / r["model_expected_mm"])
     assert "instruction sensitivity at onset" in (out / "transfer.md").read_text()
+
+
+def test_onset_share_draws_the_early_samples_that_often(probed):
+    """A sampler with ``onset_share`` s draws a sample at or before its episode's motion onset with probability
+    s + (1 - s) x (their share), counted over many draws; with s = 0 the draw is the uniform one, unchanged."""
+    from minimotovla.datasets.stage1 import EARLY_AFTER, Stage1Sampler, early_samples, onset_frame
+    from minimotovla.train.runs import load_run, model_from_run
+
+    home, ckpt, _, _ = probed
+    cfg = model_from_run(load_run(ckpt), ckpt)[0].cfg
+    ds = tr.probe_data("tiny", VARIANTS["motovla-rh"], "robot", list(TASKS), 1, cfg.vlm.vision.image_size,
+                       cfg.predictor.n_points, home)
+    split = "train" if len(ds.split_index("train")) else "val"
+    uniform = Stage1Sampler([ds], split=split)
+    rows = uniform.rows[0]
+    early = early_samples(ds, rows)
+    for (e, f, _), is_early in zip(rows, early):  # the definition, by hand
+        on = onset_frame(ds.clouds[e], truth=False)
+        assert is_early == (on is not None and f < on + EARLY_AFTER)
+    assert 0 < early.mean() < 0.5
+    same = Stage1Sampler([ds], split=split, onset_share=0.0)
+    assert uniform.draw_index(50, np.random.default_rng(3)) == same.draw_index(50, np.random.default_rng(3))
+    s, n = 0.5, 4000
+    drawn = [i for _, i in Stage1Sampler([ds], split=split, onset_share=s).draw_index(n, np.random.default_rng(0))]
+    want = s + (1 - s) * early.mean()
+    assert abs(early[drawn].mean() - want) < 4 * np.sqrt(want * (1 - want) / n)

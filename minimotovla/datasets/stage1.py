@@ -50,6 +50,15 @@ are simply other lifted folders.
 **Mixing R and R+H** (:class:`Stage1Sampler`): each batch element first draws a dataset
 with probability weight / sum of weights (1:1 by default), then a sample of that dataset
 uniformly.
+
+**Motion onset** (:func:`onset_frame`, ``Stage1Sampler(onset_share=...)``). An episode's motion
+starts once: the first frame whose points are ``ONSET_MM`` from where they began. Before it and
+just after it, the points' past says nothing about where they go; only the image and the words
+can. Those samples are about one in twenty of an episode's, so a model trained on uniform draws
+can do well while reading the words hardly at all (``results/instruction/``). With an
+``onset_share`` s, each element of a batch is drawn with probability s among its dataset's
+*early* samples (frames up to ``onset + 1``: the rest before the motion and its first steps),
+and uniformly otherwise. An extension, not the paper (docs/deviations.md).
 """
 from __future__ import annotations
 
@@ -64,6 +73,8 @@ from .pointcloud import load_pointcloud
 from .split import AxisStats, FrameCache, Moments, check_split, episode_split
 
 IOS = ("points", "tracks2d")
+ONSET_MM = 5.0  # an embodiment has started moving once its points are this far (mean) from frame 0
+EARLY_AFTER = 2  # the early samples of an episode: frames f < onset + EARLY_AFTER (its start, the onset, one more)
 
 
 @dataclass(frozen=True)
@@ -140,6 +151,26 @@ def sample_index(pc, cfg: Stage1Config, episode: int = 0) -> np.ndarray:
     n_valid = valid[f, block].sum(-1) if len(f) else np.zeros(0)  # (F,) valid points of the current cloud
     keep = n_valid >= cfg.min_valid * n
     return np.stack([np.full(keep.sum(), episode), f[keep], block[keep]], axis=1).astype(int)
+
+
+def onset_frame(pc, truth: bool = True) -> int | None:
+    """The first frame whose points are ``ONSET_MM`` from frame 0, mean over the points tracked in both; None if
+    the embodiment never moves that far. ``truth``: the simulator's points where the cloud has them (the probe's
+    reference); False: the lifted points only (what training may use)."""
+    gt = truth and pc.points_gt is not None
+    p = pc.points_gt if gt else pc.points                                    # (T, n, 3)
+    both = np.ones(pc.valid.shape, bool) if gt else pc.valid & pc.valid[:1]  # (T, n)
+    d = np.array([np.linalg.norm(p[t][both[t]] - p[0][both[t]], axis=-1).mean() if both[t].any() else 0.0
+                  for t in range(pc.T)])                                    # (T,) mean distance from frame 0, m
+    moved = np.flatnonzero(1000 * d > ONSET_MM)
+    return int(moved[0]) if len(moved) else None
+
+
+def early_samples(ds: Stage1Dataset, rows: np.ndarray) -> np.ndarray:
+    """(len(rows),) bool: the sample is at or before its episode's motion onset (frames f < onset + EARLY_AFTER,
+    the lifted points' onset; an episode that never moves has none)."""
+    onset = {e: onset_frame(ds.clouds[e], truth=False) for e in np.unique(rows[:, 0])} if len(rows) else {}
+    return np.array([onset[e] is not None and f < onset[e] + EARLY_AFTER for e, f, _ in rows], bool)
 
 
 def sample_arrays(ds: Stage1Dataset, e: int, f: int, b: int) -> dict:
@@ -243,8 +274,9 @@ def make_batch(ds: Stage1Dataset, rows, images: bool = True) -> dict:
 class Stage1Sampler:
     """Random batches over several stage-1 datasets, each element's dataset drawn by weight."""
 
-    def __init__(self, datasets: list, weights=None, split: str = "train"):
+    def __init__(self, datasets: list, weights=None, split: str = "train", onset_share: float = 0.0):
         self.datasets, self.split = list(datasets), check_split(split)
+        self.onset_share = check_float("onset_share", onset_share, -1e-12, 1.0)  # module docstring, "Motion onset"
         w = np.ones(len(self.datasets)) if weights is None else np.asarray(weights, float)
         if len(w) != len(self.datasets) or not np.all(np.isfinite(w)) or w.min() < 0 or w.sum() <= 0:
             raise BadInput(f"weights must be one non-negative number per dataset with a positive sum, got {weights}")
@@ -253,6 +285,9 @@ class Stage1Sampler:
         empty = [ds.name for ds, r, p in zip(self.datasets, self.rows, self.p) if len(r) == 0 and p > 0]
         if empty:
             raise BadInput(f"no {split} samples in datasets {empty}")
+        # positions (in each dataset's rows) of its early samples: drawn with probability onset_share
+        self.early = [np.flatnonzero(early_samples(ds, r)) if self.onset_share > 0 else np.zeros(0, int)
+                      for ds, r in zip(self.datasets, self.rows)]
 
     def draw(self, B: int, rng: np.random.Generator) -> list:
         """(dataset index, sample row) for B elements."""
@@ -261,7 +296,16 @@ class Stage1Sampler:
     def draw_index(self, B: int, rng: np.random.Generator) -> list:
         """(dataset index, position in that dataset's ``rows``) for B elements: the draw of :meth:`draw`."""
         which = rng.choice(len(self.datasets), size=B, p=self.p)   # (B,)
-        return [(int(d), int(rng.integers(len(self.rows[d])))) for d in which]
+        if self.onset_share <= 0:                                  # uniform within a dataset (the paper's draw)
+            return [(int(d), int(rng.integers(len(self.rows[d])))) for d in which]
+        out = []
+        for d in which:
+            early = self.early[d]
+            if len(early) and rng.random() < self.onset_share:
+                out.append((int(d), int(early[rng.integers(len(early))])))
+            else:
+                out.append((int(d), int(rng.integers(len(self.rows[d])))))
+        return out
 
     def offsets(self) -> np.ndarray:
         """(N + 1,) where each dataset's rows start in the concatenation of all of them (the prefix cache's order)."""

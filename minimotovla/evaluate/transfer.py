@@ -34,12 +34,12 @@ from pathlib import Path
 
 import numpy as np
 
+from ..datasets.stage1 import ONSET_MM, onset_frame
 from ..presets import data_preset
 from ..sim import TASKS
 from ..utils import BadInput, atomic_write_text, check_int, outputs_root, recorded_path
 
 EMBODIMENTS = ("robot", "human")
-ONSET_MM = 5.0           # an embodiment has started moving once its points are this far (mean) from frame 0
 ONSET_WINDOW = (-1, 2)   # samples at motion onset: query frames onset - 1 .. onset + 1 (the rest before it, the start)
 DATASET_OF = {"robot": "unlabeled", "human": "human"}   # the generator's dataset that records each embodiment
 MAX_EPISODES = 100                                        # probe episodes per task and embodiment, at most
@@ -94,17 +94,6 @@ def task_rows(ds, task: str, n: int) -> np.ndarray:
     rows = ds.index[[ds.clouds[e].task == task for e in ds.index[:, 0]]] if len(ds.index) else ds.index
     keep = np.sort(np.random.default_rng(0).permutation(len(rows))[:n])
     return rows[keep]
-
-
-def onset_frame(pc) -> int | None:
-    """The first frame whose points (the simulator's where it has them) are ``ONSET_MM`` from frame 0, mean over
-    the points tracked in both; None if the embodiment never moves that far."""
-    p = pc.points if pc.points_gt is None else pc.points_gt                  # (T, n, 3)
-    both = pc.valid & pc.valid[:1] if pc.points_gt is None else np.ones(pc.valid.shape, bool)
-    d = np.array([np.linalg.norm(p[t][both[t]] - p[0][both[t]], axis=-1).mean() if both[t].any() else 0.0
-                  for t in range(pc.T)])                                    # (T,) mean distance from frame 0, m
-    moved = np.flatnonzero(1000 * d > ONSET_MM)
-    return int(moved[0]) if len(moved) else None
 
 
 def onset_rows(ds, task: str) -> np.ndarray:
@@ -189,7 +178,9 @@ def probe_checkpoint(path, embodiments, episodes: int, samples: int, root=None, 
     model, tok = model_from_run(ckpt, path)
     var = replace(get_variant(ckpt["variant"]), human_pace=float(ckpt["settings"].get("human_pace", 1.0)))
     stats, preset = Stage1Stats.from_dict(ckpt["stats"]), ckpt["settings"]["preset"]
-    display = var.display + (f", human pace {var.human_pace:g}" if var.human_pace != 1.0 else "")
+    onset = float(ckpt["settings"].get("onset_share", 0.0))
+    display = var.display + (f", human pace {var.human_pace:g}" if var.human_pace != 1.0 else "") + (
+        f", onset share {onset:g}" if onset else "")
     out = {"checkpoint": recorded_path(path), "variant": var.name, "display": display, "seed": ckpt["seed"],
            "preset": preset, "git_revision": ckpt["git_revision"], "stage1_videos": list(var.stage1), "scores": {}}
     if after is not None:

@@ -33,7 +33,7 @@ MAX_SHIFT = 16          # --shift: pixels of random image shift at most (the cla
 MAX_CACHE_COPIES = 64   # --cache-copies: augmented copies of the KV cache at most (each about 0.5 GB at the classroom size)
 MAX_WEIGHT = 1e6        # --weights: each mixture weight at most (only their ratios matter)
 STAGE12_ONLY = ("freeze_vlm", "freeze_vision", "shift", "boxes", "box_labels", "head", "cache_copies",
-                "human_pace", "precision", "force")  # flags stage 0 refuses
+                "human_pace", "onset_share", "precision", "force")  # flags stage 0 refuses
 STAGE0_ONLY = ("aux_weight", "ref_weight", "pack", "loc_init", "loc_sigma", "schedule")  # flags stages 1 / 2 refuse
 
 
@@ -63,7 +63,7 @@ def _main_stage12(args) -> int:
     from .stage2 import stage2_settings, train_stage2
 
     common = dict(decay=args.decay, weights=args.weights, freeze_vlm=args.freeze_vlm, cache_copies=args.cache_copies,
-                  human_pace=args.human_pace, precision=args.precision)   # None: the preset's
+                  human_pace=args.human_pace, onset_share=args.onset_share, precision=args.precision)  # None: preset's
     if args.stage == 1:
         train, st = train_stage1, stage1_settings(args.preset, args.variant, **common)
     else:
@@ -142,6 +142,9 @@ def add_arguments(parser) -> None:
     extra.add_argument("--human-pace", type=float, default=None, metavar="X",
                        help="stage 1: read the human videos at X frames per step (1.5: the hand at the gripper's "
                             "pace; an extension, datasets/stage1.py); stage 2: start from that stage-1 run")
+    extra.add_argument("--onset-share", type=float, default=None, metavar="S",
+                       help="stage 1: draw this share of each batch at motion onset, where only the words tell what "
+                            "comes next (an extension, datasets/stage1.py); stage 2: start from that stage-1 run")
     extra.add_argument("--boxes", action=argparse.BooleanOptionalAction, default=None,
                        help="stage 2: stage 0's box centres of the task's objects join the state "
                             "(train/grounding.py; an extension, not the paper; default: the preset's, on at frozen)")
@@ -182,7 +185,7 @@ def check_args(args) -> None:
         raise BadInput("--decay applies to stages 1 and 2 (stage 0 has --schedule)")
     elif any(getattr(args, f) is not None for f in STAGE12_ONLY):
         raise BadInput("--freeze-vlm / --freeze-vision / --shift / --boxes / --box-labels / --head / --cache-copies "
-                       "/ --human-pace / --precision / --force apply to stages 1, 2 only")
+                       "/ --human-pace / --onset-share / --precision / --force apply to stages 1, 2 only")
     for name, value, hi in (("--aux-weight", args.aux_weight, MAX_AUX_WEIGHT), ("--loc-sigma", args.loc_sigma, MAX_LOC_SIGMA),
                             ("--ref-weight", args.ref_weight, MAX_AUX_WEIGHT)):
         if value is not None and not (math.isfinite(value) and 0 <= value <= hi):
@@ -228,6 +231,11 @@ def _check_stage12(args) -> None:
             raise BadInput(f"--human-pace must be a number in [0.1, 8], got {args.human_pace!r}")
         if "human" not in var.stage1:
             raise BadInput(f"--human-pace: variant {args.variant!r} trains on no human videos")
+    if args.onset_share is not None:
+        if not (math.isfinite(args.onset_share) and 0 <= args.onset_share <= 1):
+            raise BadInput(f"--onset-share must be a number in [0, 1], got {args.onset_share!r}")
+        if not var.stage1:
+            raise BadInput(f"--onset-share: variant {args.variant!r} has no stage 1")
     if not (math.isfinite(args.labeled_fraction) and 0 < args.labeled_fraction <= 1):
         raise BadInput(f"--labeled-fraction must be in (0, 1], got {args.labeled_fraction!r}")
     if args.shift is not None:

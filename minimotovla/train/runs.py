@@ -102,7 +102,8 @@ def run_dir(preset: str, variant: str, seed: int, root=None) -> Path:
 def run_name(variant) -> str:
     """The run folder of a variant: its name, plus ``_w<weights>`` when the mixture weights are not its own
     (``train --stage 1 --weights 1,3`` never overwrites the 1:1 run) and ``_pace<x>`` when the human videos
-    are read at another pace (``train --human-pace 1.5``)."""
+    are read at another pace (``train --human-pace 1.5``), ``_onset<s>`` when stage 1 drew a share of its
+    samples at motion onset (``train --onset-share 0.5``)."""
     from .variants import get_variant
 
     own = get_variant(variant.name)
@@ -111,6 +112,8 @@ def run_name(variant) -> str:
         name += "_w" + "-".join(f"{w:g}" for w in variant.weights)
     if variant.human_pace != own.human_pace:
         name += f"_pace{variant.human_pace:g}"
+    if variant.onset_share != own.onset_share:
+        name += f"_onset{variant.onset_share:g}"
     return name
 
 

@@ -72,6 +72,8 @@ class Stage1Settings:
     # extension, not the paper
     human_pace: float | None = None                     # the human videos read at this many frames per step
                                                         # (datasets/stage1.py, "Pace"; None: as recorded)
+    onset_share: float | None = None                    # this share of each batch drawn at motion onset
+                                                        # (datasets/stage1.py, "Motion onset"; None: uniform)
 
     def __post_init__(self):
         check_copies(self.cache_copies, self.freeze_vlm)
@@ -122,7 +124,7 @@ def stage1_run_variant(variant: str, st: Stage1Settings, progress: bool = False)
     var = get_variant(variant)
     if not var.has_stage1:
         raise BadInput(f"variant {variant!r} has no stage 1 (pi0 (B) trains stage 2 only from the stage-0 VLM)")
-    var = with_videos(var, st.weights, st.human_pace)
+    var = with_videos(var, st.weights, st.human_pace, st.onset_share)
     if var.shares_stage1 and progress:
         print(f"stage 1 of {var.name} is {var.shares_stage1}'s (the same videos and loss): training that run")
     return stage1_variant(var)
@@ -254,8 +256,10 @@ def masked_points_loss(model: MotoVLA, b: dict, io: str = "points", frozen_vlm: 
 
 
 def _pace_setting(var: Variant) -> dict:
-    """``{"human_pace": x}`` for a run whose human videos are paced (the runs from before it keep their settings)."""
-    return {"human_pace": var.human_pace} if var.human_pace != 1.0 else {}
+    """``{"human_pace": x}`` for a run whose human videos are paced, ``{"onset_share": s}`` for one that draws
+    at motion onset (the runs from before them keep their settings)."""
+    return ({"human_pace": var.human_pace} if var.human_pace != 1.0 else {}) | (
+        {"onset_share": var.onset_share} if var.onset_share else {})
 
 
 def val_sampler(data, weights) -> Stage1Sampler:
@@ -296,7 +300,7 @@ def train_stage1(preset: str | None = None, variant: str = "motovla-rh", seed: i
     data = load_video_data(preset, var, model.cfg.vlm.vision.image_size, model.cfg.predictor.n_points, root,
                            st.val_fraction, progress)
     stats = stage1_stats(data)
-    train_s, val_s = Stage1Sampler(data, var.weights, "train"), val_sampler(data, var.weights)
+    train_s, val_s = Stage1Sampler(data, var.weights, "train", var.onset_share), val_sampler(data, var.weights)
     model.to(device)
     path = stage1_path(preset, run_name(var), seed, root)
     val = fixed_val_batch(val_s, st.loop.val_samples, tok, stats, st.augment, device)

@@ -77,6 +77,8 @@ class Stage2Settings:
     head: str = "linear"                                # action decoder: "linear" (pi0) or "mlp" (predictor.py)
     human_pace: float | None = None                     # start from the stage-1 run whose human videos were read
                                                         # at this pace (datasets/stage1.py; None: as recorded)
+    onset_share: float | None = None                    # start from the stage-1 run that drew this share at
+                                                        # motion onset (datasets/stage1.py; None: uniform)
 
     def __post_init__(self):
         if self.box_labels not in grounding.LABELS:
@@ -135,7 +137,7 @@ def train_stage2(preset: str | None = None, variant: str = "motovla-rh", seed: i
     set_seed(seed)
     device = get_device(device)
     dist = init_dist(device)
-    var = with_videos(get_variant(variant), st.weights, st.human_pace)
+    var = with_videos(get_variant(variant), st.weights, st.human_pace, st.onset_share)
     s1 = stage1_run(var, preset, seed, root)                                 # None for pi0 (B)
     model, tok = build_stage2_model(var, s1, st.stage0, preset, root, grounding.N_BOX if st.boxes else 0, st.head)
     freeze_for_stage2(model, st)

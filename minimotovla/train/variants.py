@@ -41,6 +41,8 @@ class Variant:
     shares_stage1: str = ""             # the variant whose stage-1 run this one starts from ("": its own)
     human_pace: float = 1.0             # stage 1 reads the human videos at this many frames per step (1: as
                                         # recorded; `train --human-pace`, an extension: datasets/stage1.py)
+    onset_share: float = 0.0            # stage 1 draws this share of each batch at motion onset (0: uniform;
+                                        # `train --onset-share`, an extension: datasets/stage1.py, "Motion onset")
 
     @property
     def has_stage1(self) -> bool:
@@ -66,13 +68,15 @@ def get_variant(name: str) -> Variant:
     return VARIANTS[name]
 
 
-def with_videos(var: Variant, weights=None, human_pace: float | None = None) -> Variant:
-    """``var`` with other stage-1 mixture ``weights`` and human ``pace`` where given (None: its own); such a
-    run has a folder of its own (``runs.run_name``: ``_w<weights>``, ``_pace<x>``)."""
+def with_videos(var: Variant, weights=None, human_pace: float | None = None, onset_share: float | None = None) -> Variant:
+    """``var`` with other stage-1 mixture ``weights``, human ``pace`` and ``onset_share`` where given (None: its
+    own); such a run has a folder of its own (``runs.run_name``: ``_w<weights>``, ``_pace<x>``, ``_onset<s>``)."""
     if weights is not None:
         var = replace(var, weights=tuple(float(w) for w in weights))
     if human_pace is not None:
         var = replace(var, human_pace=float(human_pace))
+    if onset_share is not None:
+        var = replace(var, onset_share=float(onset_share))
     return var
 
 
@@ -82,7 +86,8 @@ def stage1_variant(var: Variant) -> Variant:
     its stage 1 *is* MotoVLA (R + H)'s and is trained once for both; ``var``'s human pace too)."""
     if not var.shares_stage1:
         return var
-    return replace(get_variant(var.shares_stage1), weights=var.weights, human_pace=var.human_pace)
+    return replace(get_variant(var.shares_stage1), weights=var.weights, human_pace=var.human_pace,
+                   onset_share=var.onset_share)
 
 
 def variant_help() -> str:
