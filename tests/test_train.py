@@ -164,8 +164,9 @@ def test_cotraining_trains_and_starts_from_the_rh_stage1_run(home, tmp_path):
     assert stage1_variant(VARIANTS["motovla-r"]) is VARIANTS["motovla-r"]   # the others keep their own
 
 
-def test_stage1_frozen_vision_is_unchanged_after_steps(home):
-    out = s1.train_stage1("tiny", "motovla-r", root=home, progress=False, freeze_vlm=False)   # the paper's choice
+def test_stage1_frozen_vision_is_unchanged_after_steps(home, tmp_path):
+    other = _fresh_home(home, tmp_path / "home")                 # no earlier run whose loss this one must beat
+    out = s1.train_stage1("tiny", "motovla-r", root=other, progress=False, freeze_vlm=False)   # the paper's choice
     s0 = torch.load(home / "checkpoints" / "tiny" / "stage0.pt", weights_only=True)["model"]
     after = out["model"].vlm.state_dict()
     assert all(torch.equal(after[k], s0[k]) for k in s0 if k.startswith("vision."))
