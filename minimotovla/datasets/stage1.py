@@ -54,8 +54,8 @@ uniformly.
 **Motion onset** (:func:`onset_frame`, ``Stage1Sampler(onset_share=...)``). An episode's motion
 starts once: the first frame whose points are ``ONSET_MM`` from where they began. Before it and
 just after it, the points' past says nothing about where they go; only the image and the words
-can. Those samples are about one in twenty of an episode's, so a model trained on uniform draws
-can do well while reading the words hardly at all (``results/instruction/``). With an
+can. Those are a few samples of an episode's 20-50, so a model trained on uniform draws can do
+well while reading the words hardly at all (``results/instruction/``). With an
 ``onset_share`` s, each element of a batch is drawn with probability s among its dataset's
 *early* samples (frames up to ``onset + 1``: the rest before the motion and its first steps),
 and uniformly otherwise. An extension, not the paper (docs/deviations.md).
