@@ -133,6 +133,13 @@ class RobotExpert:
         finger = (2 * 0.9 * inner - 2 * PAD_THICKNESS) / 2  # left finger position whose pads fit inside
         return finger_to_gripper(max(finger, CUBE_HALF + 0.003))
 
+    @staticmethod
+    def _grasp_waypoints(grasp, yaw: float) -> list[Waypoint]:
+        """Open above ``grasp`` -> descend to it -> close (a pick's first moves)."""
+        return [Waypoint(np.array([*grasp[:2], grasp[2] + HOVER]), yaw, 0.0, tol=0.012),
+                Waypoint(grasp, yaw, 0.0, tol=0.005, slow=True),
+                Waypoint(grasp, yaw, 1.0, tol=0.01, hold=2)]
+
     def _plan_pick_place(self, world) -> list[Waypoint]:
         obj, tgt = self._base(world, self.task.obj), self._base(world, self.task.target)
         yaw = self._grasp_yaw(world, self.task.obj)
@@ -144,9 +151,7 @@ class RobotExpert:
         grasp = self._noisy([obj[0], obj[1], obj[2] + 0.002])
         place = self._noisy([tgt[0], tgt[1], place_z])
         return [
-            Waypoint(np.array([*grasp[:2], grasp[2] + HOVER]), yaw, 0.0, tol=0.012),
-            Waypoint(grasp, yaw, 0.0, tol=0.005, slow=True),
-            Waypoint(grasp, yaw, 1.0, tol=0.01, hold=2),
+            *self._grasp_waypoints(grasp, yaw),
             Waypoint(np.array([*grasp[:2], CARRY_Z]), yaw, 1.0, tol=0.015),
             Waypoint(np.array([*place[:2], CARRY_Z]), yaw, 1.0, tol=0.006, carry=self.task.obj),
             Waypoint(place, yaw, 1.0, tol=0.005, slow=True, carry=self.task.obj),
@@ -219,9 +224,7 @@ class RobotExpert:
         turned = yaw + self.rng.choice([-1.0, 1.0]) * TURN_ANGLE
         release = self._release_closedness()
         return [
-            Waypoint(np.array([*grasp[:2], grasp[2] + HOVER]), yaw, 0.0, tol=0.012),
-            Waypoint(grasp, yaw, 0.0, tol=0.005, slow=True),
-            Waypoint(grasp, yaw, 1.0, tol=0.01, hold=2),
+            *self._grasp_waypoints(grasp, yaw),
             Waypoint(up, yaw, 1.0, tol=0.006, slow=True),
             Waypoint(up, turned, 1.0, tol=0.006, hold=2),
             Waypoint(down, turned, 1.0, tol=0.006, slow=True),

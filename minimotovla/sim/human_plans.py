@@ -161,21 +161,22 @@ def _face_aligned(heading: float, obj_quat) -> float:
 
 
 def _grasp(world, task, build, rng, cfg, hand, shoulder, roll):
-    """Reach over the object, descend, close the fingers on it: (pitch, pinch centre in the hand frame,
-    grasp orientation, palm position at the grasp, the come-in offset)."""
+    """Reach over the object, descend, close the fingers on it: (heading, pitch, pinch centre in the hand
+    frame, grasp orientation, palm position at the grasp, the come-in offset)."""
     p_obj = world.body_pose(task.obj)[0]
     pitch = rng.uniform(*cfg.grasp_pitch)
     grip = np.full(5, cfg.grasp_curl)
     tips = _hand_points(world.model, hand, grip)["tips"]  # (5, 3) index, middle, ring, little, thumb
     centre = 0.5 * (tips[4] + tips[:2].mean(0))  # pinch centre, thumb vs index+middle, hand frame
-    q_grasp = quat_ypr(_face_aligned(_heading(shoulder, p_obj, rng), world.body_pose(task.obj)[1]), pitch, roll)
+    heading = _face_aligned(_heading(shoulder, p_obj, rng), world.body_pose(task.obj)[1])
+    q_grasp = quat_ypr(heading, pitch, roll)
     p_grasp = p_obj - rotate(q_grasp, centre)
     back = rotate(q_grasp, [-1.0, 0, 0]) * 0.04  # come in from above and a little behind
     build.move(p_grasp + back + [0, 0, cfg.hover], q_grasp, OPEN)
     build.move(p_grasp, q_grasp, OPEN, slow=1.3)
     build.still(cfg.finger_time, grip, event="grasp")
     build.still(cfg.hold_time)  # >= one control step: the grasp fires while the hand is still
-    return pitch, centre, q_grasp, p_grasp, back
+    return heading, pitch, centre, q_grasp, p_grasp, back
 
 
 def _plan_pick_place(world, task, build, rng, cfg, hand, shoulder, roll) -> None:
@@ -183,7 +184,7 @@ def _plan_pick_place(world, task, build, rng, cfg, hand, shoulder, roll) -> None
     model, data = world.model, world.data
     p_obj = world.body_pose(task.obj)[0]
     below = _extent(model, data, task.obj)[0]
-    pitch, centre, q_grasp, p_grasp, back = _grasp(world, task, build, rng, cfg, hand, shoulder, roll)
+    _, pitch, centre, q_grasp, p_grasp, back = _grasp(world, task, build, rng, cfg, hand, shoulder, roll)
     lift = cfg.carry_height - (p_obj[2] - below)
     build.move(p_grasp + [0, 0, lift], q_grasp)
     c = world.body_pose(task.target)[0][:2] + rng.normal(0, cfg.place_noise, 2)
@@ -199,11 +200,9 @@ def _plan_pick_place(world, task, build, rng, cfg, hand, shoulder, roll) -> None
 def _plan_turn(world, task, build, rng, cfg, hand, shoulder, roll) -> None:
     """Grasp the cube, lift it a little, turn the hand about the vertical through the cube, set it down, open."""
     p_obj = world.body_pose(task.obj)[0]
-    pitch, centre, q_grasp, p_grasp, back = _grasp(world, task, build, rng, cfg, hand, shoulder, roll)
+    heading, pitch, centre, q_grasp, p_grasp, _ = _grasp(world, task, build, rng, cfg, hand, shoulder, roll)
     build.move(p_grasp + [0, 0, cfg.turn_lift], q_grasp, slow=1.3)
-    w, x, y, z = q_grasp
-    yaw = float(np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))) + rng.choice([-1.0, 1.0]) * rng.uniform(*cfg.turn)
-    q_turned = quat_ypr(yaw, pitch, roll)
+    q_turned = quat_ypr(heading + rng.choice([-1.0, 1.0]) * rng.uniform(*cfg.turn), pitch, roll)
     p_turned = p_obj - rotate(q_turned, centre)  # the pinch centre stays over the cube's centre
     build.move(p_turned + [0, 0, cfg.turn_lift], q_turned, slow=1.5)
     build.move(p_turned + [0, 0, cfg.clearance], q_turned, slow=1.3, event="release")
