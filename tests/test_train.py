@@ -355,6 +355,44 @@ def test_an_onset_stage1_is_its_own_run_and_stage2_starts_from_it(home, tmp_path
         s2.train_stage2("tiny", "motovla-r", root=other, progress=False, onset_share=0.25)
 
 
+def test_a_boxes_stage1_reads_the_named_objects_centres_beside_every_point(home, tmp_path):
+    """``--stage1-boxes``: the run folder ``motovla-r_s1boxes``, the Predictor's point state 6 + 4 wide, the g of
+    a batch the simulator's projection of the instruction's object and target (``sim/boxes.py``) at the sample's
+    frame, in every point's state; stage 2 with boxes starts from it, without boxes it refuses."""
+    from minimotovla.datasets.episode import load_episode
+    from minimotovla.datasets.stage1 import make_batch, point_state
+    from minimotovla.train import grounding
+
+    other = _fresh_home(home, tmp_path / "home")
+    out = s1.train_stage1("tiny", "motovla-r", root=other, progress=False, stage1_boxes=True)
+    assert out["path"] == s1.stage1_path("tiny", "motovla-r_s1boxes", 0, other)
+    assert not s1.stage1_path("tiny", "motovla-r", 0, other).exists()
+    ckpt = s2.load_run(out["path"])
+    assert ckpt["settings"]["boxes"] and ckpt["config"]["predictor"]["point_extra"] == grounding.N_BOX
+    ds = out["data"][0]
+    rows = ds.split_index("train")[:5]
+    b = make_batch(ds, rows)
+    for (e, f, _), g in zip(rows, b["g"].numpy()):
+        truth = grounding.projected_centres(load_episode(ds.episode_paths[e]))[f]     # a second computation
+        np.testing.assert_allclose(g, truth, atol=1e-6)
+    state = point_state(out["stats"], b)
+    n = out["model"].cfg.predictor.n_points
+    assert state.shape == (len(rows), n, 6 + grounding.N_BOX)
+    np.testing.assert_allclose(state[:, :, 6:].numpy(), ((b["g"] - 0.5) / 0.25)[:, None].expand(-1, n, -1).numpy(),
+                               atol=1e-6)
+    with torch.no_grad():                                  # the Predictor reads it: other boxes, other velocity
+        h = out["model"].encode_prefix(b["image"][:1], *s1.tokens_for(out["tokenizer"], b["instruction"][:1]))
+        x, tau = torch.zeros(1, 4, n, 3), torch.full((1,), 0.5)
+        moved = state[:1].clone()
+        moved[..., 6:] += 1.0
+        assert not torch.allclose(out["model"].velocity(h, state[:1], x, tau, "points"),
+                                  out["model"].velocity(h, moved, x, tau, "points"))
+    with pytest.raises(BadInput, match="needs boxes"):
+        s2.train_stage2("tiny", "motovla-r", root=other, progress=False, stage1_boxes=True, boxes=False)
+    after = s2.train_stage2("tiny", "motovla-r", root=other, progress=False, stage1_boxes=True, boxes=True)
+    assert after["path"] == s1.run_dir("tiny", "motovla-r_s1boxes", 0, other) / "stage2_boxes.pt"
+
+
 def test_cli_errors_are_one_line(home, tmp_path):
     env = {**os.environ, "MINIMOTOVLA_HOME": str(home), "PYTHONPATH": str(ROOT)}
     for args, needle in [(["--stage", "2", "--variant", "nope"], "unknown variant"),
@@ -381,7 +419,11 @@ def test_cli_errors_are_one_line(home, tmp_path):
                          (["--stage", "0", "--human-pace", "1.5"], "apply to stages 1, 2 only"),
                          (["--stage", "1", "--onset-share", "1.5"], "--onset-share must be"),
                          (["--stage", "2", "--variant", "pi0", "--onset-share", "0.5"], "has no stage 1"),
-                         (["--stage", "0", "--onset-share", "0.5"], "apply to stages 1, 2 only")]:
+                         (["--stage", "0", "--onset-share", "0.5"], "apply to stages 1, 2 only"),
+                         (["--stage", "2", "--variant", "pi0", "--stage1-boxes"], "has no stage 1"),
+                         (["--stage", "2", "--variant", "cotrain", "--stage1-boxes"], "co-training"),
+                         (["--stage", "2", "--stage1-boxes", "--no-boxes"], "needs --boxes"),
+                         (["--stage", "0", "--stage1-boxes"], "apply to stages 1, 2 only")]:
         r = subprocess.run([sys.executable, "-m", "minimotovla", "train", "--preset", "tiny", *args],
                            capture_output=True, text=True, env=env, timeout=120)
         assert r.returncode == 2 and needle in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr

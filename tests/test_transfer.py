@@ -215,3 +215,59 @@ def test_onset_share_draws_the_early_samples_that_often(probed):
     drawn = [i for _, i in Stage1Sampler([ds], split=split, onset_share=s).draw_index(n, np.random.default_rng(0))]
     want = s + (1 - s) * early.mean()
     assert abs(early[drawn].mean() - want) < 4 * np.sqrt(want * (1 - want) / n)
+
+
+def test_swap_task_names_another_object_the_scene_has():
+    """``swap_task``: the next task in the table whose objects are all there and whose object is another one."""
+    from minimotovla.sim.boxes import swap_task
+    from minimotovla.sim.tasks import TASKS as TABLE
+
+    names = list(TABLE)
+    assert swap_task("red_cube_on_plate", set(TABLE["green_cube_in_basket"].objects) | {"red_cube", "plate"}) \
+        == "green_cube_in_basket"
+    assert swap_task("red_cube_on_plate", {"red_cube", "plate", "cup"}) == "red_cube_on_plate"   # the cube again only
+    assert swap_task("red_cube_on_plate", {"red_cube", "plate", "button"}) == "push_button"
+    every = {o for t in TABLE.values() for o in t.objects}
+    for name in names:                                                  # all there: the next with another object
+        nxt = swap_task(name, every)
+        later = names[names.index(name) + 1:] + names[:names.index(name)]
+        assert nxt == next(t for t in later if TABLE[t].obj != TABLE[name].obj)
+
+
+def test_a_boxes_stage1_is_probed_with_the_boxes_of_a_task_its_scene_allows(probed):
+    """A stage 1 that reads box centres: the probe's samples carry g, and the swapped instruction is another task
+    whose objects are on the table in that very frame (the rendered segmentation shows them), with its own g."""
+    from minimotovla.datasets.episode import load_episode
+    from minimotovla.datasets.stage1 import Stage1Stats, make_batch
+    from minimotovla.sim.boxes import BOX_OBJECTS, on_table, swap_task, task_box
+    from minimotovla.sim.scene import FLOOR_Z
+    from minimotovla.sim.tasks import TASKS as TABLE
+    from minimotovla.train.offline import swapped_batch
+    from minimotovla.train.runs import load_run, model_from_run, recorded_variant
+    from minimotovla.train.stage1 import train_stage1
+
+    home, _, _, _ = probed
+    path = train_stage1("tiny", "motovla-r", seed=5, steps=2, root=home, progress=False, stage1_boxes=True)["path"]
+    ckpt = load_run(path)
+    var = recorded_variant(ckpt)
+    assert var.stage1_boxes
+    model, _ = model_from_run(ckpt, path)
+    ds = tr.probe_data("tiny", var, "robot", list(TASKS), 1, model.cfg.vlm.vision.image_size,
+                       model.cfg.predictor.n_points, home)
+    assert ds.centres is not None and len(ds.centres) == len(ds.clouds)
+    rows = ds.index[:: max(1, len(ds.index) // 6)]
+    b = make_batch(ds, rows)
+    stats = Stage1Stats.from_dict(ckpt["stats"])
+    words, state = swapped_batch(ds, rows, b, stats)
+    for (e, f, _), w, s in zip(rows, words, state):
+        ep = load_episode(ds.episode_paths[e])
+        there = on_table(ds.centres[e][f])
+        parked = {n for n in BOX_OBJECTS if ep.body_pos[f, ep.body_names.index(n), 2] < FLOOR_Z + 0.2}
+        assert there == set(BOX_OBJECTS) - parked and set(TABLE[ep.task].objects) <= there
+        other = swap_task(ep.task, there)
+        assert w == TABLE[other].instruction and set(TABLE[other].objects) <= there
+        assert other == ep.task or TABLE[other].obj != TABLE[ep.task].obj
+        np.testing.assert_allclose(s[0, 6:].numpy(), (task_box(ds.centres[e][f], other) - 0.5) / 0.25, atol=1e-5)
+    report = tr.probe_checkpoint(path, ("robot",), 1, 4, home, tasks=TASKS)
+    assert report["display"].endswith(", boxes")
+    assert all("swapped_instruction_expected_mm" in r for r in report["scores"]["robot"].values())

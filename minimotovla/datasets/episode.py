@@ -202,6 +202,28 @@ def load_episode(path: str | Path) -> Episode:
     return build_checked(Episode, data, meta, EpisodeError, "episode", path)
 
 
+def load_scene(path: str | Path, seed: int | None = None) -> dict:
+    """Only where the bodies are (``body_names``, ``body_pos`` (T, B, 3)), the camera (``K``, ``T_world_cam``)
+    and the ``image_size`` (H, W) of an episode file, its images not decompressed (box centres,
+    ``sim/boxes.py``). ``seed``: the episode must have this seed (as :func:`load_frames`)."""
+    from .npz import array_shapes
+
+    data, meta = load_npz(path, EpisodeError, "episode", ARRAY_RULES, only=("body_pos", "K", "T_world_cam"))
+    check_meta(meta, path)
+    missing = [k for k in ("body_pos", "K", "T_world_cam") if k not in data]
+    rgb = array_shapes(path, EpisodeError, "episode").get("rgb")
+    if missing or rgb is None or len(rgb) != 4:
+        raise EpisodeError(f"episode file {path} lacks fields {missing or ['rgb']}")
+    if data["body_pos"].shape != (rgb[0], len(meta["body_names"]), 3):
+        raise EpisodeError(f"episode file {path}: body_pos must be (T, {len(meta['body_names'])}, 3) with T = "
+                           f"{rgb[0]} frames, got {data['body_pos'].shape}")
+    if data["K"].shape != (3, 3) or data["T_world_cam"].shape != (4, 4):
+        raise EpisodeError(f"episode file {path}: K must be (3, 3) and T_world_cam (4, 4)")
+    if seed is not None and meta.get("seed") != int(seed):
+        raise EpisodeError(f"episode file {path} has seed {meta.get('seed')}, expected {seed}")
+    return {**data, "body_names": list(meta["body_names"]), "image_size": (int(rgb[1]), int(rgb[2]))}
+
+
 # ----------------------------------------------------------------- manifests
 MANIFEST = "manifest.json"
 

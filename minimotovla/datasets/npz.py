@@ -167,6 +167,21 @@ def load_npz(path: str | os.PathLike, error: type[Exception], what: str, arrays:
     return data, meta
 
 
+def array_shapes(path: str | os.PathLike, error: type[Exception], what: str) -> dict:
+    """``{name: shape}`` of every array of a file written by :func:`save_npz`, from the headers alone
+    (nothing decompressed)."""
+    import zipfile
+
+    where = f"{what} file {path}"
+    try:
+        with zipfile.ZipFile(path) as zf:
+            return {k: tuple(v[0]) for k, v in _npz_members(zf, error, where).items()}
+    except error:
+        raise
+    except (FileNotFoundError, *_npz_errors()) as exc:
+        raise error(f"{where} is missing, corrupt or truncated ({str(exc)[:300]})") from exc
+
+
 def build_checked(cls, data: dict, meta: dict, error: type[Exception], what: str, path):
     """``cls(**data, **meta).validate()`` for a file read by :func:`load_npz`: unexpected or
     duplicated fields, wrong types and failed validation all raise ``error`` naming the file."""

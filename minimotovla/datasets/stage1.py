@@ -59,6 +59,17 @@ well while reading the words hardly at all (``results/instruction/``). With an
 ``onset_share`` s, each element of a batch is drawn with probability s among its dataset's
 *early* samples (frames up to ``onset + 1``: the rest before the motion and its first steps),
 and uniformly otherwise. An extension, not the paper (docs/deviations.md).
+
+**Boxes** (:func:`add_centres`, ``train --stage 1 --stage1-boxes``). Where the instruction's object and
+target are in the image, g_t = [cy_obj, cx_obj, cy_target, cx_target] (``sim/boxes.py``, the simulator's
+projection of their true centres: what stage 0's detector is trained to say), joins every point's state::
+
+    state[i] = [p_{t-1, i}, p_{t-1, i} - p_{t-2, i}, (g_t - 0.5) / 0.25]        (B, n, 2 D + 4)
+
+so the words reach the Predictor as a place as well as through h: at motion onset the hand goes
+towards the object the instruction names. A swapped instruction brings its own boxes
+(``train/offline.py: score_stage1``). An extension, not the paper (docs/deviations.md); stage 2 then reads
+the same g beside q (``train/grounding.py``).
 """
 from __future__ import annotations
 
@@ -112,6 +123,7 @@ class Stage1Dataset:
     val_episode: np.ndarray   # (E,) bool: the episode is in the validation split
     index: np.ndarray         # (S, 3) int: (episode, frame f, block) of every valid sample
     frames: FrameCache = field(repr=False, default=None)
+    centres: list | None = field(repr=False, default=None)  # boxes: (T, J, 2) object centres per episode
 
     def split_index(self, split: str) -> np.ndarray:
         """(S_split, 3) the samples of the train or val episodes."""
@@ -240,19 +252,56 @@ def stage1_stats(datasets) -> Stage1Stats:
 
 def point_state(stats: Stage1Stats, b: dict):
     """The Predictor's state of a batch (:func:`make_batch`): each point's normalised position and last
-    change, an untracked entry at 0: (B, n, 2 D) = [p_{t-1}, p_{t-1} - p_{t-2}]."""
+    change, an untracked entry at 0: (B, n, 2 D) = [p_{t-1}, p_{t-1} - p_{t-2}]; with boxes (``b["g"]``,
+    module docstring) the normalised g beside every point: (B, n, 2 D + 4)."""
     import torch
 
     p = stats.p_prev.normalize(b["p_prev"]) * b["valid_prev"][..., None]     # (B, n, D)
     dp = stats.dp_prev.normalize(b["dp_prev"]) * b["valid_dp"][..., None]    # (B, n, D)
-    return torch.cat([p, dp], -1)                                           # (B, n, 2 D)
+    parts = [p, dp]
+    if "g" in b:
+        from ..sim.boxes import CENTRE, SCALE
+
+        g = ((b["g"] - CENTRE) / SCALE).to(p.dtype)                           # (B, 4)
+        parts.append(g[:, None].expand(-1, p.shape[1], -1))                 # (B, n, 4)
+    return torch.cat(parts, -1)                                             # (B, n, 2 D [+ 4])
+
+
+def add_centres(ds: Stage1Dataset, progress: bool = False) -> Stage1Dataset:
+    """Boxes (module docstring): ``ds.centres``, every object's image centre at every frame of every episode,
+    from the simulator's record of the episode (``sim/boxes.py``); returns ``ds``."""
+    from tqdm import tqdm
+
+    from ..sim.boxes import object_centres
+    from .episode import load_scene
+
+    ds.centres = []
+    for path, pc in tqdm(list(zip(ds.episode_paths, ds.clouds)), desc=f"{ds.name} box centres", disable=not progress):
+        sc = load_scene(path, pc.seed)
+        ds.centres.append(object_centres(sc["body_names"], sc["body_pos"], sc["K"], sc["T_world_cam"],
+                                         sc["image_size"]))                                    # (T, J, 2)
+    return ds
+
+
+def box_batch(ds: Stage1Dataset, rows, tasks=None):
+    """(B, 4) float32 g of the samples ``rows`` at their frame f, of each episode's own task or of ``tasks``
+    (one task name per row: a swapped instruction's boxes)."""
+    import torch
+
+    from ..sim.boxes import task_box
+
+    rows = np.asarray(rows, int).reshape(-1, 3)
+    tasks = [ds.clouds[e].task for e, _, _ in rows] if tasks is None else list(tasks)
+    g = [task_box(ds.centres[e][f], t) for (e, f, _), t in zip(rows, tasks)]
+    return torch.from_numpy(np.asarray(g, np.float32).reshape(-1, 4))
 
 
 def make_batch(ds: Stage1Dataset, rows, images: bool = True) -> dict:
     """Torch batch of the samples ``rows`` ((B, 3) episode, f, block) of ``ds``::
 
         image (B, 3, H, W) float [0, 1]; instruction list[str]; p_prev, dp_prev (B, n, D);
-        target (B, c, n, D); mask (B, c, n) bool; valid_prev, valid_dp (B, n) bool; D = 3 (points) or 2 (tracks2d)
+        target (B, c, n, D); mask (B, c, n) bool; valid_prev, valid_dp (B, n) bool; D = 3 (points) or 2 (tracks2d);
+        with boxes (``ds.centres``) g (B, 4)
 
     ``images=False``: without the image (the Predictor reads a cached h, ``train/prefix_cache.py``).
     """
@@ -268,6 +317,8 @@ def make_batch(ds: Stage1Dataset, rows, images: bool = True) -> dict:
         out["image"] = images_from_uint8(rgb)                  # (B, 3, H, W)
     out["instruction"] = [ds.clouds[e].instruction for e, _, _ in rows]
     out["dataset"] = [ds.name] * len(rows)
+    if ds.centres is not None:                                   # boxes (module docstring)
+        out["g"] = box_batch(ds, rows)                            # (B, 4)
     return out
 
 

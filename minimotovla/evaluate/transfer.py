@@ -29,7 +29,6 @@ reuses them); the report goes to ``--out`` (``transfer.json`` and ``transfer.md`
 from __future__ import annotations
 
 import json
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -72,7 +71,7 @@ def probe_data(preset: str, var, embodiment: str, tasks, episodes: int, image_si
     """The probe's stage-1 dataset of one embodiment, lifted as ``var``'s videos are (cached); the hand's
     videos read at ``var.human_pace``, as that stage 1 read them (``train --human-pace``), the robot's as recorded."""
     from ..datasets.split import FrameCache, preload
-    from ..datasets.stage1 import Stage1Config, load_stage1
+    from ..datasets.stage1 import Stage1Config, add_centres, load_stage1
     from ..lifting.cli import lift_dataset
     from ..train.runs import lifted_config
 
@@ -86,7 +85,7 @@ def probe_data(preset: str, var, embodiment: str, tasks, episodes: int, image_si
     ds = load_stage1(lifted, episodes_dir, Stage1Config(io=var.io, pace=pace), name=embodiment)
     ds.frames = FrameCache(10**6, image_size)
     preload(ds.frames, ds.episode_paths, [pc.seed for pc in ds.clouds], False, f"{embodiment} frames")
-    return ds
+    return add_centres(ds) if var.stage1_boxes else ds
 
 
 def task_rows(ds, task: str, n: int) -> np.ndarray:
@@ -169,18 +168,16 @@ def probe_checkpoint(path, embodiments, episodes: int, samples: int, root=None, 
     ``after``: a stage-2 run whose weights replace all but stage 1's IO sets first (:func:`graft`)."""
     from ..datasets.stage1 import Stage1Stats
     from ..train.offline import score_stage1
-    from ..train.runs import load_run, model_from_run
-    from ..train.variants import get_variant
+    from ..train.runs import load_run, model_from_run, recorded_variant
 
     ckpt = load_run(path)                                    # refuses a missing / corrupt / stage-0 file
     if ckpt["stage"] != 1:
         raise BadInput(f"{path}: a stage-{ckpt['stage']} checkpoint; the probe scores stage 1 (a stage1.pt)")
     model, tok = model_from_run(ckpt, path)
-    var = replace(get_variant(ckpt["variant"]), human_pace=float(ckpt["settings"].get("human_pace", 1.0)))
+    var = recorded_variant(ckpt)
     stats, preset = Stage1Stats.from_dict(ckpt["stats"]), ckpt["settings"]["preset"]
-    onset = float(ckpt["settings"].get("onset_share", 0.0))
     display = var.display + (f", human pace {var.human_pace:g}" if var.human_pace != 1.0 else "") + (
-        f", onset share {onset:g}" if onset else "")
+        f", onset share {var.onset_share:g}" if var.onset_share else "") + (", boxes" if var.stage1_boxes else "")
     out = {"checkpoint": recorded_path(path), "variant": var.name, "display": display, "seed": ckpt["seed"],
            "preset": preset, "git_revision": ckpt["git_revision"], "stage1_videos": list(var.stage1), "scores": {}}
     if after is not None:

@@ -56,6 +56,8 @@ class PredictorConfig:
     mlp_dim: int = 256       # gated-GELU hidden width (paper: 4096)
     chunk: int = 4           # c, chunk length (future point clouds or actions)
     n_points: int = 200      # n, points per cloud ('points' and 'tracks2d' sets)
+    point_extra: int = 0     # numbers beside every point's state ('points', 'tracks2d'; stage 1 with boxes: 4,
+                             # the box centres, datasets/stage1.py "Boxes")
     proprio_dim: int = 7     # q = (x, y, z, roll, pitch, yaw, gripper)
     action_dim: int = 7      # delta xyz, delta rpy, gripper closedness
     tau_max_freq: float = 100.0   # sinusoidal embedding of tau: frequencies 1..tau_max_freq (flow.py)

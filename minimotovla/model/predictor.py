@@ -24,10 +24,10 @@ ACTION_HEADS = ("linear", "mlp")  # PredictorConfig.action_head
 
 def io_shapes(kind: str, cfg: PredictorConfig) -> tuple[tuple[int, ...], tuple[int, ...]]:
     """(state shape, chunk-element shape) of an encoder/decoder set, batch excluded."""
-    if kind == "points":
-        return (cfg.n_points, 6), (cfg.n_points, 3)           # [p_{t-1}, p_{t-1} - p_{t-2}]; changes of p_{t..t+c-1}
-    if kind == "tracks2d":
-        return (cfg.n_points, 4), (cfg.n_points, 2)           # the same for 2D pixel tracks (ablation)
+    if kind == "points":                                      # [p_{t-1}, p_{t-1} - p_{t-2} (, g)]; changes of p_{t..t+c-1}
+        return (cfg.n_points, 6 + cfg.point_extra), (cfg.n_points, 3)
+    if kind == "tracks2d":                                    # the same for 2D pixel tracks (ablation)
+        return (cfg.n_points, 4 + cfg.point_extra), (cfg.n_points, 2)
     if kind == "actions":
         return (cfg.proprio_dim,), (cfg.action_dim,)          # q_{t-1}; actions a_t..a_{t+c-1}
     raise ValueError(f"unknown io kind {kind!r}; expected one of {', '.join(IO_KINDS)}")

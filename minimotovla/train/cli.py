@@ -33,7 +33,7 @@ MAX_SHIFT = 16          # --shift: pixels of random image shift at most (the cla
 MAX_CACHE_COPIES = 64   # --cache-copies: augmented copies of the KV cache at most (each about 0.5 GB at the classroom size)
 MAX_WEIGHT = 1e6        # --weights: each mixture weight at most (only their ratios matter)
 STAGE12_ONLY = ("freeze_vlm", "freeze_vision", "shift", "boxes", "box_labels", "head", "cache_copies",
-                "human_pace", "onset_share", "precision", "force")  # flags stage 0 refuses
+                "human_pace", "onset_share", "stage1_boxes", "precision", "force")  # flags stage 0 refuses
 STAGE0_ONLY = ("aux_weight", "ref_weight", "pack", "loc_init", "loc_sigma", "schedule")  # flags stages 1 / 2 refuse
 
 
@@ -63,7 +63,8 @@ def _main_stage12(args) -> int:
     from .stage2 import stage2_settings, train_stage2
 
     common = dict(decay=args.decay, weights=args.weights, freeze_vlm=args.freeze_vlm, cache_copies=args.cache_copies,
-                  human_pace=args.human_pace, onset_share=args.onset_share, precision=args.precision)  # None: preset's
+                  human_pace=args.human_pace, onset_share=args.onset_share, precision=args.precision,
+                  stage1_boxes=args.stage1_boxes or None)                                           # None: preset's
     if args.stage == 1:
         train, st = train_stage1, stage1_settings(args.preset, args.variant, **common)
     else:
@@ -145,6 +146,9 @@ def add_arguments(parser) -> None:
     extra.add_argument("--onset-share", type=float, default=None, metavar="S",
                        help="stage 1: draw this share of each batch at motion onset, where only the words tell what "
                             "comes next (an extension, datasets/stage1.py); stage 2: start from that stage-1 run")
+    extra.add_argument("--stage1-boxes", action="store_true", default=None,
+                       help="stage 1: the instruction's box centres beside every point (the simulator's; an "
+                            "extension, datasets/stage1.py); stage 2 (with --boxes): start from that stage-1 run")
     extra.add_argument("--boxes", action=argparse.BooleanOptionalAction, default=None,
                        help="stage 2: stage 0's box centres of the task's objects join the state "
                             "(train/grounding.py; an extension, not the paper; default: the preset's, on at frozen)")
@@ -185,7 +189,7 @@ def check_args(args) -> None:
         raise BadInput("--decay applies to stages 1 and 2 (stage 0 has --schedule)")
     elif any(getattr(args, f) is not None for f in STAGE12_ONLY):
         raise BadInput("--freeze-vlm / --freeze-vision / --shift / --boxes / --box-labels / --head / --cache-copies "
-                       "/ --human-pace / --onset-share / --precision / --force apply to stages 1, 2 only")
+                       "/ --human-pace / --onset-share / --stage1-boxes / --precision / --force apply to stages 1, 2 only")
     for name, value, hi in (("--aux-weight", args.aux_weight, MAX_AUX_WEIGHT), ("--loc-sigma", args.loc_sigma, MAX_LOC_SIGMA),
                             ("--ref-weight", args.ref_weight, MAX_AUX_WEIGHT)):
         if value is not None and not (math.isfinite(value) and 0 <= value <= hi):
@@ -236,6 +240,11 @@ def _check_stage12(args) -> None:
             raise BadInput(f"--onset-share must be a number in [0, 1], got {args.onset_share!r}")
         if not var.stage1:
             raise BadInput(f"--onset-share: variant {args.variant!r} has no stage 1")
+    if args.stage1_boxes:
+        if not var.stage1:
+            raise BadInput(f"--stage1-boxes: variant {args.variant!r} has no stage 1")
+        if var.cotrain:
+            raise BadInput("--stage1-boxes: co-training's point loss on the videos does not read box centres")
     if not (math.isfinite(args.labeled_fraction) and 0 < args.labeled_fraction <= 1):
         raise BadInput(f"--labeled-fraction must be in (0, 1], got {args.labeled_fraction!r}")
     if args.shift is not None:
@@ -246,6 +255,8 @@ def _check_stage12(args) -> None:
     preset = _preset_settings(args)                                   # what a flag left out means
     if args.box_labels is not None and not (preset.boxes if args.boxes is None else args.boxes):
         raise BadInput("--box-labels needs --boxes")
+    if args.stage1_boxes and args.stage == 2 and not (preset.boxes if args.boxes is None else args.boxes):
+        raise BadInput("--stage1-boxes in stage 2 needs --boxes (the state stage 1 read the centres in)")
     if args.cache_copies is not None:
         check_int("--cache-copies", args.cache_copies, 0, MAX_CACHE_COPIES)
         frozen = preset.freeze_vlm if args.freeze_vlm is None else args.freeze_vlm

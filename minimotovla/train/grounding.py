@@ -30,13 +30,12 @@ import numpy as np
 import torch
 
 from ..sim import TASKS
+from ..sim.boxes import CENTRE, N_BOX, SCALE, object_centres, task_box
 from ..utils import BadInput
 from .stage0_data import words
 from .stage0_eval import greedy_answers, parse_box
 
-N_BOX = 4                 # numbers g_t adds to the state
 LABELS = ("simulator", "detector")  # where the training frames' g_t come from (module docstring)
-CENTRE, SCALE = 0.5, 0.25  # g is normalised as (g - CENTRE) / SCALE
 _BY_INSTRUCTION = {t.instruction: t for t in TASKS.values()}
 
 
@@ -178,15 +177,7 @@ def normalise(g) -> torch.Tensor:
 
 def projected_centres(ep) -> np.ndarray:
     """g_t of every frame of a recorded episode from the simulator (module docstring): (T, 4)."""
-    from ..geometry import project_world
-
-    task, (H, W) = TASKS[ep.task], ep.rgb.shape[1:3]
-    g = np.full((len(ep.body_pos), N_BOX), CENTRE)
-    for k, name in enumerate((task.obj, task.target)):
-        if name is not None:
-            uv, _ = project_world(ep.body_pos[:, ep.body_names.index(name)], ep.K, ep.T_world_cam)  # (T, 2) (u, v)
-            g[:, 2 * k], g[:, 2 * k + 1] = (uv[:, 1] + 0.5) / H, (uv[:, 0] + 0.5) / W
-    return g
+    return task_box(object_centres(ep.body_names, ep.body_pos, ep.K, ep.T_world_cam, ep.rgb.shape[1:3]), ep.task)
 
 
 def world_centres(world, H: int, W: int) -> np.ndarray:

@@ -121,12 +121,12 @@ def _dist(pred, target, mask, scale: float) -> float:
 
 
 def stage1_checks(ckpt: dict, path, n: int = 256, root=None) -> dict:
+    from .runs import recorded_variant
     from .stage1 import load_video_data
-    from .variants import get_variant
 
     model, tok = model_from_run(ckpt, path)
     model.eval()
-    var, stats = get_variant(ckpt["variant"]), Stage1Stats.from_dict(ckpt["stats"])
+    var, stats = recorded_variant(ckpt), Stage1Stats.from_dict(ckpt["stats"])
     preset = ckpt["settings"]["preset"]
     data = load_video_data(preset, var, model.cfg.vlm.vision.image_size, model.cfg.predictor.n_points, root)
     unit, scale = ("mm", 1000.0) if var.io == "points" else ("px", 1.0)
@@ -139,6 +139,20 @@ def stage1_checks(ckpt: dict, path, n: int = 256, root=None) -> dict:
     return out
 
 
+def swapped_batch(ds, rows, b: dict, stats) -> tuple[list[str], torch.Tensor]:
+    """(instructions, state) of the samples ``rows`` with a swapped instruction. Words only: :func:`swapped`,
+    the state unchanged. With boxes (``ds.centres``, datasets/stage1.py "Boxes"): the next task in the table
+    that the sample's scene allows with another object (``sim/boxes.py: swap_task``), its instruction and its
+    boxes; a scene that allows none keeps its own (sensitivity 1 there)."""
+    if ds.centres is None:
+        return [swapped(s) for s in b["instruction"]], point_state(stats, b)
+    from ..datasets.stage1 import box_batch
+    from ..sim.boxes import on_table, swap_task
+
+    tasks = [swap_task(ds.clouds[e].task, on_table(ds.centres[e][f])) for e, f, _ in rows]
+    return [TASKS[t].instruction for t in tasks], point_state(stats, {**b, "g": box_batch(ds, rows, tasks)})
+
+
 def score_stage1(model, tok, var, stats, ds, rows, full: bool = True) -> dict:
     """Stage 1's errors on the samples ``rows`` ((N, 3) episode, frame, block) of ``ds``, beside the two
     baselines and with a swapped instruction (module docstring). ``full=False``: the expected future and the
@@ -149,16 +163,17 @@ def score_stage1(model, tok, var, stats, ds, rows, full: bool = True) -> dict:
     unit, scale = ("mm", 1000.0) if var.io == "points" else ("px", 1.0)
     b = make_batch(ds, rows)
     target, mask = b["target"].numpy(), b["mask"].numpy()
-    state = point_state(stats, b)                                                     # (N, n, 2 D)
+    state = point_state(stats, b)                                                     # (N, n, 2 D [+ 4])
     res = {"samples": len(rows), "episodes": int(len(set(rows[:, 0])))}
-    for key, instr in (("model", b["instruction"]), ("swapped_instruction", [swapped(s) for s in b["instruction"]])):
+    swap, swap_state = swapped_batch(ds, rows, b, stats)
+    for key, instr, st in (("model", b["instruction"], state), ("swapped_instruction", swap, swap_state)):
         if full:
-            xs = [stats.changes.denormalize(sample_chunks(model, tok, b["image"], instr, state, var.io, seed=k)).numpy()
+            xs = [stats.changes.denormalize(sample_chunks(model, tok, b["image"], instr, st, var.io, seed=k)).numpy()
                   for k in range(MEAN_OF)]
             res[f"{key}_{unit}"] = _dist(xs[0], target, mask, scale)
             res[f"{key}_mean_of_{MEAN_OF}_{unit}"] = _dist(np.mean(xs, 0), target, mask, scale)
             res[f"{key}_centroid_{unit}"] = _centroid_dist(np.mean(xs, 0), target, mask, scale)
-        ex = np.mean([stats.changes.denormalize(sample_chunks(model, tok, b["image"], instr, state, var.io,
+        ex = np.mean([stats.changes.denormalize(sample_chunks(model, tok, b["image"], instr, st, var.io,
                                                               seed=k, expected=True)).numpy()
                       for k in range(MEAN_OF)], 0)                                   # (N, c, n, D)
         res[f"{key}_expected_{unit}"] = _dist(ex, target, mask, scale)

@@ -103,7 +103,8 @@ def run_name(variant) -> str:
     """The run folder of a variant: its name, plus ``_w<weights>`` when the mixture weights are not its own
     (``train --stage 1 --weights 1,3`` never overwrites the 1:1 run) and ``_pace<x>`` when the human videos
     are read at another pace (``train --human-pace 1.5``), ``_onset<s>`` when stage 1 drew a share of its
-    samples at motion onset (``train --onset-share 0.5``)."""
+    samples at motion onset (``train --onset-share 0.5``), ``_s1boxes`` when stage 1 read the box centres
+    (``train --stage1-boxes``)."""
     from .variants import get_variant
 
     own = get_variant(variant.name)
@@ -114,7 +115,21 @@ def run_name(variant) -> str:
         name += f"_pace{variant.human_pace:g}"
     if variant.onset_share != own.onset_share:
         name += f"_onset{variant.onset_share:g}"
+    if variant.stage1_boxes:
+        name += "_s1boxes"
     return name
+
+
+def recorded_variant(ckpt: dict):
+    """The variant a stage-1 checkpoint was trained as: its name with the human pace, onset share and box
+    centres its settings record (``stage1._pace_setting``)."""
+    from dataclasses import replace
+
+    from .variants import get_variant
+
+    s = ckpt["settings"]
+    return replace(get_variant(ckpt["variant"]), human_pace=float(s.get("human_pace", 1.0)),
+                   onset_share=float(s.get("onset_share", 0.0)), stage1_boxes=bool(s.get("boxes", False)))
 
 
 def lifted_config(preset: str, variant, n_points: int):

@@ -74,6 +74,8 @@ class Stage1Settings:
                                                         # (datasets/stage1.py, "Pace"; None: as recorded)
     onset_share: float | None = None                    # this share of each batch drawn at motion onset
                                                         # (datasets/stage1.py, "Motion onset"; None: uniform)
+    stage1_boxes: bool | None = None                    # the instruction's box centres beside every point
+                                                        # (datasets/stage1.py, "Boxes"; None: no)
 
     def __post_init__(self):
         check_copies(self.cache_copies, self.freeze_vlm)
@@ -124,7 +126,7 @@ def stage1_run_variant(variant: str, st: Stage1Settings, progress: bool = False)
     var = get_variant(variant)
     if not var.has_stage1:
         raise BadInput(f"variant {variant!r} has no stage 1 (pi0 (B) trains stage 2 only from the stage-0 VLM)")
-    var = with_videos(var, st.weights, st.human_pace, st.onset_share)
+    var = with_videos(var, st.weights, st.human_pace, st.onset_share, st.stage1_boxes)
     if var.shares_stage1 and progress:
         print(f"stage 1 of {var.name} is {var.shares_stage1}'s (the same videos and loss): training that run")
     return stage1_variant(var)
@@ -141,7 +143,9 @@ def prepare_videos(preset: str, variant: Variant, n_points: int, root=None, prog
 
 def load_video_data(preset: str, variant: Variant, image_size: int, n_points: int, root=None,
                     val_fraction: float = 0.1, progress: bool = False) -> list:
-    """The stage-1 datasets of a variant (lifted as the variant needs; lifted first where missing)."""
+    """The stage-1 datasets of a variant (lifted as the variant needs; lifted first where missing; with
+    ``stage1_boxes`` the objects' image centres too, ``datasets/stage1.py: add_centres``)."""
+    from ..datasets.stage1 import add_centres
     from ..lifting.cli import ensure_lifted
     from ..sim.generate import dataset_dir
 
@@ -153,6 +157,8 @@ def load_video_data(preset: str, variant: Variant, image_size: int, n_points: in
         ds = load_stage1(lifted, dataset_dir(preset, root) / name, paced, name=name)
         ds.frames = FrameCache(10**6, image_size)                   # whole videos, at the VLM's size
         preload(ds.frames, ds.episode_paths, [pc.seed for pc in ds.clouds], progress, f"{name} frames")
+        if variant.stage1_boxes:
+            add_centres(ds, progress)
         kept = len(ds.split_index("train"))
         if kept == 0:
             raise BadInput(f"stage 1: dataset {name!r} ({lifted}) has no training samples: {len(ds.clouds)} lifted "
@@ -165,8 +171,11 @@ def load_video_data(preset: str, variant: Variant, image_size: int, n_points: in
 def build_stage1_model(variant: Variant, stage0=None, preset: str | None = None, root=None):
     """(MotoVLA with the stage-0 VLM and a fresh ``variant.io`` Predictor, tokenizer). The VLM is the
     shipped backbone ``data/stage0_<preset>.pt`` if there is one, else the stage 0 trained under ``root``."""
+    from ..sim.boxes import N_BOX
+
     vlm, tok, cfg, _ = load_stage0(stage0_path(preset, stage0, root), preset)
-    cfg = replace(cfg, predictor=replace(cfg.predictor, n_points=variant.n_points or cfg.predictor.n_points))
+    cfg = replace(cfg, predictor=replace(cfg.predictor, n_points=variant.n_points or cfg.predictor.n_points,
+                                         point_extra=N_BOX if variant.stage1_boxes else 0))
     model = MotoVLA(cfg, (variant.io,))
     model.vlm.load_state_dict(vlm.state_dict())
     return model, tok
@@ -215,7 +224,7 @@ def video_frames(sampler: Stage1Sampler):
 def _assemble(datasets, rows, ids, tok, stats: Stage1Stats, seed, step, aug, device, images: bool = True) -> dict:
     parts = [make_batch(datasets[i], [rows[i]], images) for i in ids]
     b = {k: torch.cat([p[k] for p in parts]) for k in ("image", "p_prev", "target", "mask", "valid_prev", "dp_prev",
-                                                       "valid_dp") if k != "image" or images}
+                                                       "valid_dp", "g") if (k != "image" or images) and k in parts[0]}
     b["instruction"] = [p["instruction"][0] for p in parts]
     if images:
         rngs = [np.random.default_rng([seed, step, i, 1]) for i in ids]
@@ -257,9 +266,10 @@ def masked_points_loss(model: MotoVLA, b: dict, io: str = "points", frozen_vlm: 
 
 def _pace_setting(var: Variant) -> dict:
     """``{"human_pace": x}`` for a run whose human videos are paced, ``{"onset_share": s}`` for one that draws
-    at motion onset (the runs from before them keep their settings)."""
+    at motion onset, ``{"boxes": True}`` for one that reads box centres (the runs from before them keep their
+    settings)."""
     return ({"human_pace": var.human_pace} if var.human_pace != 1.0 else {}) | (
-        {"onset_share": var.onset_share} if var.onset_share else {})
+        {"onset_share": var.onset_share} if var.onset_share else {}) | ({"boxes": True} if var.stage1_boxes else {})
 
 
 def val_sampler(data, weights) -> Stage1Sampler:

@@ -79,8 +79,12 @@ class Stage2Settings:
                                                         # at this pace (datasets/stage1.py; None: as recorded)
     onset_share: float | None = None                    # start from the stage-1 run that drew this share at
                                                         # motion onset (datasets/stage1.py; None: uniform)
+    stage1_boxes: bool | None = None                    # start from the stage-1 run that read the box centres
+                                                        # (datasets/stage1.py, "Boxes"; needs boxes; None: no)
 
     def __post_init__(self):
+        if self.stage1_boxes and not self.boxes:
+            raise BadInput("stage1_boxes (a stage 1 that read the box centres) needs boxes in stage 2's state too")
         if self.box_labels not in grounding.LABELS:
             raise BadInput(f"box_labels must be one of {', '.join(grounding.LABELS)}, got {self.box_labels!r}")
         if self.head not in ACTION_HEADS:
@@ -137,7 +141,9 @@ def train_stage2(preset: str | None = None, variant: str = "motovla-rh", seed: i
     set_seed(seed)
     device = get_device(device)
     dist = init_dist(device)
-    var = with_videos(get_variant(variant), st.weights, st.human_pace, st.onset_share)
+    var = with_videos(get_variant(variant), st.weights, st.human_pace, st.onset_share, st.stage1_boxes)
+    if var.stage1_boxes and var.cotrain:
+        raise BadInput("stage1_boxes: co-training's point loss on the videos does not read box centres")
     s1 = stage1_run(var, preset, seed, root)                                 # None for pi0 (B)
     model, tok = build_stage2_model(var, s1, st.stage0, preset, root, grounding.N_BOX if st.boxes else 0, st.head)
     freeze_for_stage2(model, st)

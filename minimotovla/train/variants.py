@@ -43,6 +43,8 @@ class Variant:
                                         # recorded; `train --human-pace`, an extension: datasets/stage1.py)
     onset_share: float = 0.0            # stage 1 draws this share of each batch at motion onset (0: uniform;
                                         # `train --onset-share`, an extension: datasets/stage1.py, "Motion onset")
+    stage1_boxes: bool = False          # stage 1 reads the instruction's box centres beside every point
+                                        # (`train --stage1-boxes`, an extension: datasets/stage1.py, "Boxes")
 
     @property
     def has_stage1(self) -> bool:
@@ -68,15 +70,19 @@ def get_variant(name: str) -> Variant:
     return VARIANTS[name]
 
 
-def with_videos(var: Variant, weights=None, human_pace: float | None = None, onset_share: float | None = None) -> Variant:
-    """``var`` with other stage-1 mixture ``weights``, human ``pace`` and ``onset_share`` where given (None: its
-    own); such a run has a folder of its own (``runs.run_name``: ``_w<weights>``, ``_pace<x>``, ``_onset<s>``)."""
+def with_videos(var: Variant, weights=None, human_pace: float | None = None, onset_share: float | None = None,
+                stage1_boxes: bool | None = None) -> Variant:
+    """``var`` with other stage-1 mixture ``weights``, human ``pace``, ``onset_share`` and ``stage1_boxes`` where
+    given (None: its own); such a run has a folder of its own (``runs.run_name``: ``_w<weights>``, ``_pace<x>``,
+    ``_onset<s>``, ``_s1boxes``)."""
     if weights is not None:
         var = replace(var, weights=tuple(float(w) for w in weights))
     if human_pace is not None:
         var = replace(var, human_pace=float(human_pace))
     if onset_share is not None:
         var = replace(var, onset_share=float(onset_share))
+    if stage1_boxes is not None:
+        var = replace(var, stage1_boxes=bool(stage1_boxes))
     return var
 
 
@@ -87,7 +93,7 @@ def stage1_variant(var: Variant) -> Variant:
     if not var.shares_stage1:
         return var
     return replace(get_variant(var.shares_stage1), weights=var.weights, human_pace=var.human_pace,
-                   onset_share=var.onset_share)
+                   onset_share=var.onset_share, stage1_boxes=var.stage1_boxes)
 
 
 def variant_help() -> str:
