@@ -268,6 +268,10 @@ def test_a_boxes_stage1_is_probed_with_the_boxes_of_a_task_its_scene_allows(prob
         assert w == TABLE[other].instruction and set(TABLE[other].objects) <= there
         assert other == ep.task or TABLE[other].obj != TABLE[ep.task].obj
         np.testing.assert_allclose(s[0, 6:].numpy(), (task_box(ds.centres[e][f], other) - 0.5) / 0.25, atol=1e-5)
+    plain = tr.probe_data("tiny", recorded_variant(load_run(probed[1])), "robot", list(TASKS), 1,
+                          model.cfg.vlm.vision.image_size, model.cfg.predictor.n_points, home)
+    assert plain.centres is not None and not plain.box_state and "g" not in make_batch(plain, rows)
+    assert swapped_batch(plain, rows, make_batch(plain, rows), stats)[0] == words     # the same swap, words only
     report = tr.probe_checkpoint(path, ("robot",), 1, 4, home, tasks=TASKS)
     assert report["display"].endswith(", boxes")
     assert all("swapped_instruction_expected_mm" in r for r in report["scores"]["robot"].values())

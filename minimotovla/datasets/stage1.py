@@ -124,6 +124,7 @@ class Stage1Dataset:
     index: np.ndarray         # (S, 3) int: (episode, frame f, block) of every valid sample
     frames: FrameCache = field(repr=False, default=None)
     centres: list | None = field(repr=False, default=None)  # boxes: (T, J, 2) object centres per episode
+    box_state: bool = False   # the samples carry g, the instruction's box centres (module docstring, "Boxes")
 
     def split_index(self, split: str) -> np.ndarray:
         """(S_split, 3) the samples of the train or val episodes."""
@@ -267,9 +268,10 @@ def point_state(stats: Stage1Stats, b: dict):
     return torch.cat(parts, -1)                                             # (B, n, 2 D [+ 4])
 
 
-def add_centres(ds: Stage1Dataset, progress: bool = False) -> Stage1Dataset:
+def add_centres(ds: Stage1Dataset, in_state: bool = True, progress: bool = False) -> Stage1Dataset:
     """Boxes (module docstring): ``ds.centres``, every object's image centre at every frame of every episode,
-    from the simulator's record of the episode (``sim/boxes.py``); returns ``ds``."""
+    from the simulator's record of the episode (``sim/boxes.py``); ``in_state``: the samples carry g
+    (``make_batch``); False: the centres only say which objects a scene has (the probe's swap). Returns ``ds``."""
     from tqdm import tqdm
 
     from ..sim.boxes import object_centres
@@ -280,6 +282,7 @@ def add_centres(ds: Stage1Dataset, progress: bool = False) -> Stage1Dataset:
         sc = load_scene(path, pc.seed)
         ds.centres.append(object_centres(sc["body_names"], sc["body_pos"], sc["K"], sc["T_world_cam"],
                                          sc["image_size"]))                                    # (T, J, 2)
+    ds.box_state = in_state
     return ds
 
 
@@ -317,7 +320,7 @@ def make_batch(ds: Stage1Dataset, rows, images: bool = True) -> dict:
         out["image"] = images_from_uint8(rgb)                  # (B, 3, H, W)
     out["instruction"] = [ds.clouds[e].instruction for e, _, _ in rows]
     out["dataset"] = [ds.name] * len(rows)
-    if ds.centres is not None:                                   # boxes (module docstring)
+    if ds.box_state:                                             # boxes (module docstring)
         out["g"] = box_batch(ds, rows)                            # (B, 4)
     return out
 

@@ -11,8 +11,9 @@ gripper's future cloud. Per task and embodiment (the scorer of ``train/offline.p
 - the error of the model's expected future, mean distance over valid point-steps (mm),
 - beside the two baselines, *constant position* and *constant velocity*, and their ratio
   ``model / best baseline`` (below 1: the model knows where the points go; lower is better),
-- the same with a swapped instruction (another task's): ``swap - model`` > 0 means the
-  instruction moves the prediction towards the truth;
+- the same with a swapped instruction: the next task in the table that the scene allows with another object
+  (``sim/boxes.py: swap_task``; a stage 1 that reads box centres gets that task's boxes too): ``swap - model``
+  > 0 means the instruction moves the prediction towards the truth;
 - the **instruction sensitivity at motion onset**: the same two errors on the samples around the frame
   where the hand or gripper starts moving (``onset_rows``), swapped over right (``sensitivity``). Once a
   motion is under way its course says where it goes; at its start only the words can.
@@ -85,7 +86,7 @@ def probe_data(preset: str, var, embodiment: str, tasks, episodes: int, image_si
     ds = load_stage1(lifted, episodes_dir, Stage1Config(io=var.io, pace=pace), name=embodiment)
     ds.frames = FrameCache(10**6, image_size)
     preload(ds.frames, ds.episode_paths, [pc.seed for pc in ds.clouds], False, f"{embodiment} frames")
-    return add_centres(ds) if var.stage1_boxes else ds
+    return add_centres(ds, in_state=var.stage1_boxes)       # the scene's objects: the swap names one of them
 
 
 def task_rows(ds, task: str, n: int) -> np.ndarray:

@@ -140,17 +140,19 @@ def stage1_checks(ckpt: dict, path, n: int = 256, root=None) -> dict:
 
 
 def swapped_batch(ds, rows, b: dict, stats) -> tuple[list[str], torch.Tensor]:
-    """(instructions, state) of the samples ``rows`` with a swapped instruction. Words only: :func:`swapped`,
-    the state unchanged. With boxes (``ds.centres``, datasets/stage1.py "Boxes"): the next task in the table
-    that the sample's scene allows with another object (``sim/boxes.py: swap_task``), its instruction and its
-    boxes; a scene that allows none keeps its own (sensitivity 1 there)."""
+    """(instructions, state) of the samples ``rows`` with a swapped instruction. Without the scenes' object
+    centres: :func:`swapped`, the next task's instruction, the state unchanged. With them (``ds.centres``,
+    datasets/stage1.py "Boxes"; the transfer probe): the next task in the table that the sample's scene allows
+    with another object (``sim/boxes.py: swap_task``), and where the samples carry boxes, that task's boxes; a
+    scene that allows none keeps its own (sensitivity 1 there)."""
     if ds.centres is None:
         return [swapped(s) for s in b["instruction"]], point_state(stats, b)
     from ..datasets.stage1 import box_batch
     from ..sim.boxes import on_table, swap_task
 
     tasks = [swap_task(ds.clouds[e].task, on_table(ds.centres[e][f])) for e, f, _ in rows]
-    return [TASKS[t].instruction for t in tasks], point_state(stats, {**b, "g": box_batch(ds, rows, tasks)})
+    g = {"g": box_batch(ds, rows, tasks)} if ds.box_state else {}
+    return [TASKS[t].instruction for t in tasks], point_state(stats, {**b, **g})
 
 
 def score_stage1(model, tok, var, stats, ds, rows, full: bool = True) -> dict:

@@ -158,7 +158,7 @@ def load_video_data(preset: str, variant: Variant, image_size: int, n_points: in
         ds.frames = FrameCache(10**6, image_size)                   # whole videos, at the VLM's size
         preload(ds.frames, ds.episode_paths, [pc.seed for pc in ds.clouds], progress, f"{name} frames")
         if variant.stage1_boxes:
-            add_centres(ds, progress)
+            add_centres(ds, progress=progress)
         kept = len(ds.split_index("train"))
         if kept == 0:
             raise BadInput(f"stage 1: dataset {name!r} ({lifted}) has no training samples: {len(ds.clouds)} lifted "
