@@ -17,10 +17,14 @@ preset        what it is for                                 what differs
                                                              the VLM frozen, its KV cache computed once,
                                                              6000 x 256 samples in bf16 mixed precision,
                                                              stage 0's boxes in the state
+``transfer``  the transfer experiment (docs/experiments.md)  the classroom's network, backbone and 50
+                                                             labeled demos per task; stage 1 on 200 videos
+                                                             per task (``sim/generate.py: VIDEOS``), stage 2
+                                                             as ``frozen``'s
 ============= ============================================== =============================================
 
 Modules keep their own preset tables (a dict ``{"tiny": ..., "smoke": ..., "classroom": ...}``) and
-look their row up with :func:`pick`. ``long`` and ``frozen`` share the classroom's data, lifted clouds,
+look their row up with :func:`pick`. ``long``, ``frozen`` and ``transfer`` share the classroom's data, lifted clouds,
 stage-0 backbone and network: a table without a row of their own gives the classroom's (:data:`BASE`),
 and their runs live in ``checkpoints/long/`` and ``checkpoints/frozen/``. The model presets (``tiny``,
 ``classroom``, ``paper``) are ``model/config.py``'s; ``RUN_TO_MODEL`` there maps each run preset to one.
@@ -31,9 +35,9 @@ import os
 
 SMOKE_ENV = "MINIMOTOVLA_SMOKE"  # set to 1 to select the smoke preset everywhere
 PRESET_ENV = "MINIMOTOVLA_PRESET"  # optional explicit preset name (overrides the smoke switch)
-PRESETS = ("tiny", "smoke", "classroom", "long", "frozen")
+PRESETS = ("tiny", "smoke", "classroom", "long", "frozen", "transfer")
 # a preset that shares another's data: tables without a row of their own use that one's
-BASE = {"long": "classroom", "frozen": "classroom"}
+BASE = {"long": "classroom", "frozen": "classroom", "transfer": "classroom"}
 
 
 def is_smoke() -> bool:

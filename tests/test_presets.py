@@ -93,7 +93,8 @@ def test_a_blank_explicit_preset_is_ignored(monkeypatch):
 
 def test_an_unknown_explicit_preset_is_a_clear_error(monkeypatch):
     monkeypatch.setenv(PRESET_ENV, "huge")
-    with pytest.raises(ValueError, match=r"^unknown preset 'huge'; expected one of tiny, smoke, classroom, long, frozen$"):
+    with pytest.raises(ValueError, match=r"^unknown preset 'huge'; expected one of tiny, smoke, classroom, long, "
+                                         r"frozen, transfer$"):
         current_preset()
 
 
@@ -106,7 +107,7 @@ def test_check_preset_returns_a_known_name(name):
 def test_check_preset_error_message(bad):
     with pytest.raises(ValueError) as info:
         check_preset(bad)
-    assert str(info.value) == f"unknown preset {bad!r}; expected one of tiny, smoke, classroom, long, frozen"
+    assert str(info.value) == f"unknown preset {bad!r}; expected one of tiny, smoke, classroom, long, frozen, transfer"
 
 
 def test_pick_uses_the_given_or_the_current_preset(monkeypatch):
@@ -172,3 +173,34 @@ def test_the_package_exports_the_same_functions():
     import minimotovla
 
     assert minimotovla.current_preset is presets.current_preset and minimotovla.is_smoke is presets.is_smoke
+
+
+def test_the_transfer_preset_reads_four_times_the_labeled_demos_in_videos_from_folders_of_its_own(tmp_path):
+    """transfer: the classroom's data folder, network, backbone and 50 labeled demos; its video folders
+    ``<dataset>_<n>`` beside the shared ones; a stage 1 and a stage 2 of its own."""
+    from minimotovla.lifting.cli import lifted_dir
+    from minimotovla.lifting.config import preset_config
+    from minimotovla.model import model_config
+    from minimotovla.sim.generate import PRESETS as GEN
+    from minimotovla.sim.generate import VIDEOS, dataset_dir, labeled_dir, video_dir
+    from minimotovla.sim.tasks import NEW_MOTIONS, tasks_for
+    from minimotovla.train.runs import run_dir
+    from minimotovla.train.stage1 import stage1_path, stage1_settings
+    from minimotovla.train.stage2 import stage2_settings
+
+    shared = tmp_path / "datasets" / "classroom"
+    assert dataset_dir("transfer", tmp_path) == shared and labeled_dir("transfer", tmp_path) == shared / "labeled"
+    assert model_config("transfer") == model_config("classroom")
+    per = stage1_settings("transfer").videos_per_task
+    assert per >= 4 * GEN["classroom"].per_task["labeled"]
+    for name in ("unlabeled", "human"):
+        n = VIDEOS["transfer"][name]
+        assert video_dir("transfer", name, tmp_path) == shared / f"{name}_{n}"
+        assert video_dir("classroom", name, tmp_path) == shared / name
+        tasks = tasks_for(name)                      # the control reads as many, from the tasks it keeps
+        assert n >= round(per * len(tasks) / len(set(tasks) - set(NEW_MOTIONS)))
+    assert lifted_dir("transfer", "human_330", preset_config("transfer"), tmp_path).parent.parent == \
+        tmp_path / "lifted" / "classroom"
+    assert stage1_path("transfer", "motovla-rh", 0, tmp_path) == run_dir("transfer", "motovla-rh", 0, tmp_path) / "stage1.pt"
+    st = stage2_settings("transfer")
+    assert st.boxes and st.freeze_vlm and st.keep == "final"

@@ -10,6 +10,7 @@ import pytest  # noqa: E402
 from minimotovla.datasets.episode import EpisodeError, load_episode, read_manifest  # noqa: E402
 from minimotovla.sim import EVAL_SEED_START  # noqa: E402
 from minimotovla.sim.generate import PRESETS, ensure_datasets, episode_paths, task_list  # noqa: E402
+from minimotovla.utils import BadInput  # noqa: E402
 
 
 def test_three_datasets_with_the_right_contents(tiny_datasets):
@@ -129,3 +130,41 @@ def test_failed_runs_are_counted_and_kept_out(tmp_path, monkeypatch):
     assert [r["seed"] for r in manifest["failed"]] == [first]
     assert [r["seed"] for r in manifest["episodes"]] == [first + 1]
     assert [r["seed"] for r in read_manifest(tmp_path / "labeled")] == [first + 1] and len(rows) == 2
+
+
+def test_more_videos_get_their_own_folder_and_the_control_reads_as_many_from_the_tasks_it_keeps(tiny_datasets,
+                                                                                                tmp_path, monkeypatch):
+    """A preset of ``VIDEOS`` fills ``human_<n>`` (the shared folder untouched, its seeds first); stage 1 reads the
+    first ``videos_per_task`` of each task, and a variant that leaves a task out reads as many videos in all from
+    the others (``train/stage1.py: load_video_data``)."""
+    import shutil
+    from dataclasses import replace
+
+    from minimotovla.sim import generate
+    from minimotovla.train.stage1 import load_video_data
+    from minimotovla.train.variants import get_variant
+
+    root = tmp_path / "own"
+    shutil.copytree(tiny_datasets, root / "datasets" / "tiny")
+    shared = root / "datasets" / "tiny" / "human"
+    before = sorted((p.name, p.stat().st_mtime_ns) for p in shared.iterdir())
+    monkeypatch.setitem(generate.VIDEOS, "tiny", {"human": 2})
+    own = generate.video_dir("tiny", "human", root)
+    assert own == root / "datasets" / "tiny" / "human_2"
+    ensure_datasets(preset="tiny", root=root, datasets=["human"])
+    assert sorted((p.name, p.stat().st_mtime_ns) for p in shared.iterdir()) == before     # untouched
+    rows, first = read_manifest(own), {r["task"]: r["seed"] for r in read_manifest(shared)}
+    tasks = task_list(PRESETS["tiny"], "human")
+    assert sorted(r["task"] for r in rows) == sorted(tasks * 2)
+    assert all(min(r["seed"] for r in rows if r["task"] == t) == first[t] for t in tasks)
+    var = replace(get_variant("motovla-rh"), stage1=("human",), weights=(1.0,))
+    main = load_video_data("tiny", var, 32, 16, root, 0.0, videos_per_task=1)[0]
+    lifted = read_manifest(main.episode_paths[0].parents[3] / "lifted" / "tiny" / "human_2" / "mask-render-metric-n16")
+    assert sorted(pc.task for pc in main.clouds) == sorted(tasks)
+    assert {pc.seed for pc in main.clouds} == {min(r["seed"] for r in lifted if r["task"] == t) for t in tasks}
+    keep = max(tasks, key=lambda t: sum(r["task"] == t for r in lifted))                # lifting kept both of it
+    out = tuple(t for t in tasks if t != keep)
+    control = load_video_data("tiny", replace(var, leave_out=out), 32, 16, root, 0.0, videos_per_task=1)[0]
+    assert [pc.task for pc in control.clouds] == [keep] * 2                              # as many videos in all
+    with pytest.raises(BadInput, match="fewer"):
+        load_video_data("tiny", replace(var, leave_out=out), 32, 16, root, 0.0, videos_per_task=2)

@@ -69,7 +69,8 @@ def test_stage1_loss_falls_on_a_fixed_batch(home, name):
 # what stage 1 of each variant predicts (train/variants.py): points per cloud n, coordinates D, point sampling
 STAGE1_TARGET = {"motovla-r": (16, 3, "mask"), "motovla-rh": (16, 3, "mask"), "tracks-2d": (16, 2, "mask"),
                  "points-32": (32, 3, "mask"), "grid": (16, 3, "grid"), "cotrain": (16, 3, "mask"),
-                 "separate": (16, 3, "mask")}            # tiny: n = 16 (model/config.py: _tiny) unless the variant sets it
+                 "separate": (16, 3, "mask"),
+                 "motovla-rh-lto": (16, 3, "mask")}  # tiny: n = 16 (model/config.py: _tiny) unless the variant sets it
 
 
 @pytest.mark.parametrize("name", list(VARIANTS))
@@ -87,7 +88,7 @@ def test_every_variant_trains_both_stages_on_its_own_targets(home, name):
         assert out1["model"].cfg.predictor.n_points == n and set(out1["model"].predictor.io) == {var.io}
         for ds in out1["data"]:
             for pc in ds.clouds:
-                assert pc.sampling == sampling
+                assert pc.sampling == sampling and pc.task not in var.leave_out
                 if sampling == "grid":                                       # the query pixels lie on the grid
                     H, W = config_for("tiny").image_size
                     np.testing.assert_array_equal(pc.tracks_2d[pc.query_frame, :n], grid_pixels(H, W, n))

@@ -167,7 +167,7 @@ def format_table(fp: dict, src: Sources) -> str:
 # ------------------------------------------------------------------ CLI
 def add_arguments(parser) -> None:
     parser.add_argument("--preset", default=None,
-                        help="whose data: tiny | smoke | classroom | long | frozen (default: the current preset)")
+                        help="whose data: tiny | smoke | classroom | long | frozen | transfer (default: the current preset)")
     parser.add_argument("--datasets", default=",".join(DATASETS), help="comma-separated subset of labeled,unlabeled,human")
     parser.add_argument("--json", default=None, metavar="OUT", help="also write the fingerprint to this new .json file")
 

@@ -99,6 +99,8 @@ class Stage1Config:
     split_seed: int = 0            # seed of the episode split (datasets/split.py)
     cache_episodes: int = 64       # RGB videos of this many episodes kept in memory by the batch function
     pace: float = 1.0              # recorded frames per step of a sample: 1 as recorded, 1.5 plays 1.5x faster
+    per_task: int | None = None    # read the first this many episodes (by seed) of each task (None: all)
+    leave_out: tuple = ()          # tasks whose episodes are not read (the leave-task-out control)
 
     def validate(self) -> Stage1Config:
         check_int("c", self.c, 1, 64)
@@ -109,6 +111,8 @@ class Stage1Config:
         check_int("split_seed", self.split_seed, 0, 2**32 - 1)
         check_int("cache_episodes", self.cache_episodes, 1, 100_000)
         check_float("pace", self.pace, 0.1, 8.0)
+        if self.per_task is not None:
+            check_int("per_task", self.per_task, 1, 100_000)
         return self
 
 
@@ -136,7 +140,7 @@ def load_stage1(lifted_dir, episode_dir, cfg: Stage1Config | None = None, name: 
     """The stage-1 dataset of a lifted folder and the episode folder it was lifted from."""
     cfg = (cfg or Stage1Config()).validate()
     lifted_dir, episode_dir = Path(lifted_dir), Path(episode_dir)
-    rows = read_manifest(lifted_dir)                        # every row's file stays inside lifted_dir
+    rows = select_episodes(read_manifest(lifted_dir), cfg.per_task, cfg.leave_out)  # files stay inside lifted_dir
     read_manifest(episode_dir)                              # the episode folder is a dataset too
     clouds, paths = [], []
     for row in rows:
@@ -146,6 +150,24 @@ def load_stage1(lifted_dir, episode_dir, cfg: Stage1Config | None = None, name: 
     index = [sample_index(pc, cfg, e) for e, pc in enumerate(clouds)]
     index = np.concatenate(index) if index else np.zeros((0, 3), int)
     return Stage1Dataset(name or lifted_dir.parent.name, cfg, clouds, paths, val, index, FrameCache(cfg.cache_episodes))
+
+
+def select_episodes(rows: list[dict], per_task: int | None = None, leave_out=()) -> list[dict]:
+    """The manifest rows a stage-1 dataset reads: none of the tasks in ``leave_out``, and of each other task the
+    first ``per_task`` by seed (None: all), in manifest order. A task with fewer episodes than asked is an error:
+    the comparison it was asked for (as many videos as another row) would not hold."""
+    kept = [r for r in rows if r.get("task") not in set(leave_out)]
+    if per_task is None:
+        return kept
+    by_task: dict = {}
+    for r in kept:
+        by_task.setdefault(r.get("task"), []).append(r)
+    short = {t: len(v) for t, v in by_task.items() if len(v) < per_task}
+    if short:
+        raise BadInput(f"stage 1 asks for {per_task} episodes per task, the dataset has fewer of "
+                       + ", ".join(f"{t} ({n})" for t, n in sorted(short.items())))
+    first = {id(r) for v in by_task.values() for r in sorted(v, key=lambda r: r.get("seed", 0))[:per_task]}
+    return [r for r in kept if id(r) in first]
 
 
 def blocks(pc) -> tuple[np.ndarray, int]:

@@ -212,15 +212,17 @@ def lifted_dir(preset: str, dataset: str, cfg: LiftConfig, root=None) -> Path:
 
 def ensure_lifted(preset: str | None = None, dataset: str = "human", cfg: LiftConfig | None = None,
                   root=None, force: bool = False, progress: bool = False) -> Path:
-    """Generate the episodes if needed, lift them (cached) and return the lifted folder."""
-    from ..sim.generate import ensure_datasets
+    """Generate the episodes if needed, lift them (cached) and return the lifted folder (a preset whose stage 1
+    reads more videos, ``sim/generate.py: VIDEOS``: its ``<dataset>_<n>`` folder, lifted beside the others)."""
+    from ..sim.generate import ensure_datasets, video_dir
 
     if dataset not in DATASETS:
         raise LiftingError(f"dataset must be one of {DATASETS}, got {dataset!r}")
     preset = preset or current_preset()
     cfg = (cfg or preset_config(preset)).validate()
-    src = Path(ensure_datasets(preset=preset, root=root)) / dataset
-    out = lifted_dir(preset, dataset, cfg, root)
+    ensure_datasets(preset=preset, root=root)
+    src = video_dir(preset, dataset, root)
+    out = lifted_dir(preset, src.name, cfg, root)
     lift_dataset(src, out, cfg, force=force, progress=progress)
     return out
 

@@ -110,7 +110,8 @@ def _paper() -> ModelConfig:
 
 MODEL_PRESETS = {"tiny": _tiny, "classroom": _classroom, "paper": _paper}
 RUN_TO_MODEL = {"tiny": "tiny", "smoke": "classroom", "classroom": "classroom",  # smoke: same net, fewer steps
-                "long": "classroom", "frozen": "classroom"}                    # long, frozen: same net, other stage 2
+                "long": "classroom", "frozen": "classroom",     # long, frozen: same net, other stage 2
+                "transfer": "classroom"}                        # transfer: same net, more videos
 
 
 def model_config(preset: str, vocab_size: int | None = None) -> ModelConfig:

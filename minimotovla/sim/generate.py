@@ -81,11 +81,25 @@ PRESETS = {
 # first ones are the shared set's own (same seeds); they live beside it in labeled_<n>. frozen: three times
 # the classroom's 50, chosen on validation rollouts (docs/experiments.md, "The frozen preset")
 LABELED = {"frozen": 150}
+# presets that share another's data but whose stage 1 reads more videos per task: the video datasets of that
+# many episodes per task live beside the shared ones in <dataset>_<n> (the first ones are the shared set's own
+# seeds). transfer: stage 1 reads 200 per task, four times the 50 labeled demos (``train/stage1.py: STAGE1``);
+# the leave-task-out control reads as many videos from fewer tasks (8/5 x 200 = 320 of each human task it keeps,
+# 6/5 x 200 = 240 of the robot's), so the folders hold that many and 10 more (lifting drops about 1 in 100)
+VIDEOS = {"transfer": {"unlabeled": 250, "human": 330}}
 
 
 def dataset_dir(preset: str | None = None, root: str | Path | None = None) -> Path:
     """``root/datasets/<preset>`` (root defaults to ``outputs_root()``; ``long`` uses the classroom data)."""
     return Path(root or outputs_root()) / "datasets" / data_preset(preset)
+
+
+def video_dir(preset: str | None = None, dataset: str = "human", root: str | Path | None = None) -> Path:
+    """The episodes of video dataset ``dataset`` stage 1 of ``preset`` reads: ``dataset_dir/<dataset>``, or
+    ``<dataset>_<n>`` for a preset of :data:`VIDEOS`."""
+    preset = check_preset(preset or current_preset())
+    n = VIDEOS.get(preset, {}).get(dataset)
+    return dataset_dir(preset, root) / (dataset if n is None else f"{dataset}_{n}")
 
 
 def labeled_dir(preset: str | None = None, root: str | Path | None = None) -> Path:
@@ -287,7 +301,7 @@ def _pending_jobs(folder, dataset, cfg, rows, n) -> list[tuple]:
 def dataset_folders(preset: str, root, datasets, labeled_per_task: int | None = None) -> dict:
     """dataset name -> the folder ``ensure_datasets`` fills: ``dataset_dir / name``, except a :data:`LABELED`
     preset's labeled set (``labeled_dir``) when no explicit ``labeled_per_task`` is asked for."""
-    folders = {name: dataset_dir(preset, root) / name for name in datasets}
+    folders = {name: video_dir(preset, name, root) for name in datasets}
     if labeled_per_task is None and preset in LABELED and "labeled" in folders:
         folders["labeled"] = labeled_dir(preset, root)
     return folders
@@ -309,6 +323,7 @@ def ensure_datasets(preset: str | None = None, root: str | Path | None = None,
         labeled_per_task = LABELED[preset]
     if labeled_per_task is not None:
         cfg = replace(cfg, per_task={**cfg.per_task, "labeled": int(labeled_per_task)})
+    cfg = replace(cfg, per_task={**cfg.per_task, **VIDEOS.get(preset, {})})
     unknown = set(datasets) - set(DATASETS)
     if unknown:
         raise ValueError(f"unknown datasets {sorted(unknown)}; expected some of {DATASETS}")
@@ -329,7 +344,7 @@ def ensure_datasets(preset: str | None = None, root: str | Path | None = None,
 
 # ------------------------------------------------------------------ CLI
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--preset", default=None, help="tiny | smoke | classroom | long (default: current preset)")
+    parser.add_argument("--preset", default=None, help="a preset name (default: current preset)")
     parser.add_argument("--out", default=None, help="outputs root (default: outputs_root()); data goes to OUT/datasets/PRESET")
     parser.add_argument("--datasets", default=",".join(DATASETS), help="comma-separated subset of labeled,unlabeled,human")
     parser.add_argument("--force", action="store_true", help="regenerate even if episodes exist")
@@ -388,5 +403,6 @@ def episode_paths(folder: str | Path) -> list[Path]:
     return [Path(folder) / r["file"] for r in read_manifest(folder)]
 
 
-__all__ = ["GenConfig", "LABELED", "PRESETS", "ensure_datasets", "labeled_dir", "generate_dataset", "run_episode",
+__all__ = ["GenConfig", "LABELED", "VIDEOS", "video_dir", "PRESETS",
+           "ensure_datasets", "labeled_dir", "generate_dataset", "run_episode",
            "seed_for", "dataset_dir", "episode_paths"]

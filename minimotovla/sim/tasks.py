@@ -203,6 +203,9 @@ TASKS = {t.name: t for t in [
     Task("turn_blue_cube", "turn the blue cube", "turn", "blue_cube", None, turned("blue_cube"), ("human",)),
     Task("wipe_towel", "wipe the towel", "wipe", "towel", None, wiped, ("unlabeled",)),
 ]}
+# the tasks whose motion no labeled task contains, shown in video only: the transfer experiment's questions
+# (docs/experiments.md); the leave-task-out control's stage 1 reads none of their videos
+NEW_MOTIONS = ("slide_red_cube_away", "press_button_twice", "turn_blue_cube", "wipe_towel")
 
 
 def get_task(name: str) -> Task:

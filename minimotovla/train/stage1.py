@@ -64,6 +64,9 @@ class Stage1Settings:
                                                         # the variant's, 1:1); other weights: a run of their own
     stage0: str | None = None                           # the stage-0 checkpoint to start from (None: the
                                                         # preset's backbone, train/checkpoint.py: find_stage0)
+    videos_per_task: int | None = None                  # read this many videos per task of each dataset (None:
+                                                        # all); a variant that leaves tasks out reads as many
+                                                        # in all, from the tasks it keeps (load_video_data)
 
     # research knob: speed
     cache_copies: int = 0                               # freeze_vlm: h of every training sample computed once,
@@ -84,7 +87,7 @@ class Stage1Settings:
         """The settings a checkpoint records (and ``--resume`` compares); ``var``: the run's variant."""
         return {"preset": preset, "loop": self.loop.to_dict(), "augment": self.augment.to_dict(),
                 "weights": list(var.weights), "freeze_vlm": self.freeze_vlm, "cache_copies": self.cache_copies,
-                **_pace_setting(var)}
+                **_pace_setting(var), **({"videos_per_task": self.videos_per_task} if self.videos_per_task else {})}
 
 
 STAGE1 = {
@@ -94,6 +97,10 @@ STAGE1 = {
     # bf16 mixed precision (docs/experiments.md, "Speed")
     "classroom": Stage1Settings(LoopSettings(steps=1000, batch=32, lr=1e-3, warmup=100, val_every=100,
                                              val_samples=128, precision="bf16"), cache_copies=2),
+    # the transfer experiment (docs/experiments.md): the classroom's recipe on 200 videos per task
+    # (sim/generate.py: VIDEOS), four times the labeled demos; the steps scale with the data
+    "transfer": Stage1Settings(LoopSettings(steps=4000, batch=32, lr=1e-3, warmup=100, val_every=250,
+                                            val_samples=256, precision="bf16"), cache_copies=2, videos_per_task=200),
 }
 
 
@@ -142,19 +149,26 @@ def prepare_videos(preset: str, variant: Variant, n_points: int, root=None, prog
 
 
 def load_video_data(preset: str, variant: Variant, image_size: int, n_points: int, root=None,
-                    val_fraction: float = 0.1, progress: bool = False) -> list:
+                    val_fraction: float = 0.1, progress: bool = False, videos_per_task: int | None = -1) -> list:
     """The stage-1 datasets of a variant (lifted as the variant needs; lifted first where missing; with
-    ``stage1_boxes`` the objects' image centres too, ``datasets/stage1.py: add_centres``)."""
+    ``stage1_boxes`` the objects' image centres too, ``datasets/stage1.py: add_centres``). ``videos_per_task``
+    (default: the preset's, :data:`STAGE1`; None: all): the first that many of each task; a variant that leaves
+    tasks out reads ``videos_per_task x tasks / tasks kept`` of each task it keeps, as many videos in all."""
+    from ..datasets.episode import read_manifest
     from ..datasets.stage1 import add_centres
     from ..lifting.cli import ensure_lifted
-    from ..sim.generate import dataset_dir
+    from ..sim.generate import video_dir
 
-    cfg = Stage1Config(io=variant.io, val_fraction=val_fraction)
+    per_task = pick(STAGE1, stage1_preset(preset)).videos_per_task if videos_per_task == -1 else videos_per_task
+    cfg = Stage1Config(io=variant.io, val_fraction=val_fraction, leave_out=tuple(variant.leave_out))
     out = []
     for name in variant.stage1:
         lifted = ensure_lifted(preset, name, lifted_config(preset, variant, n_points), root=root, progress=progress)
-        paced = replace(cfg, pace=variant.human_pace) if name == "human" else cfg   # the robot's as recorded
-        ds = load_stage1(lifted, dataset_dir(preset, root) / name, paced, name=name)
+        tasks = {r.get("task") for r in read_manifest(lifted)}
+        kept = len(tasks - set(variant.leave_out))
+        n = None if per_task is None else round(per_task * len(tasks) / max(kept, 1))    # as many in all
+        paced = replace(cfg, pace=variant.human_pace if name == "human" else 1.0, per_task=n)  # the robot's as recorded
+        ds = load_stage1(lifted, video_dir(preset, name, root), paced, name=name)
         ds.frames = FrameCache(10**6, image_size)                   # whole videos, at the VLM's size
         preload(ds.frames, ds.episode_paths, [pc.seed for pc in ds.clouds], progress, f"{name} frames")
         if variant.stage1_boxes:
@@ -308,7 +322,7 @@ def train_stage1(preset: str | None = None, variant: str = "motovla-rh", seed: i
         if dist.main and dist.world > 1:
             prepare_videos(preset, var, model.cfg.predictor.n_points, root, progress)
     data = load_video_data(preset, var, model.cfg.vlm.vision.image_size, model.cfg.predictor.n_points, root,
-                           st.val_fraction, progress)
+                           st.val_fraction, progress, st.videos_per_task)
     stats = stage1_stats(data)
     train_s, val_s = Stage1Sampler(data, var.weights, "train", var.onset_share), val_sampler(data, var.weights)
     model.to(device)

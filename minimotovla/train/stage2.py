@@ -119,6 +119,11 @@ STAGE2 = {
     "frozen": Stage2Settings(LoopSettings(steps=6000, batch=256, lr=2e-3, warmup=100, val_every=100, val_samples=128,
                                           precision="bf16"),
                              keep="final", freeze_vlm=True, cache_copies=4, boxes=True),
+    # the transfer experiment (docs/experiments.md): frozen's recipe on the classroom's 50 demos per task, a
+    # third of frozen's demos in a third of its steps (the same passes over them)
+    "transfer": Stage2Settings(LoopSettings(steps=2000, batch=256, lr=2e-3, warmup=100, val_every=100,
+                                            val_samples=128, precision="bf16"),
+                               keep="final", freeze_vlm=True, cache_copies=4, boxes=True),
 }
 
 
@@ -377,7 +382,7 @@ def kept_episodes(n: int, fraction: float) -> int:
 def cotrain_data(var: Variant, s1: dict, preset: str, model, root=None, progress: bool = False):
     """Co-training: (sampler of the stage-1 videos' training samples, their normalisation as stage 1 had it)."""
     data = stage1.load_video_data(preset, var, model.cfg.vlm.vision.image_size, model.cfg.predictor.n_points, root,
-                                  progress=progress)
+                                  progress=progress, videos_per_task=s1["settings"].get("videos_per_task"))
     return Stage1Sampler(data, var.weights, "train"), Stage1Stats.from_dict(s1["stats"])
 
 

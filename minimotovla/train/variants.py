@@ -13,6 +13,9 @@ and the ablation table; docs/method.md)::
     grid           grid               points on a grid over the whole image, not on the hand/gripper
     cotrain        co-training        stage 2 keeps the point loss on the videos: L = L_points + L_action
     separate       separation         stage 2: a fresh action Predictor beside the frozen dynamics one
+    motovla-rh-lto MotoVLA (R + H),   the control of the transfer experiment (docs/experiments.md): stage 1
+                   new tasks' videos  on as many robot and human videos, none of the tasks whose motion no
+                   left out           labeled task shows (``sim/tasks.py: NEW_MOTIONS``); not the paper's
 
 **separate**, in this version: the stage-1 VLM (which learned from the videos) is kept and
 a *fresh* Predictor tower learns the actions; the stage-1 dynamics Predictor is kept frozen
@@ -24,6 +27,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 
+from ..sim.tasks import NEW_MOTIONS
 from ..utils import BadInput
 
 
@@ -45,6 +49,7 @@ class Variant:
                                         # `train --onset-share`, an extension: datasets/stage1.py, "Motion onset")
     stage1_boxes: bool = False          # stage 1 reads the instruction's box centres beside every point
                                         # (`train --stage1-boxes`, an extension: datasets/stage1.py, "Boxes")
+    leave_out: tuple = ()               # tasks whose videos stage 1 does not read (the leave-task-out control)
 
     @property
     def has_stage1(self) -> bool:
@@ -60,6 +65,7 @@ VARIANTS = {v.name: v for v in [
     Variant("grid", "grid", sampling="grid"),
     Variant("cotrain", "co-training", cotrain=True, shares_stage1="motovla-rh"),   # stage 1 is (R + H)'s
     Variant("separate", "separation", separate=True),
+    Variant("motovla-rh-lto", "MotoVLA (R + H), new tasks' videos left out", leave_out=NEW_MOTIONS),
 ]}
 
 
