@@ -271,6 +271,34 @@ def test_efficiency_plot_puts_each_run_at_the_demos_stage2_kept(tmp_path):
     assert (tmp_path / "e.png").stat().st_size > 5000
 
 
+def test_a_fresh_subset_per_training_seed_keeps_as_many_training_demos_and_the_validation_whole():
+    """``keep_fraction(..., seed)``: per task the same number of training episodes as the first-by-seed subset,
+    drawn anew per training seed (the same seed: the same subset), the validation episodes all kept."""
+    from types import SimpleNamespace
+
+    from minimotovla.train.stage2 import keep_fraction, kept_episodes
+
+    n, tasks = 40, ["a", "b"]
+    instr = [t for t in tasks for _ in range(n + 2)]
+    val = np.array([i % (n + 2) >= n for i in range(len(instr))])
+
+    def kept(seed):
+        ds = SimpleNamespace(paths=instr, instructions=instr, seeds=np.arange(len(instr))[::-1].copy(),
+                             val_episode=val, index=np.stack([np.arange(len(instr)), np.zeros(len(instr), int)], 1))
+        keep_fraction(ds, 0.25, seed)
+        return {e for e in ds.index[:, 0]}
+
+    first, s0, s1, again = kept(None), kept(0), kept(1), kept(0)
+    for subset in (first, s0, s1):
+        assert set(np.flatnonzero(val)) <= subset                                  # validation whole
+        for t in tasks:
+            assert sum(instr[e] == t and not val[e] for e in subset) == kept_episodes(n, 0.25) == 10
+    seeds = np.arange(len(instr))[::-1]
+    assert {e for e in first if not val[e]} == {e for t in tasks for e in sorted(
+        (e for e in range(len(instr)) if instr[e] == t and not val[e]), key=lambda e: seeds[e])[:10]}
+    assert s0 == again and s0 != s1 and s0 != first
+
+
 def test_a_second_experiment_call_does_not_train_references_it_has_evaluated(tmp_path, monkeypatch):
     """A report folder whose privileged summary is there (say, copied from a committed report) needs no
     privileged checkpoint: nothing is trained; a damaged summary is trained and evaluated again."""

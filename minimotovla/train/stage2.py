@@ -81,6 +81,9 @@ class Stage2Settings:
                                                         # motion onset (datasets/stage1.py; None: uniform)
     stage1_boxes: bool | None = None                    # start from the stage-1 run that read the box centres
                                                         # (datasets/stage1.py, "Boxes"; needs boxes; None: no)
+    fresh_subset: bool = False                          # labeled_fraction < 1: each training seed draws its own
+                                                        # subset of the demos (False: the first by seed, one
+                                                        # subset for every seed; keep_fraction)
 
     def __post_init__(self):
         if self.stage1_boxes and not self.boxes:
@@ -101,7 +104,7 @@ class Stage2Settings:
                 "freeze_vision": self.freeze_vision, "freeze_vlm": self.freeze_vlm, "boxes": self.boxes,
                 "head": self.head, "box_labels": self.box_labels if self.boxes else None,
                 "cache_copies": self.cache_copies, "keep": self.keep, "labeled_fraction": self.labeled_fraction,
-                "val_fraction": self.val_fraction}
+                "val_fraction": self.val_fraction, **({"fresh_subset": True} if self.fresh_subset else {})}
 
 
 STAGE2 = {
@@ -123,7 +126,7 @@ STAGE2 = {
     # third of frozen's demos in a third of its steps (the same passes over them)
     "transfer": Stage2Settings(LoopSettings(steps=2000, batch=256, lr=2e-3, warmup=100, val_every=100,
                                             val_samples=128, precision="bf16"),
-                               keep="final", freeze_vlm=True, cache_copies=4, boxes=True),
+                               keep="final", freeze_vlm=True, cache_copies=4, boxes=True, fresh_subset=True),
 }
 
 
@@ -156,7 +159,7 @@ def train_stage2(preset: str | None = None, variant: str = "motovla-rh", seed: i
         if dist.main and dist.world > 1:
             prepare_data(var, preset, model, root, progress)
     ds = load_labeled(preset, model.cfg.vlm.vision.image_size, st.val_fraction, root, progress)
-    keep_fraction(ds, st.labeled_fraction)
+    keep_fraction(ds, st.labeled_fraction, seed if st.fresh_subset else None)
     detector = add_boxes(ds, st, preset, root, progress)                    # None without boxes
     stats = stage2_stats(ds)
     video = cotrain_data(var, s1, preset, model, root, progress) if var.cotrain else None
@@ -361,15 +364,20 @@ def add_boxes(ds, st: Stage2Settings, preset: str, root=None, progress: bool = F
     return detector
 
 
-def keep_fraction(ds, fraction: float) -> None:
-    """Keep ``fraction`` of each task's *training* episodes (the first by seed); validation stays whole."""
+def keep_fraction(ds, fraction: float, seed: int | None = None) -> None:
+    """Keep ``fraction`` of each task's *training* episodes; validation stays whole. Which: the first by
+    episode seed (``seed`` None: every training seed the same subset), or a random subset drawn with the
+    training ``seed`` (``Stage2Settings.fresh_subset``: each training seed its own, as a data-efficiency
+    curve over seeds needs)."""
     if not 0 < fraction <= 1:
         raise BadInput(f"labeled_fraction must be in (0, 1], got {fraction}")
     if fraction >= 1:
         return
     drop = np.zeros(len(ds.paths), bool)
-    for instr in sorted(set(ds.instructions)):
-        train = [e for e in np.argsort(ds.seeds) if ds.instructions[e] == instr and not ds.val_episode[e]]
+    for k, instr in enumerate(sorted(set(ds.instructions))):
+        train = [e for e in np.argsort(ds.seeds, kind="stable") if ds.instructions[e] == instr and not ds.val_episode[e]]
+        if seed is not None:
+            train = list(np.random.default_rng([int(seed), k, 7]).permutation(train))
         drop[train[kept_episodes(len(train), fraction):]] = True
     ds.index = ds.index[~drop[ds.index[:, 0]]]
 
