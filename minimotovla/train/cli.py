@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import math
 import os
+from pathlib import Path
 
 import numpy as np
 
@@ -34,7 +35,8 @@ MAX_CACHE_COPIES = 64   # --cache-copies: augmented copies of the KV cache at mo
 MAX_WEIGHT = 1e6        # --weights: each mixture weight at most (only their ratios matter)
 STAGE12_ONLY = ("freeze_vlm", "freeze_vision", "shift", "boxes", "box_labels", "head", "cache_copies",
                 "human_pace", "onset_share", "stage1_boxes", "precision", "force")  # flags stage 0 refuses
-STAGE0_ONLY = ("aux_weight", "ref_weight", "pack", "loc_init", "loc_sigma", "schedule")  # flags stages 1 / 2 refuse
+STAGE0_ONLY = ("aux_weight", "ref_weight", "pack", "loc_init", "loc_sigma", "schedule", "ground",
+               "init")  # flags stages 1 / 2 refuse
 
 
 def _main_stage0(args) -> int:
@@ -43,7 +45,7 @@ def _main_stage0(args) -> int:
     out = train_stage0(args.preset, args.steps, args.batch, args.lr, args.seed, args.device,
                        progress=not args.no_progress, aux_weight=args.aux_weight, pack=True if args.pack else None,
                        loc_init=args.loc_init, loc_sigma=args.loc_sigma, schedule=args.schedule,
-                       eval_split=args.eval_split, ref_weight=args.ref_weight)
+                       eval_split=args.eval_split, ref_weight=args.ref_weight, ground=args.ground, init=args.init)
     m, s = out["metrics"], out["settings"]
     print(f"stage 0 ({s['preset']}): {s['steps']} steps x {s['batch']} images x {s['per_image']} questions "
           f"in {s['train_seconds']:.0f} s, "
@@ -118,6 +120,12 @@ def add_arguments(parser) -> None:
     stage0.add_argument("--schedule", default=None, choices=["cosine", "wsd"],
                         help="learning rate after warm-up: cosine to 10 %% (the preset's) or wsd, constant then a "
                              "linear decay over the last 20 %% (an alternative; train/stage0.py: lr_at)")
+    stage0.add_argument("--ground", type=float, default=None, metavar="SHARE",
+                        help="share of the questions that ask which object and target an instruction names "
+                             "(ground <instruction>, train/paraphrase.py; default: the preset's, 0)")
+    stage0.add_argument("--init", default=None, metavar="STAGE0_PT",
+                        help="continue this stage-0 checkpoint (e.g. data/stage0_classroom.pt) for --steps more "
+                             "steps instead of training a fresh VLM")
     stage0.add_argument("--eval-split", default="heldout", choices=["heldout", "val"],
                         help="scenes of the report printed after training (val: choosing settings)")
 
@@ -191,9 +199,11 @@ def check_args(args) -> None:
         raise BadInput("--freeze-vlm / --freeze-vision / --shift / --boxes / --box-labels / --head / --cache-copies "
                        "/ --human-pace / --onset-share / --stage1-boxes / --precision / --force apply to stages 1, 2 only")
     for name, value, hi in (("--aux-weight", args.aux_weight, MAX_AUX_WEIGHT), ("--loc-sigma", args.loc_sigma, MAX_LOC_SIGMA),
-                            ("--ref-weight", args.ref_weight, MAX_AUX_WEIGHT)):
+                            ("--ref-weight", args.ref_weight, MAX_AUX_WEIGHT), ("--ground", args.ground, 1.0)):
         if value is not None and not (math.isfinite(value) and 0 <= value <= hi):
             raise BadInput(f"{name} must be a finite number in [0, {hi:g}], got {value!r}")
+    if args.init is not None and not Path(args.init).is_file():
+        raise BadInput(f"--init: stage-0 checkpoint {args.init} not found")
     from .stage0_data import stage0_settings
 
     st = stage0_settings(args.preset)

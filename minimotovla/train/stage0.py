@@ -37,7 +37,7 @@ import torch.nn.functional as F
 from ..model import VLM, ModelConfig
 from ..model.tokenizer import Tokenizer
 from ..presets import check_preset, current_preset
-from ..utils import BadInput, atomic_write_text, get_device, set_seed
+from ..utils import BadInput, atomic_write_text, get_device, recorded_path, set_seed
 from .checkpoint import checkpoint_path, save_checkpoint
 from .stage0_data import (
     HELDOUT_SEED_START,
@@ -177,7 +177,7 @@ def _stage0_batch(train, aux, tok, st, batch, rng, device) -> dict:
         keys = ("images", "tokens", "ar", "valid", "targets", "segment", "text_pos")
         out = dict(zip(keys, sample_packed(train, tok, batch, st["per_image"], rng)))
     else:
-        out = sample_rows(train, tok, batch, st["per_image"], rng, aux=aux)
+        out = sample_rows(train, tok, batch, st["per_image"], rng, aux=aux, ground=st["ground"])
     return {k: v.to(device) for k, v in out.items()}
 
 
@@ -196,6 +196,10 @@ def resolve_settings(preset: str, **overrides) -> dict:
         raise BadInput(f"ref_weight must be a finite number >= 0, got {st['ref_weight']}")
     if st["loc_sigma"] < 0 or not math.isfinite(st["loc_sigma"]):
         raise BadInput(f"loc_sigma must be a finite number >= 0, got {st['loc_sigma']}")
+    if not (math.isfinite(st["ground"]) and 0 <= st["ground"] <= 1):
+        raise BadInput(f"ground must be a share in [0, 1], got {st['ground']}")
+    if st["pack"] and st["ground"] > 0:
+        raise BadInput("stage 0 with pack=True asks no grounding questions (ground must be 0)")
     return st
 
 
@@ -203,10 +207,13 @@ def train_stage0(preset: str | None = None, steps: int | None = None, batch: int
                  lr: float | None = None, seed: int = 0, device=None, progress: bool = True,
                  evaluate: bool = True, save: bool = True, root=None, aux_weight: float | None = None,
                  pack: bool | None = None, loc_init: bool | None = None, loc_sigma: float | None = None,
-                 schedule: str | None = None, eval_split: str = "heldout", ref_weight: float | None = None) -> dict:
+                 schedule: str | None = None, eval_split: str = "heldout", ref_weight: float | None = None,
+                 ground: float | None = None, init=None) -> dict:
     """Pretrain the VLM on stage-0 questions plus the segmentation and referring losses; evaluate
     on held-out scenes; save stage0.pt. Every setting left None is the preset's
-    (:class:`stage0_data.Stage0Settings`).
+    (:class:`stage0_data.Stage0Settings`). ``ground``: the share of grounding questions (``paraphrase.py``);
+    ``init``: a stage-0 checkpoint to continue from (its weights and vocabulary, extended with the project's
+    new words, ``vocabulary.py``) instead of a fresh VLM: ``steps`` more steps, a schedule of their own.
 
     Returns dict(vlm, tokenizer, config, metrics, history, settings, path).
     """
@@ -214,15 +221,22 @@ def train_stage0(preset: str | None = None, steps: int | None = None, batch: int
 
     preset = check_preset(current_preset() if preset is None else preset)
     st = resolve_settings(preset, steps=steps, batch=batch, lr=lr, aux_weight=aux_weight, pack=pack,
-                          loc_init=loc_init, loc_sigma=loc_sigma, schedule=schedule, ref_weight=ref_weight)
+                          loc_init=loc_init, loc_sigma=loc_sigma, schedule=schedule, ref_weight=ref_weight,
+                          ground=ground)
     steps, batch, lr = st["steps"], st["batch"], st["lr"]
     set_seed(seed)
     device = get_device(device)
-    tok = build_tokenizer()
-    cfg = stage0_model(preset, tok)
-    vlm = VLM(cfg.vlm).to(device)
-    if st["loc_init"]:
-        init_location_embeddings(vlm, tok)
+    if init is not None:                                     # continue a backbone (its vocabulary extended)
+        from .checkpoint import load_stage0
+
+        vlm, tok, cfg, _ = load_stage0(init, preset)
+        vlm.to(device).train()
+    else:
+        tok = build_tokenizer()
+        cfg = stage0_model(preset, tok)
+        vlm = VLM(cfg.vlm).to(device)
+        if st["loc_init"]:
+            init_location_embeddings(vlm, tok)
     train = load_scenes("train", preset, cfg.vlm.vision.image_size, root=root, progress=progress)
     cells = st["aux_weight"] > 0 or st["ref_weight"] > 0
     aux = aux_labels(train["labels"], aux_grid(cfg.vlm.vision)) if cells else None  # (N, G, G)
@@ -248,10 +262,15 @@ def train_stage0(preset: str | None = None, steps: int | None = None, batch: int
     if evaluate:
         held = load_scenes(eval_split, preset, cfg.vlm.vision.image_size, root=root, progress=progress)
         metrics = evaluate_vlm(vlm.cpu(), tok, held)
+        if st["ground"] > 0:
+            from .stage0_eval import ground_metrics
+
+            metrics["ground"] = ground_metrics(vlm, tok, held)
         vlm.to(device)
     settings = {"preset": preset, **{k: st[k] for k in ("steps", "batch", "per_image", "lr", "aux_weight", "pack",
                                                         "loc_init", "loc_sigma", "schedule", "ref_weight",
-                                                        "manip")},
+                                                        "manip", "ground")},
+                **({"init": recorded_path(init)} if init is not None else {}),
                 "eval_split": eval_split,
                 "seed": seed, "train_seconds": train_s,
                 "train_seeds": [TRAIN_SEED_START, TRAIN_SEED_START + st["n_train"]],

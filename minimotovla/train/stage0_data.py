@@ -82,6 +82,8 @@ class Stage0Settings:
     n_val: int = 0           # validation scenes (choosing settings; 0 = none)
     ref_weight: float = 1.0  # weight of the referring loss (image tokens point at the object the prompt names; 0 = off)
     manip: float = 0.0       # share of scenes where the scripted expert first moves the arm (module docstring)
+    ground: float = 0.0      # share of the questions that are ``ground <instruction>`` (train/paraphrase.py; 0: none,
+                             # the shipped backbone's recipe)
 
 
 STAGE0 = {
@@ -327,9 +329,11 @@ def referring_targets(cells: torch.Tensor, objects: torch.Tensor, cells_per_toke
 
 
 def sample_rows(scenes: dict, tok, n_images: int, per_image: int, rng: np.random.Generator,
-                augment: bool = True, aux: np.ndarray | None = None) -> dict:
+                augment: bool = True, aux: np.ndarray | None = None, ground: float = 0.0) -> dict:
     """A training batch of ``n_images`` images and ``per_image`` questions about each, one
     question per row with the true prefix-LM (image tokens see their prompt, as at inference).
+    ``ground``: each question is, with this probability, a grounding question instead (``ground
+    <instruction>``, ``train/paraphrase.py``; it names no object of the image: no referring target).
 
     Returns dict(images (B_img, 3, S, S) in [0, 1]; tokens, ar, valid, targets (B, T);
     image_index (B,) the image of each row; objects (B,) the object each question names (-1: none);
@@ -340,6 +344,10 @@ def sample_rows(scenes: dict, tok, n_images: int, per_image: int, rng: np.random
     for b in range(n_images):
         i, flip = int(rng.integers(len(scenes["seeds"]))), bool(augment and rng.random() < 0.5)
         qa = _pick_questions(scenes, i, tok, per_image, rng, flip, with_object=True)
+        if ground > 0:
+            from .paraphrase import ground_questions
+
+            qa = [(*ground_questions(rng, 1)[0], -1) if rng.random() < ground else q for q in qa]
         rows += qa
         index += [b] * len(qa)
         idx.append(i), flips.append(flip)
@@ -377,8 +385,9 @@ def sample_packed(scenes: dict, tok, n_images: int, per_image: int, rng: np.rand
 def default_texts() -> list[str]:
     """Every text the project's tokenizer must know: task instructions + stage-0 templates."""
     from ..sim import TASKS
+    from .paraphrase import vocabulary_texts
 
-    return [t.instruction for t in TASKS.values()] + template_texts()
+    return [t.instruction for t in TASKS.values()] + template_texts() + vocabulary_texts()
 
 
 def build_tokenizer(n_loc: int = N_LOC_BINS) -> Tokenizer:

@@ -180,3 +180,30 @@ def _list_metrics(sub, preds, tok):
         f1s.append(_f1(got, true))
     return {"list_n": len(sub), "list_exact": float(np.mean(exact)) if exact else float("nan"),
             "list_f1": float(np.mean(f1s)) if f1s else float("nan")}
+
+
+# ----------------------------------------------------------------------------- grounding (paraphrase.py)
+GROUND_MAX_NEW = 6   # tokens of a ``ground`` answer at most ("green cube ; yellow cube" is 5)
+
+
+def ground_metrics(vlm, tok, scenes: dict) -> dict:
+    """How often ``ground <instruction>`` names the task's object and target, for every task's instructions
+    of each template split (``train``: the phrasings stage 0 learned, the table's own among them; ``heldout``:
+    never trained on), asked about the held-out scenes' images in turn (the answer does not depend on them)."""
+    from ..sim import TASKS
+    from .paraphrase import SPLITS, paraphrases, parse_ground
+
+    was_training = vlm.training
+    vlm.eval()
+    images = images_from_uint8(scenes["rgb"])
+    out = {}
+    for split in SPLITS:
+        asked = [(t, s) for t in TASKS for s in paraphrases(t, split)]
+        ids = greedy_answers(vlm, tok, images[np.arange(len(asked)) % len(images)], [f"ground {s}" for _, s in asked],
+                             GROUND_MAX_NEW)
+        right = [parse_ground(tok.decode(a)) == (TASKS[t].obj, TASKS[t].target) for (t, _), a in zip(asked, ids)]
+        out[f"{split}_exact"] = float(np.mean(right))
+        out[f"{split}_n"] = len(right)
+        out[f"{split}_wrong"] = [s for (_, s), r in zip(asked, right) if not r]
+    vlm.train(was_training)
+    return out
