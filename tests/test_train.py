@@ -379,8 +379,15 @@ def test_a_boxes_stage1_reads_the_named_objects_centres_beside_every_point(home,
     state = point_state(out["stats"], b)
     n = out["model"].cfg.predictor.n_points
     assert state.shape == (len(rows), n, 6 + grounding.N_BOX)
-    np.testing.assert_allclose(state[:, :, 6:].numpy(), ((b["g"] - 0.5) / 0.25)[:, None].expand(-1, n, -1).numpy(),
-                               atol=1e-6)
+    for k, (e, f, _) in enumerate(rows):                   # each point's pixel: its lifted 3D point projected
+        pc, (H, W) = ds.clouds[e], ds.image_sizes[e]
+        p, v = b["p_prev"][k].numpy().astype(np.float64), b["valid_prev"][k].numpy()
+        uvw = p @ pc.K.T                                                              # (n, 3)
+        yx = np.stack([(uvw[:, 1] / uvw[:, 2] + 0.5) / H, (uvw[:, 0] / uvw[:, 2] + 0.5) / W], -1)
+        np.testing.assert_allclose(b["uv"][k].numpy()[v], yx[v], atol=2e-3)
+        g = b["g"][k].numpy()
+        way = np.concatenate([g[None, :2] - yx, g[None, 2:] - yx], 1) / 0.25 * v[:, None]  # (n, 4)
+        np.testing.assert_allclose(state[k, :, 6:].numpy(), way, atol=1e-2)
     with torch.no_grad():                                  # the Predictor reads it: other boxes, other velocity
         h = out["model"].encode_prefix(b["image"][:1], *s1.tokens_for(out["tokenizer"], b["instruction"][:1]))
         x, tau = torch.zeros(1, 4, n, 3), torch.full((1,), 0.5)

@@ -238,7 +238,7 @@ def test_a_boxes_stage1_is_probed_with_the_boxes_of_a_task_its_scene_allows(prob
     """A stage 1 that reads box centres: the probe's samples carry g, and the swapped instruction is another task
     whose objects are on the table in that very frame (the rendered segmentation shows them), with its own g."""
     from minimotovla.datasets.episode import load_episode
-    from minimotovla.datasets.stage1 import Stage1Stats, make_batch
+    from minimotovla.datasets.stage1 import Stage1Stats, make_batch, point_pixels
     from minimotovla.sim.boxes import BOX_OBJECTS, on_table, swap_task, task_box
     from minimotovla.sim.scene import FLOOR_Z
     from minimotovla.sim.tasks import TASKS as TABLE
@@ -259,7 +259,7 @@ def test_a_boxes_stage1_is_probed_with_the_boxes_of_a_task_its_scene_allows(prob
     b = make_batch(ds, rows)
     stats = Stage1Stats.from_dict(ckpt["stats"])
     words, state = swapped_batch(ds, rows, b, stats)
-    for (e, f, _), w, s in zip(rows, words, state):
+    for (e, f, _b), w, s in zip(rows, words, state):
         ep = load_episode(ds.episode_paths[e])
         there = on_table(ds.centres[e][f])
         parked = {n for n in BOX_OBJECTS if ep.body_pos[f, ep.body_names.index(n), 2] < FLOOR_Z + 0.2}
@@ -267,7 +267,10 @@ def test_a_boxes_stage1_is_probed_with_the_boxes_of_a_task_its_scene_allows(prob
         other = swap_task(ep.task, there)
         assert w == TABLE[other].instruction and set(TABLE[other].objects) <= there
         assert other == ep.task or TABLE[other].obj != TABLE[ep.task].obj
-        np.testing.assert_allclose(s[0, 6:].numpy(), (task_box(ds.centres[e][f], other) - 0.5) / 0.25, atol=1e-5)
+        g, uv = task_box(ds.centres[e][f], other), point_pixels(ds, e, f, _b)
+        way = (np.concatenate([g[None, :2] - uv, g[None, 2:] - uv], 1) / 0.25)      # (n, 4): towards the other's boxes
+        valid = b["valid_prev"][list(map(tuple, rows)).index((e, f, _b))].numpy()
+        np.testing.assert_allclose(s[:, 6:].numpy(), way * valid[:, None], atol=1e-5)
     plain = tr.probe_data("tiny", recorded_variant(load_run(probed[1])), "robot", list(TASKS), 1,
                           model.cfg.vlm.vision.image_size, model.cfg.predictor.n_points, home)
     assert plain.centres is not None and not plain.box_state and "g" not in make_batch(plain, rows)

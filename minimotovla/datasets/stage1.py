@@ -62,12 +62,15 @@ and uniformly otherwise. An extension, not the paper (docs/deviations.md).
 
 **Boxes** (:func:`add_centres`, ``train --stage 1 --stage1-boxes``). Where the instruction's object and
 target are in the image, g_t = [cy_obj, cx_obj, cy_target, cx_target] (``sim/boxes.py``, the simulator's
-projection of their true centres: what stage 0's detector is trained to say), joins every point's state::
+projection of their true centres: what stage 0's detector is trained to say), joins every point's state
+as the way from the point's own pixel (y_i, x_i) (its track, as a fraction of the image) to each::
 
-    state[i] = [p_{t-1, i}, p_{t-1, i} - p_{t-2, i}, (g_t - 0.5) / 0.25]        (B, n, 2 D + 4)
+    state[i] = [p_{t-1, i}, p_{t-1, i} - p_{t-2, i}, (g_t - [y_i, x_i, y_i, x_i]) / 0.25]    (B, n, 2 D + 4)
 
-so the words reach the Predictor as a place as well as through h: at motion onset the hand goes
-towards the object the instruction names. A swapped instruction brings its own boxes
+(0 for an untracked point), so the words reach the Predictor as a direction as well as through h: at
+motion onset the hand goes towards the object the instruction names. The first form, g_t itself beside
+every point, left the direction to be computed through the camera's projection and was less sensitive
+to the words (``results/instruction/``). A swapped instruction brings its own boxes
 (``train/offline.py: score_stage1``). An extension, not the paper (docs/deviations.md); stage 2 then reads
 the same g beside q (``train/grounding.py``).
 """
@@ -128,6 +131,7 @@ class Stage1Dataset:
     index: np.ndarray         # (S, 3) int: (episode, frame f, block) of every valid sample
     frames: FrameCache = field(repr=False, default=None)
     centres: list | None = field(repr=False, default=None)  # boxes: (T, J, 2) object centres per episode
+    image_sizes: list | None = field(repr=False, default=None)  # boxes: (H, W) of each episode's images
     box_state: bool = False   # the samples carry g, the instruction's box centres (module docstring, "Boxes")
 
     def split_index(self, split: str) -> np.ndarray:
@@ -282,11 +286,12 @@ def point_state(stats: Stage1Stats, b: dict):
     p = stats.p_prev.normalize(b["p_prev"]) * b["valid_prev"][..., None]     # (B, n, D)
     dp = stats.dp_prev.normalize(b["dp_prev"]) * b["valid_dp"][..., None]    # (B, n, D)
     parts = [p, dp]
-    if "g" in b:
-        from ..sim.boxes import CENTRE, SCALE
+    if "g" in b:                                                            # boxes (module docstring)
+        from ..sim.boxes import SCALE
 
-        g = ((b["g"] - CENTRE) / SCALE).to(p.dtype)                           # (B, 4)
-        parts.append(g[:, None].expand(-1, p.shape[1], -1))                 # (B, n, 4)
+        B, n = p.shape[:2]
+        way = b["g"].view(B, 1, 2, 2).to(p.dtype) - b["uv"][:, :, None, :].to(p.dtype)  # (B, n, 2, 2)
+        parts.append(way.reshape(B, n, 4) / SCALE * b["valid_prev"][..., None])       # (B, n, 4)
     return torch.cat(parts, -1)                                             # (B, n, 2 D [+ 4])
 
 
@@ -299,11 +304,12 @@ def add_centres(ds: Stage1Dataset, in_state: bool = True, progress: bool = False
     from ..sim.boxes import object_centres
     from .episode import load_scene
 
-    ds.centres = []
+    ds.centres, ds.image_sizes = [], []
     for path, pc in tqdm(list(zip(ds.episode_paths, ds.clouds)), desc=f"{ds.name} box centres", disable=not progress):
         sc = load_scene(path, pc.seed)
         ds.centres.append(object_centres(sc["body_names"], sc["body_pos"], sc["K"], sc["T_world_cam"],
                                          sc["image_size"]))                                    # (T, J, 2)
+        ds.image_sizes.append(sc["image_size"])
     ds.box_state = in_state
     return ds
 
@@ -344,7 +350,17 @@ def make_batch(ds: Stage1Dataset, rows, images: bool = True) -> dict:
     out["dataset"] = [ds.name] * len(rows)
     if ds.box_state:                                             # boxes (module docstring)
         out["g"] = box_batch(ds, rows)                            # (B, 4)
+        out["uv"] = torch.from_numpy(np.stack([point_pixels(ds, e, f, b) for e, f, b in rows]))  # (B, n, 2)
     return out
+
+
+def point_pixels(ds: Stage1Dataset, e: int, f: int, b: int) -> np.ndarray:
+    """(n, 2) float32 [y, x] of block ``b``'s points at frame ``f`` as fractions of the image (pixel centres
+    at +0.5, as ``sim/boxes.py`` counts the box centres), from their 2D tracks."""
+    pc, (H, W) = ds.clouds[e], ds.image_sizes[e]
+    _, n = blocks(pc)
+    uv = pc.tracks_2d[f, b * n:(b + 1) * n].astype(np.float64)                       # (n, 2) (u, v) pixels
+    return np.stack([(uv[:, 1] + 0.5) / H, (uv[:, 0] + 0.5) / W], -1).astype(np.float32)
 
 
 class Stage1Sampler:

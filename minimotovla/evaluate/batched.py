@@ -101,8 +101,8 @@ def run_worlds(policy, jobs: Iterable, worlds: int, stop=None) -> Iterator[tuple
             if item is None:
                 exhausted = True
                 break
-            index, (task, seed, max_steps, record, image_size) = item
-            ep = LiveEpisode(task, seed, max_steps, record, image_size)
+            index, (task, seed, max_steps, record, image_size, *instruction) = item   # (+ another phrasing)
+            ep = LiveEpisode(task, seed, max_steps, record, image_size, *instruction)
             live.append((index, ep, agent.new_episode(ep.world, ep.seed)))
         if not live:
             return

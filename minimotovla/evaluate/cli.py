@@ -47,6 +47,12 @@ def add_arguments(parser) -> None:
     parser.add_argument("--boxes-from", choices=["detector", "simulator"], default="detector",
                         help="policies trained with boxes: detect them (default) or read the true centres from the "
                              "simulator (a diagnostic: the ceiling with perfect boxes)")
+    parser.add_argument("--instructions", choices=["exact", "train", "heldout"], default="exact",
+                        help="the episodes' instructions: the task table's (default), or a paraphrase per episode "
+                             "from stage 0's training templates or the held-out ones (train/paraphrase.py)")
+    parser.add_argument("--grounding", choices=["table", "words"], default="table",
+                        help="a boxes policy: which objects to detect, the task table's for the exact instruction "
+                             "(default) or what its detector reads from the words (train/grounding.py: ground_names)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -68,12 +74,13 @@ def check_args(args):
         options.update({} if args.act == "sample" else {"act": args.act})
         options.update({} if args.position_noise is None else {"noise_mm": args.position_noise})
         options.update({} if args.boxes_from == "detector" else {"boxes_from": args.boxes_from})
+        options.update({} if args.grounding == "table" else {"grounding_from": args.grounding})
         spec = PolicySpec.parse(args.policy, options)
     elif args.position_noise is not None:
         raise BadInput("--position-noise applies to a privileged checkpoint only")
-    elif args.boxes_from != "detector":
-        raise BadInput("--boxes-from applies to a checkpoint trained with boxes only")
-    plan = prepare(spec, tasks, args.episodes, args.split, args.seed_start)
+    elif args.boxes_from != "detector" or args.grounding != "table":
+        raise BadInput("--boxes-from and --grounding apply to a checkpoint trained with boxes only")
+    plan = prepare(spec, tasks, args.episodes, args.split, args.seed_start, phrasing=args.instructions)
     out = Path(args.out) if args.out is not None else outputs_root() / "evaluate" / slug(plan.policy.name)
     return plan, check_writable_dir(out, "--out")
 

@@ -173,9 +173,10 @@ class LiveEpisode:
     ``rollout_episode`` steps one of these, ``batched.run_worlds`` many side by side."""
 
     def __init__(self, task, seed: int, max_steps: int | None = None, record: bool = False,
-                 image_size=DEFAULT_IMAGE_SIZE):
+                 image_size=DEFAULT_IMAGE_SIZE, instruction: str | None = None):
         self.t0 = time.perf_counter()
         self.task = get_task(task) if isinstance(task, str) else task
+        self.instruction = self.task.instruction if instruction is None else str(instruction)  # another phrasing
         self.seed = int(seed)
         self.max_steps = MAX_STEPS[self.task.name] if max_steps is None else int(max_steps)
         self.world = build_world(self.seed, self.task.name, image_size=image_size)
@@ -192,7 +193,7 @@ class LiveEpisode:
         """The policy's observation (the policy interface, ``policy.py``)."""
         w = self.world
         image = self.frames.rgb[-1] if self.frames is not None else render_rgb(w)
-        return {"image": image, "q": w.ee_pose(), "instruction": w.task.instruction, "t": w.t, "world": w}
+        return {"image": image, "q": w.ee_pose(), "instruction": self.instruction, "t": w.t, "world": w}
 
     def take(self, chunk: np.ndarray | None, reason: str = "") -> None:
         """Execute the policy's checked chunk, or end the episode with ``reason`` (chunk None)."""

@@ -65,6 +65,8 @@ class EvalPlan:
     seeds: dict  # task -> list of seeds
     max_steps: dict  # task -> step limit
     image_size: tuple  # (H, W) of the observations
+    phrasing: str = "exact"  # the episodes' instructions: the task table's, or a paraphrase per episode from
+                             # that split of train/paraphrase.py's templates ("train", "heldout")
 
 
 def _check_tasks(tasks) -> list[str]:
@@ -75,10 +77,15 @@ def _check_tasks(tasks) -> list[str]:
     return tasks
 
 
+PHRASINGS = ("exact", "train", "heldout")  # EvalPlan.phrasing
+
+
 def prepare(spec, tasks, episodes: int, split: str = "eval", seed_start: int | None = None,
-            max_steps: int | None = None, image_size=DEFAULT_IMAGE_SIZE) -> EvalPlan:
+            max_steps: int | None = None, image_size=DEFAULT_IMAGE_SIZE, phrasing: str = "exact") -> EvalPlan:
     """Check every setting and build the policy once; BadInput before any work."""
     tasks = _check_tasks(tasks)
+    if phrasing not in PHRASINGS:
+        raise BadInput(f"--instructions must be one of {', '.join(PHRASINGS)}, got {phrasing!r}")
     episodes = check_int("--episodes", episodes, 1, MAX_EPISODES)
     if seed_start is not None:
         seed_start = check_int("--seed-start", seed_start, 0, 10**9)
@@ -92,13 +99,20 @@ def prepare(spec, tasks, episodes: int, split: str = "eval", seed_start: int | N
     check_eval_seeds([s for v in seeds.values() for s in v], split, getattr(policy, "used_seeds", None))
     limits = {t: MAX_STEPS[t] if max_steps is None else check_int("max_steps", max_steps, 1, MAX_STEP_LIMIT)
               for t in tasks}
-    return EvalPlan(spec, policy, split, seeds, limits, tuple(image_size))
+    return EvalPlan(spec, policy, split, seeds, limits, tuple(image_size), phrasing)
+
+
+def instruction_of(plan: EvalPlan, task: str, seed: int) -> str:
+    """The instruction an episode is given: the task's own, or its paraphrase for the scene ``seed``."""
+    from ..train.paraphrase import paraphrase
+
+    return TASKS[task].instruction if plan.phrasing == "exact" else paraphrase(task, plan.phrasing, seed)
 
 
 # ------------------------------------------------------------------ the jobs, in workers or here
 def _jobs(plan: EvalPlan, record_videos: int, out_dir, model: str) -> list[tuple]:
     return [(t, s, plan.max_steps[t], out_dir is not None and k < record_videos, plan.image_size,
-             None if out_dir is None else str(out_dir), model)
+             None if out_dir is None else str(out_dir), model, instruction_of(plan, t, s))
             for t, seeds in plan.seeds.items() for k, s in enumerate(seeds)]
 
 
@@ -111,7 +125,7 @@ def _roll(policy, jobs, worlds: int, stop=None) -> Iterator[tuple[int, dict, dic
     def rollout_jobs():
         for i, job in jobs:
             where[i] = job[3], job[5], job[6]
-            yield i, job[:5]
+            yield i, (*job[:5], job[7])
 
     for i, res in run_worlds(policy, rollout_jobs(), worlds, stop):
         record, out_dir, model = where.pop(i)
@@ -246,6 +260,7 @@ def run_plan(plan: EvalPlan, workers: int = 2, record_videos: int = 2, out_dir=N
         spec["path"] = recorded_path(spec["path"])                    # relative to the home: the same on every machine
     summary = {"policy": {"name": model, **spec}, "split": plan.split, "seeds": plan.seeds,
                "max_steps": plan.max_steps, "image_size": list(plan.image_size), "workers": workers,
+               **({"instructions": plan.phrasing} if plan.phrasing != "exact" else {}),
                "worlds": worlds,
                "git_revision": git_revision(), "date": datetime.now(timezone.utc).isoformat(timespec="seconds"),
                **summarise(rows), "seconds": seconds, "episodes_per_second": len(rows) / seconds,
@@ -266,10 +281,11 @@ def _remove_temporaries(out_dir) -> None:
 
 def evaluate(spec, tasks, episodes: int, workers: int = 2, split: str = "eval", seed_start: int | None = None,
              record_videos: int = 2, out_dir=None, progress: bool = True, max_steps: int | None = None,
-             image_size=DEFAULT_IMAGE_SIZE, worlds: int = DEFAULT_WORLDS) -> dict:
+             image_size=DEFAULT_IMAGE_SIZE, worlds: int = DEFAULT_WORLDS, phrasing: str = "exact") -> dict:
     """Roll ``spec`` out on ``episodes`` seeds of every task; summary dict (see the module docstring).
 
     ``max_steps`` overrides the per-task step limits (``rollout.MAX_STEPS``), for quick checks;
-    ``worlds``: worlds side by side in each worker (``batched.py``)."""
-    plan = prepare(spec, tasks, episodes, split, seed_start, max_steps, image_size)
+    ``worlds``: worlds side by side in each worker (``batched.py``); ``phrasing``: the episodes'
+    instructions (``EvalPlan.phrasing``)."""
+    plan = prepare(spec, tasks, episodes, split, seed_start, max_steps, image_size, phrasing)
     return run_plan(plan, workers, record_videos, out_dir, progress, worlds)

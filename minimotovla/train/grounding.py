@@ -46,10 +46,29 @@ def task_of(instruction: str):
     return _BY_INSTRUCTION[instruction]
 
 
+GROUNDINGS = ("table", "words")  # how a policy learns which objects an instruction names (module docstring)
+
+
 @torch.no_grad()
-def detect_centres(vlm, tok, images: torch.Tensor, instructions: list[str], cached: bool = False) -> np.ndarray:
+def ground_names(vlm, tok, images: torch.Tensor, instructions: list[str]) -> list[tuple]:
+    """(object, target) body names each instruction names, as the VLM answers ``ground <instruction>``
+    (``paraphrase.py``; greedy, cached): the policy's parser from the words alone. None where the answer
+    names no object of the world (its boxes are then not found)."""
+    from .paraphrase import parse_ground
+    from .stage0_eval import GROUND_MAX_NEW
+
+    index = torch.arange(len(instructions))
+    ids = greedy_cached(vlm, tok, images, index, [f"ground {s}" for s in instructions], GROUND_MAX_NEW)
+    return [parse_ground(tok.decode(a)) for a in ids]
+
+
+@torch.no_grad()
+def detect_centres(vlm, tok, images: torch.Tensor, instructions: list[str], cached: bool = False,
+                   names: list[tuple] | None = None) -> np.ndarray:
     """(B, 4) box centres [cy, cx] of each instruction's object and target; NaN where none was
-    found, 0.5 where the task has no target. ``images``: (B, 3, H, W) in [0, 1].
+    found, 0.5 where the task has no target. ``images``: (B, 3, H, W) in [0, 1]. ``names``: the
+    (object, target) of each row (``ground_names``: read from the words); None: the task table's
+    (``task_of``, the exact instruction string).
 
     ``cached`` (rollouts, ``policy.ActionPolicy``): the same greedy answers by ``greedy_cached``, which
     encodes each image once for both questions and runs each question's prefix once, its KV cache
@@ -59,10 +78,10 @@ def detect_centres(vlm, tok, images: torch.Tensor, instructions: list[str], cach
     out = np.full((B, N_BOX), np.nan)
     prompts, where = [], []
     for b, instr in enumerate(instructions):
-        task = task_of(instr)
-        for k, name in enumerate((task.obj, task.target)):
-            if name is None:
-                out[b, 2 * k:2 * k + 2] = CENTRE
+        pair = (task_of(instr).obj, task_of(instr).target) if names is None else names[b]
+        for k, name in enumerate(pair):
+            if name is None:                                           # no target: 0.5; no object: not found
+                out[b, 2 * k:2 * k + 2] = CENTRE if k == 1 else np.nan
             else:
                 prompts.append(f"detect {words(name)}")
                 where.append((b, k))

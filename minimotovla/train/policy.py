@@ -18,7 +18,9 @@ of the two a policy here executes is a setting to choose on validation seeds (do
 
 A policy trained with boxes in the state (``grounding.py``) detects them with its stage-0 detector at every
 decision; ``boxes_from="simulator"`` gives it the camera's projection of the true centres instead (read from
-the simulator, never the policy's own eyes): a diagnostic, the policy's ceiling with perfect boxes.
+the simulator, never the policy's own eyes): a diagnostic, the policy's ceiling with perfect boxes. Which
+objects to detect: the task table's for the exact instruction (``grounding_from="table"``), or what the
+detector reads from the words at the episode's first decision (``"words"``, ``paraphrase.py``: any phrasing).
 """
 from __future__ import annotations
 
@@ -48,6 +50,8 @@ class Episode:
 
     gen: torch.Generator  # the episode's noise, seeded by its scene seed: decision k draws the k-th noise
     last_boxes: np.ndarray | None = None  # the last g_t (4,) detected: a centre not found keeps it
+    names: tuple | None = None  # grounding "words": the (object, target) the VLM read from the instruction,
+                                # asked at the episode's first decision
 
 
 class _Inputs(NamedTuple):
@@ -70,12 +74,14 @@ class ActionPolicy:
     given fixed shapes (``_batch_invariant``)."""
 
     def __init__(self, path, weights: str = "best", steps: int = SAMPLE_STEPS, device="cpu", act: str = "sample",
-                 boxes_from: str = "detector"):
+                 boxes_from: str = "detector", grounding_from: str = "table"):
         if act not in ACTS:
             raise BadInput(f"act must be one of {ACTS}, got {act!r}")
         if boxes_from not in BOXES_FROM:
             raise BadInput(f"boxes_from must be one of {BOXES_FROM}, got {boxes_from!r}")
-        self.act_mode, self.boxes_from = act, boxes_from
+        if grounding_from not in grounding.GROUNDINGS:
+            raise BadInput(f"grounding must be one of {grounding.GROUNDINGS}, got {grounding_from!r}")
+        self.act_mode, self.boxes_from, self.grounding = act, boxes_from, grounding_from
         ckpt = load_run(path)
         if ckpt["stage"] != 2 or "actions" not in ckpt["io"]:
             raise BadInput(f"checkpoint {path} is a stage-{ckpt['stage']} model trained for {'/'.join(ckpt['io'])}, "
@@ -93,6 +99,8 @@ class ActionPolicy:
             _batch_invariant(self.detector)
         if boxes_from == "simulator" and self.detector is None:
             raise BadInput(f"checkpoint {path} was trained without boxes: boxes_from applies to a boxes policy only")
+        if grounding_from == "words" and (self.detector is None or boxes_from == "simulator"):
+            raise BadInput(f"grounding from the words applies to a policy with boxes from its detector ({path})")
         self.episode = self.new_episode(None, 0)
 
     def new_episode(self, world, seed: int) -> Episode:
@@ -164,7 +172,7 @@ class ActionPolicy:
     def _inputs(self, i: int, obs: dict) -> _Inputs:
         image = images_from_uint8(np.asarray(obs["image"])[None])                            # (1, 3, H, W)
         tokens, valid = self._tokens(obs["instruction"])
-        if self.detector is not None:
+        if self.detector is not None and self.grounding == "table":
             grounding.task_of(obs["instruction"])                       # a boxes policy must know the objects
         q = self.stats.q.normalize(torch.as_tensor(np.asarray(obs["q"], np.float32))[None])  # (1, 7)
         return _Inputs(i, image, tokens, valid, q)
@@ -200,8 +208,17 @@ class ActionPolicy:
         if self.boxes_from == "simulator":
             return np.concatenate([grounding.world_centres(o["world"], *np.asarray(o["image"]).shape[:2])
                                    for o in observations])
-        found = grounding.detect_centres(self.detector, self.tok, images, [o["instruction"] for o in observations],
-                                         True)                          # cached (positional: tests wrap it)
+        instructions = [o["instruction"] for o in observations]
+        names = None
+        if self.grounding == "words":                                   # read once per episode, from its words
+            new = [j for j, ep in enumerate(episodes) if ep.names is None]
+            if new:
+                read = grounding.ground_names(self.detector, self.tok, images[new], [instructions[j] for j in new])
+                for j, pair in zip(new, read):
+                    episodes[j].names = pair
+            names = [ep.names for ep in episodes]
+        found = grounding.detect_centres(self.detector, self.tok, images, instructions,
+                                         True, names)                   # cached (positional: tests wrap it)
         g = np.stack([grounding.fill_missing(f[None], ep.last_boxes)[0] for f, ep in zip(found, episodes)])
         for ep, gi in zip(episodes, g):
             ep.last_boxes = gi
@@ -259,24 +276,27 @@ def _detector(ckpt: dict, path):
 
 
 def load_policy(path, weights: str = "best", steps: int = SAMPLE_STEPS, device="cpu", act: str = "sample",
-                noise_mm: float | None = None, boxes_from: str = "detector"):
+                noise_mm: float | None = None, boxes_from: str = "detector", grounding_from: str = "table"):
     """The policy of a stage-2 checkpoint (or of a privileged one, ``train/privileged.py``);
     a stage-1 (points) or stage-0 checkpoint is refused. ``act``: "sample" or "expected" (module docstring);
     ``noise_mm``: a privileged policy's position error (``PrivilegedPolicy``), refused for any other;
-    ``boxes_from``: "detector" or "simulator", a boxes policy's g_t at rollout (module docstring)."""
+    ``boxes_from``: "detector" or "simulator", a boxes policy's g_t at rollout (module docstring);
+    ``grounding_from``: "table" (the exact instruction looked up in the task table) or "words" (the detector
+    reads the object and target from the instruction, ``grounding.ground_names``)."""
     if weights not in ("best", "final"):
         raise BadInput(f"weights must be 'best' or 'final', got {weights!r}")
     if act not in ACTS:
         raise BadInput(f"act must be one of {ACTS}, got {act!r}")
     if _is_privileged(path):
-        if boxes_from != "detector":
-            raise BadInput(f"{path}: boxes_from applies to a policy trained with boxes (a privileged one reads positions)")
+        if boxes_from != "detector" or grounding_from != "table":
+            raise BadInput(f"{path}: boxes_from and grounding apply to a policy trained with boxes (a privileged one "
+                           "reads positions)")
         from .privileged import PrivilegedPolicy
 
         return PrivilegedPolicy(path, steps, noise_mm or 0.0)
     if noise_mm is not None:
         raise BadInput(f"{path}: a position error applies to a privileged policy only (it reads no positions)")
-    return ActionPolicy(path, weights, steps, device, act, boxes_from)
+    return ActionPolicy(path, weights, steps, device, act, boxes_from, grounding_from)
 
 
 def _is_privileged(path) -> bool:

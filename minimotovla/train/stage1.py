@@ -238,7 +238,7 @@ def video_frames(sampler: Stage1Sampler):
 def _assemble(datasets, rows, ids, tok, stats: Stage1Stats, seed, step, aug, device, images: bool = True) -> dict:
     parts = [make_batch(datasets[i], [rows[i]], images) for i in ids]
     b = {k: torch.cat([p[k] for p in parts]) for k in ("image", "p_prev", "target", "mask", "valid_prev", "dp_prev",
-                                                       "valid_dp", "g") if (k != "image" or images) and k in parts[0]}
+                                                       "valid_dp", "g", "uv") if (k != "image" or images) and k in parts[0]}
     b["instruction"] = [p["instruction"][0] for p in parts]
     if images:
         rngs = [np.random.default_rng([seed, step, i, 1]) for i in ids]
