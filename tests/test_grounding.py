@@ -120,3 +120,62 @@ def test_true_centres_are_the_cameras_projection_inside_each_visible_cube(tiny_d
                 assert xs.min() / W - 1 / W <= cx <= (xs.max() + 1) / W + 1 / W, (row["file"], name)
                 checked += 1
     assert checked >= 2
+
+
+def test_names_read_from_the_words_choose_the_questions_and_an_unread_object_is_not_found(tok, monkeypatch):
+    """``detect_centres(..., names)`` asks for the objects given, not the task table's; ``ground_names`` parses the
+    VLM's answer to ``ground <instruction>`` back to body names."""
+    asked = []
+
+    def answers(vlm, tok_, images, prompts, max_new, batch=64):
+        asked.extend(prompts)
+        return [[tok.loc0 + b for b in (8, 8, 24, 24)] for _ in prompts]
+    monkeypatch.setattr(grounding, "greedy_answers", answers)
+    g = grounding.detect_centres(None, tok, torch.zeros(2, 3, 8, 8), ["set the green cube down in the basket", "x"],
+                                 names=[("green_cube", "basket"), (None, None)])
+    assert asked == ["detect green cube", "detect basket"]                  # no table look-up of either string
+    assert np.isfinite(g[0]).all() and np.isnan(g[1, :2]).all() and (g[1, 2:] == 0.5).all()
+    said = {"ground tip over the can": "can", "ground drop the red cube in the cup": "red cube ; cup",
+            "ground fly away": "towel twice"}
+    monkeypatch.setattr(grounding, "greedy_cached", lambda vlm, tok_, images, index, prompts, max_new: [
+        tok.encode(said[p]) for p in prompts])
+    assert grounding.ground_names(None, tok, torch.zeros(3, 3, 8, 8), [p[7:] for p in said]) == [
+        ("can", None), ("red_cube", "cup"), (None, None)]
+
+
+def test_a_words_grounded_policy_reads_a_paraphrase_once_per_episode_and_the_plan_gives_each_episode_one(
+        tiny_datasets, tmp_path, monkeypatch):
+    import shutil
+
+    from minimotovla.evaluate.policy import PolicySpec
+    from minimotovla.evaluate.rollout import LiveEpisode
+    from minimotovla.evaluate.runner import instruction_of, prepare
+    from minimotovla.train import stage2 as s2
+    from minimotovla.train.paraphrase import paraphrase, paraphrases
+    from minimotovla.train.policy import load_policy
+    from minimotovla.train.stage0 import train_stage0
+
+    home = tmp_path / "home"
+    shutil.copytree(tiny_datasets, home / "datasets" / "tiny")
+    torch.set_num_threads(1)
+    train_stage0("tiny", root=home, progress=False, evaluate=False)
+    out = s2.train_stage2("tiny", "pi0", root=home, steps=2, boxes=True, progress=False)
+    read, seen = [], []
+    monkeypatch.setattr(grounding, "ground_names", lambda vlm, tok, images, instr: read.append(list(instr)) or [
+        ("red_cube", "plate")] * len(instr))
+    real = grounding.detect_centres
+    monkeypatch.setattr(grounding, "detect_centres", lambda *a: seen.append(a[5]) or real(*a))
+    pol = load_policy(out["path"], grounding_from="words")
+    words = paraphrases("red_cube_on_plate", "heldout")[0]
+    ep = LiveEpisode("red_cube_on_plate", 1_000_000, max_steps=8, instruction=words)
+    pol.reset(ep.world, ep.seed)
+    while ep.running:
+        ep.take(pol.act(ep.observe()))
+    assert read == [[words]] and len(seen) >= 2 and all(n == [("red_cube", "plate")] for n in seen)
+    with pytest.raises(BadInput, match="grounding"):
+        load_policy(out["path"], grounding_from="oracle")
+    plan = prepare(PolicySpec("random"), ["red_cube_on_plate", "push_button"], 3, "val", phrasing="heldout")
+    for task, seeds in plan.seeds.items():
+        assert [instruction_of(plan, task, s) for s in seeds] == [paraphrase(task, "heldout", s) for s in seeds]
+    with pytest.raises(BadInput, match="--instructions"):
+        prepare(PolicySpec("random"), ["push_button"], 1, "val", phrasing="poetry")
