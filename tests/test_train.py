@@ -431,7 +431,10 @@ def test_cli_errors_are_one_line(home, tmp_path):
                          (["--stage", "2", "--variant", "pi0", "--stage1-boxes"], "has no stage 1"),
                          (["--stage", "2", "--variant", "cotrain", "--stage1-boxes"], "co-training"),
                          (["--stage", "2", "--stage1-boxes", "--no-boxes"], "needs --boxes"),
-                         (["--stage", "0", "--stage1-boxes"], "apply to stages 1, 2 only")]:
+                         (["--stage", "0", "--stage1-boxes"], "apply to stages 1, 2 only"),
+                         (["--stage", "0", "--ground", "2"], "--ground must be"),
+                         (["--stage", "1", "--ground", "0.5"], "--ground applies to stage 0 only"),
+                         (["--stage", "0", "--init", "nope.pt"], "--init: stage-0 checkpoint nope.pt not found")]:
         r = subprocess.run([sys.executable, "-m", "minimotovla", "train", "--preset", "tiny", *args],
                            capture_output=True, text=True, env=env, timeout=120)
         assert r.returncode == 2 and needle in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
