@@ -1,6 +1,8 @@
-"""The stage-0 backbone shipped in data/ (the stand-in for the downloaded PaliGemma weights):
-it loads, it reproduces the held-out numbers recorded when it was trained, and the command
-that regenerates it still runs (smoke preset)."""
+"""The stage-0 backbones shipped in data/ (the stand-in for the downloaded PaliGemma weights):
+they load, they reproduce the held-out numbers recorded when they were trained, and the command
+that regenerates them still runs (smoke preset). ``stage0_transfer.pt`` is the classroom's backbone
+continued with the grounding question (train/paraphrase.py); it must also still read every task's
+object and target from the held-out paraphrases as it did."""
 import os
 import subprocess
 import sys
@@ -15,23 +17,36 @@ from minimotovla.train.stage0_eval import evaluate
 
 ROOT = Path(__file__).resolve().parents[1]
 SHIPPED = ROOT / "data" / "stage0_classroom.pt"
+GROUNDED = ROOT / "data" / "stage0_transfer.pt"
 RATES = ("exists_acc", "list_f1", "list_exact", "detect_iou50")                   # fractions
 PIXELS = ("detect_centre_err_px", "detect_centre_err_median_px")                  # pixels of the 96-px input
 
 
-def test_the_backbone_ships_and_is_found():
-    assert SHIPPED.is_file(), "data/stage0_classroom.pt is missing (see data/README.md to regenerate it)"
-    assert shipped_stage0_path("classroom") == SHIPPED
-    assert SHIPPED.stat().st_size < 10e6                                             # a few MB
+def test_the_backbones_ship_and_are_found():
+    for path in (SHIPPED, GROUNDED):
+        assert path.is_file(), f"{path} is missing (see data/README.md to regenerate it)"
+        assert path.stat().st_size < 10e6                                            # a few MB
+    assert shipped_stage0_path("classroom") == shipped_stage0_path("frozen") == SHIPPED
+    assert shipped_stage0_path("transfer") == GROUNDED
 
 
-def test_shipped_backbone_reproduces_its_recorded_held_out_numbers():
+@pytest.mark.parametrize("path", [SHIPPED, GROUNDED], ids=["classroom", "transfer"])
+def test_shipped_backbone_reproduces_its_recorded_held_out_numbers(path):
     torch.set_num_threads(2)
-    vlm, tok, cfg, ckpt = load_stage0(SHIPPED, preset="classroom")
+    vlm, tok, cfg, ckpt = load_stage0(path, preset="classroom")
     recorded = ckpt["metrics"]
     want = stage0_settings("classroom")                         # today's recipe, so the README's command regenerates it
-    assert ckpt["settings"]["manip"] == want["manip"] and ckpt["settings"]["steps"] == want["steps"]
-    assert ckpt["settings"]["train_seeds"][1] - ckpt["settings"]["train_seeds"][0] == want["n_train"]
+    base = ckpt["settings"].get("init_settings", ckpt["settings"])       # a continued backbone: the one it continued
+    assert base["manip"] == want["manip"] and base["steps"] == want["steps"]
+    assert base["train_seeds"][1] - base["train_seeds"][0] == want["n_train"]
+    if path == GROUNDED:
+        from minimotovla.train.stage0_eval import ground_metrics
+
+        assert ckpt["settings"]["ground"] > 0 and ckpt["settings"]["init"] == "data/stage0_classroom.pt"
+        held = load_scenes("heldout", "classroom", cfg.vlm.vision.image_size, progress=False)
+        got = ground_metrics(vlm, tok, held)
+        assert got["heldout_exact"] == pytest.approx(recorded["ground"]["heldout_exact"], abs=0.05)
+        assert got["train_exact"] == pytest.approx(recorded["ground"]["train_exact"], abs=0.05)
     held = load_scenes("heldout", "classroom", cfg.vlm.vision.image_size, progress=False)  # rendered once, cached
     assert len(held["seeds"]) == recorded["n_scenes"]
     got = evaluate(vlm, tok, held)

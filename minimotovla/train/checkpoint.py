@@ -57,9 +57,14 @@ def checkpoint_path(preset: str, stage: int, root=None) -> Path:
 
 
 def shipped_stage0_path(preset: str) -> Path | None:
-    """``data/stage0_<preset>.pt`` of the checkout (a stage-0 backbone shipped with the repository), if any."""
+    """The stage-0 backbone shipped with the repository for ``preset``: ``data/stage0_<preset>.pt`` where the
+    preset has one of its own (``transfer``: the classroom's continued with the grounding question,
+    ``data/README.md``), else its data preset's ``data/stage0_<data preset>.pt``; None outside a checkout."""
     root = repo_root()
-    return None if root is None else root / "data" / f"stage0_{data_preset(preset)}.pt"
+    if root is None:
+        return None
+    own = root / "data" / f"stage0_{preset}.pt"
+    return own if own.exists() else root / "data" / f"stage0_{data_preset(preset)}.pt"
 
 
 def find_stage0(preset: str, root=None) -> Path | None:

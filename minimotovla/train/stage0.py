@@ -38,7 +38,7 @@ from ..model import VLM, ModelConfig
 from ..model.tokenizer import Tokenizer
 from ..presets import check_preset, current_preset
 from ..utils import BadInput, atomic_write_text, get_device, recorded_path, set_seed
-from .checkpoint import checkpoint_path, save_checkpoint
+from .checkpoint import backbone_id, checkpoint_path, save_checkpoint
 from .stage0_data import (
     HELDOUT_SEED_START,
     TRAIN_SEED_START,
@@ -229,7 +229,7 @@ def train_stage0(preset: str | None = None, steps: int | None = None, batch: int
     if init is not None:                                     # continue a backbone (its vocabulary extended)
         from .checkpoint import load_stage0
 
-        vlm, tok, cfg, _ = load_stage0(init, preset)
+        vlm, tok, cfg, start = load_stage0(init, preset)
         vlm.to(device).train()
     else:
         tok = build_tokenizer()
@@ -270,7 +270,8 @@ def train_stage0(preset: str | None = None, steps: int | None = None, batch: int
     settings = {"preset": preset, **{k: st[k] for k in ("steps", "batch", "per_image", "lr", "aux_weight", "pack",
                                                         "loc_init", "loc_sigma", "schedule", "ref_weight",
                                                         "manip", "ground")},
-                **({"init": recorded_path(init)} if init is not None else {}),
+                **({"init": recorded_path(init), "init_settings": start["settings"],
+                    "init_sha256": backbone_id(init)["sha256"]} if init is not None else {}),
                 "eval_split": eval_split,
                 "seed": seed, "train_seconds": train_s,
                 "train_seeds": [TRAIN_SEED_START, TRAIN_SEED_START + st["n_train"]],
