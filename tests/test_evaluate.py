@@ -367,3 +367,33 @@ def test_the_runtime_is_logged_before_the_report_and_a_damaged_log_is_kept(tmp_p
     with pytest.raises(BadInput, match="not a readable JSON list"):
         ex.run_experiment("tiny", tmp_path, cfg=cfg)
     assert (tmp_path / "runtime.json").read_text() == '{"not": "a list"}'
+
+
+def test_the_transfer_experiments_scenes_are_a_block_no_committed_summary_used():
+    """The final table's evaluation seeds (``EXPERIMENT["transfer"].seed_start``) against every seed list of every
+    committed result file."""
+    import glob
+    import json as js
+
+    from minimotovla.evaluate.experiment import experiment_config
+    from minimotovla.evaluate.seeds import check_eval_seeds, task_seeds
+    from minimotovla.sim import TASKS
+
+    cfg = experiment_config("transfer")
+    block = {s for t in TASKS for s in task_seeds(t, cfg.episodes, "eval", cfg.seed_start)}
+    check_eval_seeds(block, "eval")                                                # inside the evaluation range
+    used = set()
+
+    def walk(x):
+        if isinstance(x, dict):
+            for k, v in x.items():
+                if k == "seeds" and isinstance(v, dict):
+                    used.update(s for seeds in v.values() if isinstance(seeds, list) for s in seeds if isinstance(s, int))
+                walk(v)
+        elif isinstance(x, list):
+            for v in x:
+                walk(v)
+    root = Path(__file__).resolve().parents[1] / "results"
+    for path in glob.glob(str(root / "**" / "*.json"), recursive=True):
+        walk(js.loads(Path(path).read_text()))
+    assert len(used) > 500 and not block & used                                  # 748 distinct seeds on 2026-12-24

@@ -56,6 +56,8 @@ class ExperimentConfig:
     boxes: bool | None = None  # stage 2 with stage 0's boxes in the state (train/grounding.py; an extension, not the
                                # paper); None: the preset's (train/stage2.py: STAGE2, on at frozen)
     procs: int = 1            # processes each training stage runs in (train --procs: data-parallel, one thread each)
+    seed_start: int | None = None  # first scene seed of the evaluation (None: the split's first); a block no earlier
+                                   # summary used keeps the final table's scenes unseen while settings were chosen
 
 
 ALL = ("pi0", "motovla-r", "motovla-rh", "tracks-2d", "points-32", "grid", "cotrain", "separate")
@@ -66,6 +68,11 @@ EXPERIMENT = {
     "classroom": ExperimentConfig(ALL, (0, 1, 2), 24, (0.25, 0.5)),
     # the main rows, 5 training seeds x 50 episodes per task, each stage on both cores (docs/experiments.md)
     "frozen": ExperimentConfig(("pi0", "motovla-r", "motovla-rh"), (0, 1, 2, 3, 4), 50, (), procs=2),
+    # the transfer experiment (docs/experiments.md): the primary rows and the leave-task-out control, 5 training
+    # seeds x 50 episodes per task, three labeled sizes; scenes from 5,000 into each task's evaluation seeds, a
+    # block no committed summary used (they stop at 49)
+    "transfer": ExperimentConfig(("pi0", "motovla-r", "motovla-rh", "motovla-rh-lto"), (0, 1, 2, 3, 4), 50,
+                                 (0.25, 0.5), procs=2, seed_start=1_005_000),
 }
 
 
@@ -159,8 +166,9 @@ def evaluate_once(out: Path, spec: PolicySpec, cfg: ExperimentConfig, tasks, met
         except BadInput as exc:
             print(f"note: {cut(exc)}; evaluating again")
     t0 = time.perf_counter()
-    s = evaluate(spec, list(tasks), cfg.episodes, cfg.workers, cfg.split, record_videos=cfg.videos, out_dir=out,
-                 progress=progress)
+    start = cfg.seed_start if cfg.split == "eval" else None            # a validation run: the val range's own
+    s = evaluate(spec, list(tasks), cfg.episodes, cfg.workers, cfg.split, start, record_videos=cfg.videos,
+                 out_dir=out, progress=progress)
     s.update(meta, eval_seconds=time.perf_counter() - t0)
     atomic_write_text(done, json.dumps(s, indent=1))
     return s
