@@ -279,8 +279,8 @@ def stage1_stats(datasets) -> Stage1Stats:
 
 def point_state(stats: Stage1Stats, b: dict):
     """The Predictor's state of a batch (:func:`make_batch`): each point's normalised position and last
-    change, an untracked entry at 0: (B, n, 2 D) = [p_{t-1}, p_{t-1} - p_{t-2}]; with boxes (``b["g"]``,
-    module docstring) the normalised g beside every point: (B, n, 2 D + 4)."""
+    change, an untracked entry at 0: (B, n, 2 D) = [p_{t-1}, p_{t-1} - p_{t-2}]; with boxes (``b["g"]`` and
+    ``b["uv"]``, module docstring) the way from each point's pixel to the boxes beside it: (B, n, 2 D + 4)."""
     import torch
 
     p = stats.p_prev.normalize(b["p_prev"]) * b["valid_prev"][..., None]     # (B, n, D)
@@ -332,7 +332,7 @@ def make_batch(ds: Stage1Dataset, rows, images: bool = True) -> dict:
 
         image (B, 3, H, W) float [0, 1]; instruction list[str]; p_prev, dp_prev (B, n, D);
         target (B, c, n, D); mask (B, c, n) bool; valid_prev, valid_dp (B, n) bool; D = 3 (points) or 2 (tracks2d);
-        with boxes (``ds.centres``) g (B, 4)
+        with boxes (``ds.box_state``) g (B, 4) and uv (B, n, 2), the points' pixels [y, x] in [0, 1]
 
     ``images=False``: without the image (the Predictor reads a cached h, ``train/prefix_cache.py``).
     """
