@@ -6,6 +6,7 @@ from minimotovla.datasets.episode import (
     Episode,
     EpisodeError,
     load_episode,
+    load_scene,
     read_manifest,
     save_episode,
     write_manifest,
@@ -39,6 +40,21 @@ def test_roundtrip(tmp_path, robot):
     assert back.instruction == ep.instruction and back.seed == 7 and back.extra == {"dataset": "labeled"}
     assert (back.q is None) == (not robot)
     assert not list(tmp_path.glob(".*tmp*")), "temporary file left behind"
+
+
+def test_the_scene_alone_is_the_episodes_bodies_camera_and_image_size(tmp_path):
+    """``load_scene`` against ``load_episode`` of the same file; a wrong seed and a broken file are refused."""
+    ep = dummy_episode(T=4)
+    path = save_episode(ep, tmp_path / "ep.npz")
+    sc, back = load_scene(path, seed=7), load_episode(path)
+    for name in ("body_pos", "K", "T_world_cam"):
+        np.testing.assert_array_equal(sc[name], getattr(back, name))
+    assert sc["body_names"] == back.body_names and sc["image_size"] == back.image_size == (8, 10)
+    with pytest.raises(EpisodeError, match="seed"):
+        load_scene(path, seed=8)
+    (tmp_path / "bad.npz").write_bytes(path.read_bytes()[:200])
+    with pytest.raises(EpisodeError):
+        load_scene(tmp_path / "bad.npz")
 
 
 def test_bad_shapes_rejected(tmp_path):
