@@ -3,7 +3,8 @@
 ``docs/results.md`` is the one place for the project's current results. It is written from the committed
 JSON/CSV files under ``results/`` alone, so it is a function of those files: no current date, no absolute
 path, no path found inside a result file. ``results_experiment.py`` writes sections 1-4 (the main
-experiment), this file sections 5-9 and the page.
+experiment), this file sections 5-9 and the page, ``results_transfer.py`` section 10 (what the transfer
+experiment stands on: the floor check, the instruction sensitivity, the objects from the words).
 ``tests/test_results_page.py`` checks that the committed page is what this command writes; ``--check`` does
 the same from the command line (exit 1 if the page on disk differs).
 
@@ -22,6 +23,7 @@ from pathlib import Path
 from ..utils import BadInput, atomic_write_text
 from . import results_experiment as rs
 from .results_experiment import day, load_json, pct, pm, seed_ranges
+from .results_transfer import transfer_experiment_section
 
 TITLE = "# Results"
 STAGE0 = "stage0/shipped_seed0.json"              # vlm-report of the shipped backbone data/stage0_classroom.pt
@@ -291,7 +293,7 @@ def render(settings: PageSettings) -> str:
     sections = [rs.main_section(exp), rs.contrast_section(exp), rs.partial_section(exp),
                 rs.efficiency_section(exp, eff, link), stage0_section(load_json(results, STAGE0)),
                 stage1_section(results), transfer_section(results), classroom_section(results),
-                speed_section(results)]
+                speed_section(results), transfer_experiment_section(results)]
     head = [TITLE, "",
             "Written by `python -m minimotovla report` from the committed result files under `results/` "
             "(`minimotovla/evaluate/results_page.py`); `python -m minimotovla report --check` tells whether this "

@@ -1,0 +1,72 @@
+"""Section 10 of the results page (``results_page.py``): what the transfer experiment stands on, before its run.
+
+Three committed measurements, each from its own folder: which of the tasks shown only in video can tell a
+transfer from the labeled demos (``results/floor/``), how much stage 1's first move depends on the instruction
+(``results/instruction/``), and whether a policy finds its objects from words it never saw
+(``results/grounding/``). Written from those files alone, as the rest of the page.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from .results_experiment import day, load_json, pct, pm
+
+# results/instruction/<folder>: (what that stage 1 changed), in the order the rows were measured
+INSTRUCTION = (("baseline", "uniform samples (the paper's draw); the swap: the next task in the table"),
+               ("baseline_scene_swap", "uniform samples; the swap: another task the scene allows (from here on)"),
+               ("onset_share_0.5", "half of each batch at motion onset (`--onset-share 0.5`)"),
+               ("stage1_boxes_absolute", "the object's and target's box centres beside every point (first form)"),
+               ("stage1_boxes", "the way from each point's pixel to the boxes (`--stage1-boxes`)"))
+INSTRUCTION_EXTRA = "stage1_boxes_onset"   # included when committed: `--stage1-boxes --onset-share 0.5`, 3000 steps
+GROUNDING = (("exact_table", "the task table's", "the task table (`task_of`)"),
+             ("exact_words", "the task table's", "the detector, from the words"),
+             ("heldout_words", "a held-out paraphrase", "the detector, from the words"))
+
+
+def _onset(checkpoint: dict, embodiment: str) -> tuple[float, float]:
+    """(mean sensitivity over the tasks, mean onset error with the right words in mm) of one probed stage 1."""
+    rows = [r["onset"] for r in checkpoint["scores"].get(embodiment, {}).values() if r.get("onset")]
+    return (float(np.mean([r["sensitivity"] for r in rows])), float(np.mean([r["model_expected_mm"] for r in rows])))
+
+
+def transfer_experiment_section(results: Path) -> str:
+    floor = load_json(results, "floor/floor.json")
+    lines = ["## 10. The transfer experiment: its tasks, the instruction, the words", "",
+             f"**Floor check** (`{floor['command']}`, {floor['preset']} preset, training seed {floor['training_seed']}, "
+             f"{floor['episodes']} {floor['split']} episodes per task, revision {floor['git_revision']}, "
+             f"{floor['date']}): a task shown only in video can answer the transfer question if the demonstrator "
+             f"succeeds in at least {pct(floor['rule']['ceiling'])} % of its episodes and the policies trained on "
+             f"the labeled demos alone stay within {pct(floor['rule']['margin'])} points of random.", "",
+             "| task | shown in | expert (%) | hand (%) | pi0 (B) (%) | privileged (%) | random (%) | verdict |",
+             "|---|---|---|---|---|---|---|---|"]
+    for task, t in floor["tasks"].items():
+        cells = [pm(t[k]["success"], t[k]["se"]) for k in ("pi0", "privileged", "random")]
+        hand = "-" if t.get("human") is None else pct(t["human"])
+        lines.append(f"| `{task}` | {', '.join(t['shown_in']) or '-'} | {pct(t['expert']['success'])} | {hand} | "
+                     + " | ".join(cells) + f" | {t['why']} |")
+    lines += ["", "**Instruction sensitivity at motion onset** (`results/instruction/README.md`; classroom stage 1 of "
+              "MotoVLA (R + H), training seed 0, 12 validation episodes per task and embodiment): stage 1's "
+              "expected-future error with a swapped instruction over the error with the right one, on the samples "
+              "around the frame where the gripper or the hand starts to move (1: the words change nothing; the "
+              "target is 1.3).", "",
+              "| stage 1 | robot | human | onset error, right words (robot / human) | probed |", "|---|---|---|---|---|"]
+    folders = list(INSTRUCTION) + ([(INSTRUCTION_EXTRA, "the way to the boxes and half of each batch at onset, "
+                                     "3000 steps")] if (results / "instruction" / INSTRUCTION_EXTRA).is_dir() else [])
+    for folder, what in folders:
+        rep = load_json(results, f"instruction/{folder}/transfer.json")
+        c = rep["checkpoints"][0]
+        (sr, er), (sh, eh) = _onset(c, "robot"), _onset(c, "human")
+        lines.append(f"| {what}; `{folder}/` | {sr:.3f} | {sh:.3f} | {er:.1f} / {eh:.1f} mm | {rep['git_revision']} |")
+    lines += ["", "**Objects from the words** (`results/grounding/README.md`): pi0 (B) with boxes at the transfer "
+              "preset (training seed 0) whose detector, the backbone `data/stage0_transfer.pt`, also answers which "
+              "objects an instruction names; 12 validation episodes per task.", "",
+              "| instructions | objects from | in-domain success (%) | all tasks (%) | evaluated | revision |",
+              "|---|---|---|---|---|---|"]
+    for folder, instructions, source in GROUNDING:
+        s = load_json(results, f"grounding/{folder}/summary.json")
+        m, a = s["means"]["in_domain"], s["means"]["all"]
+        lines.append(f"| {instructions} | {source} | {pm(m['success'], m['se'])} | {pm(a['success'], a['se'])} | "
+                     f"{day(s['date'])} | {s['git_revision']} |")
+    return "\n".join(lines)
