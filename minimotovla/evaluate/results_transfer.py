@@ -18,8 +18,10 @@ INSTRUCTION = (("baseline", "uniform samples (the paper's draw); the swap: the n
                ("baseline_scene_swap", "uniform samples; the swap: another task the scene allows (from here on)"),
                ("onset_share_0.5", "half of each batch at motion onset (`--onset-share 0.5`)"),
                ("stage1_boxes_absolute", "the object's and target's box centres beside every point (first form)"),
-               ("stage1_boxes", "the way from each point's pixel to the boxes (`--stage1-boxes`)"))
-INSTRUCTION_EXTRA = "stage1_boxes_onset"   # included when committed: `--stage1-boxes --onset-share 0.5`, 3000 steps
+               ("stage1_boxes", "the way from each point's pixel to the boxes (`--stage1-boxes`)"),
+               ("onset_share_0.5_3000", "half of each batch at onset, 3000 steps, no boxes"),
+               ("stage1_boxes_3000", "the way to the boxes, 3000 steps"),
+               ("stage1_boxes_onset", "the way to the boxes and half of each batch at onset, 3000 steps"))
 GROUNDING = (("exact_table", "the task table's", "the task table (`task_of`)"),
              ("exact_words", "the task table's", "the detector, from the words"),
              ("heldout_words", "a held-out paraphrase", "the detector, from the words"))
@@ -51,10 +53,9 @@ def transfer_experiment_section(results: Path) -> str:
               "expected-future error with a swapped instruction over the error with the right one, on the samples "
               "around the frame where the gripper or the hand starts to move (1: the words change nothing; the "
               "target is 1.3).", "",
-              "| stage 1 | robot | human | onset error, right words (robot / human) | probed |", "|---|---|---|---|---|"]
-    folders = list(INSTRUCTION) + ([(INSTRUCTION_EXTRA, "the way to the boxes and half of each batch at onset, "
-                                     "3000 steps")] if (results / "instruction" / INSTRUCTION_EXTRA).is_dir() else [])
-    for folder, what in folders:
+              "| stage 1 (1000 steps unless it says) | robot | human | onset error, right words (robot / human) | probed |",
+              "|---|---|---|---|---|"]
+    for folder, what in INSTRUCTION:
         rep = load_json(results, f"instruction/{folder}/transfer.json")
         c = rep["checkpoints"][0]
         (sr, er), (sh, eh) = _onset(c, "robot"), _onset(c, "human")
