@@ -253,8 +253,8 @@ def test_efficiency_plot_puts_each_run_at_the_demos_stage2_kept(tmp_path):
     """x of a data-efficiency point = the training episodes per task that ``keep_fraction`` really kept."""
     from types import SimpleNamespace
 
+    from minimotovla.datasets.stage2 import keep_fraction
     from minimotovla.evaluate.experiment_report import efficiency_plot
-    from minimotovla.train.stage2 import keep_fraction
 
     n, tasks = 135, ["a", "b"]                                       # training episodes per task, + 1 val each
     instr = [t for t in tasks for _ in range(n + 1)]
@@ -276,7 +276,7 @@ def test_a_fresh_subset_per_training_seed_keeps_as_many_training_demos_and_the_v
     drawn anew per training seed (the same seed: the same subset), the validation episodes all kept."""
     from types import SimpleNamespace
 
-    from minimotovla.train.stage2 import keep_fraction, kept_episodes
+    from minimotovla.datasets.stage2 import keep_fraction, kept_episodes
 
     n, tasks = 40, ["a", "b"]
     instr = [t for t in tasks for _ in range(n + 2)]

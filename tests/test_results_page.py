@@ -23,7 +23,8 @@ REPO = Path(__file__).resolve().parents[1]
 RESULTS = REPO / "results"
 PAGE = REPO / "docs" / "results.md"
 EXPERIMENT = RESULTS / "experiment" / "frozen150_boxes"
-LIVE = ("experiment", "stage0", "stage1", "transfer", "classroom", "readout", "speed")   # the folders the page reads
+LIVE = ("experiment", "stage0", "stage1", "transfer", "classroom", "readout", "speed", "floor", "instruction",
+        "grounding")   # the folders the page reads
 
 
 def _section(text: str, number: int) -> str:

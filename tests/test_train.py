@@ -508,7 +508,8 @@ def test_bf16_mixed_precision_keeps_float32_weights_and_follows_the_float32_run(
                                progress=False) for p in ("fp32", "bf16")}
     assert all(t.dtype == torch.float32 for t in runs["bf16"]["model"].state_dict().values() if t.is_floating_point())
     a, b = (np.asarray(runs[p]["state"].history["loss"]) for p in ("fp32", "bf16"))
-    assert np.allclose(a, b, rtol=0.03) and not np.array_equal(a, b)             # bf16 rounding: close, not equal
+    assert np.isclose(a[0], b[0], rtol=0.01) and not np.array_equal(a, b)        # same weights: bf16 rounding only
+    assert np.allclose(a, b, rtol=0.05)                                          # then the weights drift apart a little
     assert s2.load_run(runs["bf16"]["path"])["settings"]["loop"]["precision"] == "bf16"
 
 

@@ -237,8 +237,9 @@ def test_swap_task_names_another_object_the_scene_has():
 def test_a_boxes_stage1_is_probed_with_the_boxes_of_a_task_its_scene_allows(probed):
     """A stage 1 that reads box centres: the probe's samples carry g, and the swapped instruction is another task
     whose objects are on the table in that very frame (the rendered segmentation shows them), with its own g."""
+    from minimotovla.datasets.boxes import point_pixels
     from minimotovla.datasets.episode import load_episode
-    from minimotovla.datasets.stage1 import Stage1Stats, make_batch, point_pixels
+    from minimotovla.datasets.stage1 import Stage1Stats, make_batch
     from minimotovla.sim.boxes import BOX_OBJECTS, on_table, swap_task, task_box
     from minimotovla.sim.scene import FLOOR_Z
     from minimotovla.sim.tasks import TASKS as TABLE
@@ -267,7 +268,7 @@ def test_a_boxes_stage1_is_probed_with_the_boxes_of_a_task_its_scene_allows(prob
         other = swap_task(ep.task, there)
         assert w == TABLE[other].instruction and set(TABLE[other].objects) <= there
         assert other == ep.task or TABLE[other].obj != TABLE[ep.task].obj
-        g, uv = task_box(ds.centres[e][f], other), point_pixels(ds, e, f, _b)
+        g, uv = task_box(ds.centres[e][f], other), point_pixels(ds, e, f, _b, model.cfg.predictor.n_points)
         way = (np.concatenate([g[None, :2] - uv, g[None, 2:] - uv], 1) / 0.25)      # (n, 4): towards the other's boxes
         valid = b["valid_prev"][list(map(tuple, rows)).index((e, f, _b))].numpy()
         np.testing.assert_allclose(s[:, 6:].numpy(), way * valid[:, None], atol=1e-5)

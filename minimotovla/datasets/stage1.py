@@ -60,7 +60,7 @@ well while reading the words hardly at all (``results/instruction/``). With an
 *early* samples (frames up to ``onset + 1``: the rest before the motion and its first steps),
 and uniformly otherwise. An extension, not the paper (docs/deviations.md).
 
-**Boxes** (:func:`add_centres`, ``train --stage 1 --stage1-boxes``). Where the instruction's object and
+**Boxes** (``datasets/boxes.py: add_centres``, ``train --stage 1 --stage1-boxes``). Where the instruction's object and
 target are in the image, g_t = [cy_obj, cx_obj, cy_target, cx_target] (``sim/boxes.py``, the simulator's
 projection of their true centres: what stage 0's detector is trained to say), joins every point's state
 as the way from the point's own pixel (y_i, x_i) (its track, as a fraction of the image) to each::
@@ -295,38 +295,6 @@ def point_state(stats: Stage1Stats, b: dict):
     return torch.cat(parts, -1)                                             # (B, n, 2 D [+ 4])
 
 
-def add_centres(ds: Stage1Dataset, in_state: bool = True, progress: bool = False) -> Stage1Dataset:
-    """Boxes (module docstring): ``ds.centres``, every object's image centre at every frame of every episode,
-    from the simulator's record of the episode (``sim/boxes.py``); ``in_state``: the samples carry g
-    (``make_batch``); False: the centres only say which objects a scene has (the probe's swap). Returns ``ds``."""
-    from tqdm import tqdm
-
-    from ..sim.boxes import object_centres
-    from .episode import load_scene
-
-    ds.centres, ds.image_sizes = [], []
-    for path, pc in tqdm(list(zip(ds.episode_paths, ds.clouds)), desc=f"{ds.name} box centres", disable=not progress):
-        sc = load_scene(path, pc.seed)
-        ds.centres.append(object_centres(sc["body_names"], sc["body_pos"], sc["K"], sc["T_world_cam"],
-                                         sc["image_size"]))                                    # (T, J, 2)
-        ds.image_sizes.append(sc["image_size"])
-    ds.box_state = in_state
-    return ds
-
-
-def box_batch(ds: Stage1Dataset, rows, tasks=None):
-    """(B, 4) float32 g of the samples ``rows`` at their frame f, of each episode's own task or of ``tasks``
-    (one task name per row: a swapped instruction's boxes)."""
-    import torch
-
-    from ..sim.boxes import task_box
-
-    rows = np.asarray(rows, int).reshape(-1, 3)
-    tasks = [ds.clouds[e].task for e, _, _ in rows] if tasks is None else list(tasks)
-    g = [task_box(ds.centres[e][f], t) for (e, f, _), t in zip(rows, tasks)]
-    return torch.from_numpy(np.asarray(g, np.float32).reshape(-1, 4))
-
-
 def make_batch(ds: Stage1Dataset, rows, images: bool = True) -> dict:
     """Torch batch of the samples ``rows`` ((B, 3) episode, f, block) of ``ds``::
 
@@ -349,18 +317,12 @@ def make_batch(ds: Stage1Dataset, rows, images: bool = True) -> dict:
     out["instruction"] = [ds.clouds[e].instruction for e, _, _ in rows]
     out["dataset"] = [ds.name] * len(rows)
     if ds.box_state:                                             # boxes (module docstring)
+        from .boxes import box_batch, point_pixels
+
         out["g"] = box_batch(ds, rows)                            # (B, 4)
-        out["uv"] = torch.from_numpy(np.stack([point_pixels(ds, e, f, b) for e, f, b in rows]))  # (B, n, 2)
+        out["uv"] = torch.from_numpy(np.stack([point_pixels(ds, e, f, b, blocks(ds.clouds[e])[1])
+                                               for e, f, b in rows]))                 # (B, n, 2)
     return out
-
-
-def point_pixels(ds: Stage1Dataset, e: int, f: int, b: int) -> np.ndarray:
-    """(n, 2) float32 [y, x] of block ``b``'s points at frame ``f`` as fractions of the image (pixel centres
-    at +0.5, as ``sim/boxes.py`` counts the box centres), from their 2D tracks."""
-    pc, (H, W) = ds.clouds[e], ds.image_sizes[e]
-    _, n = blocks(pc)
-    uv = pc.tracks_2d[f, b * n:(b + 1) * n].astype(np.float64)                       # (n, 2) (u, v) pixels
-    return np.stack([(uv[:, 1] + 0.5) / H, (uv[:, 0] + 0.5) / W], -1).astype(np.float32)
 
 
 class Stage1Sampler:

@@ -167,3 +167,26 @@ def sample_batch(ds: Stage2Dataset, B: int, rng: np.random.Generator, split: str
     if not len(rows):
         raise BadInput(f"no {split} samples in the stage-2 dataset")
     return make_batch(ds, rows[rng.integers(len(rows), size=B)])
+
+
+def keep_fraction(ds, fraction: float, seed: int | None = None) -> None:
+    """Keep ``fraction`` of each task's *training* episodes; validation stays whole. Which: the first by
+    episode seed (``seed`` None: every training seed the same subset), or a random subset drawn with the
+    training ``seed`` (``Stage2Settings.fresh_subset``: each training seed its own, as a data-efficiency
+    curve over seeds needs)."""
+    if not 0 < fraction <= 1:
+        raise BadInput(f"labeled_fraction must be in (0, 1], got {fraction}")
+    if fraction >= 1:
+        return
+    drop = np.zeros(len(ds.paths), bool)
+    for k, instr in enumerate(sorted(set(ds.instructions))):
+        train = [e for e in np.argsort(ds.seeds, kind="stable") if ds.instructions[e] == instr and not ds.val_episode[e]]
+        if seed is not None:
+            train = list(np.random.default_rng([int(seed), k, 7]).permutation(train))
+        drop[train[kept_episodes(len(train), fraction):]] = True
+    ds.index = ds.index[~drop[ds.index[:, 0]]]
+
+
+def kept_episodes(n: int, fraction: float) -> int:
+    """How many of a task's ``n`` training episodes ``keep_fraction`` keeps: round(fraction x n), at least one."""
+    return n if fraction >= 1 else max(1, int(round(fraction * n)))

@@ -189,7 +189,7 @@ def bar_chart(rows: list, path: Path, note: str = "") -> None:
 
 
 def efficiency_plot(runs: dict, path: Path, demos_per_task: float) -> dict:
-    from ..train.stage2 import kept_episodes
+    from ..datasets.stage2 import kept_episodes
     from ..train.variants import VARIANTS
 
     points = {}

@@ -71,8 +71,9 @@ def record_probe(folder: Path, embodiment: str, tasks, episodes: int, preset: st
 def probe_data(preset: str, var, embodiment: str, tasks, episodes: int, image_size: int, n_points: int, root=None):
     """The probe's stage-1 dataset of one embodiment, lifted as ``var``'s videos are (cached); the hand's
     videos read at ``var.human_pace``, as that stage 1 read them (``train --human-pace``), the robot's as recorded."""
+    from ..datasets.boxes import add_centres
     from ..datasets.split import FrameCache, preload
-    from ..datasets.stage1 import Stage1Config, add_centres, load_stage1
+    from ..datasets.stage1 import Stage1Config, load_stage1
     from ..lifting.cli import lift_dataset
     from ..train.runs import lifted_config
 

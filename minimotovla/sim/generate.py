@@ -2,10 +2,10 @@
 
     outputs_root()/datasets/<preset>/
         labeled/     robot expert on the in-domain tasks, with q and actions (BridgeData stand-in)
-        unlabeled/   robot expert videos, in-domain tasks + knock_over_can; q and actions
-                     discarded (set to None): video only (RT-1 stand-in)
-        human/       the hand on the in-domain tasks + push_button, video only (RH20T stand-in)
-    each with ep_<seed>.npz files and manifest.json
+        unlabeled/   robot expert videos of the in-domain tasks and of those shown in robot video only
+                     (``tasks.py``: each task's ``datasets``); q and actions discarded (RT-1 stand-in)
+        human/       the hand on the in-domain tasks and on those shown in human video only (RH20T stand-in)
+    each with ep_<seed>.npz files and manifest.json (presets of LABELED / VIDEOS: also labeled_<n>, <dataset>_<n>)
 
 ``manifest.json`` = ``{"episodes": [...], "failed": [...], "config": {...}}``:
 ``episodes`` lists the successful runs (the training set, read by
@@ -14,12 +14,9 @@
 them. For every task the generator tries seeds until ``n`` runs succeeded or
 ``2 n + 2`` were tried.
 
-Image size: 160 x 160 in the classroom preset. docs/toy-world.md quotes LK
-tracking measured at 0.8 px / 4.9 mm (128 px) and 0.5 px / 2.0 mm (224 px); the
-videos are rendered larger than the model's input (which downsamples), and
-160 px keeps a classroom episode near 2 MB on disk (depth is most of it).
-The classroom preset (50 successful episodes per task and dataset, 700 in all)
-took 385 s with 2 workers on a shared 2-core machine and about 1.5 GB.
+Image size: 160 x 160 in the classroom preset, larger than the model's input (LK tracking gets better with
+resolution, docs/toy-world.md), near 2 MB per episode on disk (depth is most of it). The classroom preset: 50
+successful episodes per task and dataset, 900 in all (its generation time: README, "Runtimes").
 
 Seeds: dataset episode seeds are ``SEED_BASE[dataset] + 1000 * task_index + k``,
 all below ``sim.EVAL_SEED_START`` (evaluation uses seeds from there up).
@@ -77,15 +74,12 @@ PRESETS = {
 }
 
 
-# presets that share another's data (presets.BASE) but train stage 2 on more labeled demos per task: the
-# first ones are the shared set's own (same seeds); they live beside it in labeled_<n>. frozen: three times
-# the classroom's 50, chosen on validation rollouts (docs/experiments.md, "The frozen preset")
+# presets that share another's data (presets.BASE) but train stage 2 on more labeled demos per task, in labeled_<n>
+# (the first are the shared set's own seeds). frozen: 3 x 50, chosen on validation rollouts (docs/experiments.md)
 LABELED = {"frozen": 150}
-# presets that share another's data but whose stage 1 reads more videos per task: the video datasets of that
-# many episodes per task live beside the shared ones in <dataset>_<n> (the first ones are the shared set's own
-# seeds). transfer: stage 1 reads 200 per task, four times the 50 labeled demos (``train/stage1.py: STAGE1``);
-# the leave-task-out control reads as many videos from fewer tasks (8/5 x 200 = 320 of each human task it keeps,
-# 6/5 x 200 = 240 of the robot's), so the folders hold that many and 10 more (lifting drops about 1 in 100)
+# presets whose stage 1 reads more videos per task, in <dataset>_<n> (the first are the shared set's own seeds).
+# transfer: 200 per task, 4 x the labeled demos (train/stage1.py: STAGE1); the leave-task-out control reads as many
+# from fewer tasks (8/5 x 200 = 320 per human task, 6/5 x 200 = 240 per robot task), + 10 (lifting drops ~1 %)
 VIDEOS = {"transfer": {"unlabeled": 250, "human": 330}}
 
 
@@ -95,8 +89,7 @@ def dataset_dir(preset: str | None = None, root: str | Path | None = None) -> Pa
 
 
 def video_dir(preset: str | None = None, dataset: str = "human", root: str | Path | None = None) -> Path:
-    """The episodes of video dataset ``dataset`` stage 1 of ``preset`` reads: ``dataset_dir/<dataset>``, or
-    ``<dataset>_<n>`` for a preset of :data:`VIDEOS`."""
+    """The folder stage 1 of ``preset`` reads video dataset ``dataset`` from: ``<dataset>``, ``<dataset>_<n>`` (VIDEOS)."""
     preset = check_preset(preset or current_preset())
     n = VIDEOS.get(preset, {}).get(dataset)
     return dataset_dir(preset, root) / (dataset if n is None else f"{dataset}_{n}")
@@ -403,6 +396,5 @@ def episode_paths(folder: str | Path) -> list[Path]:
     return [Path(folder) / r["file"] for r in read_manifest(folder)]
 
 
-__all__ = ["GenConfig", "LABELED", "VIDEOS", "video_dir", "PRESETS",
-           "ensure_datasets", "labeled_dir", "generate_dataset", "run_episode",
-           "seed_for", "dataset_dir", "episode_paths"]
+__all__ = ["GenConfig", "LABELED", "VIDEOS", "video_dir", "PRESETS", "ensure_datasets", "labeled_dir",
+           "generate_dataset", "run_episode", "seed_for", "dataset_dir", "episode_paths"]

@@ -148,7 +148,7 @@ def swapped_batch(ds, rows, b: dict, stats) -> tuple[list[str], torch.Tensor]:
     scene that allows none keeps its own (sensitivity 1 there)."""
     if ds.centres is None:
         return [swapped(s) for s in b["instruction"]], point_state(stats, b)
-    from ..datasets.stage1 import box_batch
+    from ..datasets.boxes import box_batch
     from ..sim.boxes import on_table, swap_task
 
     tasks = [swap_task(ds.clouds[e].task, on_table(ds.centres[e][f])) for e, f, _ in rows]

@@ -154,8 +154,8 @@ def load_video_data(preset: str, variant: Variant, image_size: int, n_points: in
     ``stage1_boxes`` the objects' image centres too, ``datasets/stage1.py: add_centres``). ``videos_per_task``
     (default: the preset's, :data:`STAGE1`; None: all): the first that many of each task; a variant that leaves
     tasks out reads ``videos_per_task x tasks / tasks kept`` of each task it keeps, as many videos in all."""
+    from ..datasets.boxes import add_centres
     from ..datasets.episode import read_manifest
-    from ..datasets.stage1 import add_centres
     from ..lifting.cli import ensure_lifted
     from ..sim.generate import video_dir
 

@@ -31,7 +31,7 @@ import torch
 from .. import flow
 from ..datasets.split import FrameCache, preload
 from ..datasets.stage1 import Stage1Sampler, Stage1Stats
-from ..datasets.stage2 import Stage2Config, Stage2Stats, load_stage2, make_batch, stage2_stats
+from ..datasets.stage2 import Stage2Config, Stage2Stats, keep_fraction, load_stage2, make_batch, stage2_stats
 from ..model import MotoVLA
 from ..model.predictor import ACTION_HEADS
 from ..presets import check_preset, current_preset, pick
@@ -362,29 +362,6 @@ def add_boxes(ds, st: Stage2Settings, preset: str, root=None, progress: bool = F
     else:
         ds.boxes = grounding.dataset_centres(detector[0], detector[1], ds, progress)
     return detector
-
-
-def keep_fraction(ds, fraction: float, seed: int | None = None) -> None:
-    """Keep ``fraction`` of each task's *training* episodes; validation stays whole. Which: the first by
-    episode seed (``seed`` None: every training seed the same subset), or a random subset drawn with the
-    training ``seed`` (``Stage2Settings.fresh_subset``: each training seed its own, as a data-efficiency
-    curve over seeds needs)."""
-    if not 0 < fraction <= 1:
-        raise BadInput(f"labeled_fraction must be in (0, 1], got {fraction}")
-    if fraction >= 1:
-        return
-    drop = np.zeros(len(ds.paths), bool)
-    for k, instr in enumerate(sorted(set(ds.instructions))):
-        train = [e for e in np.argsort(ds.seeds, kind="stable") if ds.instructions[e] == instr and not ds.val_episode[e]]
-        if seed is not None:
-            train = list(np.random.default_rng([int(seed), k, 7]).permutation(train))
-        drop[train[kept_episodes(len(train), fraction):]] = True
-    ds.index = ds.index[~drop[ds.index[:, 0]]]
-
-
-def kept_episodes(n: int, fraction: float) -> int:
-    """How many of a task's ``n`` training episodes ``keep_fraction`` keeps: round(fraction x n), at least one."""
-    return n if fraction >= 1 else max(1, int(round(fraction * n)))
 
 
 def cotrain_data(var: Variant, s1: dict, preset: str, model, root=None, progress: bool = False):
