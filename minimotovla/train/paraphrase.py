@@ -22,8 +22,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..sim import TASKS
-
 SPLITS = ("train", "heldout")
 CUBES = ("red_cube", "green_cube", "blue_cube", "yellow_cube")
 TARGETS = ("plate", "basket", "towel", "cup")
@@ -56,7 +54,7 @@ FILLS = {"pick_place": (CUBES, TARGETS), "stack": (CUBES, CUBES), "knock_over": 
 
 
 def words(name: str) -> str:
-    """``red_cube`` -> ``red cube``."""
+    """``red_cube`` -> ``red cube``: an object's words, as every question and answer says them."""
     return name.replace("_", " ")
 
 
@@ -73,6 +71,8 @@ def ground_answer(obj: str, target: str | None) -> str:
 
 def paraphrases(task: str, split: str = "heldout") -> list[str]:
     """Every instruction of ``task`` (a task table name) in ``split``'s templates, its own objects."""
+    from ..sim import TASKS
+
     t = TASKS[task]
     return [fill(s, t.obj, t.target) for s in TEMPLATES[t.kind][split]]
 

@@ -56,6 +56,7 @@ from ..model.tokenizer import N_LOC_BINS, Tokenizer, loc_token
 from ..model.vlm import images_from_uint8
 from ..presets import pick
 from ..utils import BadInput, atomic_path, outputs_root
+from .paraphrase import words  # noqa: F401 (``red_cube`` -> ``red cube``; grounding and stage0_eval read it here)
 
 TRAIN_SEED_START = 3_000_000    # stage-0 training scenes
 VAL_SEED_START = 3_250_000      # stage-0 validation scenes (settings are chosen here, never on held-out)
@@ -116,11 +117,6 @@ def object_names() -> list[str]:
     from ..sim.scene import OBJECTS
 
     return list(OBJECTS)
-
-
-def words(obj: str) -> str:
-    """``red_cube`` -> ``red cube``."""
-    return obj.replace("_", " ")
 
 
 def template_texts() -> list[str]:
