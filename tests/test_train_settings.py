@@ -166,3 +166,39 @@ def test_the_frozen_preset_sets_everything_the_headline_result_needs(tmp_path, m
     for boxes, file in ((False, "stage2.pt"), (True, "stage2_boxes.pt"), (None, "stage2_boxes.pt")):
         assert ex.ensure_stage(2, "frozen", "pi0", 0, tmp_path, False, steps=1, boxes=boxes).name == file
         assert trained[-1] == s2.stage2_settings("frozen", boxes=boxes) and trained[-1].boxes is (boxes is not False)
+
+
+def test_transfer_runs_start_from_the_stage1_that_reads_the_instruction(tmp_path, monkeypatch):
+    """At the transfer preset stage 1 draws half its batch at motion onset and reads the way to the boxes
+    (results/instruction/); stage 2 starts from that run, the experiment trains and finds both in the same
+    folder, pi0 (B) (no stage 1) keeps its own, and a run without boxes reads none in either stage."""
+    from minimotovla.evaluate import experiment as ex
+    from minimotovla.train import stage1 as s1
+    from minimotovla.train import stage2 as s2
+    from minimotovla.train.runs import run_dir
+    from minimotovla.train.variants import get_variant, with_videos
+
+    assert with_videos(get_variant("pi0"), (1.0,), 1.5, 0.5, True) == get_variant("pi0")
+    st1 = s1.stage1_settings("transfer")
+    assert st1.onset_share == 0.5 and st1.stage1_boxes is True
+    assert s1.stage1_settings("classroom").stage1_boxes is None
+    assert s2.stage2_settings("transfer", boxes=False).stage1_boxes is False
+    with pytest.raises(BadInput, match="needs boxes"):
+        s2.stage2_settings("transfer", boxes=False, stage1_boxes=True)
+    trained = []
+    for mod, name in ((s1, "train_stage1"), (s2, "train_stage2")):
+        monkeypatch.setattr(mod, name, lambda *a, settings, **k: trained.append(settings))
+    for variant in ("motovla-rh", "motovla-rh-lto", "motovla-r"):
+        folder = run_dir("transfer", f"{variant}_onset0.5_s1boxes", 0, tmp_path)
+        assert ex.ensure_stage(1, "transfer", variant, 0, tmp_path, False) == folder / "stage1.pt"
+        assert trained[-1] == st1
+        assert ex.ensure_stage(2, "transfer", variant, 0, tmp_path, False) == folder / "stage2_boxes.pt"
+        plain = run_dir("transfer", f"{variant}_onset0.5", 0, tmp_path)
+        assert ex.ensure_stage(1, "transfer", variant, 0, tmp_path, False, boxes=False) == plain / "stage1.pt"
+        assert trained[-1].stage1_boxes is False and trained[-1].onset_share == 0.5
+        assert ex.ensure_stage(2, "transfer", variant, 0, tmp_path, False, boxes=False) == plain / "stage2.pt"
+        assert not trained[-1].boxes and trained[-1].stage1_boxes is False
+    assert ex.ensure_stage(2, "transfer", "pi0", 0, tmp_path, False, 0.5) == \
+        run_dir("transfer", "pi0", 0, tmp_path) / "stage2_labeled0.5_boxes.pt"
+    assert s1.stage1_file("classroom", "motovla-rh", 0, root=tmp_path) == s1.stage1_path("classroom", "motovla-rh", 0,
+                                                                                          tmp_path)

@@ -117,21 +117,23 @@ def _stale(record: dict, preset: str, root=None) -> str | None:
 def ensure_stage(stage: int, preset: str, variant: str, seed: int, root=None, progress=True, fraction=1.0,
                  steps: int | None = None, boxes: bool | None = None, procs: int = 1) -> Path:
     """Train (or resume, or skip) one stage of one run to ``steps`` (None: the preset's); the checkpoint path.
-    ``boxes``: stage 2 with stage 0's boxes in the state (its own checkpoint file); None: the preset's.
+    ``boxes``: stage 2 with stage 0's boxes in the state (its own checkpoint file); None: the preset's. Without
+    boxes, a stage 1 that would read the box centres (the transfer preset's) reads none, in both stages.
     ``procs``: the processes it trains in (``train/parallel.py``)."""
     from ..train.parallel import call
-    from ..train.runs import run_dir
-    from ..train.stage1 import stage1_path, stage1_settings, train_stage1
-    from ..train.stage2 import stage2_file, stage2_settings, train_stage2
+    from ..train.stage1 import stage1_file, stage1_settings, train_stage1
+    from ..train.stage2 import stage2_path, stage2_settings, train_stage2
 
     boxes = stage2_settings(preset).boxes if boxes is None else bool(boxes)
-    path = stage1_path(preset, variant, seed, root) if stage == 1 else \
-        run_dir(preset, variant, seed, root) / stage2_file(fraction, boxes)
+    if stage == 1:
+        train, settings = train_stage1, stage1_settings(preset, variant, stage1_boxes=None if boxes else False)
+        path = stage1_file(preset, variant, seed, settings, root)
+    else:
+        train, settings = train_stage2, stage2_settings(preset, labeled_fraction=fraction, boxes=boxes)
+        path = stage2_path(preset, variant, seed, settings, root)
     done = _complete(path, steps, preset, root)
     if done:
         return path
-    train, settings = (train_stage1, stage1_settings(preset, variant)) if stage == 1 else \
-        (train_stage2, stage2_settings(preset, labeled_fraction=fraction, boxes=boxes))
     call(train, procs, preset=preset, variant=variant, seed=seed, steps=steps, root=root, progress=progress,
          resume=done is False, settings=settings, force=done is None)   # a stale run is replaced, worse or not
     return path
@@ -212,8 +214,8 @@ def run_variant(variant: str, seed: int, cfg: ExperimentConfig, preset: str, out
         again = True
     from ..train.variants import stage1_variant
 
-    p1 = ensure_stage(1, preset, stage1_variant(var).name, seed, root, progress, steps=cfg.steps1, procs=cfg.procs) \
-        if var.has_stage1 else None                                     # co-training: (R + H)'s stage-1 run
+    p1 = ensure_stage(1, preset, stage1_variant(var).name, seed, root, progress, steps=cfg.steps1, boxes=cfg.boxes,
+                      procs=cfg.procs) if var.has_stage1 else None      # co-training: (R + H)'s stage-1 run
     p2 = ensure_stage(2, preset, variant, seed, root, progress, fraction, cfg.steps2, cfg.boxes, cfg.procs)
     from ..train.runs import load_run
 

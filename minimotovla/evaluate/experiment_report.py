@@ -216,14 +216,17 @@ def efficiency_plot(runs: dict, path: Path, demos_per_task: float) -> dict:
     return points
 
 
-def copy_loss_curves(rows: list, preset: str, out: Path) -> None:
-    from ..train.runs import run_dir
+def copy_loss_curves(rows: list, preset: str, out: Path, boxes: bool = False) -> None:
+    """Every row's loss curves (stages 1 and 2, in the run folder ``experiment.ensure_stage`` trains) into
+    ``out/loss_curves``."""
+    from ..train.stage2 import stage2_path, stage2_settings
 
     dest = out / "loss_curves"
     dest.mkdir(exist_ok=True)
+    st = stage2_settings(preset, boxes=bool(boxes))
     for r in rows:
         for seed in r["seeds"]:
-            for png in sorted(run_dir(preset, r["key"], seed).glob("stage*_loss.png")):
+            for png in sorted(stage2_path(preset, r["key"], seed, st).parent.glob("stage*_loss.png")):
                 shutil.copyfile(png, dest / f"{r['key']}_seed{seed}_{png.name}")
 
 
@@ -237,7 +240,7 @@ def write_report(out: Path, cfg, preset: str) -> Path:
     if rows:
         bar_chart(rows, out / "bars.png", "trained rows with stage 0's boxes (--boxes)" if note else "")
     eff = efficiency_plot(runs, out / "data_efficiency.png", _demos_per_task(runs)) if cfg.fractions else {}
-    copy_loss_curves([r for r in rows if r["key"] not in REFERENCE_ROWS], preset, out)
+    copy_loss_curves([r for r in rows if r["key"] not in REFERENCE_ROWS], preset, out, getattr(cfg, "boxes", False))
     results = {"preset": preset, "config": {k: list(v) if isinstance(v, tuple) else v for k, v in vars(cfg).items()},
                "rows": rows, "data_efficiency": eff, "git_revision": git_revision(),
                "date": time.strftime("%Y-%m-%d"),

@@ -66,7 +66,7 @@ def _main_stage12(args) -> int:
 
     common = dict(decay=args.decay, weights=args.weights, freeze_vlm=args.freeze_vlm, cache_copies=args.cache_copies,
                   human_pace=args.human_pace, onset_share=args.onset_share, precision=args.precision,
-                  stage1_boxes=args.stage1_boxes or None)                                           # None: preset's
+                  stage1_boxes=args.stage1_boxes)                                                   # None: preset's
     if args.stage == 1:
         train, st = train_stage1, stage1_settings(args.preset, args.variant, **common)
     else:
@@ -154,9 +154,10 @@ def add_arguments(parser) -> None:
     extra.add_argument("--onset-share", type=float, default=None, metavar="S",
                        help="stage 1: draw this share of each batch at motion onset, where only the words tell what "
                             "comes next (an extension, datasets/stage1.py); stage 2: start from that stage-1 run")
-    extra.add_argument("--stage1-boxes", action="store_true", default=None,
+    extra.add_argument("--stage1-boxes", action=argparse.BooleanOptionalAction, default=None,
                        help="stage 1: the instruction's box centres beside every point (the simulator's; an "
-                            "extension, datasets/stage1.py); stage 2 (with --boxes): start from that stage-1 run")
+                            "extension, datasets/stage1.py); stage 2 (with --boxes): start from that stage-1 run "
+                            "(default: the preset's, on at transfer; --no-stage1-boxes turns it off)")
     extra.add_argument("--boxes", action=argparse.BooleanOptionalAction, default=None,
                        help="stage 2: stage 0's box centres of the task's objects join the state "
                             "(train/grounding.py; an extension, not the paper; default: the preset's, on at frozen)")

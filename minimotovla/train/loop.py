@@ -86,11 +86,14 @@ def with_overrides(st, **overrides):
     """``st`` (``Stage1Settings``, ``Stage2Settings``) with every override that is not None: a field of its
     own, of its ``loop`` (:class:`LoopSettings`: ``steps``, ``batch``, ``lr``, ``decay``, ...) or ``shift``
     (``st.augment.shift``, the largest random image shift in pixels). An unknown name is a TypeError.
-    ``freeze_vlm=False`` also turns the prefix cache off and the precision to float32 unless they are given."""
+    ``freeze_vlm=False`` also turns the prefix cache off and the precision to float32 unless they are given;
+    ``boxes=False`` (stage 2) starts from a stage 1 without box centres unless ``stage1_boxes`` is given."""
     given = {k: v for k, v in overrides.items() if v is not None}
     if given.get("freeze_vlm") is False:                    # a VLM that trains has no cache to keep, and its
         given.setdefault("cache_copies", 0)                 # joint pass runs in float32 (bf16 attention's
         given.setdefault("precision", "fp32")               # backward is slow on a CPU)
+    if given.get("boxes") is False and any(f.name == "stage1_boxes" for f in fields(st)):
+        given.setdefault("stage1_boxes", False)             # a state without boxes: a stage 1 that read none
     own = {f.name for f in fields(st)} - {"loop", "augment"}
     loop = {f.name for f in fields(LoopSettings)}
     unknown = sorted(set(given) - own - loop - {"shift"})

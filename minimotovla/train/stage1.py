@@ -98,9 +98,12 @@ STAGE1 = {
     "classroom": Stage1Settings(LoopSettings(steps=1000, batch=32, lr=1e-3, warmup=100, val_every=100,
                                              val_samples=128, precision="bf16"), cache_copies=2),
     # the transfer experiment (docs/experiments.md): the classroom's recipe on 200 videos per task
-    # (sim/generate.py: VIDEOS), four times the labeled demos; the steps scale with the data
+    # (sim/generate.py: VIDEOS), four times the labeled demos; the steps scale with the data. Half of each
+    # batch at motion onset and the way to the instruction's boxes: the stage 1 that reads the instruction
+    # (results/instruction/)
     "transfer": Stage1Settings(LoopSettings(steps=4000, batch=32, lr=1e-3, warmup=100, val_every=250,
-                                            val_samples=256, precision="bf16"), cache_copies=2, videos_per_task=200),
+                                            val_samples=256, precision="bf16"), cache_copies=2, videos_per_task=200,
+                               onset_share=0.5, stage1_boxes=True),
 }
 
 
@@ -114,6 +117,13 @@ def stage1_preset(preset: str) -> str:
 def stage1_path(preset: str, variant: str, seed: int, root=None) -> Path:
     """``<run>/stage1.pt`` of :func:`stage1_preset` (``long`` trains stage 2 only, from the classroom's stage 1)."""
     return run_dir(stage1_preset(preset), variant, seed, root) / "stage1.pt"
+
+
+def stage1_file(preset: str, variant: str, seed: int, settings: Stage1Settings | None = None, root=None) -> Path:
+    """The checkpoint :func:`train_stage1` writes for ``variant`` under ``settings`` (default: the preset's):
+    the run folder of the variant with the settings' video knobs (``runs.run_name``: ``_onset0.5_s1boxes``)."""
+    st = settings or stage1_settings(stage1_preset(preset), variant)
+    return stage1_path(preset, run_name(stage1_run_variant(variant, st)), seed, root)
 
 
 def stage1_settings(preset: str, variant: str | None = None, **overrides) -> Stage1Settings:
@@ -326,7 +336,7 @@ def train_stage1(preset: str | None = None, variant: str = "motovla-rh", seed: i
     stats = stage1_stats(data)
     train_s, val_s = Stage1Sampler(data, var.weights, "train", var.onset_share), val_sampler(data, var.weights)
     model.to(device)
-    path = stage1_path(preset, run_name(var), seed, root)
+    path = stage1_file(preset, variant, seed, st, root)
     val = fixed_val_batch(val_s, st.loop.val_samples, tok, stats, st.augment, device)
     val = with_prefix(model, val) if st.freeze_vlm else val               # a frozen VLM's h of it, once
     meta = {"stage": 1, "variant": var.name, "display": var.display, "io": [var.io], "seed": seed,

@@ -122,11 +122,11 @@ STAGE2 = {
     "frozen": Stage2Settings(LoopSettings(steps=6000, batch=256, lr=2e-3, warmup=100, val_every=100, val_samples=128,
                                           precision="bf16"),
                              keep="final", freeze_vlm=True, cache_copies=4, boxes=True),
-    # the transfer experiment (docs/experiments.md): frozen's recipe on the classroom's 50 demos per task, a
-    # third of frozen's demos in a third of its steps (the same passes over them)
+    # the transfer experiment (docs/experiments.md): frozen's recipe on the classroom's 50 demos per task (a third
+    # of frozen's demos in a third of its steps), from the stage 1 of STAGE1["transfer"] (onset share, box centres)
     "transfer": Stage2Settings(LoopSettings(steps=2000, batch=256, lr=2e-3, warmup=100, val_every=100,
-                                            val_samples=128, precision="bf16"),
-                               keep="final", freeze_vlm=True, cache_copies=4, boxes=True, fresh_subset=True),
+                                            val_samples=128, precision="bf16"), keep="final", freeze_vlm=True,
+                               cache_copies=4, boxes=True, fresh_subset=True, onset_share=0.5, stage1_boxes=True),
 }
 
 
@@ -149,7 +149,7 @@ def train_stage2(preset: str | None = None, variant: str = "motovla-rh", seed: i
     set_seed(seed)
     device = get_device(device)
     dist = init_dist(device)
-    var = with_videos(get_variant(variant), st.weights, st.human_pace, st.onset_share, st.stage1_boxes)
+    var = s1_knobs(variant, st)
     if var.stage1_boxes and var.cotrain:
         raise BadInput("stage1_boxes: co-training's point loss on the videos does not read box centres")
     s1 = stage1_run(var, preset, seed, root)                                 # None for pi0 (B)
@@ -164,7 +164,7 @@ def train_stage2(preset: str | None = None, variant: str = "motovla-rh", seed: i
     stats = stage2_stats(ds)
     video = cotrain_data(var, s1, preset, model, root, progress) if var.cotrain else None
     model.to(device)
-    path = run_dir(preset, run_name(var), seed, root) / stage2_file(st.labeled_fraction, st.boxes, st.head)
+    path = stage2_path(preset, variant, seed, st, root)
     val = val_batch(ds, tok, stats, st, device)
     val = with_prefix(model, val) if st.freeze_vlm else val               # a frozen VLM's h of it, once
     meta = run_meta(var, seed, preset, st, model, stats, ds, s1, detector, root)
@@ -339,6 +339,16 @@ def step_batches(model, tok, ds, stats, st: Stage2Settings, seed: int, device, v
                                               cache=video_cache)
         return b
     return make
+
+
+def s1_knobs(variant: str, st: Stage2Settings) -> Variant:
+    """``variant`` with the stage-1 run ``st`` starts from (weights, pace, onset share, box centres)."""
+    return with_videos(get_variant(variant), st.weights, st.human_pace, st.onset_share, st.stage1_boxes)
+
+
+def stage2_path(preset: str, variant: str, seed: int, st: Stage2Settings, root=None):
+    """The checkpoint :func:`train_stage2` writes for ``variant`` under ``st``: ``<run>/``:func:`stage2_file`."""
+    return run_dir(preset, run_name(s1_knobs(variant, st)), seed, root) / stage2_file(st.labeled_fraction, st.boxes, st.head)
 
 
 def stage2_file(labeled_fraction: float = 1.0, boxes: bool = False, head: str = "linear") -> str:

@@ -80,7 +80,9 @@ def with_videos(var: Variant, weights=None, human_pace: float | None = None, ons
                 stage1_boxes: bool | None = None) -> Variant:
     """``var`` with other stage-1 mixture ``weights``, human ``pace``, ``onset_share`` and ``stage1_boxes`` where
     given (None: its own); such a run has a folder of its own (``runs.run_name``: ``_w<weights>``, ``_pace<x>``,
-    ``_onset<s>``, ``_s1boxes``)."""
+    ``_onset<s>``, ``_s1boxes``). A variant without stage 1 (pi0 (B)) is returned as it is: these are stage 1's."""
+    if not var.has_stage1:
+        return var
     if weights is not None:
         var = replace(var, weights=tuple(float(w) for w in weights))
     if human_pace is not None:
