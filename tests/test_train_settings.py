@@ -202,3 +202,17 @@ def test_transfer_runs_start_from_the_stage1_that_reads_the_instruction(tmp_path
         run_dir("transfer", "pi0", 0, tmp_path) / "stage2_labeled0.5_boxes.pt"
     assert s1.stage1_file("classroom", "motovla-rh", 0, root=tmp_path) == s1.stage1_path("classroom", "motovla-rh", 0,
                                                                                           tmp_path)
+
+
+def test_data_efficiency_steps_scale_with_the_demos():
+    """``scale_steps``: a run on a fraction of the demos trains the full run's steps times it (the same passes),
+    never fewer than the warm-up; off, every size trains the full run's."""
+    from dataclasses import replace
+
+    from minimotovla.evaluate import experiment as ex
+
+    cfg = replace(ex.experiment_config("transfer"), scale_steps=True)
+    full = s2.stage2_settings("transfer").loop.steps
+    assert ex.stage2_steps(cfg, "transfer", 1.0) is None and ex.stage2_steps(cfg, "transfer", 0.25) == full // 4
+    assert ex.stage2_steps(replace(cfg, steps2=40), "transfer", 0.25) == s2.stage2_settings("transfer").loop.warmup
+    assert ex.stage2_steps(replace(cfg, scale_steps=False), "transfer", 0.25) is None

@@ -58,6 +58,8 @@ class ExperimentConfig:
     procs: int = 1            # processes each training stage runs in (train --procs: data-parallel, one thread each)
     seed_start: int | None = None  # first scene seed of the evaluation (None: the split's first); a block no earlier
                                    # summary used keeps the final table's scenes unseen while settings were chosen
+    scale_steps: bool = False  # the data-efficiency runs train stage 2 for the full run's steps x the fraction (the
+                               # same passes over their demos; chosen on validation seeds), else the full run's steps
 
 
 ALL = ("pi0", "motovla-r", "motovla-rh", "tracks-2d", "points-32", "grid", "cotrain", "separate")
@@ -139,6 +141,17 @@ def ensure_stage(stage: int, preset: str, variant: str, seed: int, root=None, pr
     return path
 
 
+def stage2_steps(cfg: ExperimentConfig, preset: str, fraction: float = 1.0) -> int | None:
+    """Stage 2's steps for a run on ``fraction`` of the demos: ``cfg.steps2`` (None: the preset's), times the
+    fraction when ``cfg.scale_steps`` (at least the warm-up's)."""
+    if not cfg.scale_steps or fraction >= 1:
+        return cfg.steps2
+    from ..train.stage2 import stage2_settings
+
+    loop = stage2_settings(preset).loop
+    return max(loop.warmup, round((cfg.steps2 or loop.steps) * fraction))
+
+
 def ensure_privileged(preset: str, seed: int, root=None) -> Path:
     from ..sim.generate import ensure_datasets, labeled_dir
     from ..train.privileged import PRIVILEGED, train_privileged
@@ -216,7 +229,8 @@ def run_variant(variant: str, seed: int, cfg: ExperimentConfig, preset: str, out
 
     p1 = ensure_stage(1, preset, stage1_variant(var).name, seed, root, progress, steps=cfg.steps1, boxes=cfg.boxes,
                       procs=cfg.procs) if var.has_stage1 else None      # co-training: (R + H)'s stage-1 run
-    p2 = ensure_stage(2, preset, variant, seed, root, progress, fraction, cfg.steps2, cfg.boxes, cfg.procs)
+    p2 = ensure_stage(2, preset, variant, seed, root, progress, fraction, stage2_steps(cfg, preset, fraction), cfg.boxes,
+                      cfg.procs)
     from ..train.runs import load_run
 
     run = load_run(p2)
