@@ -348,6 +348,43 @@ def test_a_report_without_fractions_needs_no_demos_per_task(tmp_path):
     assert "pi0 (B)" in (tmp_path / "table.md").read_text() and not (tmp_path / "data_efficiency.png").exists()
 
 
+def test_the_transfer_report_writes_its_contrasts_from_the_episodes(tmp_path):
+    """With the rows of a primary contrast run, the report adds ``contrasts.md`` and ``results.json: contrasts``,
+    computed from the runs' ``episodes.csv``; without the control no contrast is complete and none is written."""
+    from dataclasses import replace
+
+    from minimotovla.evaluate.experiment import experiment_config
+    from minimotovla.evaluate.experiment_report import write_report
+
+    cfg = experiment_config("transfer", seeds=(0, 1), fractions=(), references=())
+    cell = {"success": 0.5, "se": 0.1, "n": 2, "reached": 1.0, "touched": 1.0, "grasped": 0.5, "moved_right": 0.5,
+            "moved_wrong": 0.0}
+    for row in cfg.variants:
+        for seed in cfg.seeds:
+            folder = tmp_path / "runs" / row / f"seed{seed}_boxes"
+            folder.mkdir(parents=True)
+            summary = {"row": row, "seed": seed, "tasks": {t: dict(cell) for t in TASKS},
+                       "means": {"in_domain": cell, "out_of_domain": cell}, "labeled_per_task": 45}
+            (folder / "summary.json").write_text(json.dumps(summary))
+            good = row == "motovla-rh"                      # the only row that ever slides the cube
+            lines = ["task,seed,success"] + [f"{t},{k},{good and t == 'slide_red_cube_away' or k == 0}"
+                                             for t in TASKS for k in range(2)]
+            (folder / "episodes.csv").write_text("\n".join(lines) + "\n")
+    write_report(tmp_path, cfg, "transfer")
+    res = json.loads((tmp_path / "results.json").read_text())["contrasts"]
+    human = res["primary"][0]
+    assert human["name"] == "human-video transfer" and human["mean"] == pytest.approx((1 + 0.5 + 0.5) / 3)
+    assert [d["diff"] for d in human["differences"]] == pytest.approx([0.5 / 3, 0.5 / 3])
+    assert "MotoVLA (R + H), new tasks' videos left out" in (tmp_path / "contrasts.md").read_text()
+    import shutil
+
+    shutil.rmtree(tmp_path / "runs" / "motovla-rh-lto")
+    (tmp_path / "contrasts.md").unlink()
+    write_report(tmp_path, replace(cfg, variants=cfg.variants[:3]), "transfer")
+    assert not (tmp_path / "contrasts.md").exists() and "contrasts" not in json.loads(
+        (tmp_path / "results.json").read_text())
+
+
 def test_the_runtime_is_logged_before_the_report_and_a_damaged_log_is_kept(tmp_path, monkeypatch):
     """A report that fails (say, a plot that needs a missing file) keeps the call's wall time in runtime.json;
     a runtime.json that is not a JSON list is one clear error and is left byte for byte as it was."""

@@ -1,4 +1,4 @@
-"""The experiment's report folder, rebuilt from the runs' ``summary.json`` files alone.
+"""The experiment's report folder, rebuilt from the runs' ``summary.json`` (and ``episodes.csv``) files alone.
 
     table.md / table.csv    success per task, rows as the paper's tables (mean +- s.e. over training
                             seeds; a single-seed row: +- the binomial s.e. of its episodes)
@@ -6,6 +6,8 @@
     bars.png                in-domain and out-of-action-domain mean success per row, error bars
     data_efficiency.png     in-domain success against labeled demonstrations per task (pi0 (B), MotoVLA (R + H))
     loss_curves/            every run's stage-1 and stage-2 loss curves
+    contrasts.md            the transfer experiment's primary contrasts with bootstrap intervals, when its rows
+                            were run (``evaluate/contrasts.py``)
     results.json            every number above, with the command, seeds, revision and date
 """
 from __future__ import annotations
@@ -245,8 +247,26 @@ def write_report(out: Path, cfg, preset: str) -> Path:
                "rows": rows, "data_efficiency": eff, "git_revision": git_revision(),
                "date": time.strftime("%Y-%m-%d"),
                "command": "python -m minimotovla experiment --preset " + preset + (" --boxes" if note else "")}
+    primary = write_contrasts(out, cfg, {r["key"]: r["row"] for r in rows})
+    if primary:
+        results["contrasts"] = primary
     atomic_write_text(out / "results.json", json.dumps(results, indent=1))
     return out
+
+
+def write_contrasts(out: Path, cfg, names: dict) -> dict | None:
+    """``contrasts.md`` (``evaluate/contrasts.py``) when the rows of a primary contrast were run; the numbers."""
+    from .contrasts import PRIMARY, contrasts, markdown
+
+    wanted = [r for r in cfg.variants if any(r == c.row or r in c.against for c in PRIMARY)]
+    runs = {r: {s: f for s in cfg.seeds if (f := out / "runs" / r / f"seed{s}{run_tag(cfg)}").joinpath(
+        "episodes.csv").is_file()} for r in wanted}
+    runs = {r: by_seed for r, by_seed in runs.items() if by_seed}
+    if not any(c.row in runs and all(a in runs for a in c.against) for c in PRIMARY):
+        return None
+    result = contrasts(runs)
+    atomic_write_text(out / "contrasts.md", "# Primary contrasts\n\n" + markdown(result, names))
+    return result
 
 
 def run_tag(cfg) -> str:
