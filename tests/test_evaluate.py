@@ -431,6 +431,12 @@ def test_the_transfer_experiments_scenes_are_a_block_no_committed_summary_used()
             for v in x:
                 walk(v)
     root = Path(__file__).resolve().parents[1] / "results"
+    final = root / "experiment" / "transfer"                                     # the final table's own runs
     for path in glob.glob(str(root / "**" / "*.json"), recursive=True):
-        walk(js.loads(Path(path).read_text()))
+        if final not in Path(path).parents:
+            walk(js.loads(Path(path).read_text()))
     assert len(used) > 500 and not block & used                                  # 748 distinct seeds on 2026-12-24
+    used.clear()
+    for path in final.glob("runs/*/*/summary.json"):
+        walk(js.loads(path.read_text()))
+    assert used <= block                                                         # the final runs: the block alone
