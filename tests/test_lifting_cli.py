@@ -60,6 +60,26 @@ def test_cli_lifts_a_folder(tmp_path, capsys):
     assert pc.depth_source == "mono" and pc.n == 16 and np.isfinite(pc.extra["mono_scale"])
 
 
+def test_cli_lifts_the_video_folders_of_a_preset_of_more_videos(tmp_path, monkeypatch, capsys):
+    """``lift --preset transfer --dataset human`` lifts the transfer preset's ``human_<n>`` folder (the one its
+    stage 1 reads, ``sim/generate.py: video_dir``) into the lifted folder of that name, as ``ensure_lifted`` does."""
+    from minimotovla.__main__ import main
+    from minimotovla.lifting import cli
+    from minimotovla.sim import generate
+
+    monkeypatch.setenv("MINIMOTOVLA_HOME", str(tmp_path))
+    monkeypatch.setattr(generate, "ensure_datasets", lambda **k: None)
+    src = generate.video_dir("transfer", "human", tmp_path)
+    _dataset(src)
+    lifted = []
+    monkeypatch.setattr(cli, "lift_dataset", lambda s, o, *a, **k: lifted.append((s, o)) or
+                        {"kept": 1, "n_episodes": 1, "dropped_count": 0})
+    monkeypatch.setattr(cli, "format_report", lambda name, report: name)
+    assert main(["lift", "--preset", "transfer", "--dataset", "human", "--no-progress"]) == 0
+    assert src.name == f"human_{generate.VIDEOS['transfer']['human']}"
+    assert lifted == [(src, tmp_path / "lifted" / "classroom" / src.name / LiftConfig(n_queries=4).variant())]
+
+
 def test_changed_or_corrupt_sources_are_not_served_from_the_cache(tmp_path):
     src, out = _dataset(tmp_path / "src"), tmp_path / "out"
     cfg = LiftConfig(n_points=40)

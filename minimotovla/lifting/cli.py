@@ -304,12 +304,13 @@ def _lift_all(args) -> int:
     if args.src:
         jobs = [(Path(args.src).name, Path(args.src), Path(args.out))]
     else:
-        from ..sim.generate import ensure_datasets
+        from ..sim.generate import ensure_datasets, video_dir
 
         preset = args.preset or current_preset()
-        root = Path(ensure_datasets(preset=preset))
+        ensure_datasets(preset=preset)
         names = DATASETS if args.dataset == "all" else (args.dataset,)
-        jobs = [(n, root / n, lifted_dir(preset, n, cfg)) for n in names]
+        srcs = [video_dir(preset, n) for n in names]          # a preset of more videos: its <dataset>_<n> folders
+        jobs = [(n, src, lifted_dir(preset, src.name, cfg)) for n, src in zip(names, srcs)]
     for _, src, _ in jobs:
         read_manifest(src)                                   # every manifest checked before any output
     print(f"lift: variant {cfg.variant()}, seed {cfg.seed}")
