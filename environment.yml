@@ -18,5 +18,6 @@ dependencies:
       - nbmake==1.5.5
       - tqdm==4.70.1
       - nbformat==5.11.1
+      - gymnasium==1.4.0
       - ruff==0.17.7
       - hypothesis==6.177.1
