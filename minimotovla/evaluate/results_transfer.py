@@ -70,4 +70,36 @@ def transfer_experiment_section(results: Path) -> str:
         m, a = s["means"]["in_domain"], s["means"]["all"]
         lines.append(f"| {instructions} | {source} | {pm(m['success'], m['se'])} | {pm(a['success'], a['se'])} | "
                      f"{day(s['date'])} | {s['git_revision']} |")
-    return "\n".join(lines)
+    return "\n".join(lines + [""] + validation_lines(results))
+
+
+VALIDATION = "experiment/transfer_validation"
+
+
+def validation_lines(results: Path) -> list[str]:
+    """The transfer preset on validation seeds (``results/experiment/transfer_validation/``): per new task, stage 1's
+    ratio to the better baseline after stage 1 and after stage 2, and closed-loop success beside pi0 (B)'s."""
+    from ..sim.tasks import NEW_MOTIONS
+    from .transfer import ratio
+
+    s1 = load_json(results, f"{VALIDATION}/probe_rh_seed0_stage1/transfer.json")["checkpoints"][0]
+    s2 = load_json(results, f"{VALIDATION}/probe_rh_seed0_after_stage2/transfer.json")["checkpoints"][0]
+    rh, pi0 = load_json(results, f"{VALIDATION}/rh_seed0/summary.json"), load_json(results, "grounding/exact_table/summary.json")
+    lines = [f"**The transfer preset on validation seeds** (`results/{VALIDATION}/README.md`; MotoVLA (R + H), training "
+             f"seed 0, revision {rh['git_revision']}): the transfer probe of stage 1 on 12 robot demonstrations per new "
+             "task (its expected future's error over the better of two baselines; below 1: better than both), after "
+             "stage 1 and after stage 2 trained the same weights on actions, and closed-loop success on 12 validation "
+             "episodes per task.", "",
+             "| task | stage 1 saw it as | probe after stage 1 | after stage 2 | MotoVLA (R + H) (%) | pi0 (B) (%) |",
+             "|---|---|---|---|---|---|"]
+    for task in NEW_MOTIONS:
+        a, b = s1["scores"]["robot"][task], s2["scores"]["robot"][task]
+        lines.append(f"| `{task}` | {a['seen_as']} video | {ratio(a):.3f} | {ratio(b):.3f} | "
+                     f"{pm(rh['tasks'][task]['success'], rh['tasks'][task]['se'])} | "
+                     f"{pm(pi0['tasks'][task]['success'], pi0['tasks'][task]['se'])} |")
+    m, n = rh["means"]["in_domain"], pi0["means"]["in_domain"]
+    lines += ["", f"In-domain: MotoVLA (R + H) {pm(m['success'], m['se'])} %, pi0 (B) {pm(n['success'], n['se'])} %. "
+              f"Instruction sensitivity at onset after stage 1 {_onset(s1, 'robot')[0]:.3f} (robot) / "
+              f"{_onset(s1, 'human')[0]:.3f} (human), after stage 2 {_onset(s2, 'robot')[0]:.3f} / "
+              f"{_onset(s2, 'human')[0]:.3f}."]
+    return lines
