@@ -19,7 +19,8 @@ preset        what it is for                                 what differs
                                                              stage 0's boxes in the state
 ``transfer``  the transfer experiment (docs/experiments.md)  the classroom's network, backbone and 50
                                                              labeled demos per task; stage 1 on 200 videos
-                                                             per task (``sim/generate.py: VIDEOS``), stage 2
+                                                             per task (``sim/generate.py: VIDEOS``), half at
+                                                             motion onset, the boxes in its state; stage 2
                                                              as ``frozen``'s
 ============= ============================================== =============================================
 
