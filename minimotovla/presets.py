@@ -17,8 +17,9 @@ preset        what it is for                                 what differs
                                                              the VLM frozen, its KV cache computed once,
                                                              6000 x 256 samples in bf16 mixed precision,
                                                              stage 0's boxes in the state
-``transfer``  the transfer experiment (docs/experiments.md)  the classroom's network, backbone and 50
-                                                             labeled demos per task; stage 1 on 200 videos
+``transfer``  the transfer experiment (docs/experiments.md)  the classroom's network and 50 labeled demos
+                                                             per task, its own backbone (``data/stage0_
+                                                             transfer.pt``); stage 1 on 200 videos
                                                              per task (``sim/generate.py: VIDEOS``), half at
                                                              motion onset, the boxes in its state; stage 2
                                                              as ``frozen``'s
