@@ -27,8 +27,8 @@ preset        what it is for                                 what differs
 
 Modules keep their own preset tables (a dict ``{"tiny": ..., "smoke": ..., "classroom": ...}``) and
 look their row up with :func:`pick`. ``long``, ``frozen`` and ``transfer`` share the classroom's data, lifted clouds,
-stage-0 backbone and network: a table without a row of their own gives the classroom's (:data:`BASE`),
-and their runs live in ``checkpoints/long/`` and ``checkpoints/frozen/``. The model presets (``tiny``,
+stage-0 backbone (``transfer``: its own) and network: a table without a row of their own gives the classroom's
+(:data:`BASE`), and their runs live in ``checkpoints/<preset>/``. The model presets (``tiny``,
 ``classroom``, ``paper``) are ``model/config.py``'s; ``RUN_TO_MODEL`` there maps each run preset to one.
 """
 from __future__ import annotations
