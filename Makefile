@@ -6,7 +6,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 export MUJOCO_GL ?= egl
 
-.PHONY: install lint test demo lab exercises bench browser clean
+.PHONY: install lint test demo lab exercises bench browser lerobot-check clean
 
 $(STAMP): pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -44,6 +44,27 @@ exercises: install  ## student copies of the notebooks (solutions replaced by st
 
 bench: install  ## speed figures (JSON + table)
 	$(PY) -m minimotovla bench
+
+# LeRobot's own loader on an export (not part of `make test`): lerobot pins an older torch than ours, so it gets a
+# virtual environment of its own (several GB: a CUDA build of torch; `rm -rf .venv-lerobot` to install again).
+# torchvision 0.24 still decodes video with PyAV, which the check uses (torchcodec needs FFmpeg's libraries).
+LEROBOT_VENV ?= .venv-lerobot
+LEROBOT_PY   := $(LEROBOT_VENV)/bin/python
+LEROBOT_PINS ?= lerobot==0.4.4 torch==2.9.1 torchvision==0.24.1
+LEROBOT_EPISODES ?= 3
+
+$(LEROBOT_VENV)/.installed:
+	@test -x $(LEROBOT_PY) || $(PYTHON) -m venv $(LEROBOT_VENV)
+	$(LEROBOT_PY) -m pip install --quiet --upgrade pip
+	$(LEROBOT_PY) -m pip install --quiet $(LEROBOT_PINS)
+	@touch $@
+
+lerobot-check: install $(LEROBOT_VENV)/.installed  ## export a few smoke-preset labeled demos and load them with LeRobot's LeRobotDataset
+	$(PY) -m minimotovla generate --preset smoke --datasets labeled --workers 1
+	@tmp=$$(mktemp -d) && trap 'rm -rf "$$tmp"' EXIT && set -e && \
+	  $(PY) -m minimotovla export --format lerobot labeled "$$tmp/lerobot" --preset smoke \
+	    --episodes $(LEROBOT_EPISODES) --require-actions && \
+	  HF_HUB_OFFLINE=1 HF_HOME="$$tmp/hf" $(LEROBOT_PY) scripts/lerobot_check.py "$$tmp/lerobot"
 
 clean:
 	rm -rf outputs student .pytest_cache

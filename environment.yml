@@ -19,5 +19,6 @@ dependencies:
       - tqdm==4.70.1
       - nbformat==5.11.1
       - gymnasium==1.4.0
+      - pyarrow==27.0.0
       - ruff==0.17.7
       - hypothesis==6.177.1

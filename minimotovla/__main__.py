@@ -26,6 +26,7 @@ COMMANDS = {
     "generate": ("minimotovla.sim.generate", "generate the labeled robot, unlabeled robot and human datasets"),
     "lift": ("minimotovla.lifting.cli", "turn episodes into dynamic point clouds"),
     "data-report": ("minimotovla.data_report", "how many stage-1/2 samples the datasets give, valid point-steps, hand share"),
+    "export": ("minimotovla.datasets.export", "write a dataset in LeRobot's dataset format (LeRobotDataset v3.0)"),
     "fingerprint": ("minimotovla.datasets.fingerprint", "content hashes of the datasets and lifted clouds, to compare machines"),
     "view": ("minimotovla.viewer.server", "open an episode / lifted dataset / result folder in the 3D viewer"),
     "train": ("minimotovla.train.cli", "train a stage (0: VLM pretraining, 1: dynamics, 2: actions)"),
