@@ -277,3 +277,24 @@ def test_bad_settings_one_error_line(argv, tmp_path):
     r = subprocess.run([sys.executable, "-m", "minimotovla", *argv], capture_output=True, text=True, env=env)
     assert r.returncode == 2 and r.stderr.count("error:") == 1 and len(r.stderr.strip().splitlines()) == 1
     assert not any(tmp_path.iterdir())                        # nothing written
+
+
+def test_the_control_reads_as_many_videos_in_all_when_a_task_has_fewer():
+    """``total``: every task an equal share; a task short of it gives all it has and the others make up the rest,
+    never more than they hold (the counts of the transfer preset's lifted human videos, red cube 313 of 320)."""
+    from minimotovla.datasets.stage1 import select_episodes, spread
+    from minimotovla.utils import BadInput
+
+    have = {"red_cube_on_plate": 313, "green_cube_in_basket": 322, "blue_cube_on_towel": 328,
+            "stack_red_on_yellow": 323, "push_button": 330}
+    take = spread(1600, have)
+    assert sum(take.values()) == 1600 and all(take[t] <= have[t] for t in have)
+    others = [v for t, v in take.items() if t != "red_cube_on_plate"]
+    assert take["red_cube_on_plate"] == 313 and max(others) - min(others) <= 1
+    assert spread(10, {"a": 5, "b": 5}) == {"a": 5, "b": 5} and sum(spread(9, {"a": 5, "b": 5}).values()) == 9
+    rows = [{"task": t, "seed": k} for t in ("a", "b") for k in range(5)] + [{"task": "c", "seed": 9}]
+    picked = select_episodes(rows, leave_out=("c",), total=7)
+    assert len(picked) == 7 and {r["task"] for r in picked} == {"a", "b"}
+    assert [r["seed"] for r in picked if r["task"] == "a"] == sorted(r["seed"] for r in picked if r["task"] == "a")[:4]
+    with pytest.raises(BadInput, match="11 episodes in all"):
+        select_episodes(rows, leave_out=("c",), total=11)

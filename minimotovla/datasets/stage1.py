@@ -104,6 +104,7 @@ class Stage1Config:
     pace: float = 1.0              # recorded frames per step of a sample: 1 as recorded, 1.5 plays 1.5x faster
     per_task: int | None = None    # read the first this many episodes (by seed) of each task (None: all)
     leave_out: tuple = ()          # tasks whose episodes are not read (the leave-task-out control)
+    total: int | None = None       # instead of per_task: this many in all, as evenly over the tasks as they allow
 
     def validate(self) -> Stage1Config:
         check_int("c", self.c, 1, 64)
@@ -114,8 +115,9 @@ class Stage1Config:
         check_int("split_seed", self.split_seed, 0, 2**32 - 1)
         check_int("cache_episodes", self.cache_episodes, 1, 100_000)
         check_float("pace", self.pace, 0.1, 8.0)
-        if self.per_task is not None:
-            check_int("per_task", self.per_task, 1, 100_000)
+        for name in ("per_task", "total"):
+            if getattr(self, name) is not None:
+                check_int(name, getattr(self, name), 1, 10_000_000)
         return self
 
 
@@ -144,7 +146,7 @@ def load_stage1(lifted_dir, episode_dir, cfg: Stage1Config | None = None, name: 
     """The stage-1 dataset of a lifted folder and the episode folder it was lifted from."""
     cfg = (cfg or Stage1Config()).validate()
     lifted_dir, episode_dir = Path(lifted_dir), Path(episode_dir)
-    rows = select_episodes(read_manifest(lifted_dir), cfg.per_task, cfg.leave_out)  # files stay inside lifted_dir
+    rows = select_episodes(read_manifest(lifted_dir), cfg.per_task, cfg.leave_out, cfg.total)  # inside lifted_dir
     read_manifest(episode_dir)                              # the episode folder is a dataset too
     clouds, paths = [], []
     for row in rows:
@@ -156,22 +158,41 @@ def load_stage1(lifted_dir, episode_dir, cfg: Stage1Config | None = None, name: 
     return Stage1Dataset(name or lifted_dir.parent.name, cfg, clouds, paths, val, index, FrameCache(cfg.cache_episodes))
 
 
-def select_episodes(rows: list[dict], per_task: int | None = None, leave_out=()) -> list[dict]:
+def select_episodes(rows: list[dict], per_task: int | None = None, leave_out=(), total: int | None = None) -> list[dict]:
     """The manifest rows a stage-1 dataset reads: none of the tasks in ``leave_out``, and of each other task the
-    first ``per_task`` by seed (None: all), in manifest order. A task with fewer episodes than asked is an error:
-    the comparison it was asked for (as many videos as another row) would not hold."""
+    first ``per_task`` by seed (None: all), in manifest order; or ``total`` in all, spread as evenly as the tasks
+    allow (:func:`spread`). Too few episodes is an error: the comparison it was asked for (as many videos as
+    another row) would not hold."""
     kept = [r for r in rows if r.get("task") not in set(leave_out)]
-    if per_task is None:
+    if per_task is None and total is None:
         return kept
     by_task: dict = {}
     for r in kept:
         by_task.setdefault(r.get("task"), []).append(r)
-    short = {t: len(v) for t, v in by_task.items() if len(v) < per_task}
+    have = {t: len(v) for t, v in by_task.items()}
+    take = dict.fromkeys(have, per_task) if total is None else spread(total, have)
+    short = {t: n for t, n in have.items() if n < take[t]}
     if short:
-        raise BadInput(f"stage 1 asks for {per_task} episodes per task, the dataset has fewer of "
-                       + ", ".join(f"{t} ({n})" for t, n in sorted(short.items())))
-    first = {id(r) for v in by_task.values() for r in sorted(v, key=lambda r: r.get("seed", 0))[:per_task]}
+        raise BadInput(f"stage 1 asks for {per_task or total} episodes {'per task' if total is None else 'in all'}, "
+                       "the dataset has fewer of " + ", ".join(f"{t} ({n})" for t, n in sorted(short.items())))
+    first = {id(r) for t, v in by_task.items() for r in sorted(v, key=lambda r: r.get("seed", 0))[:take[t]]}
     return [r for r in kept if id(r) in first]
+
+
+def spread(total: int, have: dict) -> dict:
+    """Episodes to take of each task, ``total`` in all: an equal share each, a task with fewer gives what it has and
+    the others share the rest (filled from the smallest up; the remainder to the first tasks). More than all of
+    them hold: every task's share of ``total`` (an error for the caller)."""
+    take, left, tasks = {}, int(total), sorted(have, key=lambda t: (have[t], t))
+    for i, t in enumerate(tasks):
+        take[t] = min(have[t], left // (len(tasks) - i))
+        left -= take[t]
+    for t in sorted(have):                                  # what equal shares left over: one more each
+        extra = min(left, have[t] - take[t], 1)
+        take[t], left = take[t] + extra, left - extra
+    if left:
+        return dict.fromkeys(have, -(-total // len(have)))
+    return take
 
 
 def blocks(pc) -> tuple[np.ndarray, int]:

@@ -176,8 +176,10 @@ def load_video_data(preset: str, variant: Variant, image_size: int, n_points: in
         lifted = ensure_lifted(preset, name, lifted_config(preset, variant, n_points), root=root, progress=progress)
         tasks = {r.get("task") for r in read_manifest(lifted)}
         kept = len(tasks - set(variant.leave_out))
-        n = None if per_task is None else round(per_task * len(tasks) / max(kept, 1))    # as many in all
-        paced = replace(cfg, pace=variant.human_pace if name == "human" else 1.0, per_task=n)  # the robot's as recorded
+        n, total = per_task, None
+        if per_task is not None and kept < len(tasks):                  # tasks left out: as many videos in all
+            n, total = None, per_task * len(tasks)
+        paced = replace(cfg, pace=variant.human_pace if name == "human" else 1.0, per_task=n, total=total)  # robot as recorded
         ds = load_stage1(lifted, video_dir(preset, name, root), paced, name=name)
         ds.frames = FrameCache(10**6, image_size)                   # whole videos, at the VLM's size
         preload(ds.frames, ds.episode_paths, [pc.seed for pc in ds.clouds], progress, f"{name} frames")
