@@ -236,10 +236,28 @@ def _both(*steps):
     return prep
 
 
+def _human_ds(root: Path):
+    """o2/: a dataset of one human episode (no q, no actions)."""
+    from test_lifting import synthetic_episode
+
+    from minimotovla.datasets.episode import save_episode, write_manifest
+
+    ep = synthetic_episode(T=6, seed=2)
+    ep.q, ep.actions = None, None
+    save_episode(ep, root / "o2" / "ep_00000.npz")
+    write_manifest(root / "o2", [{"file": "ep_00000.npz", "T": ep.T}])
+
+
 # ------------------------------------------------------------------ the table
 # (id, command line, what the error line must contain, prep step or None, extra environment)
 CASES = [
     # lift: names read from a manifest are never trusted
+    ("export-into-a-non-empty-folder", "export --format lerobot ds o", "is not empty", None, {}),
+    ("export-unknown-dataset", "export --format lerobot nope out", "neither a dataset name", None, {}),
+    ("export-out-inside-the-dataset", "export --format lerobot ds ds/x", "same folder or nested", None, {}),
+    ("export-zero-episodes", "export --format lerobot ds out --episodes 0", "--episodes must be", None, {}),
+    ("export-unknown-format", "export --format parquet ds out", "invalid choice", None, {}),
+    ("export-actions-required", "export --format lerobot o2 out --require-actions", "no actions", _human_ds, {}),
     ("lift-manifest-absolute", "lift --src ds --out out", "not a plain relative name",
      _manifest([{"file": "{root}/keep.txt"}]), {}),
     ("lift-manifest-dotdot", "lift --src ds --out out", "not a plain relative name",
@@ -465,7 +483,7 @@ def results(tmp_path_factory, tiny_datasets):
 def test_the_table_is_large_and_covers_every_command():
     commands = {line.split()[0] for _, line, *_ in CASES if line}
     assert len(CASES) >= 40
-    assert commands >= {"generate", "lift", "view", "train", "vlm-report", "bench", "demo", "exercises"}
+    assert commands >= {"generate", "lift", "view", "train", "vlm-report", "bench", "demo", "exercises", "export"}
 
 
 @pytest.mark.parametrize("case", CASES, ids=[c[0] for c in CASES])
