@@ -56,6 +56,7 @@ class ExperimentConfig:
     boxes: bool | None = None  # stage 2 with stage 0's boxes in the state (train/grounding.py; an extension, not the
                                # paper); None: the preset's (train/stage2.py: STAGE2, on at frozen)
     procs: int = 1            # processes each training stage runs in (train --procs: data-parallel, one thread each)
+    procs1: int | None = None  # stage 1's processes (None: procs); each process holds all of stage 1's videos
     seed_start: int | None = None  # first scene seed of the evaluation (None: the split's first); a block no earlier
                                    # summary used keeps the final table's scenes unseen while settings were chosen
     scale_steps: bool = False  # the data-efficiency runs train stage 2 for the full run's steps x the fraction (the
@@ -74,7 +75,7 @@ EXPERIMENT = {
     # seeds x 50 episodes per task, three labeled sizes; scenes from 5,000 into each task's evaluation seeds, a
     # block no committed summary used (they stop at 49)
     "transfer": ExperimentConfig(("pi0", "motovla-r", "motovla-rh", "motovla-rh-lto"), (0, 1, 2, 3, 4), 50,
-                                 (0.25, 0.5), procs=2, seed_start=1_005_000),
+                                 (0.25, 0.5), procs=2, seed_start=1_005_000, procs1=1),   # 2800 videos: 14 GB
 }
 
 
@@ -228,7 +229,7 @@ def run_variant(variant: str, seed: int, cfg: ExperimentConfig, preset: str, out
     from ..train.variants import stage1_variant
 
     p1 = ensure_stage(1, preset, stage1_variant(var).name, seed, root, progress, steps=cfg.steps1, boxes=cfg.boxes,
-                      procs=cfg.procs) if var.has_stage1 else None      # co-training: (R + H)'s stage-1 run
+                      procs=cfg.procs1 or cfg.procs) if var.has_stage1 else None      # co-training: (R + H)'s stage-1 run
     p2 = ensure_stage(2, preset, variant, seed, root, progress, fraction, stage2_steps(cfg, preset, fraction), cfg.boxes,
                       cfg.procs)
     from ..train.runs import load_run
