@@ -353,23 +353,13 @@ def test_the_transfer_report_writes_its_contrasts_from_the_episodes(tmp_path):
     computed from the runs' ``episodes.csv``; without the control no contrast is complete and none is written."""
     from dataclasses import replace
 
+    from transfer_fakes import fake_transfer_runs
+
     from minimotovla.evaluate.experiment import experiment_config
     from minimotovla.evaluate.experiment_report import write_report
 
     cfg = experiment_config("transfer", seeds=(0, 1), fractions=(), references=())
-    cell = {"success": 0.5, "se": 0.1, "n": 2, "reached": 1.0, "touched": 1.0, "grasped": 0.5, "moved_right": 0.5,
-            "moved_wrong": 0.0}
-    for row in cfg.variants:
-        for seed in cfg.seeds:
-            folder = tmp_path / "runs" / row / f"seed{seed}_boxes"
-            folder.mkdir(parents=True)
-            summary = {"row": row, "seed": seed, "tasks": {t: dict(cell) for t in TASKS},
-                       "means": {"in_domain": cell, "out_of_domain": cell}, "labeled_per_task": 45}
-            (folder / "summary.json").write_text(json.dumps(summary))
-            good = row == "motovla-rh"                      # the only row that ever slides the cube
-            lines = ["task,seed,success"] + [f"{t},{k},{good and t == 'slide_red_cube_away' or k == 0}"
-                                             for t in TASKS for k in range(2)]
-            (folder / "episodes.csv").write_text("\n".join(lines) + "\n")
+    fake_transfer_runs(tmp_path, cfg)
     write_report(tmp_path, cfg, "transfer")
     res = json.loads((tmp_path / "results.json").read_text())["contrasts"]
     human = res["primary"][0]

@@ -115,3 +115,28 @@ def test_check_detects_a_changed_page(copy, capsys):
     assert cli([*args, "--check"]) == 1
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "differs" in err[0]
+
+
+def test_the_final_transfer_table_joins_the_page_once_its_report_is_there(copy):
+    """No ``results/experiment/transfer/results.json``: no section 11. With one (made-up runs, the experiment's own
+    report writer), section 11 gives every row and the primary contrasts with their intervals."""
+    from dataclasses import replace
+
+    from transfer_fakes import fake_transfer_runs
+
+    from minimotovla.evaluate.experiment import experiment_config
+    from minimotovla.evaluate.experiment_report import write_report
+
+    out = copy / "docs" / "results.md"
+    final = copy / "results" / "experiment" / "transfer"
+    shutil.rmtree(final, ignore_errors=True)
+    assert "\n## 11. " not in render(PageSettings(copy / "results", out))
+    cfg = replace(experiment_config("transfer", fractions=(), references=()), seeds=(0, 1))
+    fake_transfer_runs(final, cfg)
+    write_report(final, cfg, "transfer")
+    section = _section(render(PageSettings(copy / "results", out)), 11)
+    assert section.startswith("The transfer experiment: the final table")
+    assert "Training seeds with every row evaluated: 0, 1 of 0, 1" in section
+    assert set(_table(section)) == {"pi0 (B)", "MotoVLA (R)", "MotoVLA (R + H)", "MotoVLA (R + H), new tasks' videos left out"}
+    assert "| human-video transfer | slide_red_cube_away, press_button_twice, turn_blue_cube | MotoVLA (R + H) |" in section
+

@@ -149,7 +149,7 @@ def _pct(x: float) -> str:
 
 def markdown(result: dict, names: dict) -> str:
     """The primary contrasts and the per-task differences as a page; ``names``: row -> display name."""
-    lines = [f"Training seeds {', '.join(map(str, result['seeds']))}, {result['episodes_per_task']} episodes per task "
+    lines = [f"Training seeds {', '.join(map(str, result['seeds']))}; {result['episodes_per_task']} episodes per task "
              f"and seed; 95 % bootstrap intervals over seeds and scenes, paired across rows ({result['draws']} draws).",
              "", "| contrast | tasks | row | success | minus | difference | answer |", "|---|---|---|---|---|---|---|"]
     for c in result["primary"]:

@@ -23,7 +23,7 @@ from pathlib import Path
 from ..utils import BadInput, atomic_write_text
 from . import results_experiment as rs
 from .results_experiment import day, load_json, pct, pm, seed_ranges
-from .results_transfer import transfer_experiment_section
+from .results_transfer import final_transfer_section, transfer_experiment_section
 
 TITLE = "# Results"
 STAGE0 = "stage0/shipped_seed0.json"              # vlm-report of the shipped backbone data/stage0_classroom.pt
@@ -294,6 +294,7 @@ def render(settings: PageSettings) -> str:
                 rs.efficiency_section(exp, eff, link), stage0_section(load_json(results, STAGE0)),
                 stage1_section(results), transfer_section(results), classroom_section(results),
                 speed_section(results), transfer_experiment_section(results)]
+    sections += [s for s in (final_transfer_section(results),) if s]            # once the final table has a report
     head = [TITLE, "",
             "Written by `python -m minimotovla report` from the committed result files under `results/` "
             "(`minimotovla/evaluate/results_page.py`); `python -m minimotovla report --check` tells whether this "

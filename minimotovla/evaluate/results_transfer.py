@@ -103,3 +103,34 @@ def validation_lines(results: Path) -> list[str]:
               f"{_onset(s1, 'human')[0]:.3f} (human), after stage 2 {_onset(s2, 'robot')[0]:.3f} / "
               f"{_onset(s2, 'human')[0]:.3f}."]
     return lines
+
+
+FINAL = "experiment/transfer"
+
+
+def final_transfer_section(results: Path) -> str | None:
+    """Section 11: the final transfer table (``results/experiment/transfer/``), its primary contrasts with their
+    bootstrap intervals (``evaluate/contrasts.py``); None while that folder has no report."""
+    if not (results / FINAL / "results.json").is_file():
+        return None
+    from ..sim import TASKS
+    from .contrasts import markdown
+
+    r = load_json(results, f"{FINAL}/results.json")
+    cfg, names = r["config"], {row["key"]: row["row"] for row in r["rows"]}
+    every = sorted(set.intersection(*(set(row["seeds"]) for row in r["rows"] if row["key"] in cfg["variants"])))
+    lines = ["## 11. The transfer experiment: the final table", "",
+             f"`{r['command']}` ({r['preset']} preset; {cfg['episodes']} episodes per task and training seed on the "
+             f"evaluation scenes from {cfg['seed_start']:,} on, a block no other summary used; revision "
+             f"{r['git_revision']}, {r['date']}). Training seeds with every row evaluated: "
+             f"{', '.join(map(str, every)) or 'none'} of {', '.join(map(str, cfg['seeds']))} "
+             f"(`results/{FINAL}/README.md`). Success in % (mean ± s.e. over training seeds):", "",
+             "| row | " + " | ".join(f"`{t}`" for t in TASKS) + " | in-domain avg |",
+             "|---|" + "---|" * (len(TASKS) + 1)]
+    for row in r["rows"]:
+        lines.append(f"| {row['row']} | " + " | ".join(pm(*row[t][:2]) for t in [*TASKS, "in-domain avg"]) + " |")
+    if r.get("contrasts"):
+        lines += ["", "**The primary contrasts** (`docs/experiments.md`, written before the run):", "",
+                  markdown(r["contrasts"], names).rstrip("\n")]
+    return "\n".join(lines)
+
