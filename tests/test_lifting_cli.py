@@ -100,3 +100,29 @@ def test_cli_bad_input_gives_a_clear_message(tmp_path, capsys):
     assert "--n-points must be an integer in 1..10,000" in capsys.readouterr().err
     assert main(["lift", "--src", str(tmp_path / "nope"), "--out", str(tmp_path / "o")]) == 2
     assert "dataset directory not found" in capsys.readouterr().err
+
+
+def test_a_finished_lift_is_known_without_reading_its_clouds(tmp_path, monkeypatch):
+    """``up_to_date``: true after a lift (one episode dropped, two kept), false once a source episode or a cloud
+    file changed, or the settings differ, or the report says interrupted (``ensure_lifted`` lifts again then)."""
+    import os
+
+    from minimotovla.lifting import cli
+
+    src, out, cfg = _dataset(tmp_path / "src"), tmp_path / "out", LiftConfig(n_points=16)
+    assert not cli.up_to_date(src, out, cfg)
+    lift_dataset(src, out, cfg, progress=False)
+    assert cli.up_to_date(src, out, cfg) and not cli.up_to_date(src, out, LiftConfig(n_points=32))
+    monkeypatch.setattr(cli, "load_pointcloud", lambda *a: (_ for _ in ()).throw(AssertionError("read a cloud")))
+    assert cli.up_to_date(src, out, cfg)                                   # no cloud read
+    monkeypatch.undo()
+    os.utime(src / "ep_00001.npz", ns=(1, 1))                              # a regenerated source episode
+    assert not cli.up_to_date(src, out, cfg)
+    lift_dataset(src, out, cfg, progress=False)
+    assert cli.up_to_date(src, out, cfg)
+    os.utime(out / "ep_00000.npz", ns=(1, 1))                              # a cloud file replaced
+    assert not cli.up_to_date(src, out, cfg)
+    lift_dataset(src, out, cfg, progress=False)
+    report = json.loads((out / "report.json").read_text())
+    (out / "report.json").write_text(json.dumps({**report, "interrupted": True}))
+    assert not cli.up_to_date(src, out, cfg)

@@ -173,7 +173,8 @@ def _lift_dataset(src_dir, out_dir, cfg, force, progress, ctrl_c) -> dict:
         clouds.append(pc)
         kept.append({"file": row["file"], "task": pc.task, "embodiment": pc.embodiment, "seed": pc.seed,
                      "T": pc.T, "n": pc.n, "query_frame": pc.query_frame,
-                     "valid_fraction": round(pc.extra["valid_fraction"], 4)})
+                     "valid_fraction": round(pc.extra["valid_fraction"], 4), "source_stamp": stamp,
+                     "cloud_stamp": _source_stamp(out)})
     report = _report(src_dir, cfg, clouds, dropped, len(rows), frames, seconds)
     if len(kept) + len(dropped) < len(rows):
         _write_interrupted(out_dir, kept, report)
@@ -223,8 +224,33 @@ def ensure_lifted(preset: str | None = None, dataset: str = "human", cfg: LiftCo
     ensure_datasets(preset=preset, root=root)
     src = video_dir(preset, dataset, root)
     out = lifted_dir(preset, src.name, cfg, root)
-    lift_dataset(src, out, cfg, force=force, progress=progress)
+    if force or not up_to_date(src, out, cfg):
+        lift_dataset(src, out, cfg, force=force, progress=progress)
     return out
+
+
+def up_to_date(src_dir: Path, out_dir: Path, cfg: LiftConfig) -> bool:
+    """True when ``out_dir`` is the finished lift of every episode of ``src_dir`` under ``cfg``, told without
+    reading a cloud: its report has these settings and was not interrupted, and each source episode is a cloud of
+    the manifest (the source and the cloud file with the size and time recorded) or a recorded drop."""
+    old = _old_report(out_dir, cfg) if (out_dir / "manifest.json").is_file() else {}
+    if not old or old.get("interrupted"):
+        return False
+    try:
+        kept = {r["file"]: r for r in read_manifest(out_dir)}
+        rows = read_manifest(src_dir)
+    except EpisodeError:
+        return False
+    drops = {(d["file"], tuple(d.get("source_stamp", ()))) for d in old.get("dropped", [])}
+    clouds = 0
+    for row in rows:
+        stamp, mine = _source_stamp(src_dir / row["file"]), kept.get(row["file"], {})
+        if (row["file"], tuple(stamp)) in drops:
+            continue
+        if not stamp or mine.get("source_stamp") != stamp or mine.get("cloud_stamp") != _source_stamp(out_dir / row["file"]):
+            return False
+        clouds += 1
+    return clouds == len(kept)
 
 
 # ---------------------------------------------------------------- the CLI
