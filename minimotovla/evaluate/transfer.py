@@ -249,7 +249,8 @@ def ratio_chart(report: dict, path: Path, embodiment: str = "robot") -> None:
     from .experiment_report import _figure, _save
 
     groups = {row: cells for (row, emb), cells in summary(report).items() if emb == embodiment}
-    tasks = probe_tasks(embodiment)
+    probed = {t for cells in groups.values() for t in cells}
+    tasks = [t for t in probe_tasks(embodiment) if t in probed] or probe_tasks(embodiment)   # the tasks asked for
     x, w = np.arange(len(tasks)), 0.8 / max(len(groups), 1)
     fig, ax = _figure((max(7, 1.2 * len(tasks) + 2), 4))
     for k, (row, cells) in enumerate(groups.items()):
@@ -259,7 +260,7 @@ def ratio_chart(report: dict, path: Path, embodiment: str = "robot") -> None:
     ax.axhline(1.0, color="k", lw=0.8, ls="--")
     ax.set_xticks(x, tasks, rotation=20, ha="right", fontsize=8)
     ax.set(ylabel="model / best baseline (lower is better)",
-           title=f"stage 1's expected future on the {embodiment}'s demonstrations (below the line: beats both baselines)")
+           title=f"stage 1's expected future on the {embodiment}'s demonstrations\n(below the line: beats both baselines)")
     ax.legend(fontsize=7)
     _save(fig, path)
 
