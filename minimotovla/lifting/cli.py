@@ -148,6 +148,9 @@ def _lift_dataset(src_dir, out_dir, cfg, force, progress, ctrl_c) -> dict:
     check_separate(src_dir, out_dir, "source folder", "output folder")
     check_writable_dir(out_dir)
     rows = read_manifest(src_dir)  # every row's file is checked to stay inside src_dir
+    if not force and up_to_date(src_dir, out_dir, cfg):      # finished before: its report, no cloud read
+        old = _old_report(out_dir, cfg)
+        return {**old, "throughput": {**old.get("throughput", {}), "cached": True}}
     check_lift_memory(rows, cfg)
     outs = [safe_child(out_dir, row["file"]) for row in rows]  # ... and inside out_dir
     old = {} if force else _old_report(out_dir, cfg)
@@ -224,8 +227,7 @@ def ensure_lifted(preset: str | None = None, dataset: str = "human", cfg: LiftCo
     ensure_datasets(preset=preset, root=root)
     src = video_dir(preset, dataset, root)
     out = lifted_dir(preset, src.name, cfg, root)
-    if force or not up_to_date(src, out, cfg):
-        lift_dataset(src, out, cfg, force=force, progress=progress)
+    lift_dataset(src, out, cfg, force=force, progress=progress)
     return out
 
 
