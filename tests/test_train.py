@@ -776,6 +776,19 @@ def test_a_diverged_or_worse_run_keeps_the_checkpoint_it_would_replace(home, tmp
     assert path.read_bytes() == kept == tagged(path, "previous").read_bytes()
 
 
+def test_a_resumed_run_is_not_compared_with_its_own_cut_off_checkpoint(home, tmp_path, monkeypatch):
+    """The checkpoint a cut-off run saved is that run, not an earlier one: resumed, it finishes and is saved even
+    where its last validation loss is above the one it was cut off at (``keep="final"`` runs do that)."""
+    from minimotovla.train.never_worse import companions, tagged
+
+    other = _fresh_home(home, tmp_path / "home")
+    path = s2.train_stage2("tiny", "pi0", root=other, steps=2, keep="final", progress=False)["path"]  # none earlier
+    real = s2.action_loss
+    monkeypatch.setattr(s2, "action_loss", lambda *a, **k: real(*a, **k) * 10)            # validation gets worse
+    s2.train_stage2("tiny", "pi0", root=other, steps=4, keep="final", resume=True, progress=False)
+    assert load_run_step(path) == 4 and not any(tagged(p, "rejected").exists() for p in companions(path))
+
+
 def load_run_step(path) -> int:
     from minimotovla.train.runs import load_run
 

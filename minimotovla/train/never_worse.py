@@ -40,14 +40,16 @@ def tagged(path: Path, tag: str) -> Path:
     return path.with_name(f"{path.stem}.{tag}{path.suffix}")
 
 
-def set_aside(path, dist_main: bool = True) -> float | None:
+def set_aside(path, dist_main: bool = True, resuming: bool = False) -> float | None:
     """Give the earlier run's files at ``path`` the second names ``*.previous.*`` (unless an interrupted run did);
-    the earlier run's best validation loss, or None when there is none to keep (no file, or one unreadable)."""
+    the earlier run's best validation loss, or None when there is none to keep (no file, or one unreadable).
+    ``resuming``: the file at ``path`` is this run's own, cut off (``--resume``), not an earlier run: only the
+    ``.previous`` files that run set aside, if any, are an earlier one."""
     path = Path(path)
     if not dist_main:
         return None
     if not tagged(path, "previous").exists():
-        if not path.exists():
+        if resuming or not path.exists():
             return None
         for p in companions(path):      # a second name for each file: the run's saves replace the first one only
             if p.exists():

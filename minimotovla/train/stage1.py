@@ -345,7 +345,7 @@ def train_stage1(preset: str | None = None, variant: str = "motovla-rh", seed: i
             "stats": stats.to_dict(), "settings": st.record(preset, var), "data": _data_meta(data),
             "backbone": backbone_id(stage0_path(preset, st.stage0, root))}
     state, opt_state = resume_state(path, resume, model, 1, var.name, meta["settings"], meta["backbone"])
-    previous = set_aside(path, dist.main)                    # the earlier run's files: back if this one is worse
+    previous = set_aside(path, dist.main, state.step > 0)    # the earlier run's files: back if this one is worse
     cache = PrefixCache(model, tok, *video_frames(train_s), st.cache_copies, st.augment, seed, progress=progress,
                         dtype=storage_dtype(st.loop.precision), dist=dist) if st.cache_copies else None  # once
 

@@ -169,7 +169,7 @@ def train_stage2(preset: str | None = None, variant: str = "motovla-rh", seed: i
     val = with_prefix(model, val) if st.freeze_vlm else val               # a frozen VLM's h of it, once
     meta = run_meta(var, seed, preset, st, model, stats, ds, s1, detector, root)
     state, opt_state = resume_state(path, resume, model, 2, var.name, meta["settings"], meta["backbone"])
-    previous = set_aside(path, dist.main)                    # the earlier run's files: back if this one is worse
+    previous = set_aside(path, dist.main, state.step > 0)    # the earlier run's files: back if this one is worse
     batches = step_batches(model, tok, ds, stats, st, seed, device, video, progress, dist)
 
     def loss(m, b):                                   # L_action, + L_points on the videos when co-training
