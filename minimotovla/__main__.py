@@ -36,6 +36,7 @@ COMMANDS = {
     "offline": ("minimotovla.train.offline", "checks before rollouts: stage-1 cloud error vs baselines, stage-2 action error"),
     "floor": ("minimotovla.evaluate.floor", "is a video-only task a transfer test? expert, hand, random, pi0 (B), privileged"),
     "transfer": ("minimotovla.evaluate.transfer", "stage 1 on motions seen only by another embodiment (hand vs gripper)"),
+    "ship": ("minimotovla.train.shipped", "pack a trained transfer-preset policy into data/ (with its recorded check)"),
     "vlm-report": ("minimotovla.train.vlm_report", "held-out table of a stage-0 VLM beside the blind baseline, and a probe"),
     "bench": ("minimotovla.bench", "speed figures: parameters, sampling latency, throughput"),
     "exercises": ("minimotovla.exercises", "write student copies of the notebooks (solutions stubbed)"),

@@ -252,6 +252,10 @@ def _human_ds(root: Path):
 # (id, command line, what the error line must contain, prep step or None, extra environment)
 CASES = [
     # lift: names read from a manifest are never trusted
+    ("ship-without-the-run", "ship --variant pi0 --out new.pt", "not found: train it first", None, {}),
+    ("ship-onto-a-file", "ship --variant pi0 --out keep.txt", "exists; --force", None, {}),
+    ("ship-unknown-variant", "ship --variant grid", "invalid choice", None, {}),
+    ("ship-zero-workers", "ship --variant pi0 --out new.pt --workers 0", "--workers must be", None, {}),
     ("export-into-a-non-empty-folder", "export --format lerobot ds o", "is not empty", None, {}),
     ("export-unknown-dataset", "export --format lerobot nope out", "neither a dataset name", None, {}),
     ("export-out-inside-the-dataset", "export --format lerobot ds ds/x", "same folder or nested", None, {}),

@@ -5,7 +5,7 @@ latest one predicted at or before it) is drawn as a line of dots: its
 end-effector positions (``rollout.chunk_poses``: the chunk's delta positions
 integrated from q, robot base frame), taken to the world by ``T_world_base``
 and projected with the episode's camera (``geometry.project_world``). The
-step number and the outcome are written in the corner.
+step number and the outcome are written in the corner, the instruction along the bottom.
 
 Format: WebM (VP8, ``cv2.VideoWriter`` fourcc ``VP80``), which the pip wheel
 ``opencv-python-headless`` writes; if that fails, MP4 (``mp4v``), and the
@@ -46,8 +46,28 @@ def project_base(points_base, K, T_world_cam, T_world_base) -> tuple[np.ndarray,
     return project_world(p, K, T_world_cam)
 
 
-def draw_frame(rgb, t: int, q, pred, K, T_world_cam, T_world_base, status: str) -> np.ndarray:
-    """One video frame (BGR, upscaled): ``pred`` (k, 7) poses or None, ``q`` (7,) the current pose."""
+def _lines(text: str, width: int) -> list[str]:
+    """``text`` broken at spaces into lines of at most ``width`` characters (a longer word stays whole)."""
+    lines = []
+    for word in text.split():
+        if lines and len(lines[-1]) + 1 + len(word) <= width:
+            lines[-1] += " " + word
+        else:
+            lines.append(word)
+    return lines
+
+
+def _text(img, text: str, x: int, y: int) -> None:
+    """White text with a black outline, readable on any background."""
+    import cv2
+
+    cv2.putText(img, text, (x, y), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 3, cv2.LINE_AA)
+    cv2.putText(img, text, (x, y), cv2.FONT_HERSHEY_SIMPLEX, 0.4, TEXT_BGR, 1, cv2.LINE_AA)
+
+
+def draw_frame(rgb, t: int, q, pred, K, T_world_cam, T_world_base, status: str, instruction: str = "") -> np.ndarray:
+    """One video frame (BGR, upscaled): ``pred`` (k, 7) poses or None, ``q`` (7,) the current pose; the step and
+    ``status`` in the top corner, the ``instruction`` along the bottom."""
     import cv2
 
     H, W = rgb.shape[:2]
@@ -65,8 +85,10 @@ def draw_frame(rgb, t: int, q, pred, K, T_world_cam, T_world_base, status: str) 
     if z[0] > 0:
         cv2.circle(img, px[0], 3, PINCH_BGR, 1, cv2.LINE_AA)
     for row, text in enumerate((f"t={t}", status)):
-        cv2.putText(img, text, (4, 14 + 14 * row), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 3, cv2.LINE_AA)
-        cv2.putText(img, text, (4, 14 + 14 * row), cv2.FONT_HERSHEY_SIMPLEX, 0.4, TEXT_BGR, 1, cv2.LINE_AA)
+        _text(img, text, 4, 14 + 14 * row)
+    lines = _lines(instruction, max(8, img.shape[1] // 7))            # about 7 px a character at this size
+    for row, text in enumerate(lines):
+        _text(img, text, 4, img.shape[0] - 6 - 14 * (len(lines) - 1 - row))
     return img
 
 
@@ -78,7 +100,7 @@ def video_frames(ep, pred_q, steps, reason: str):
         last = t == ep.T - 1
         status = ("success" if ep.success else f"failed: {reason}") if last else "running"
         yield draw_frame(ep.rgb[t], t, ep.q[t], pred_q[s] if s >= 0 else None, ep.K, ep.T_world_cam,
-                         ep.T_world_base, status)
+                         ep.T_world_base, status, ep.instruction)
 
 
 class _Failed(Exception):
