@@ -20,6 +20,7 @@ from pathlib import Path
 
 import torch
 
+from .demo_views import step_shipped, step_stage1_view
 from .presets import current_preset, pick
 from .utils import (
     BadInput,
@@ -247,7 +248,9 @@ STEPS = [  # (name, function) in the order they run
     ("lift", step_lift),
     ("viewer", step_viewer),
     ("train", step_train),
+    ("stage1_view", step_stage1_view),
     ("evaluate", step_evaluate),
+    ("shipped", step_shipped),
 ]
 
 

@@ -52,3 +52,33 @@ def test_method_steps_on_tiny(tmp_path, tiny_datasets, monkeypatch):
     assert list((tmp_path / "experiment" / "runs" / "pi0" / "seed0" / "videos").glob("*.webm"))
     again = demo.run(tmp_path, preset="tiny", only=["train", "evaluate"])      # a second run reuses everything
     assert [p.name for p in again] == names
+
+
+def test_the_showing_steps_on_tiny(tmp_path, tiny_datasets, monkeypatch):
+    """stage1_view (two viewer pages of stage 1's predictions) and shipped (the data/ policies on fresh scenes,
+    a table, a video of a success and of a failure where the task has them)."""
+    import json
+
+    from minimotovla.demo_views import SHIPPED_SEED_START, success_and_failure
+    from minimotovla.train.stage0 import train_stage0
+
+    home = tiny_datasets.parents[1]
+    monkeypatch.setenv("MINIMOTOVLA_HOME", str(home))
+    if not (home / "checkpoints" / "tiny" / "stage0.pt").exists():
+        train_stage0("tiny", root=home, progress=False)
+    written = demo.run(tmp_path, preset="tiny", only=["stage1_view", "shipped"])
+    names = [p.name for p in written]
+    assert names[:3] == ["viewer_stage1_human.html", "viewer_stage1_robot.html", "stage1_view.json"]
+    assert all(p.exists() for p in written)
+    views = json.loads((tmp_path / "stage1_view.json").read_text())
+    assert {v["dataset"] for v in views.values()} == {"human", "unlabeled"}
+    table = (tmp_path / "shipped" / "table.md").read_text()
+    for row in ("pi0 (B)", "MotoVLA (R)", "MotoVLA (R + H)"):
+        assert f"| {row} |" in table
+    res = json.loads((tmp_path / "shipped" / "results.json").read_text())
+    assert res["pi0"]["seeds"] == {"red_cube_on_plate": [SHIPPED_SEED_START]}
+    videos = list((tmp_path / "shipped").glob("*/examples/videos/*.webm"))
+    assert len(videos) == 3                                   # one episode each: a success or a failure
+    eps = [{"task": "t", "seed": 1, "success": False}, {"task": "t", "seed": 2, "success": True},
+           {"task": "t", "seed": 3, "success": True}, {"task": "u", "seed": 4, "success": False}]
+    assert success_and_failure(eps, "t") == [2, 1] and success_and_failure(eps, "u") == [4]

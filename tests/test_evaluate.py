@@ -396,7 +396,7 @@ def test_the_runtime_is_logged_before_the_report_and_a_damaged_log_is_kept(tmp_p
     assert (tmp_path / "runtime.json").read_text() == '{"not": "a list"}'
 
 
-def test_the_transfer_experiments_scenes_are_a_block_no_committed_summary_used():
+def test_the_transfer_experiments_and_the_demos_scenes_are_blocks_no_committed_summary_used():
     """The final table's evaluation seeds (``EXPERIMENT["transfer"].seed_start``) against every seed list of every
     committed result file."""
     import glob
@@ -430,3 +430,11 @@ def test_the_transfer_experiments_scenes_are_a_block_no_committed_summary_used()
     for path in final.glob("runs/*/*/summary.json"):
         walk(js.loads(path.read_text()))
     assert used <= block                                                         # the final runs: the block alone
+    from minimotovla.demo_views import SHIPPED, SHIPPED_SEED_START
+
+    n = max(e for e, _ in SHIPPED.values())                                      # the demo's shipped-policy scenes
+    demo = {s for t in TASKS for s in task_seeds(t, n, "eval", SHIPPED_SEED_START)}
+    used.clear()
+    for path in glob.glob(str(root / "**" / "*.json"), recursive=True):
+        walk(js.loads(Path(path).read_text()))
+    assert not demo & (used | block)                                             # fresh scenes, every time

@@ -272,6 +272,20 @@ def run_plan(plan: EvalPlan, workers: int = 2, record_videos: int = 2, out_dir=N
     return {**summary, "episodes": rows, "out_dir": None if out_dir is None else recorded_path(out_dir)}
 
 
+def record_episodes(spec, chosen: dict, split: str = "eval", out_dir=None, workers: int = 1,
+                    progress: bool = False) -> dict:
+    """Roll out and record exactly the episodes ``chosen`` (task -> scene seeds), e.g. one success and one
+    failure of each task found by an earlier :func:`evaluate` (an episode is a function of its task and seed,
+    so it ends the same way again); the summary of those episodes."""
+    chosen = {t: [int(s) for s in v] for t, v in chosen.items() if len(v)}
+    if not chosen:
+        raise BadInput("record_episodes: no episode chosen")
+    plan = prepare(spec, list(chosen), 1, split)
+    check_eval_seeds([s for v in chosen.values() for s in v], split, getattr(plan.policy, "used_seeds", None))
+    plan.seeds = chosen
+    return run_plan(plan, workers, max(len(v) for v in chosen.values()), out_dir, progress)
+
+
 def _remove_temporaries(out_dir) -> None:
     """What stopped workers may have left of ``utils.atomic_path`` in ``out_dir`` and its folders."""
     if out_dir is not None and os.path.isdir(out_dir):

@@ -57,7 +57,8 @@ def export_html(rec: Recording, speed: float = 1.0, jpeg_quality: int = 75, dark
 
 
 def caption_html(rec: Recording) -> str:
-    """One HTML paragraph: title, instruction, layers (with their colours) and what is missing."""
+    """One HTML paragraph: title, instruction, layers (with their colours), the result line (``info["result"]``)
+    and what is missing."""
     esc = html_module.escape
     swatch = ('<span style="color:rgb({},{},{})">&#9679;</span> {}')
     layers = ", ".join(swatch.format(*layer.color, esc(name)) for name, layer in rec.layers.items()) or "none"
@@ -65,6 +66,8 @@ def caption_html(rec: Recording) -> str:
     if rec.info.get("instruction"):
         lines.append(f"<i>{esc(rec.info['instruction'])}</i>")
     lines.append(f"layers: {layers}")
+    if rec.info.get("result"):                          # what the recording shows, in one line (e.g. an error)
+        lines.append(esc(rec.info["result"]))
     lines += [f"missing: {esc(n)}" for n in rec.notes]
     return "<br>".join(lines)
 

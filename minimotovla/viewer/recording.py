@@ -122,7 +122,9 @@ class Recording:
     def add_points(self, name: str, points, color=None, frame: str = "camera", valid=None,
                    steps=None, trail: int = TRAIL_FRAMES) -> Layer:
         """Add a dynamic point cloud ``(T, n, 3)`` or a predicted chunk ``(S, c, n, 3)``
-        (made at frames ``steps``, default ``0..S-1``), given in ``frame``."""
+        (made at frames ``steps``, default ``0..S-1``), given in ``frame``. ``valid``: (T, n), or (S, c, n)
+        for a chunk, whose untracked entries are then drawn on a tracked point of the same chunk element
+        (hidden under it: a chunk keeps its number of points)."""
         p = np.asarray(points, dtype=np.float64)
         if p.ndim not in (3, 4) or p.shape[-1] != 3:
             raise ViewerError(f"layer {name!r}: points must be (T, n, 3) or (S, c, n, 3), got {p.shape}")
@@ -136,6 +138,8 @@ class Recording:
                 raise ViewerError(f"layer {name!r}: valid has shape {v.shape}, expected {p.shape[:2]}")
             layer = Layer(name, "points", self._to_world(p, frame), _color(name, color), valid=v, trail=trail)
         else:
+            if valid is not None:
+                p = _hide_untracked(name, p, np.asarray(valid, bool))
             layer = Layer(name, "chunk", self._to_world(p, frame), _color(name, color),
                           steps=self._steps(name, steps, p.shape[0]))
         self.layers[name] = layer
@@ -175,6 +179,21 @@ class Recording:
             self.add_points("ground truth", gt, frame="world")
         return self.add_points(name, transform_points(pc.T_world_cam, pc.points.astype(np.float64)),
                                frame="world", valid=pc.valid)
+
+
+def _hide_untracked(name: str, p: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """``p`` (S, c, n, 3) with each untracked entry moved onto the first tracked point of its chunk element
+    (onto the sample's first tracked point where the element has none; left where the sample has none)."""
+    if valid.shape != p.shape[:3]:
+        raise ViewerError(f"layer {name!r}: valid has shape {valid.shape}, expected {p.shape[:3]}")
+    p = p.copy()
+    for s in range(p.shape[0]):
+        if not valid[s].any():
+            continue
+        fallback = p[s][valid[s]][0]                                   # (3,)
+        for k in range(p.shape[1]):
+            p[s, k, ~valid[s, k]] = p[s, k][valid[s, k]][0] if valid[s, k].any() else fallback
+    return p
 
 
 def _color(name: str, color) -> tuple:
