@@ -76,3 +76,22 @@ def test_a_chunk_with_untracked_points_hides_them_under_tracked_ones():
     assert np.allclose(layer.data[1, 2], p[1, 0, 0])                      # on the sample's first tracked point
     with pytest.raises(Exception, match="valid has shape"):
         rec.add_points("bad", p, steps=[0, 3], valid=valid[:, :2], frame="world")
+
+
+def test_a_chunk_holds_its_frames_and_a_still_keeps_the_chunk_in_force():
+    rec = Recording.camera_only(T=10, K=np.eye(3), T_world_cam=np.eye(4), image_size=(8, 8))
+    rec.add_points("cloud", np.zeros((10, 2, 3)), frame="world")
+    p = np.arange(3 * 4 * 2 * 3, dtype=float).reshape(3, 4, 2, 3)           # (S, c, n, 3): chunks at 0, 4, 6
+    held = rec.add_points("held", p, steps=[0, 4, 6], frame="world", hold=4)
+    kept = rec.add_points("kept", p, steps=[0, 4, 6], frame="world")
+    assert [held.index_at(t) for t in range(10)] == [0, 0, 0, 0, 1, 1, 2, 2, 2, 2]
+    assert held.index_at(9) == 2 and kept.index_at(9) == 2
+    rec2 = Recording.camera_only(T=12, K=np.eye(3), T_world_cam=np.eye(4), image_size=(8, 8))
+    late = rec2.add_points("late", p[:1], steps=[2], frame="world", hold=4)
+    assert [late.index_at(t) for t in (1, 2, 5, 6, 11)] == [-1, 0, 0, -1, -1]   # gone once its c frames passed
+    still = rec.frames(5, 6)
+    assert still.T == 1 and still.layers["cloud"].data.shape == (1, 2, 3)
+    assert np.array_equal(still.layers["held"].data, p[1:2]) and list(still.layers["held"].steps) == [0]
+    assert np.array_equal(rec.frames(3, 7).layers["kept"].data, p) and list(rec.frames(3, 7).layers["kept"].steps) == [0, 1, 3]
+    with pytest.raises(Exception, match="frames must satisfy"):
+        rec.frames(4, 4)

@@ -19,7 +19,7 @@ How a Recording is drawn into viser is ``scene.py``.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -54,12 +54,14 @@ class Layer:
     valid: np.ndarray | None = None  # (T, n) bool, points only: False hides a lost point
     steps: np.ndarray | None = None  # (S,) int frames at which each chunk was predicted (chunk/path)
     trail: int = TRAIL_FRAMES        # points only: frames of fading trail (0: none)
+    hold: int | None = None          # chunk/path: frames a chunk stays from its step (None: until the next one)
 
     def index_at(self, t: int) -> int:
-        """Row of ``data`` to show at frame ``t`` (-1: nothing yet)."""
+        """Row of ``data`` to show at frame ``t`` (-1: nothing yet, or the last chunk's ``hold`` is over)."""
         if self.kind == "points":
             return t
-        return int(np.searchsorted(self.steps, t, side="right")) - 1
+        i = int(np.searchsorted(self.steps, t, side="right")) - 1
+        return -1 if i >= 0 and self.hold is not None and t - self.steps[i] >= self.hold else i
 
 
 @dataclass
@@ -109,6 +111,24 @@ class Recording:
         return cls(T=int(T), fps=float(fps), K=np.asarray(K, float), T_world_cam=np.asarray(T_world_cam, float),
                    image_size=tuple(image_size), title=title)
 
+    def frames(self, t0: int, t1: int) -> Recording:
+        """The frames ``t0 .. t1 - 1`` alone (e.g. one frame, for a still): every per-frame array cut; of each
+        chunk layer, the chunk in force at ``t0`` (shown from the first frame) and those made before ``t1``."""
+        if not 0 <= t0 < t1 <= self.T:
+            raise ViewerError(f"frames must satisfy 0 <= t0 < t1 <= {self.T}, got {t0}, {t1}")
+        cut = lambda x: None if x is None else x[t0:t1]                                      # noqa: E731
+        rec = replace(self, T=t1 - t0, rgb=cut(self.rgb), body_pos=cut(self.body_pos), body_quat=cut(self.body_quat),
+                      ee=cut(self.ee), layers={}, info=dict(self.info), notes=list(self.notes))
+        for name, layer in self.layers.items():
+            if layer.kind == "points":
+                rec.layers[name] = replace(layer, data=layer.data[t0:t1], valid=layer.valid[t0:t1])
+                continue
+            now = layer.index_at(t0)                                     # -1: none in force at t0
+            keep = [i for i, step in enumerate(layer.steps) if i == now or t0 < step < t1]
+            if keep:
+                rec.layers[name] = replace(layer, data=layer.data[keep], steps=np.maximum(layer.steps[keep] - t0, 0))
+        return rec
+
     # --------------------------------------------------------------- layers
     def _to_world(self, x: np.ndarray, frame: str) -> np.ndarray:
         if frame == "world":
@@ -120,11 +140,12 @@ class Recording:
         raise ViewerError(f"frame must be 'camera', 'world' or 'base', got {frame!r}")
 
     def add_points(self, name: str, points, color=None, frame: str = "camera", valid=None,
-                   steps=None, trail: int = TRAIL_FRAMES) -> Layer:
+                   steps=None, trail: int = TRAIL_FRAMES, hold: int | None = None) -> Layer:
         """Add a dynamic point cloud ``(T, n, 3)`` or a predicted chunk ``(S, c, n, 3)``
         (made at frames ``steps``, default ``0..S-1``), given in ``frame``. ``valid``: (T, n), or (S, c, n)
         for a chunk, whose untracked entries are then drawn on a tracked point of the same chunk element
-        (hidden under it: a chunk keeps its number of points)."""
+        (hidden under it: a chunk keeps its number of points). ``hold``: frames a chunk stays shown (None: until
+        the next one; :attr:`Layer.hold`)."""
         p = np.asarray(points, dtype=np.float64)
         if p.ndim not in (3, 4) or p.shape[-1] != 3:
             raise ViewerError(f"layer {name!r}: points must be (T, n, 3) or (S, c, n, 3), got {p.shape}")
@@ -141,7 +162,7 @@ class Recording:
             if valid is not None:
                 p = _hide_untracked(name, p, np.asarray(valid, bool))
             layer = Layer(name, "chunk", self._to_world(p, frame), _color(name, color),
-                          steps=self._steps(name, steps, p.shape[0]))
+                          steps=self._steps(name, steps, p.shape[0]), hold=hold)
         self.layers[name] = layer
         return layer
 

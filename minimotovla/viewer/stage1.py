@@ -10,9 +10,10 @@ recording holds three layers over the scene and the camera images:
 - ``predicted future``: the model's expected chunk (``MotoVLA.expected``, the clean estimate at tau = 0
   averaged over 4 noises, as the offline checks score it, ``train/offline.py``), lighter for later steps.
 
-Each chunk stays on screen until the next prediction, c frames later, so the video plays as a sequence of
-guesses about the next c frames. :func:`stage1_view` also returns the mean errors (mm, over the tracked
-point-steps) of the prediction and of "nothing moves", the baseline it has to beat.
+Each chunk stays on screen for the c frames it is about (until the next prediction, where they tile the
+video), so the video plays as a sequence of guesses about the next c frames. :func:`stage1_view` also returns
+the mean errors (mm, over the tracked point-steps) of the prediction and of "nothing moves", the baseline it
+has to beat.
 """
 from __future__ import annotations
 
@@ -116,8 +117,9 @@ def stage1_view(path, dataset: str, episode: int | None = None, every: int | Non
                                            f"(seed {ep.seed})")
     rec.add_points("lifted cloud", pc.points[:, b * n:(b + 1) * n], color=(130, 130, 130),
                    valid=pc.valid[:, b * n:(b + 1) * n])
-    rec.add_points("true future", p["true"], color=COLORS["ground truth"], steps=frames, valid=p["mask"])
-    rec.add_points("predicted future", p["predicted"], color=(40, 90, 220), steps=frames)
+    c = p["true"].shape[1]                                              # a chunk shows the next c frames
+    rec.add_points("true future", p["true"], color=COLORS["ground truth"], steps=frames, valid=p["mask"], hold=c)
+    rec.add_points("predicted future", p["predicted"], color=(40, 90, 220), steps=frames, hold=c)
     rec.info["result"] = (f"mean distance to the true future: predicted {summary['predicted_mm']:.1f} mm, 'nothing moves' "
                           f"{summary['nothing_moves_mm']:.1f} mm ({summary['point_steps']} point-steps)")
     return rec, summary
