@@ -20,7 +20,7 @@ from pathlib import Path
 
 import torch
 
-from .demo_views import step_shipped, step_stage1_view
+from .demo_views import stage1_views, step_shipped
 from .presets import current_preset, pick
 from .utils import (
     BadInput,
@@ -223,6 +223,13 @@ def step_train(ctx: DemoContext) -> list[Path]:
         print(f"  {ck.get('display')} stage {ck['stage']}: {ck['step']} steps in {ck['seconds']:.0f} s, "
               f"best validation loss {ck['best_val']:.3f} (step {ck['best_step']})")
     return paths + [p.with_name(p.stem + "_loss.png") for p in paths]
+
+
+def step_stage1_view(ctx: DemoContext) -> list[Path]:
+    """What the trained stage 1 predicts on a held-out human and robot video: two viewer pages."""
+    from .evaluate.experiment import ensure_stage
+
+    return stage1_views(ctx, ensure_stage(1, ctx.preset, "motovla-rh", 0, steps=demo_experiment(ctx.preset).steps1))
 
 
 def step_evaluate(ctx: DemoContext) -> list[Path]:

@@ -1,7 +1,8 @@
 """Two steps of the demo (``demo.py``) that show rather than measure: what stage 1 predicts, and trained robots.
 
-- ``stage1_view``: the demo's stage-1 run (MotoVLA (R + H)) predicting the future point cloud over a held-out
-  human video and a held-out robot video, against the lifted truth: two viewer pages (``viewer/stage1.py``).
+- ``stage1_view`` (:func:`stage1_views`): the demo's stage-1 run (MotoVLA (R + H)) predicting the future point
+  cloud over a held-out human and a held-out robot video, against the lifted truth: two viewer pages
+  (``viewer/stage1.py``).
 - ``shipped``: the policies shipped in ``data/`` (``train/shipped.py``: the transfer experiment's pi0 (B),
   MotoVLA (R) and MotoVLA (R + H), training seed 0, the full recipe) rolled out on fresh scenes, a block of
   evaluation seeds that no committed result uses; a table, and rollout videos of one success and one failure
@@ -26,15 +27,12 @@ SHIPPED = {  # (episodes per task, tasks: None for all) of the shipped-policy st
 VIEWS = (("human", "human"), ("unlabeled", "robot"))  # (stage-1 dataset, page name)
 
 
-def step_stage1_view(ctx) -> list[Path]:
-    """Viewer pages of stage 1's predicted future clouds on a held-out human and a held-out robot video."""
-    from .demo import demo_experiment
-    from .evaluate.experiment import ensure_stage
+def stage1_views(ctx, path: Path) -> list[Path]:
+    """Viewer pages of the stage-1 run ``path``'s predicted future clouds on a held-out human and robot video."""
     from .utils import BadInput
     from .viewer.export import save_html
     from .viewer.stage1 import stage1_view
 
-    path = ensure_stage(1, ctx.preset, "motovla-rh", 0, steps=demo_experiment(ctx.preset).steps1)
     written, summaries = [], {}
     for dataset, name in VIEWS:
         try:
