@@ -29,19 +29,22 @@ VIEWS = (("human", "human"), ("unlabeled", "robot"))  # (stage-1 dataset, page n
 
 def stage1_views(ctx, path: Path) -> list[Path]:
     """Viewer pages of the stage-1 run ``path``'s predicted future clouds on a held-out human and robot video."""
+    from .train.runs import load_run, model_from_run
     from .utils import BadInput
     from .viewer.export import save_html
-    from .viewer.stage1 import stage1_view
+    from .viewer.stage1 import run_data, stage1_view
 
+    ckpt = load_run(path, stage=1)
+    data = run_data(ckpt, model_from_run(ckpt, path)[0])                 # loaded once for both pages
     written, summaries = [], {}
     for dataset, name in VIEWS:
         try:
-            rec, s = stage1_view(path, dataset)
+            rec, s = stage1_view(path, dataset, data=data)
         except BadInput as exc:                  # the tiny preset holds out no video: a training one instead
             if "no validation samples" not in str(exc):
                 raise
             print(f"  note: {exc}; showing a training video")
-            rec, s = stage1_view(path, dataset, split="train")
+            rec, s = stage1_view(path, dataset, split="train", data=data)
         html = save_html(rec, ctx.out / f"viewer_stage1_{name}.html")
         summaries[name] = s
         print(f"  stage 1 on a {s['split']} {name} video ({s['episode']}, '{s['instruction']}'): predicted "

@@ -81,17 +81,26 @@ def errors_mm(p: dict) -> dict:
         p["current"][:, None], p["true"].shape)), "point_steps": int(m.sum())}
 
 
+def run_data(ckpt: dict, model, root=None) -> list:
+    """The stage-1 datasets a run trained on, loaded as it loaded them (its variant, lifting and videos per task)."""
+    from ..train.runs import recorded_variant
+    from ..train.stage1 import load_video_data
+
+    return load_video_data(ckpt["settings"]["preset"], recorded_variant(ckpt), model.cfg.vlm.vision.image_size,
+                           model.cfg.predictor.n_points, root, videos_per_task=ckpt["settings"].get("videos_per_task"))
+
+
 def stage1_view(path, dataset: str, episode: int | None = None, every: int | None = None, root=None,
-                split: str = "val"):
+                split: str = "val", data: list | None = None):
     """(Recording, summary) of the stage-1 run ``path`` on a validation video of its ``dataset`` ("human",
     "unlabeled", ...): predictions every ``every`` frames (None: every c, so the chunks tile the video).
-    ``split="train"``: a video it trained on instead (the tiny preset holds out none)."""
+    ``split="train"``: a video it trained on instead (the tiny preset holds out none). ``data``: the run's
+    stage-1 datasets if already loaded (``train_stage1``'s ``data``, or :func:`run_data`), else they are loaded."""
     if split not in SPLITS:
         raise BadInput(f"split must be one of {', '.join(SPLITS)}, got {split!r}")
     from ..datasets.episode import load_episode
     from ..datasets.stage1 import Stage1Stats, blocks
     from ..train.runs import load_run, model_from_run, recorded_variant
-    from ..train.stage1 import load_video_data
 
     ckpt = load_run(path, stage=1)
     var = recorded_variant(ckpt)
@@ -102,9 +111,10 @@ def stage1_view(path, dataset: str, episode: int | None = None, every: int | Non
     model, tok = model_from_run(ckpt, path)
     model.eval()
     stats = Stage1Stats.from_dict(ckpt["stats"])
-    data = load_video_data(ckpt["settings"]["preset"], var, model.cfg.vlm.vision.image_size,
-                           model.cfg.predictor.n_points, root, videos_per_task=ckpt["settings"].get("videos_per_task"))
-    ds = next(d for d in data if d.name == dataset)
+    data = data if data is not None else run_data(ckpt, model, root)
+    ds = next((d for d in data if d.name == dataset), None)
+    if ds is None:
+        raise BadInput(f"the datasets given hold no {dataset!r} (they hold {', '.join(d.name for d in data)})")
     e, b, frames = pick_episode(ds, episode, split)
     frames = spaced(frames, every or model.cfg.predictor.chunk)
     p = predict_video(model, tok, stats, ds, e, b, frames, var.io)
