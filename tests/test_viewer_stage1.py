@@ -11,16 +11,19 @@ from minimotovla.viewer.recording import Recording
 
 
 @pytest.fixture(scope="module")
-def run(tiny_datasets):
+def run(tiny_datasets, tmp_path_factory):
+    """A 3-step stage-1 run of MotoVLA (R + H) in a home of its own (the tiny datasets copied, a tiny stage 0):
+    the shared home's runs belong to other tests, and never-worse would keep a longer one there."""
+    import shutil
     from pathlib import Path
 
     from minimotovla.train.stage0 import train_stage0
     from minimotovla.train.stage1 import train_stage1
 
-    root = Path(tiny_datasets).parents[1]
+    root = tmp_path_factory.mktemp("stage1_view_home")
+    shutil.copytree(Path(tiny_datasets), root / "datasets" / "tiny")
     torch.set_num_threads(1)
-    if not (root / "checkpoints" / "tiny" / "stage0.pt").exists():
-        train_stage0("tiny", root=root, progress=False)
+    train_stage0("tiny", root=root, progress=False)
     return root, train_stage1("tiny", "motovla-rh", root=root, steps=3, progress=False)
 
 
