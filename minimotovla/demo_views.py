@@ -30,7 +30,6 @@ VIEWS = (("human", "human"), ("unlabeled", "robot"))  # (stage-1 dataset, page n
 def stage1_views(ctx, path: Path) -> list[Path]:
     """Viewer pages of the stage-1 run ``path``'s predicted future clouds on a held-out human and robot video."""
     from .train.runs import load_run, model_from_run
-    from .utils import BadInput
     from .viewer.export import save_html
     from .viewer.stage1 import run_data, stage1_view
 
@@ -38,13 +37,11 @@ def stage1_views(ctx, path: Path) -> list[Path]:
     data = run_data(ckpt, model_from_run(ckpt, path)[0])                 # loaded once for both pages
     written, summaries = [], {}
     for dataset, name in VIEWS:
-        try:
-            rec, s = stage1_view(path, dataset, data=data)
-        except BadInput as exc:                  # the tiny preset holds out no video: a training one instead
-            if "no validation samples" not in str(exc):
-                raise
-            print(f"  note: {exc}; showing a training video")
-            rec, s = stage1_view(path, dataset, split="train", data=data)
+        ds = next(d for d in data if d.name == dataset)
+        split = "val" if len(ds.split_index("val")) else "train"      # the tiny preset holds out no video
+        if split == "train":
+            print(f"  note: no held-out {dataset} video at the {ctx.preset} preset; showing a training one")
+        rec, s = stage1_view(path, dataset, split=split, data=data)
         html = save_html(rec, ctx.out / f"viewer_stage1_{name}.html")
         summaries[name] = s
         print(f"  stage 1 on a {s['split']} {name} video ({s['episode']}, '{s['instruction']}'): predicted "

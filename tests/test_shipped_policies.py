@@ -52,7 +52,7 @@ def test_a_file_that_does_not_fit_is_refused(tmp_path, monkeypatch):
         shipped.load_shipped("motovla-rh")
     alien = _edited(src, tmp_path / "alien.pt", lambda c: c["backbone"].update(sha256="0123456789abcdef"))
     monkeypatch.setattr(shipped, "shipped_policy_path", lambda v: alien)
-    with pytest.raises(BadInput, match="backbone 0123456789abcdef"):
+    with pytest.raises(BadInput, match="backbone stage0_transfer.pt 0123456789abcdef, not stage0_transfer.pt"):
         shipped.load_shipped("motovla-rh")
 
 

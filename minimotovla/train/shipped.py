@@ -3,7 +3,7 @@
 The transfer experiment's primary rows, training seed 0 (``docs/experiments.md``): pi0 (B), MotoVLA (R)
 and MotoVLA (R + H), each a stage-2 run of the ``transfer`` preset with the boxes of its stage-0 detector
 in the state. So a student sees a trained robot act without first spending the CPU-minutes a run costs:
-``python -m minimotovla evaluate --policy data/policy_transfer_motovla-rh.pt --preset transfer``.
+``python -m minimotovla evaluate data/policy_transfer_motovla-rh.pt --episodes 4 --videos 1``.
 
 A shipped file is the run's checkpoint, trimmed to what a policy needs:
 
@@ -107,7 +107,7 @@ def load_shipped(variant: str, **options):
     the one shipped beside it."""
     from .checkpoint import backbone_id, shipped_stage0_path
     from .policy import load_policy
-    from .runs import load_run
+    from .runs import load_run, other_backbone
 
     path = shipped_policy_path(variant)
     if not path.is_file():
@@ -117,10 +117,9 @@ def load_shipped(variant: str, **options):
         raise BadInput(f"{recorded_path(path)} was trained at preset {ckpt['settings'].get('preset')!r}, "
                        f"not {PRESET!r}")
     backbone = shipped_stage0_path(PRESET)
-    if ckpt.get("backbone") and backbone is not None and backbone.exists() and \
-            ckpt["backbone"]["sha256"] != backbone_id(backbone)["sha256"]:
-        raise BadInput(f"{recorded_path(path)} was trained from backbone {ckpt['backbone']['sha256']}, "
-                       f"not the shipped {recorded_path(backbone)}")
+    other = other_backbone(ckpt, backbone_id(backbone)) if backbone is not None and backbone.exists() else None
+    if other:
+        raise BadInput(f"{recorded_path(path)}: {other}")
     return load_policy(path, **options)
 
 

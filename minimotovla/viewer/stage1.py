@@ -22,7 +22,6 @@ import numpy as np
 from ..utils import BadInput
 from .recording import COLORS, Recording
 
-EXPECTED_NOISES = 4  # noises the expected chunk is averaged over (train/offline.py: MEAN_OF)
 SPLITS = {"val": "validation", "train": "training"}  # which videos: held out (the view's point), or trained on
 
 
@@ -58,14 +57,14 @@ def predict_video(model, tok, stats, ds, e: int, b: int, frames, io: str = "poin
     """The expected chunks of episode ``e``, block ``b``, made at ``frames``: current (S, n, 3), true and
     predicted futures (S, c, n, 3), mask (S, c, n), camera frame, metres."""
     from ..datasets.stage1 import make_batch, point_state
-    from ..train.offline import sample_chunks
+    from ..train.offline import MEAN_OF, sample_chunks
 
     rows = np.array([(e, int(f), b) for f in frames])
     batch = make_batch(ds, rows)
     state = point_state(stats, batch)                                             # (S, n, 6 [+ 4])
     x = np.mean([stats.changes.denormalize(sample_chunks(model, tok, batch["image"], batch["instruction"], state,
                                                          io, seed=k, expected=True)).numpy()
-                 for k in range(EXPECTED_NOISES)], 0)                             # (S, c, n, 3)
+                 for k in range(MEAN_OF)], 0)                             # (S, c, n, 3)
     cur = batch["p_prev"].numpy()                                                 # (S, n, 3)
     return {"current": cur, "true": cur[:, None] + batch["target"].numpy(), "predicted": cur[:, None] + x,
             "mask": batch["mask"].numpy(), "instruction": batch["instruction"][0]}
