@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .results_answer import answer_lines, data_efficiency_lines, no_boxes_lines, probe_lines
 from .results_experiment import day, load_json, pct, pm
 
 # results/instruction/<folder>: (what that stage 1 changed), in the order the rows were measured
@@ -130,7 +131,10 @@ def final_transfer_section(results: Path) -> str | None:
     for row in r["rows"]:
         lines.append(f"| {row['row']} | " + " | ".join(pm(*row[t][:2]) for t in [*TASKS, "in-domain avg"]) + " |")
     if r.get("contrasts"):
-        lines += ["", "**The primary contrasts** (`docs/experiments.md`, written before the run):", "",
+        lines += ["", *answer_lines(r, names), "",
+                  "**The primary contrasts** (`docs/experiments.md`, written before the run):", "",
                   markdown(r["contrasts"], names).rstrip("\n")]
+    for part in (data_efficiency_lines(r, names), probe_lines(results, names), no_boxes_lines(results)):
+        lines += ["", *part] if part else []
     return "\n".join(lines)
 
