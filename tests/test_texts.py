@@ -86,25 +86,43 @@ def readme_results_rows() -> dict[str, list[str]]:
     return rows
 
 
+README_COLUMNS = ["in-domain avg", "slide_red_cube_away", "press_button_twice", "turn_blue_cube", "wipe_towel",
+                  "knock_over_can", "push_button", "red_cube_in_cup"]   # the README table's columns, in order
+
+
 def test_the_readme_table_is_the_committed_one():
-    """Every cell of the README's headline table is the committed results.json's mean ± s.e., in %,
-    and agrees with table.csv (a second file written from the same numbers, rounded to 4 decimals)."""
+    """Every cell of the README's headline table is the transfer experiment's committed results.json mean ±
+    s.e., in %, and agrees with table.csv (a second file written from the same numbers, rounded to 4 decimals)."""
     import csv
     import json
 
-    folder = ROOT / "results/experiment/frozen150_boxes"
+    folder = ROOT / "results/experiment/transfer"
     committed = {r["row"]: r for r in json.loads((folder / "results.json").read_text())["rows"]}
     with open(folder / "table.csv", newline="") as f:
         table = {r["row"]: r for r in csv.DictReader(f)}
     rows = readme_results_rows()
-    assert len(rows) >= 6, "the README's results table has gone"
-    columns = ["red_cube_on_plate", "green_cube_in_basket", "blue_cube_on_towel", "stack_red_on_yellow",
-               "in-domain avg", "knock_over_can", "push_button", "red_cube_in_cup", "out-of-domain avg"]
+    assert len(rows) >= 4, "the README's results table has gone"
     for name, cells in rows.items():
         assert name in committed, f"README row {name!r} is not in results.json"
-        want = [f"{100 * committed[name][c][0]:.1f} ± {100 * committed[name][c][1]:.1f}" for c in columns]
-        assert cells[:len(columns)] == want, f"README row {name!r} differs from results.json"
-        for c in columns:
+        want = [f"{100 * committed[name][c][0]:.1f} ± {100 * committed[name][c][1]:.1f}" for c in README_COLUMNS]
+        assert cells == want, f"README row {name!r} differs from results.json"
+        for c in README_COLUMNS:
             assert abs(committed[name][c][0] - float(table[name][c + " mean"])) < 1e-4, f"{name}, {c}: table.csv"
-        paper = committed[name].get("paper")
-        assert cells[len(columns)] == ("" if paper is None else f"{paper:.1f}"), f"{name}: the paper's number"
+
+
+def test_the_readme_headline_quotes_the_recorded_contrasts():
+    """The README's answer quotes each primary contrast as recorded: MotoVLA (R + H)'s success on the
+    human-video tasks with its interval, and its differences against pi0 (B) and the control."""
+    import json
+
+    primary = json.loads((ROOT / "results/experiment/transfer/results.json").read_text())["contrasts"]["primary"]
+    head = (ROOT / "README.md").read_text(encoding="utf-8").split("## Results", 1)[1].split("\n## ", 1)[0]
+    head = " ".join(head.split())
+    human = next(c for c in primary if c["name"].startswith("human-video") and c["row"] == "motovla-rh")
+    lo, hi = (100 * x for x in human["ci"])
+    assert f"{100 * human['mean']:.1f} % [{lo:.1f}, {hi:.1f}]" in head, "the README's human-video success"
+    for d in human["differences"]:
+        lo, hi = (100 * x for x in d["ci"])
+        assert f"{100 * d['diff']:+.1f} points [{lo:.1f}, {hi:.1f}]" in head, f"the difference against {d['against']}"
+    answer = "yes" if all(c["answer"] == "yes" for c in primary if c["name"].startswith("human-video")) else "no"
+    assert f"only saw a hand do? In this toy world: {answer}." in head, "the README's answer is not the recorded one"
