@@ -158,7 +158,10 @@ def no_boxes_lines(results: Path) -> list[str]:
 
     r = load_json(results, f"{NO_BOXES}/results.json")
     cols = ("in-domain avg", "knock_over_can", "push_button", *NEW_MOTIONS)
-    lines = [f"**Without boxes** (`{r['command']}`; the same evaluation scenes; revision {r['git_revision']}, "
+    variants, seeds = ",".join(r["config"]["variants"]), ",".join(map(str, r["config"]["seeds"]))
+    command = (f"python -m minimotovla experiment --preset transfer --no-boxes --variants {variants} --seeds {seeds} "
+               "--fractions none")
+    lines = [f"**Without boxes** (`{command}`; the same evaluation scenes; revision {r['git_revision']}, "
              f"`results/{NO_BOXES}/README.md`): stage 1 reads no box centres and stage 2 has none in its state, so "
              "the Predictor must find the object's place in the VLM's prefix. Success in % (mean ± s.e. over "
              "training seeds):", "",
