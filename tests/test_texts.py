@@ -101,7 +101,7 @@ def test_the_readme_table_is_the_committed_one():
     with open(folder / "table.csv", newline="") as f:
         table = {r["row"]: r for r in csv.DictReader(f)}
     rows = readme_results_rows()
-    assert len(rows) >= 4, "the README's results table has gone"
+    assert len(rows) >= 7, "the README's results table has gone"
     for name, cells in rows.items():
         assert name in committed, f"README row {name!r} is not in results.json"
         want = [f"{100 * committed[name][c][0]:.1f} ± {100 * committed[name][c][1]:.1f}" for c in README_COLUMNS]
