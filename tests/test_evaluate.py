@@ -421,13 +421,13 @@ def test_the_transfer_experiments_and_the_demos_scenes_are_blocks_no_committed_s
             for v in x:
                 walk(v)
     root = Path(__file__).resolve().parents[1] / "results"
-    final = root / "experiment" / "transfer"                                     # the final table's own runs
-    for path in glob.glob(str(root / "**" / "*.json"), recursive=True):
-        if final not in Path(path).parents:
+    final = [root / "experiment" / "transfer", root / "experiment" / "transfer_noboxes"]  # the final run's rows,
+    for path in glob.glob(str(root / "**" / "*.json"), recursive=True):                # with boxes and without
+        if not any(f in Path(path).parents for f in final):
             walk(js.loads(Path(path).read_text()))
     assert len(used) > 500 and not block & used                                  # 748 distinct seeds on 2026-12-24
     used.clear()
-    for path in final.glob("runs/*/*/summary.json"):
+    for path in (p for f in final for p in f.glob("runs/*/*/summary.json")):
         walk(js.loads(path.read_text()))
     assert used <= block                                                         # the final runs: the block alone
     from minimotovla.demo_views import SHIPPED, SHIPPED_SEED_START
