@@ -198,14 +198,15 @@ def demo_experiment(preset: str):
     """The demo's experiment: pi0 (B) and MotoVLA (R + H), one training seed, a few episodes per task."""
     from .evaluate.experiment import ExperimentConfig
 
-    episodes = {"tiny": 1, "smoke": 1}.get(preset, 4)
+    episodes = {"tiny": 1, "smoke": 1}.get(preset, 12)
     steps = DEMO_STEPS.get(preset, (None, None))
-    return ExperimentConfig(("pi0", "motovla-rh"), (0,), episodes, (), workers=1 if preset == "tiny" else 2,
-                            videos=1, references=("expert", "random"), steps1=steps[0], steps2=steps[1])
+    procs = 1 if preset == "tiny" else 2
+    return ExperimentConfig(("pi0", "motovla-rh"), (0,), episodes, (), workers=procs, videos=0,
+                            references=("expert", "random"), steps1=steps[0], steps2=steps[1], procs=procs)
 
 
-DEMO_STEPS = {"classroom": (400, 300)}  # stage-1, stage-2 steps of the demo (the classroom preset trains longer):
-#                                         the whole demo fits in 20 minutes on 2 cores
+DEMO_STEPS = {"classroom": (400, None)}  # stage-1, stage-2 steps of the demo (None: the preset's): stage 1 shorter
+#                                          than the classroom's 1000, so that the whole demo fits in 20 minutes
 
 
 def step_train(ctx: DemoContext) -> list[Path]:
@@ -213,9 +214,9 @@ def step_train(ctx: DemoContext) -> list[Path]:
     from .evaluate.experiment import ensure_stage
 
     cfg = demo_experiment(ctx.preset)
-    paths = [ensure_stage(1, ctx.preset, "motovla-rh", 0, steps=cfg.steps1),
-             ensure_stage(2, ctx.preset, "motovla-rh", 0, steps=cfg.steps2),
-             ensure_stage(2, ctx.preset, "pi0", 0, steps=cfg.steps2)]
+    paths = [ensure_stage(1, ctx.preset, "motovla-rh", 0, steps=cfg.steps1, procs=cfg.procs),
+             ensure_stage(2, ctx.preset, "motovla-rh", 0, steps=cfg.steps2, procs=cfg.procs),
+             ensure_stage(2, ctx.preset, "pi0", 0, steps=cfg.steps2, procs=cfg.procs)]
     from .train.runs import load_run
 
     for p in paths:
@@ -233,18 +234,44 @@ def step_stage1_view(ctx: DemoContext) -> list[Path]:
 
 
 def step_evaluate(ctx: DemoContext) -> list[Path]:
-    """Closed-loop rollouts of both policies on every task; the report folder; a 3D replay of one rollout."""
-    from .evaluate.experiment import run_experiment
+    """Closed-loop rollouts of both policies on every task; the report folder; videos of a success and a failure
+    of each task and policy (``<run>/examples/videos/``); a 3D replay of a successful rollout."""
+    from .demo_views import record_examples
+    from .evaluate.experiment import ensure_stage, run_experiment
+    from .evaluate.experiment_report import run_tag
+    from .evaluate.policy import PolicySpec
     from .viewer.export import save_html
     from .viewer.server import open_path
 
-    report = run_experiment(ctx.preset, ctx.out / "experiment", cfg=demo_experiment(ctx.preset))
+    cfg = demo_experiment(ctx.preset)
+    report = run_experiment(ctx.preset, ctx.out / "experiment", cfg=cfg)
     print((report / "table.md").read_text())
-    from .evaluate.experiment_report import run_tag
+    written, shown = [report / n for n in ("table.md", "table.csv", "partial.md", "bars.png", "results.json")], {}
+    for variant in cfg.variants:
+        run = report / "runs" / variant / f"seed0{run_tag(cfg)}"
+        s = json.loads((run / "summary.json").read_text())
+        spec = PolicySpec("checkpoint", str(ensure_stage(2, ctx.preset, variant, 0, steps=cfg.steps2)))
+        videos, shown[variant] = record_examples(spec, s["episodes"], list(s["tasks"]), run / "examples", cfg.workers)
+        written += videos
+    html = save_html(open_path(_replay(report, cfg, shown)).recording(), ctx.out / "viewer_rollout.html")
+    return written + [html]
 
-    rollouts = report / "runs" / "motovla-rh" / f"seed0{run_tag(demo_experiment(ctx.preset))}" / "rollouts"
-    html = save_html(open_path(rollouts).recording(), ctx.out / "viewer_rollout.html")
-    return [report / n for n in ("table.md", "table.csv", "partial.md", "bars.png", "results.json")] + [html]
+
+def _replay(report: Path, cfg, shown: dict) -> Path:
+    """The episode file of the viewer page: MotoVLA (R + H)'s first recorded in-domain success (else pi0 (B)'s,
+    else its first recorded episode)."""
+    from .evaluate.experiment_report import run_tag
+    from .evaluate.report import IN_DOMAIN
+
+    files, ok = [], []
+    for v in reversed(cfg.variants):                                     # MotoVLA (R + H) first
+        won = {f"ep_{e['seed']}.npz" for e in shown[v]["episodes"] if e["success"]}
+        for t in IN_DOMAIN:
+            for f in shown[v]["recorded"].get(t, []):
+                path = report / "runs" / v / f"seed0{run_tag(cfg)}" / "examples" / f["episode"]
+                files.append(path)
+                ok += [path] if path.name in won else []
+    return (ok or files)[0]
 
 
 # ----------------------------------------------------------------------------- the list of steps

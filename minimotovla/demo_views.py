@@ -56,7 +56,7 @@ def stage1_views(ctx, path: Path) -> list[Path]:
 def step_shipped(ctx) -> list[Path]:
     """The shipped trained policies on fresh scenes: a table and videos of a success and a failure per task."""
     from .evaluate.policy import PolicySpec
-    from .evaluate.runner import evaluate, record_episodes
+    from .evaluate.runner import evaluate
     from .sim import TASKS
     from .train.shipped import VARIANTS, shipped_policy_path
 
@@ -67,9 +67,7 @@ def step_shipped(ctx) -> list[Path]:
         spec = PolicySpec("checkpoint", str(shipped_policy_path(variant)))
         s = evaluate(spec, tasks, episodes, workers, "eval", SHIPPED_SEED_START, record_videos=0,
                      out_dir=out / variant, progress=False)
-        chosen = {t: success_and_failure(s["episodes"], t) for t in tasks}
-        shown = record_episodes(spec, chosen, "eval", out / variant / "examples", workers)
-        written += [out / variant / "examples" / f["video"] for v in shown["recorded"].values() for f in v]
+        written += record_examples(spec, s["episodes"], tasks, out / variant / "examples", workers)[0]
         rows[variant] = s
     table = shipped_table(rows, tasks, episodes)
     md = out / "table.md"
@@ -79,6 +77,15 @@ def step_shipped(ctx) -> list[Path]:
                                                         for v, s in rows.items()}, indent=1))
     print(table)
     return [md, out / "results.json"] + written
+
+
+def record_examples(spec, episodes: list, tasks, out: Path, workers: int) -> tuple[list[Path], dict]:
+    """Record a success and a failure of each task (those there are) among an evaluation's ``episodes`` again,
+    into ``out``: (the WebM videos, the summary of the recorded episodes: ``recorded`` holds their files)."""
+    from .evaluate.runner import record_episodes
+
+    shown = record_episodes(spec, {t: success_and_failure(episodes, t) for t in tasks}, "eval", out, workers)
+    return [out / f["video"] for v in shown["recorded"].values() for f in v], shown
 
 
 def success_and_failure(episodes: list, task: str) -> list[int]:

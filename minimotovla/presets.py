@@ -9,14 +9,17 @@ preset        what it is for                                 what differs
 ``tiny``      unit tests                                     the tiny network (``model/config.py``), seconds
 ``smoke``     CI notebooks (``MINIMOTOVLA_SMOKE=1``,         the classroom network, a few steps of
               ``make test``)                                 everything, each notebook in under a minute
-``classroom`` the default: ``make demo``, the notebooks      the real (small) result a student should see
+``classroom`` the default: ``make demo``, the notebooks      the real (small) result a student should see:
+                                                             stage 2 on the frozen VLM's KV cache with
+                                                             stage 0's boxes, 2000 x 256 in bf16, the rate
+                                                             decayed by a cosine (``train/stage2.py``)
 ``long``      historical: the runs in ``results/archive/``   the classroom's, with stage 2 five times as
               and ``results/readout/``                       long (``train/stage2.py: STAGE2``)
 ``frozen``    the headline experiment                        the classroom's data and stage 1; stage 2 on 150
               (``results/experiment/frozen150_boxes/``)      demos per task (``sim/generate.py: LABELED``),
                                                              the VLM frozen, its KV cache computed once,
-                                                             6000 x 256 samples in bf16 mixed precision,
-                                                             stage 0's boxes in the state
+                                                             6000 x 256 samples in bf16 mixed precision at a
+                                                             constant rate, stage 0's boxes in the state
 ``transfer``  the transfer experiment (docs/experiments.md)  the classroom's network and 50 labeled demos
                                                              per task, its own backbone (``data/stage0_
                                                              transfer.pt``); stage 1 on 200 videos

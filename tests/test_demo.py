@@ -49,7 +49,11 @@ def test_method_steps_on_tiny(tmp_path, tiny_datasets, monkeypatch):
     table = (tmp_path / "experiment" / "table.md").read_text()
     for row in ("pi0 (B)", "MotoVLA (R + H)", "scripted expert (ceiling)", "random actions (floor)"):
         assert row in table
-    assert list((tmp_path / "experiment" / "runs" / "pi0" / "seed0" / "videos").glob("*.webm"))
+    for variant in ("pi0", "motovla-rh"):            # a success and a failure of each task, those there are
+        run = tmp_path / "experiment" / "runs" / variant / "seed0"
+        rows = json.loads((run / "summary.json").read_text())["episodes"]
+        want = sum(len({bool(e["success"]) for e in rows if e["task"] == t}) for t in {e["task"] for e in rows})
+        assert len(list((run / "examples" / "videos").glob("*.webm"))) == want
     again = demo.run(tmp_path, preset="tiny", only=["train", "evaluate"])      # a second run reuses everything
     assert [p.name for p in again] == names
 

@@ -259,9 +259,9 @@ def test_stage2_mlp_head_has_its_own_file_its_policy_acts_and_resume_checks_sett
 def test_shift_and_freeze_flags_reach_the_settings_and_bad_ones_are_refused(home):
     from minimotovla.__main__ import main
 
-    st = s2.stage2_settings("classroom", shift=0, freeze_vlm=True)
-    assert st.augment.shift == 0 and st.freeze_vlm and st.augment.jitter == s2.STAGE2["classroom"].augment.jitter
-    assert s2.stage2_settings("classroom").augment.shift == 4 and not s2.stage2_settings("classroom").freeze_vlm
+    st = s2.stage2_settings("classroom", shift=0, freeze_vlm=False, cache_copies=0)
+    assert st.augment.shift == 0 and not st.freeze_vlm and st.augment.jitter == s2.STAGE2["classroom"].augment.jitter
+    assert s2.stage2_settings("classroom").augment.shift == 4 and s2.stage2_settings("classroom").freeze_vlm
     for line in (["--stage", "2", "--shift", "-1"], ["--stage", "2", "--shift", "99"], ["--stage", "1", "--shift", "0"],
                  ["--stage", "0", "--shift", "0"], ["--stage", "0", "--freeze-vlm"]):
         with pytest.raises(SystemExit) as e:
@@ -606,6 +606,24 @@ def test_offline_checks_report_expected_samples_baselines_and_the_sampler_path(h
     out2 = s2.train_stage2("tiny", "pi0", seed=4, steps=1, root=home, progress=False)
     r2 = offline_checks(out2["path"], 8, root=home)
     assert np.isfinite(r2["model_expected"]["mean_position_mm"]) and 0 <= r2["model_expected"]["gripper_accuracy"] <= 1
+
+
+def test_offline_checks_of_a_run_with_boxes_read_the_validation_frames_true_box_centres(home):
+    """A stage-2 run with boxes in its state (the classroom recipe's): the offline checks run, and the boxes they
+    give the model are the simulator's centres of each validation frame, computed again from the episode file."""
+    from minimotovla.datasets.episode import load_episode
+    from minimotovla.train import grounding
+    from minimotovla.train.offline import _val_boxes, offline_checks
+
+    out = s2.train_stage2("tiny", "pi0", seed=5, steps=1, root=home, progress=False, boxes=True)
+    r = offline_checks(out["path"], 8, root=home)
+    assert np.isfinite(r["model"]["mean_position_mm"]) and np.isfinite(r["swapped_instruction"]["mean_position_mm"])
+    ckpt = torch.load(out["path"], weights_only=False)
+    ds = s2.load_labeled("tiny", out["model"].cfg.vlm.vision.image_size, 0.1, home)
+    rows = ds.split_index("val")[:3]
+    assert len(rows)
+    want = np.stack([grounding.projected_centres(load_episode(ds.paths[e]))[f] for e, f in rows[:, :2]])
+    torch.testing.assert_close(_val_boxes(ckpt, ds, rows, "tiny", home), grounding.normalise(want))
 
 
 def test_fill_untracked_sets_each_lost_point_step_to_the_mean_of_the_tracked_ones():

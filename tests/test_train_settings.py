@@ -86,7 +86,7 @@ def test_settings_come_from_the_preset_with_overrides_and_bad_ones_are_refused()
         s2.stage2_settings("classroom", boxs=True)
     for bad, needle in ((dict(box_labels="oracle"), "box_labels must be one of"), (dict(head="conv"), "head must be"),
                         (dict(keep="last"), "keep must be"), (dict(labeled_fraction=0.0), "labeled_fraction"),
-                        (dict(cache_copies=2), "needs freeze_vlm")):
+                        (dict(cache_copies=2, freeze_vlm=False), "needs freeze_vlm")):
         with pytest.raises(BadInput, match=needle):
             s2.stage2_settings("classroom", **bad)
     with pytest.raises(BadInput, match="needs freeze_vlm"):
@@ -150,14 +150,18 @@ def test_the_frozen_preset_sets_everything_the_headline_result_needs(tmp_path, m
 
     st = s2.stage2_settings("frozen")
     assert st.boxes and st.freeze_vlm and st.cache_copies > 0 and st.keep == "final"
-    assert not any(s2.stage2_settings(p).boxes for p in ("tiny", "smoke", "classroom", "long"))
+    assert not any(s2.stage2_settings(p).boxes for p in ("tiny", "long"))
+    for p in ("smoke", "classroom"):                  # what a student trains: the frozen preset's recipe, 50 demos
+        st = s2.stage2_settings(p)
+        assert st.boxes and st.freeze_vlm and st.cache_copies > 0 and st.keep == "final" and st.loop.decay == "cosine"
     cfg = ex.experiment_config("frozen")
     committed = ROOT / "results" / "experiment" / "frozen150_boxes"
     assert cfg.boxes is json.loads((committed / "results.json").read_text())["config"]["boxes"] is True
     for fraction in (1.0, 0.5):                      # the folder names run_variant gives, as committed
         name = "seed0" + ("" if fraction >= 1 else f"_labeled{fraction:g}") + run_tag(cfg)
         assert (committed / "runs" / "pi0" / name / "summary.json").exists(), name
-    assert run_tag(ex.experiment_config("frozen", boxes=False)) == "" and run_tag(ex.experiment_config("classroom")) == ""
+    assert run_tag(ex.experiment_config("frozen", boxes=False)) == "" and run_tag(ex.experiment_config("long")) == ""
+    assert run_tag(ex.experiment_config("classroom")) == "_boxes"
     parser = argparse.ArgumentParser()
     ex.add_arguments(parser)
     assert parser.parse_args(["--no-boxes"]).boxes is False and parser.parse_args([]).boxes is None

@@ -22,6 +22,7 @@ from pathlib import Path
 
 from ..utils import BadInput, atomic_write_text
 from . import results_experiment as rs
+from .report import IN_DOMAIN, OUT_OF_DOMAIN
 from .results_experiment import day, load_json, pct, pm, seed_ranges
 from .results_transfer import final_transfer_section, transfer_experiment_section
 
@@ -33,8 +34,10 @@ STAGE1 = (  # (label, offline file, run file, flag of `train --stage 1` that mad
     ("whole VLM frozen (the default)", "offline_motovla-rh_frozen_vlm.json", "run_motovla-rh_frozen_vlm.json", ""),
 )
 TRANSFER = ("stage1", "after_stage2", "after_stage2_r", "paced", "after_stage2_cotrain")  # results/transfer/*/
-CLASSROOM = (("pi0 (B)", "eval_eval24_pi0.json"), ("MotoVLA (R + H)", "eval_eval24_rh.json"),
-             ("random actions (floor)", "eval_eval24_random.json"))     # results/classroom/
+CLASSROOM_DIR = "classroom/recipe"  # the classroom recipe (notebooks 05-06): its runs, evaluations and validation
+CLASSROOM = (("pi0 (B)", "eval_pi0.json", "run_pi0_stage2.json"),
+             ("MotoVLA (R + H)", "eval_motovla-rh.json", "run_motovla-rh_stage2.json"),
+             ("random actions (floor)", "eval_random.json", None))   # results/classroom/recipe/
 Z = 2.0  # a difference counts in the summary when it is more than Z s.e. of the difference
 
 
@@ -155,19 +158,29 @@ def classroom_seed(ev: dict) -> str:
     return m.group(1) if m else ("-" if ev["policy"]["kind"] != "checkpoint" else "not recorded")
 
 
+def _stage2_recipe(run: dict) -> str:
+    """A stage-2 run's recipe in words, from the settings it records."""
+    st, loop = run["settings"], run["settings"]["loop"]
+    return (f"{loop['steps']} x {loop['batch']} at lr {loop['lr']:g}, {loop.get('decay', 'constant')} rate, "
+            f"{loop.get('precision', 'fp32')}" + (", VLM frozen" if st.get("freeze_vlm") else "")
+            + (", boxes" if st.get("boxes") else "") + f", {st.get('keep', 'best')} weights")
+
+
 def classroom_section(results: Path) -> str:
-    cols = ["in-domain avg", "knock_over_can", "push_button", "red_cube_in_cup", "out-of-domain avg"]
-    loop = load_json(results, "classroom/run_motovla-rh_stage2.json")["settings"]["loop"]
-    steps, batch = loop["steps"], loop["batch"]
-    lines = ["## 8. Classroom preset: closed loop after the decoder-trained stage 1", "",
+    """Section 8: the classroom recipe's policies in closed loop, and the validation rollouts that chose it."""
+    cols = [*IN_DOMAIN, "in-domain avg", "out-of-domain avg"]
+    s1 = load_json(results, f"{CLASSROOM_DIR}/run_motovla-rh_stage1.json")
+    s2 = load_json(results, f"{CLASSROOM_DIR}/run_motovla-rh_stage2.json")
+    lines = ["## 8. Classroom preset: the recipe a student trains (notebooks 05 and 06)", "",
              "Success (%) ± binomial s.e. of one training seed's episodes (a group mean of m tasks: sqrt(sum "
-             "se^2) / m) at the classroom preset; stage 1 of MotoVLA (R + H) is section 6's "
-             f"decoder-trained row, its stage 2 {steps} steps of {batch} (`run_motovla-rh_stage2.json`).", "",
+             f"se^2) / m) at the classroom preset (50 labeled demos per task): stage 1 of MotoVLA (R + H) "
+             f"{s1['step']} steps of {s1['settings']['loop']['batch']}, stage 2 {_stage2_recipe(s2)} "
+             f"(`run_*_stage2.json`). Out of domain: the {len(OUT_OF_DOMAIN)} tasks without labeled demos.", "",
              "| row | " + " | ".join(c.replace("_", " ") for c in cols) + " | training seed | evaluated | revision |",
              "|---|" + "---|" * (len(cols) + 3)]
     evs = []
-    for label, name in CLASSROOM:
-        ev = load_json(results, f"classroom/{name}")
+    for label, name, _ in CLASSROOM:
+        ev = load_json(results, f"{CLASSROOM_DIR}/{name}")
         evs.append(ev)
         cells = [ev["means"]["in_domain" if c.startswith("in") else "out_of_domain"] if c.endswith("avg")
                  else ev["tasks"][c] for c in cols]
@@ -176,10 +189,19 @@ def classroom_section(results: Path) -> str:
     ev = evs[0]
     n = {t["n"] for e in evs for t in e["tasks"].values()}
     lines += ["", f"Command: `python -m minimotovla evaluate POLICY --episodes {'/'.join(map(str, sorted(n)))} "
-                  f"--split {ev['split']} --workers {ev['workers']}` with POLICY the row's stage-2 checkpoint "
-                  "(classroom preset, the training seed in the table) or `random`; evaluation "
-                  f"seeds {seed_ranges(ev['seeds'])}. Files: `results/classroom/"
-                  + "`, `".join(n for _, n in CLASSROOM) + "`."]
+                  f"--split {ev['split']} --workers {ev['workers']} --videos 0` with POLICY the row's stage-2 "
+                  "checkpoint of `python -m minimotovla train --stage 2 --preset classroom --variant VARIANT` "
+                  f"or `random`; evaluation seeds {seed_ranges(ev['seeds'])}. Files: `results/{CLASSROOM_DIR}/`.",
+              "", "The validation rollouts that chose the recipe (training seed 0, in-domain tasks, the same scenes "
+                  "for every row; `validation/`):", "",
+              "| row | recipe | in-domain success | seconds of training | evaluated | revision |",
+              "|---|---|---|---|---|---|"]
+    for folder in sorted((results / CLASSROOM_DIR / "validation").iterdir()):
+        tr, ev = load_json(results, f"{CLASSROOM_DIR}/validation/{folder.name}/training.json"), \
+            load_json(results, f"{CLASSROOM_DIR}/validation/{folder.name}/summary.json")
+        m = ev["means"]["all"]
+        lines.append(f"| {tr['display']} | {_stage2_recipe(tr)} | {pm(m['success'], m['se'])} (n = {m['n']}) | "
+                     f"{tr['seconds']:.0f} | {day(ev['date'])} | {ev['git_revision']} |")
     return "\n".join(lines)
 
 
@@ -273,8 +295,9 @@ def summary_paragraph(results: Path, exp: dict, eff: dict) -> str:
         out.append(f"Its stage 1 predicts the robot's presses at {r[0]:.2f} ± {r[1]:.2f} of the better baseline "
                    + (f"(MotoVLA (R), which saw no press: {other[0]:.2f} ± {other[1]:.2f}) " if other else "")
                    + f"and the hand's at {h[0]:.2f} ± {h[1]:.2f}.")
-    cls = [(label, load_json(results, f"classroom/{name}")["means"]) for label, name in CLASSROOM]
-    out.append("At the classroom preset (one training seed) in-domain success is "
+    cls = [(label, load_json(results, f"{CLASSROOM_DIR}/{name}")["means"]) for label, name, _ in CLASSROOM]
+    out.append("At the classroom preset (50 labeled demos per task, one training seed, the recipe of notebook 06) "
+               "in-domain success is "
                + _names([f"{pct(m['in_domain']['success'])} % for {label}" for label, m in cls]) + ".")
     return " ".join(out)
 

@@ -35,7 +35,7 @@ import torch
 from .. import flow
 from ..datasets.stage1 import Stage1Stats, point_state, sample_arrays
 from ..sim.tasks import TASKS
-from ..utils import BadInput, atomic_write_text, check_int, check_writable_file, recorded_path
+from ..utils import atomic_write_text, check_int, check_writable_file, recorded_path
 from .runs import load_run, model_from_run, tokens_for
 
 INSTRUCTIONS = [t.instruction for t in TASKS.values()]
@@ -208,19 +208,18 @@ def stage2_checks(ckpt: dict, path, n: int = 256, root=None) -> dict:
     from ..datasets.stage2 import Stage2Stats, make_batch
     from .stage2 import load_labeled
 
-    if ckpt["settings"].get("boxes"):
-        raise BadInput(f"{path}: offline checks of a run with boxes in the state are not implemented; "
-                       "evaluate it in closed loop (python -m minimotovla evaluate)")
     model, tok = model_from_run(ckpt, path)
     model.eval()
     stats = Stage2Stats.from_dict(ckpt["stats"])
-    ds = load_labeled(ckpt["settings"]["preset"], model.cfg.vlm.vision.image_size,
-                      ckpt["settings"].get("val_fraction", 0.1), root)
+    preset = ckpt["settings"]["preset"]
+    ds = load_labeled(preset, model.cfg.vlm.vision.image_size, ckpt["settings"].get("val_fraction", 0.1), root)
     rows = ds.split_index("val")
     rows = rows[_val_rows(len(rows), n)]
     b = make_batch(ds, rows)
     true = b["actions"].numpy()                                                 # (N, c, 7)
-    state = stats.q.normalize(b["q_prev"])
+    state = stats.q.normalize(b["q_prev"])                                      # (N, 7)
+    if ckpt["settings"].get("boxes"):                                           # (N, 7 + 4): as in training
+        state = torch.cat([state, _val_boxes(ckpt, ds, rows, preset, root)], 1)
     out = {"stage": 2, "variant": ckpt["variant"], "samples": len(rows), "episodes": int(len(set(rows[:, 0]))),
            "units": "dx..dz mm, droll..dyaw degrees, gripper closedness"}
     mean = np.broadcast_to(stats.actions.mean.astype(np.float32), true.shape).copy()
@@ -233,6 +232,19 @@ def stage2_checks(ckpt: dict, path, n: int = 256, root=None) -> dict:
     out["model_expected"] = _action_errors(stats.decode_actions(ex.double()).numpy(), true)
     out["language_used"] = bool(out["model"]["mean_position_mm"] < out["swapped_instruction"]["mean_position_mm"])
     return out
+
+
+def _val_boxes(ckpt: dict, ds, rows, preset: str, root=None) -> torch.Tensor:
+    """The normalised box centres g of the samples ``rows`` ((N, 2) episode, frame) that a run with boxes in its
+    state reads, labelled as its training frames were (``box_labels``: the simulator's centres or the detector's
+    answers, ``stage2.add_boxes``). A swapped instruction keeps them: it changes the words only."""
+    from . import grounding
+    from .stage2 import add_boxes, stage2_settings
+
+    st = stage2_settings(preset, boxes=True, box_labels=ckpt["settings"].get("box_labels") or "simulator")
+    add_boxes(ds, st, preset, root)
+    g = np.stack([ds.boxes[e][f] for e, f in np.asarray(rows)[:, :2]])           # (N, 4)
+    return grounding.normalise(g)
 
 
 def _action_errors(pred: np.ndarray, true: np.ndarray) -> dict:

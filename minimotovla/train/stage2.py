@@ -109,10 +109,18 @@ class Stage2Settings:
 
 STAGE2 = {
     "tiny": Stage2Settings(LoopSettings(steps=4, batch=4, lr=1e-3, warmup=2, val_every=2, val_samples=4)),
-    "smoke": Stage2Settings(LoopSettings(steps=6, batch=4, lr=1e-3, warmup=2, val_every=3, val_samples=8)),
-    "classroom": Stage2Settings(LoopSettings(steps=600, batch=32, lr=1e-3, warmup=100, val_every=100,
-                                             val_samples=128)),
-    # the classroom data and stage 1, five times the steps (docs/experiments.md, "The long preset")
+    # the classroom's recipe in a few steps: the same code path (the cache, the boxes, the last weights)
+    "smoke": Stage2Settings(LoopSettings(steps=6, batch=4, lr=1e-3, warmup=2, val_every=3, val_samples=8,
+                                         decay="cosine"), keep="final", freeze_vlm=True, cache_copies=2, boxes=True),
+    # what a student trains (notebook 06, make demo): the frozen VLM's KV cache computed once, the Predictor alone,
+    # stage 0's boxes in the state, 2000 x 256 samples in bf16 with the rate decayed to 10 % by the last step
+    # (cosine), the last weights. On validation rollouts (pi0 (B), training seed 0, 96 in-domain episodes) the
+    # cosine decay took the constant rate's 34.4 to 54.2 % (docs/experiments.md, "The classroom recipe")
+    "classroom": Stage2Settings(LoopSettings(steps=2000, batch=256, lr=2e-3, warmup=100, val_every=100,
+                                             val_samples=128, precision="bf16", decay="cosine"),
+                                keep="final", freeze_vlm=True, cache_copies=4, boxes=True),
+    # historical: the classroom data and stage 1, the earlier classroom recipe (600 x 32, everything training,
+    # the lowest validation loss) five times as long (docs/experiments.md, "The long preset")
     "long": Stage2Settings(LoopSettings(steps=3000, batch=32, lr=1e-3, warmup=100, val_every=100, val_samples=128)),
     # the headline experiment (results/experiment/frozen150_boxes/): the VLM frozen and its KV cache computed
     # once (prefix_cache.py), the Predictor alone, 16x long's samples; the last weights, not the lowest
