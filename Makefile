@@ -36,8 +36,11 @@ demo: install  ## the project's main job; prints where its outputs went
 LAB_UID ?= $(shell id -u)
 LAB_ROOT_FLAG := $(if $(filter 0,$(LAB_UID)),--allow-root)
 
-lab: install  ## JupyterLab on 127.0.0.1 (with its token; --allow-root when run as root)
-	$(PY) -m jupyter lab --ServerApp.ip=127.0.0.1 --notebook-dir=notebooks $(LAB_ROOT_FLAG)
+# make lab LAB_DIR=student opens the student copies of make exercises instead
+LAB_DIR ?= notebooks
+
+lab: install  ## JupyterLab on 127.0.0.1 (with its token; --allow-root when run as root); LAB_DIR=student for the copies
+	$(PY) -m jupyter lab --ServerApp.ip=127.0.0.1 --notebook-dir=$(LAB_DIR) $(LAB_ROOT_FLAG)
 
 exercises: install  ## student copies of the notebooks (solutions replaced by stubs) in student/ (never overwritten: FORCE=1 to redo)
 	$(PY) -m minimotovla exercises --out student $(if $(FORCE),--force)
