@@ -195,14 +195,16 @@ def step_viewer(ctx: DemoContext) -> list[Path]:
 # ----------------------------------------------------------------------------- steps: the method
 
 def demo_experiment(preset: str):
-    """The demo's experiment: pi0 (B) and MotoVLA (R + H), one training seed, a few episodes per task."""
-    from .evaluate.experiment import ExperimentConfig
+    """The demo's experiment: pi0 (B) and MotoVLA (R + H), one training seed, a few episodes per task (``boxes``
+    resolved to the preset's, so that ``run_tag`` names the run folders ``run_experiment`` writes)."""
+    from .evaluate.experiment import ExperimentConfig, resolved
 
     episodes = {"tiny": 1, "smoke": 1}.get(preset, 12)
     steps = DEMO_STEPS.get(preset, (None, None))
     procs = 1 if preset == "tiny" else 2
-    return ExperimentConfig(("pi0", "motovla-rh"), (0,), episodes, (), workers=procs, videos=0,
-                            references=("expert", "random"), steps1=steps[0], steps2=steps[1], procs=procs)
+    return resolved(ExperimentConfig(("pi0", "motovla-rh"), (0,), episodes, (), workers=procs, videos=0,
+                                     references=("expert", "random"), steps1=steps[0], steps2=steps[1],
+                                     procs=procs), preset)
 
 
 DEMO_STEPS = {"classroom": (400, None)}  # stage-1, stage-2 steps of the demo (None: the preset's): stage 1 shorter

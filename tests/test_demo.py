@@ -55,6 +55,9 @@ def test_method_steps_on_tiny(tmp_path, tiny_datasets, monkeypatch):
         want = sum(len({bool(e["success"]) for e in rows if e["task"] == t}) for t in {e["task"] for e in rows})
         assert len(list((run / "examples" / "videos").glob("*.webm"))) == want
     again = demo.run(tmp_path, preset="tiny", only=["train", "evaluate"])      # a second run reuses everything
+    from minimotovla.evaluate.experiment_report import run_tag
+
+    assert run_tag(demo.demo_experiment("classroom")) == "_steps400-preset_boxes"   # the folders run_experiment writes
     assert [p.name for p in again] == names
 
 

@@ -13,12 +13,23 @@ import numpy as np
 from ..utils import BadInput, _no_duplicates, atomic_path, check_memory, cut
 
 
+DEFLATE_LEVEL = 1  # zlib level of the members: an episode writes in about half the time of numpy's default (6)
+                   # for about 10 % more bytes (0.13 against 0.26 s, 2.5 against 2.2 MB at 160 x 160)
+
+
 def save_npz(path: str | os.PathLike, meta: dict, arrays: dict) -> Path:
     """Write ``arrays`` plus the JSON-able ``meta`` (stored as ``meta_json``) to a
-    compressed ``.npz``, atomically. The format of episodes and point clouds."""
+    compressed ``.npz``, atomically. The format of episodes and point clouds: what
+    ``np.savez_compressed`` writes (one ``<name>.npy`` member per array, deflated), at
+    :data:`DEFLATE_LEVEL`; ``np.load`` reads it."""
+    import zipfile
+
+    members = {"meta_json": np.array(json.dumps(meta)), **arrays}
     with atomic_path(path) as tmp:
-        with open(tmp, "wb") as fh:
-            np.savez_compressed(fh, meta_json=np.array(json.dumps(meta)), **arrays)
+        with zipfile.ZipFile(tmp, "w", zipfile.ZIP_DEFLATED, compresslevel=DEFLATE_LEVEL) as zf:
+            for name, a in members.items():
+                with zf.open(f"{name}.npy", "w", force_zip64=True) as fh:
+                    np.lib.format.write_array(fh, np.asanyarray(a), allow_pickle=False)
     return Path(path)
 
 
