@@ -12,7 +12,6 @@ import numpy as np
 
 from ..utils import BadInput, _no_duplicates, atomic_path, check_memory, cut
 
-
 DEFLATE_LEVEL = 1  # zlib level of the members: an episode writes in about half the time of numpy's default (6)
                    # for about 10 % more bytes (0.13 against 0.26 s, 2.5 against 2.2 MB at 160 x 160)
 
