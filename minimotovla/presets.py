@@ -13,8 +13,9 @@ preset        what it is for                                 what differs
                                                              stage 2 on the frozen VLM's KV cache with
                                                              stage 0's boxes, 2000 x 256 in bf16, the rate
                                                              decayed by a cosine (``train/stage2.py``)
-``long``      historical: the runs in ``results/archive/``   the classroom's, with stage 2 five times as
-              and ``results/readout/``                       long (``train/stage2.py: STAGE2``)
+``long``      historical: the runs in ``results/archive/``   the classroom's data and stage 1; the earlier
+              and ``results/readout/``                       classroom stage 2 (600 x 32, everything
+                                                             training) five times as long
 ``frozen``    the headline experiment                        the classroom's data and stage 1; stage 2 on 150
               (``results/experiment/frozen150_boxes/``)      demos per task (``sim/generate.py: LABELED``),
                                                              the VLM frozen, its KV cache computed once,

@@ -35,9 +35,8 @@ STAGE1 = (  # (label, offline file, run file, flag of `train --stage 1` that mad
 )
 TRANSFER = ("stage1", "after_stage2", "after_stage2_r", "paced", "after_stage2_cotrain")  # results/transfer/*/
 CLASSROOM_DIR = "classroom/recipe"  # the classroom recipe (notebooks 05-06): its runs, evaluations and validation
-CLASSROOM = (("pi0 (B)", "eval_pi0.json", "run_pi0_stage2.json"),
-             ("MotoVLA (R + H)", "eval_motovla-rh.json", "run_motovla-rh_stage2.json"),
-             ("random actions (floor)", "eval_random.json", None))   # results/classroom/recipe/
+CLASSROOM = (("pi0 (B)", "eval_pi0.json"), ("MotoVLA (R + H)", "eval_motovla-rh.json"),
+             ("random actions (floor)", "eval_random.json"))         # results/classroom/recipe/
 Z = 2.0  # a difference counts in the summary when it is more than Z s.e. of the difference
 
 
@@ -179,7 +178,7 @@ def classroom_section(results: Path) -> str:
              "| row | " + " | ".join(c.replace("_", " ") for c in cols) + " | training seed | evaluated | revision |",
              "|---|" + "---|" * (len(cols) + 3)]
     evs = []
-    for label, name, _ in CLASSROOM:
+    for label, name in CLASSROOM:
         ev = load_json(results, f"{CLASSROOM_DIR}/{name}")
         evs.append(ev)
         cells = [ev["means"]["in_domain" if c.startswith("in") else "out_of_domain"] if c.endswith("avg")
@@ -295,7 +294,7 @@ def summary_paragraph(results: Path, exp: dict, eff: dict) -> str:
         out.append(f"Its stage 1 predicts the robot's presses at {r[0]:.2f} ± {r[1]:.2f} of the better baseline "
                    + (f"(MotoVLA (R), which saw no press: {other[0]:.2f} ± {other[1]:.2f}) " if other else "")
                    + f"and the hand's at {h[0]:.2f} ± {h[1]:.2f}.")
-    cls = [(label, load_json(results, f"{CLASSROOM_DIR}/{name}")["means"]) for label, name, _ in CLASSROOM]
+    cls = [(label, load_json(results, f"{CLASSROOM_DIR}/{name}")["means"]) for label, name in CLASSROOM]
     out.append("At the classroom preset (50 labeled demos per task, one training seed, the recipe of notebook 06) "
                "in-domain success is "
                + _names([f"{pct(m['in_domain']['success'])} % for {label}" for label, m in cls]) + ".")
