@@ -6,18 +6,16 @@ fresh Predictor); the ``actions`` encoders/decoders are *fresh* (docs/method.md,
     x = normalise(a_t .. a_{t+c-1})                               (B, c, 7)
     L_action = mean_b mean_{k,d} || v_theta(x_tau, tau | I_t, l, q_{t-1}) - u ||^2   (x_tau, u: flow.py)
 
-Everything trains (the paper's choice; ``freeze_vision`` measures the frozen encoder, ``freeze_vlm``
-the whole VLM frozen: then its prefix runs without gradients and the Predictor reads its KV cache h,
-the same function as the joint pass, about twice as fast here). The
-``cotrain`` variant adds stage 1's loss on the videos, L = L_points + L_action; the
-``separate`` variant trains a fresh Predictor tower for the actions (``train/variants.py``).
+Everything trains in the paper; ``freeze_vision`` measures the frozen encoder, ``freeze_vlm`` (the classroom's,
+frozen's and transfer's recipe) the whole VLM frozen: its prefix runs without gradients and the Predictor reads its
+KV cache h, the same function as the joint pass, faster. The ``cotrain`` variant adds stage 1's loss on the videos,
+L = L_points + L_action; ``separate`` trains a fresh Predictor tower for the actions (``train/variants.py``).
 Action and state normalisation (training split) is stored in the checkpoint.
 
-:func:`train_stage2` is the method top to bottom: data, model, loss, loop, checkpoint. The
-extensions are the helpers below it, each switched by a field of :class:`Stage2Settings` or by the
-variant: stage 0's boxes in the state (:func:`add_boxes`, ``grounding.py``), the frozen VLM's KV
-cache computed once (:func:`step_batches`, ``prefix_cache.py``), co-training on the videos
-(:func:`cotrain_data`) and the separate tower (:func:`build_stage2_model`).
+:func:`train_stage2` is the method top to bottom: data, model, loss, loop, checkpoint. The extensions are the
+helpers below it, each switched by a field of :class:`Stage2Settings` or by the variant: stage 0's boxes in the
+state (:func:`add_boxes`, ``grounding.py``), the frozen VLM's KV cache computed once (:func:`step_batches`,
+``prefix_cache.py``), co-training on the videos (:func:`cotrain_data`), the separate tower (:func:`build_stage2_model`).
 
 ``python -m minimotovla train --stage 2 --variant motovla-rh`` (``train/cli.py``).
 """
@@ -109,27 +107,21 @@ class Stage2Settings:
 
 STAGE2 = {
     "tiny": Stage2Settings(LoopSettings(steps=4, batch=4, lr=1e-3, warmup=2, val_every=2, val_samples=4)),
-    # the classroom's recipe in a few steps: the same code path (the cache, the boxes, the last weights)
+    # the classroom's code path (the cache, the boxes, the last weights) in a few steps
     "smoke": Stage2Settings(LoopSettings(steps=6, batch=4, lr=1e-3, warmup=2, val_every=3, val_samples=8,
                                          decay="cosine"), keep="final", freeze_vlm=True, cache_copies=2, boxes=True),
-    # what a student trains (notebook 06, make demo): the frozen VLM's KV cache computed once, the Predictor alone,
-    # stage 0's boxes in the state, 2000 x 256 samples in bf16 with the rate decayed to 10 % by the last step
-    # (cosine), the last weights. On validation rollouts (pi0 (B), training seed 0, 96 in-domain episodes) the
-    # cosine decay took the constant rate's 34.4 to 54.2 % (docs/experiments.md, "The classroom recipe")
+    # notebook 06, make demo: the frozen preset's recipe on 50 demos per task, 2000 x 256, the rate decayed by a
+    # cosine (validation rollouts of pi0 (B): 34.4 -> 54.2 %; docs/experiments.md, "The classroom recipe")
     "classroom": Stage2Settings(LoopSettings(steps=2000, batch=256, lr=2e-3, warmup=100, val_every=100,
                                              val_samples=128, precision="bf16", decay="cosine"),
                                 keep="final", freeze_vlm=True, cache_copies=4, boxes=True),
-    # historical: the classroom data and stage 1, the earlier classroom recipe (600 x 32, everything training,
-    # the lowest validation loss) five times as long (docs/experiments.md, "The long preset")
+    # historical: the earlier classroom stage 2 (600 x 32, everything training) five times as long
     "long": Stage2Settings(LoopSettings(steps=3000, batch=32, lr=1e-3, warmup=100, val_every=100, val_samples=128)),
-    # the headline experiment (results/experiment/frozen150_boxes/): the VLM frozen and its KV cache computed
-    # once (prefix_cache.py), the Predictor alone, 16x long's samples; the last weights, not the lowest
-    # validation loss (chosen on validation rollouts, docs/experiments.md); stage 0's boxes in the state.
-    # 6000 x 256 samples at twice the rate, in bf16 mixed precision: the samples of the 24000 x 64 at lr 1e-3
-    # in fp32 that the committed experiment used, in a quarter of the steps (docs/experiments.md, "Speed")
+    # the earlier headline experiment (results/experiment/frozen150_boxes/): the VLM frozen, its KV cache computed
+    # once (prefix_cache.py), stage 0's boxes, the last weights (chosen on validation rollouts); 6000 x 256 in bf16,
+    # the samples of the committed runs' 24000 x 64 in fp32 in a quarter of the steps (docs/experiments.md, "Speed")
     "frozen": Stage2Settings(LoopSettings(steps=6000, batch=256, lr=2e-3, warmup=100, val_every=100, val_samples=128,
-                                          precision="bf16"),
-                             keep="final", freeze_vlm=True, cache_copies=4, boxes=True),
+                                          precision="bf16"), keep="final", freeze_vlm=True, cache_copies=4, boxes=True),
     # the transfer experiment (docs/experiments.md): frozen's recipe on the classroom's 50 demos per task (a third
     # of frozen's demos in a third of its steps), from the stage 1 of STAGE1["transfer"] (onset share, box centres)
     "transfer": Stage2Settings(LoopSettings(steps=2000, batch=256, lr=2e-3, warmup=100, val_every=100,
