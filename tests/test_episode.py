@@ -6,6 +6,7 @@ from minimotovla.datasets.episode import (
     Episode,
     EpisodeError,
     load_episode,
+    load_labels,
     load_scene,
     read_manifest,
     save_episode,
@@ -55,6 +56,25 @@ def test_the_scene_alone_is_the_episodes_bodies_camera_and_image_size(tmp_path):
     (tmp_path / "bad.npz").write_bytes(path.read_bytes()[:200])
     with pytest.raises(EpisodeError):
         load_scene(tmp_path / "bad.npz")
+
+
+def test_the_labels_alone_are_the_episodes_q_actions_and_metadata(tmp_path):
+    """``load_labels`` against ``load_episode`` of the same file; a human video has none; labels whose length
+    disagrees with the frames are refused."""
+    from minimotovla.datasets.npz import load_npz, save_npz
+
+    ep = dummy_episode(T=4)
+    path = save_episode(ep, tmp_path / "ep.npz")
+    lab, back = load_labels(path), load_episode(path)
+    np.testing.assert_array_equal(lab["q"], back.q)
+    np.testing.assert_array_equal(lab["actions"], back.actions)
+    assert (lab["seed"], lab["task"], lab["instruction"]) == (back.seed, back.task, back.instruction)
+    human = load_labels(save_episode(dummy_episode(robot=False), tmp_path / "human.npz"))
+    assert human["q"] is None and human["actions"] is None
+    data, meta = load_npz(path, EpisodeError, "episode")
+    save_npz(tmp_path / "short.npz", meta, {**data, "actions": data["actions"][:2]})   # 2 actions for 4 frames
+    with pytest.raises(EpisodeError, match="actions"):
+        load_labels(tmp_path / "short.npz")
 
 
 def test_bad_shapes_rejected(tmp_path):

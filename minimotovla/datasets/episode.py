@@ -221,7 +221,27 @@ def load_scene(path: str | Path, seed: int | None = None) -> dict:
         raise EpisodeError(f"episode file {path}: K must be (3, 3) and T_world_cam (4, 4)")
     if seed is not None and meta.get("seed") != int(seed):
         raise EpisodeError(f"episode file {path} has seed {meta.get('seed')}, expected {seed}")
-    return {**data, "body_names": list(meta["body_names"]), "image_size": (int(rgb[1]), int(rgb[2]))}
+    return {**data, "body_names": list(meta["body_names"]), "image_size": (int(rgb[1]), int(rgb[2])),
+            "task": meta["task"]}
+
+
+def load_labels(path: str | Path) -> dict:
+    """The metadata and the action labels of a labeled episode file, its images not decompressed (stage 2's
+    index, ``datasets/stage2.py``): the metadata fields and ``q`` (T, 7), ``actions`` (T-1, 7), T the number of
+    frames its ``rgb`` header declares. A file without labels has ``q`` and ``actions`` None."""
+    from .npz import array_shapes
+
+    data, meta = load_npz(path, EpisodeError, "episode", ARRAY_RULES, only=_OPTIONAL_ARRAYS)
+    check_meta(meta, path)
+    rgb = array_shapes(path, EpisodeError, "episode").get("rgb")
+    if rgb is None or len(rgb) != 4:
+        raise EpisodeError(f"episode file {path} lacks fields ['rgb']")
+    q, actions = data.get("q"), data.get("actions")
+    if q is not None and q.shape != (rgb[0], 7):
+        _shape_err("q", q, (rgb[0], 7))
+    if actions is not None and actions.shape != (rgb[0] - 1, 7):
+        _shape_err("actions", actions, (rgb[0] - 1, 7))
+    return {**meta, "q": q, "actions": actions}
 
 
 # ----------------------------------------------------------------- manifests

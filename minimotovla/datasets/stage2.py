@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from ..utils import BadInput, check_float, check_int
-from .episode import EpisodeError, load_episode, read_manifest
+from .episode import EpisodeError, load_labels, read_manifest
 from .split import AxisStats, FrameCache, Moments, check_split, episode_split
 
 GRIPPER = 6  # index of the gripper closedness in q and in an action
@@ -82,15 +82,15 @@ def load_stage2(episode_dir, cfg: Stage2Config | None = None) -> Stage2Dataset:
     episode_dir = Path(episode_dir)
     paths, seeds, tasks, instr, qs, acts = [], [], [], [], [], []
     for row in read_manifest(episode_dir):                  # every row's file stays inside episode_dir
-        ep = load_episode(episode_dir / row["file"])
-        if ep.q is None or ep.actions is None:
+        ep = load_labels(episode_dir / row["file"])             # its images are read later, by the batches
+        if ep["q"] is None or ep["actions"] is None:
             raise EpisodeError(f"episode {episode_dir / row['file']} has no q / actions: stage 2 needs labeled demos")
         paths.append(episode_dir / row["file"])
-        seeds.append(ep.seed)
-        tasks.append(ep.task)
-        instr.append(ep.instruction)
-        qs.append(ep.q.astype(np.float32))
-        acts.append(ep.actions.astype(np.float32))
+        seeds.append(ep["seed"])
+        tasks.append(ep["task"])
+        instr.append(ep["instruction"])
+        qs.append(ep["q"].astype(np.float32))
+        acts.append(ep["actions"].astype(np.float32))
     val = episode_split(seeds, tasks, cfg.val_fraction, cfg.split_seed)
     index = [np.stack([np.full(max(len(q) - cfg.c, 0), e), np.arange(max(len(q) - cfg.c, 0))], 1)
              for e, q in enumerate(qs)]                     # (T-c, 2) per episode: frames 0..T-1-c

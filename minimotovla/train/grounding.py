@@ -211,12 +211,18 @@ def world_centres(world, H: int, W: int) -> np.ndarray:
 
 
 def simulator_centres(ds, progress: bool = False) -> list[np.ndarray]:
-    """g of every labeled episode of a stage-2 dataset from the simulator: list of (T, 4)."""
+    """g of every labeled episode of a stage-2 dataset from the simulator: list of (T, 4), as
+    :func:`projected_centres` labels them, from the bodies and the camera alone (no image decompressed)."""
     from tqdm import tqdm
 
-    from ..datasets.episode import load_episode
+    from ..datasets.episode import load_scene
 
-    return [projected_centres(load_episode(p)) for p in tqdm(ds.paths, desc="true box centres", disable=not progress)]
+    out = []
+    for p, seed in tqdm(list(zip(ds.paths, ds.seeds)), desc="true box centres", disable=not progress):
+        sc = load_scene(p, seed)
+        centres = object_centres(sc["body_names"], sc["body_pos"], sc["K"], sc["T_world_cam"], sc["image_size"])
+        out.append(task_box(centres, sc["task"]))                                  # (T, 4)
+    return out
 
 
 def dataset_centres(vlm, tok, ds, progress: bool = False) -> list[np.ndarray]:

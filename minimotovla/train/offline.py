@@ -212,7 +212,8 @@ def stage2_checks(ckpt: dict, path, n: int = 256, root=None) -> dict:
     model.eval()
     stats = Stage2Stats.from_dict(ckpt["stats"])
     preset = ckpt["settings"]["preset"]
-    ds = load_labeled(preset, model.cfg.vlm.vision.image_size, ckpt["settings"].get("val_fraction", 0.1), root)
+    ds = load_labeled(preset, model.cfg.vlm.vision.image_size, ckpt["settings"].get("val_fraction", 0.1), root,
+                      preload_frames=False)                          # only the checked frames are read
     rows = ds.split_index("val")
     rows = rows[_val_rows(len(rows), n)]
     b = make_batch(ds, rows)

@@ -22,7 +22,8 @@ peak 6.4-7.8 GB with 4 copies); half that in bfloat16.
 *computed* in bfloat16 (autocast): its keys and values then differ from the float32 pass's by about 0.5 %
 of their norm (0.16 % from storing them in bfloat16 alone), the encoding runs about twice as fast and the
 cache takes half the memory. Under ``train --procs N`` the N processes build it together, each a share of
-the batches, into one tensor in shared memory (``parallel.py``).
+the frames under every copy (so each reads only its share of the images), into one tensor in shared memory
+(``parallel.py``).
 
 A cache is built from a function ``frames(a, b)`` that returns the un-augmented images (B, 3, H, W)
 and instructions of samples a..b-1: :func:`stage2_frames` (labeled frames) and
@@ -48,6 +49,8 @@ class PrefixCache:
 
     def __init__(self, model, tok, n: int, frames, instructions, copies: int, aug: AugmentConfig, seed: int,
                  batch: int = 256, progress: bool = False, dtype: torch.dtype = torch.float32, dist=None):
+        import time
+
         from tqdm import tqdm
 
         from .loop import Dist
@@ -56,18 +59,21 @@ class PrefixCache:
         if copies < 1:
             raise ValueError(f"a prefix cache needs at least one copy, got {copies}")
         self.copies, self.n, self._frames, self.dtype = int(copies), int(n), frames, dtype
-        dist = dist or Dist()
+        dist, t0 = dist or Dist(), time.perf_counter()
         tokens, valid = tokens_for(tok, list(dict.fromkeys(instructions)))      # one padding for all
         self._width = tokens.shape[1]
         model.eval()
         with torch.no_grad():
             self._allocate(*self._encode(model, tok, 0, 1, 0, aug, seed), dist)   # shapes from one frame
-            jobs = [(k, s) for k in range(self.copies) for s in range(0, self.n, batch)]
-            mine = jobs[dist.rank::dist.world]                                   # this process's share
+            starts = list(range(0, self.n, batch))[dist.rank::dist.world]      # this process's share of the
+            mine = [(k, s) for k in range(self.copies) for s in starts]          # frames, under every copy
             for k, s in tqdm(mine, desc="VLM cache", disable=not (progress and dist.main), leave=False):
                 self._store(k, s, *self._encode(model, tok, s, min(s + batch, self.n), k, aug, seed))
         barrier(dist)                                                              # every share is written
         self._frames = None                                                        # the data is not kept
+        if progress and dist.main:
+            print(f"VLM cache: {self.copies} copies x {self.n} frames in {time.perf_counter() - t0:.0f} s "
+                  f"({self.nbytes() / 1e9:.1f} GB, {dist.world} process{'es' if dist.world > 1 else ''})", flush=True)
 
     @classmethod
     def from_tensors(cls, kv: list, valid: torch.Tensor) -> PrefixCache:

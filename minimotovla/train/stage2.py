@@ -158,7 +158,7 @@ def train_stage2(preset: str | None = None, variant: str = "motovla-rh", seed: i
     with main_first(dist):                                                  # generated once, by rank 0
         if dist.main and dist.world > 1:
             prepare_data(var, preset, model, root, progress)
-    ds = load_labeled(preset, model.cfg.vlm.vision.image_size, st.val_fraction, root, progress)
+    ds = load_labeled(preset, model.cfg.vlm.vision.image_size, st.val_fraction, root, progress, not st.cache_copies)
     keep_fraction(ds, st.labeled_fraction, seed if st.fresh_subset else None)
     detector = add_boxes(ds, st, preset, root, progress)                    # None without boxes
     stats = stage2_stats(ds)
@@ -188,8 +188,7 @@ def train_stage2(preset: str | None = None, variant: str = "motovla-rh", seed: i
 
 # ----------------------------------------------------------------------------- the main path's parts
 def stage1_run(var: Variant, preset: str, seed: int, root=None) -> dict | None:
-    """The stage-1 checkpoint stage 2 of ``var`` starts from (co-training: MotoVLA (R + H)'s run); None
-    for a variant without stage 1 (pi0 (B))."""
+    """The stage-1 checkpoint stage 2 of ``var`` starts from (co-training: MotoVLA (R + H)'s); None for pi0 (B)."""
     if not var.has_stage1:
         return None
     s1_var = stage1_variant(var)
@@ -239,8 +238,7 @@ def _with_state(cfg, extra: int, head: str = "linear"):
 
 
 def prepare_data(var: Variant, preset: str, model, root=None, progress: bool = False) -> None:
-    """Generate (and for co-training lift) what the run still needs (``train --procs``: rank 0 alone, before
-    every process loads it, ``parallel.main_first``)."""
+    """Generate (co-training: and lift) what the run still needs (``train --procs``: rank 0 first, main_first)."""
     from ..sim.generate import ensure_datasets
 
     ensure_datasets(preset=preset, root=root, datasets=("labeled",))
@@ -248,14 +246,16 @@ def prepare_data(var: Variant, preset: str, model, root=None, progress: bool = F
         stage1.prepare_videos(preset, var, model.cfg.predictor.n_points, root, progress)
 
 
-def load_labeled(preset: str, image_size: int, val_fraction: float, root=None, progress: bool = False):
-    """The labeled set of ``preset`` (generated if missing), split, its frames preloaded at ``image_size``."""
+def load_labeled(preset: str, image_size: int, val_fraction: float, root=None, progress: bool = False,
+                 preload_frames: bool = True):
+    """The labeled set of ``preset`` (generated if missing), split, its frames at ``image_size`` (preloaded or read on use)."""
     from ..sim.generate import ensure_datasets, labeled_dir
 
     ensure_datasets(preset=preset, root=root, datasets=("labeled",))
     ds = load_stage2(labeled_dir(preset, root), Stage2Config(val_fraction=val_fraction))
     ds.frames = FrameCache(10**6, image_size)
-    preload(ds.frames, ds.paths, ds.seeds, progress, "labeled frames")
+    if preload_frames:
+        preload(ds.frames, ds.paths, ds.seeds, progress, "labeled frames")
     if not len(ds.split_index("train")) or not len(ds.split_index("val")):
         raise BadInput(f"stage 2: the labeled set gives {len(ds.split_index('train'))} training and "
                        f"{len(ds.split_index('val'))} validation samples from {len(ds.paths)} episodes; need both")
