@@ -438,3 +438,22 @@ def test_the_transfer_experiments_and_the_demos_scenes_are_blocks_no_committed_s
     for path in glob.glob(str(root / "**" / "*.json"), recursive=True):
         walk(js.loads(Path(path).read_text()))
     assert not demo & (used | block)                                             # fresh scenes, every time
+
+
+def test_the_caption_outline_stays_under_its_letters():
+    """The instruction's black outline covers the white letters and ends where they end: a thicker outline stroke
+    spaced its letters wider than the white ones, which then drifted apart along a long line."""
+    from minimotovla.evaluate.video import _text
+
+    img = np.full((30, 320, 3), 128, np.uint8)
+    _text(img, "stack the red cube on the yellow cube", 4, 20)
+    white, black = (img > 200).all(-1), (img < 40).all(-1)
+    cols_w, cols_b = np.flatnonzero(white.any(0)), np.flatnonzero(black.any(0))
+    assert len(cols_w) and len(cols_b)
+    assert abs(cols_b.max() - cols_w.max()) <= 2 and abs(cols_b.min() - cols_w.min()) <= 2
+    near = np.zeros_like(black)                       # every white pixel has its outline within a pixel
+    for dy in (-1, 0, 1):
+        for dx in (-1, 0, 1):
+            near |= np.roll(np.roll(black, dy, 0), dx, 1)
+    edge = white & ~np.roll(white, 1, 1)              # white pixels whose left neighbour is not white
+    assert near[edge].mean() > 0.9

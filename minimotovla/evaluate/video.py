@@ -58,10 +58,12 @@ def _lines(text: str, width: int) -> list[str]:
 
 
 def _text(img, text: str, x: int, y: int) -> None:
-    """White text with a black outline, readable on any background."""
+    """White text with a black outline, readable on any background. The outline is the same thin text drawn
+    one pixel off in every direction: a thicker stroke would space the letters wider and drift from the white."""
     import cv2
 
-    cv2.putText(img, text, (x, y), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 3, cv2.LINE_AA)
+    for dx, dy in ((-1, -1), (0, -1), (1, -1), (-1, 0), (1, 0), (-1, 1), (0, 1), (1, 1)):
+        cv2.putText(img, text, (x + dx, y + dy), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
     cv2.putText(img, text, (x, y), cv2.FONT_HERSHEY_SIMPLEX, 0.4, TEXT_BGR, 1, cv2.LINE_AA)
 
 
