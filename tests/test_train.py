@@ -401,9 +401,14 @@ def test_a_boxes_stage1_reads_the_named_objects_centres_beside_every_point(home,
     assert after["path"] == s1.run_dir("tiny", "motovla-r_s1boxes", 0, other) / "stage2_boxes.pt"
 
 
-def test_cli_errors_are_one_line(home, tmp_path):
+def test_cli_errors_are_one_line(home, tmp_path, monkeypatch, capsys):
+    """Each bad option is one ``error:`` line and exit 2: the first two as real processes, the rest through the same
+    entry point in this process (each a process would start torch 32 times)."""
+    from minimotovla.__main__ import main
+
     env = {**os.environ, "MINIMOTOVLA_HOME": str(home), "PYTHONPATH": str(ROOT)}
-    for args, needle in [(["--stage", "2", "--variant", "nope"], "unknown variant"),
+    monkeypatch.setenv("MINIMOTOVLA_HOME", str(home))
+    for k, (args, needle) in enumerate([(["--stage", "2", "--variant", "nope"], "unknown variant"),
                          (["--stage", "1", "--weights", "1,x"], "--weights"),
                          (["--stage", "1", "--weights", "1"], "--weights needs 2"),
                          (["--stage", "2", "--variant", "grid", "--seed", "7"], "starts from stage 1"),
@@ -434,10 +439,18 @@ def test_cli_errors_are_one_line(home, tmp_path):
                          (["--stage", "0", "--stage1-boxes"], "apply to stages 1, 2 only"),
                          (["--stage", "0", "--ground", "2"], "--ground must be"),
                          (["--stage", "1", "--ground", "0.5"], "--ground applies to stage 0 only"),
-                         (["--stage", "0", "--init", "nope.pt"], "--init: stage-0 checkpoint nope.pt not found")]:
-        r = subprocess.run([sys.executable, "-m", "minimotovla", "train", "--preset", "tiny", *args],
-                           capture_output=True, text=True, env=env, timeout=120)
-        assert r.returncode == 2 and needle in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+                         (["--stage", "0", "--init", "nope.pt"], "--init: stage-0 checkpoint nope.pt not found")]):
+        if k < 2:
+            r = subprocess.run([sys.executable, "-m", "minimotovla", "train", "--preset", "tiny", *args],
+                               capture_output=True, text=True, env=env, timeout=120)
+            code, err = r.returncode, r.stderr
+        else:
+            try:
+                code = main(["train", "--preset", "tiny", *args])
+            except SystemExit as exc:                       # the parser's own errors exit
+                code = exc.code
+            err = capsys.readouterr().err
+        assert code == 2 and needle in err and len(err.strip().splitlines()) == 1, (args, err)
 
 
 def test_ddp_two_processes_match_one_with_the_same_global_batch(home, tmp_path):
