@@ -129,7 +129,7 @@ def stage1_checks(ckpt: dict, path, n: int = 256, root=None) -> dict:
     var, stats = recorded_variant(ckpt), Stage1Stats.from_dict(ckpt["stats"])
     preset = ckpt["settings"]["preset"]
     data = load_video_data(preset, var, model.cfg.vlm.vision.image_size, model.cfg.predictor.n_points, root,
-                           videos_per_task=ckpt["settings"].get("videos_per_task"))
+                           videos_per_task=ckpt["settings"].get("videos_per_task"), preload_frames=False)
     unit, scale = ("mm", 1000.0) if var.io == "points" else ("px", 1.0)
     out = {"stage": 1, "variant": var.name, "unit": unit, "datasets": {}}
     for ds in data:

@@ -159,11 +159,13 @@ def prepare_videos(preset: str, variant: Variant, n_points: int, root=None, prog
 
 
 def load_video_data(preset: str, variant: Variant, image_size: int, n_points: int, root=None,
-                    val_fraction: float = 0.1, progress: bool = False, videos_per_task: int | None = -1) -> list:
+                    val_fraction: float = 0.1, progress: bool = False, videos_per_task: int | None = -1,
+                    preload_frames: bool = True) -> list:
     """The stage-1 datasets of a variant (lifted as the variant needs; lifted first where missing; with
     ``stage1_boxes`` the objects' image centres too, ``datasets/stage1.py: add_centres``). ``videos_per_task``
     (default: the preset's, :data:`STAGE1`; None: all): the first that many of each task; a variant that leaves
-    tasks out reads ``videos_per_task x tasks / tasks kept`` of each task it keeps, as many videos in all."""
+    tasks out reads ``videos_per_task x tasks / tasks kept`` of each task it keeps, as many videos in all.
+    ``preload_frames`` False: each video's frames are read when first used (a prefix cache's process, its share)."""
     from ..datasets.boxes import add_centres
     from ..datasets.episode import read_manifest
     from ..lifting.cli import ensure_lifted
@@ -182,7 +184,8 @@ def load_video_data(preset: str, variant: Variant, image_size: int, n_points: in
         paced = replace(cfg, pace=variant.human_pace if name == "human" else 1.0, per_task=n, total=total)  # robot as recorded
         ds = load_stage1(lifted, video_dir(preset, name, root), paced, name=name)
         ds.frames = FrameCache(10**6, image_size)                   # whole videos, at the VLM's size
-        preload(ds.frames, ds.episode_paths, [pc.seed for pc in ds.clouds], progress, f"{name} frames")
+        if preload_frames:
+            preload(ds.frames, ds.episode_paths, [pc.seed for pc in ds.clouds], progress, f"{name} frames")
         if variant.stage1_boxes:
             add_centres(ds, progress=progress)
         kept = len(ds.split_index("train"))
@@ -334,7 +337,7 @@ def train_stage1(preset: str | None = None, variant: str = "motovla-rh", seed: i
         if dist.main and dist.world > 1:
             prepare_videos(preset, var, model.cfg.predictor.n_points, root, progress)
     data = load_video_data(preset, var, model.cfg.vlm.vision.image_size, model.cfg.predictor.n_points, root,
-                           st.val_fraction, progress, st.videos_per_task)
+                           st.val_fraction, progress, st.videos_per_task, preload_frames=not st.cache_copies)
     stats = stage1_stats(data)
     train_s, val_s = Stage1Sampler(data, var.weights, "train", var.onset_share), val_sampler(data, var.weights)
     model.to(device)

@@ -86,7 +86,8 @@ def run_data(ckpt: dict, model, root=None) -> list:
     from ..train.stage1 import load_video_data
 
     return load_video_data(ckpt["settings"]["preset"], recorded_variant(ckpt), model.cfg.vlm.vision.image_size,
-                           model.cfg.predictor.n_points, root, videos_per_task=ckpt["settings"].get("videos_per_task"))
+                           model.cfg.predictor.n_points, root, videos_per_task=ckpt["settings"].get("videos_per_task"),
+                           preload_frames=False)                                      # only the episode shown is read
 
 
 def stage1_view(path, dataset: str, episode: int | None = None, every: int | None = None, root=None,
