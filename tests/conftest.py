@@ -36,3 +36,18 @@ def scenes():
     from minimotovla.train import stage0_data as s0
 
     return s0.render_scenes(np.arange(s0.TRAIN_SEED_START, s0.TRAIN_SEED_START + 4), image_size=32, progress=False)
+
+
+@pytest.fixture
+def cli_here(capsys):
+    """``cli_here(*args)``: (exit status, stderr) of ``python -m minimotovla ARGS`` through the package's entry point
+    in this process, for refusals that come before any work (a process each would start torch every time)."""
+    from minimotovla.__main__ import main
+
+    def run(*args):
+        try:
+            code = main(list(args))
+        except SystemExit as exc:                               # the parser's own errors exit
+            code = exc.code
+        return code, capsys.readouterr().err
+    return run

@@ -109,19 +109,7 @@ def _cli(root, *args):
                           timeout=600)
 
 
-def _cli_here(capsys, *args):
-    """(exit status, stderr) of the command through the package's entry point in this process: the refusals come
-    before any work, and a process each would start torch every time."""
-    from minimotovla.__main__ import main
-
-    try:
-        code = main(list(args))
-    except SystemExit as exc:                                   # the parser's own errors exit
-        code = exc.code
-    return code, capsys.readouterr().err
-
-
-def test_cli_sweeps_writes_its_files_and_refuses_bad_input(privileged, tmp_path, monkeypatch, capsys):
+def test_cli_sweeps_writes_its_files_and_refuses_bad_input(privileged, tmp_path, monkeypatch, cli_here):
     monkeypatch.setenv("MINIMOTOVLA_HOME", str(tmp_path))
     out = tmp_path / "sweep"
     r = _cli(tmp_path, "noise-sweep", str(privileged), "--mm", "0,40", "--episodes", "1", "--workers", "1",
@@ -131,13 +119,13 @@ def test_cli_sweeps_writes_its_files_and_refuses_bad_input(privileged, tmp_path,
     assert [lv["sigma_mm"] for lv in res["levels"]] == [0.0, 40.0] and res["mm_per_px"] > 0
     assert (out / "sweep.png").stat().st_size > 5000
     for args in (["--mm", "5,nan"], ["--mm", "5,5"], ["--tasks", "fly"], ["--episodes", "0"]):
-        code, err = _cli_here(capsys, "noise-sweep", str(privileged), *args, "--out", str(tmp_path / "bad"))
+        code, err = cli_here("noise-sweep", str(privileged), *args, "--out", str(tmp_path / "bad"))
         assert code == 2 and err.startswith("error:") and len(err.strip().splitlines()) == 1, err
     assert not (tmp_path / "bad").exists()
-    code, err = _cli_here(capsys, "evaluate", "expert", "--position-noise", "5", "--episodes", "1")
+    code, err = cli_here("evaluate", "expert", "--position-noise", "5", "--episodes", "1")
     assert code == 2 and "privileged" in err
     for policy in ("expert", str(privileged)):
-        code, err = _cli_here(capsys, "evaluate", policy, "--boxes-from", "simulator", "--episodes", "1")
+        code, err = cli_here("evaluate", policy, "--boxes-from", "simulator", "--episodes", "1")
         assert code == 2 and "boxes" in err and len(err.strip().splitlines()) == 1, err
     missing = _cli(tmp_path, "noise-sweep", str(tmp_path / "none.pt"))       # and one refusal as a process
     assert missing.returncode == 2 and "no such checkpoint" in missing.stderr

@@ -401,11 +401,9 @@ def test_a_boxes_stage1_reads_the_named_objects_centres_beside_every_point(home,
     assert after["path"] == s1.run_dir("tiny", "motovla-r_s1boxes", 0, other) / "stage2_boxes.pt"
 
 
-def test_cli_errors_are_one_line(home, tmp_path, monkeypatch, capsys):
+def test_cli_errors_are_one_line(home, tmp_path, monkeypatch, cli_here):
     """Each bad option is one ``error:`` line and exit 2: the first two as real processes, the rest through the same
-    entry point in this process (each a process would start torch 32 times)."""
-    from minimotovla.__main__ import main
-
+    entry point in this process (``cli_here``; a process each would start torch 32 times)."""
     env = {**os.environ, "MINIMOTOVLA_HOME": str(home), "PYTHONPATH": str(ROOT)}
     monkeypatch.setenv("MINIMOTOVLA_HOME", str(home))
     for k, (args, needle) in enumerate([(["--stage", "2", "--variant", "nope"], "unknown variant"),
@@ -445,11 +443,7 @@ def test_cli_errors_are_one_line(home, tmp_path, monkeypatch, capsys):
                                capture_output=True, text=True, env=env, timeout=120)
             code, err = r.returncode, r.stderr
         else:
-            try:
-                code = main(["train", "--preset", "tiny", *args])
-            except SystemExit as exc:                       # the parser's own errors exit
-                code = exc.code
-            err = capsys.readouterr().err
+            code, err = cli_here("train", "--preset", "tiny", *args)
         assert code == 2 and needle in err and len(err.strip().splitlines()) == 1, (args, err)
 
 
